@@ -1,3 +1,38 @@
-"""lfdeconv: exact, fast 3D light-field deconvolution."""
-from ._version import __version__
+"""lfdeconv: exact, fast 3D light-field deconvolution in PyTorch.
 
+The public API is this one import::
+
+    import lfdeconv
+    Ht = lfdeconv.transpose_psf(H)                 # exact transposed PSF, by index mapping
+    P = lfdeconv.LightFieldProjector(H)            # f = H g + b and its exact adjoint
+"""
+from ._version import __version__
+from .functional import back_project, forward_project, polyphase_weight
+from .mapping import (
+    CompatibilityWarning,
+    TransposeIndex,
+    prevedel_dropped_mass,
+    transpose_index,
+    transpose_psf,
+    transpose_psf_by_depth,
+)
+from .projector import LightFieldProjector
+from .psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
+
+__all__ = [
+    "__version__",
+    "PSF_AXES",
+    "PSFShape",
+    "CompatibilityWarning",
+    "LightFieldProjector",
+    "TransposeIndex",
+    "back_project",
+    "forward_project",
+    "pad_kernel_to_odd",
+    "polyphase_weight",
+    "prevedel_dropped_mass",
+    "transpose_index",
+    "transpose_psf",
+    "transpose_psf_by_depth",
+    "validate_psf",
+]

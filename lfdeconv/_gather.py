@@ -1,0 +1,102 @@
+"""Pure kernels for the separable PSF gather ``out[n, m, j, i] = src[row[n, j] + col[m, i]]``.
+
+``src`` is one depth of a PSF, ``(n_y, n_x, n_t, n_s)``, read through its flat index; ``row`` and
+``col`` are the two small offset tables of :func:`lfdeconv.mapping.transpose_index` (``-1`` marks
+an output entry that receives zero). No full-size index is ever built.
+
+Two implementations with identical results:
+
+* :func:`gather_depth_numba` — a compiled loop with ``(n, j)`` outermost, so that for one output
+  row pair the source slab ``src[N, :, J, :]`` (``n_x · n_s`` values) stays in cache while its
+  output rows are written contiguously (SPEC §7). Parallel over ``(n, j)``. CPU, numpy arrays.
+* :func:`gather_depth_torch` — the same gather in torch ops, for any device, any dtype, and for
+  autograd (used when the PSF requires grad).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+try:  # numba is a declared dependency; the torch path keeps everything working without it.
+    import numba
+
+    _HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only in broken installs
+    numba = None
+    _HAVE_NUMBA = False
+
+NUMBA_DTYPES = (np.float32, np.float64, np.int32, np.int64, np.uint16, np.uint8, np.int16)
+
+
+if _HAVE_NUMBA:
+
+    @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
+    def _gather_depth_kernel(src_flat, out, row_off, col_off):  # pragma: no cover - compiled
+        n_y, n_x, n_t, n_s = out.shape
+        for q in numba.prange(n_y * n_t):
+            n = q // n_t
+            j = q - n * n_t
+            r = row_off[n, j]
+            if r < 0:
+                for m in range(n_x):
+                    for i in range(n_s):
+                        out[n, m, j, i] = 0
+                continue
+            for m in range(n_x):
+                for i in range(n_s):
+                    c = col_off[m, i]
+                    if c < 0:
+                        out[n, m, j, i] = 0
+                    else:
+                        out[n, m, j, i] = src_flat[r + c]
+
+
+def numba_supports(array: np.ndarray) -> bool:
+    """Whether the compiled kernel handles this array's dtype."""
+    return _HAVE_NUMBA and array.dtype.type in NUMBA_DTYPES
+
+
+def gather_depth_numba(src: np.ndarray, out: np.ndarray, row_off: np.ndarray, col_off: np.ndarray) -> np.ndarray:
+    """Compiled gather of one depth. ``src`` is made C-contiguous if it is not; ``out`` must be C-contiguous.
+
+    Shapes: ``src`` any 4-D ``(n_y, n_x, n_t, n_s)`` PSF depth (flat index used), ``out``
+    ``(n_y', n_x', n_t', n_s')``, ``row_off`` ``(n_y', n_t')`` and ``col_off`` ``(n_x', n_s')`` int64.
+    """
+    src_flat = np.ascontiguousarray(src).reshape(-1)
+    if src_flat.size == 0:
+        raise ValueError("empty PSF depth")
+    _gather_depth_kernel(src_flat, out, row_off, col_off)
+    return out
+
+
+def gather_depth_torch(
+    src: torch.Tensor,
+    class_y: torch.Tensor,
+    kernel_y: torch.Tensor,
+    class_x: torch.Tensor,
+    kernel_x: torch.Tensor,
+) -> torch.Tensor:
+    """The same gather with torch ops, one output class row at a time (differentiable).
+
+    ``src`` is one depth ``(n_y, n_x, n_t, n_s)``; the tables are those of
+    :class:`lfdeconv.mapping.TransposeIndex` (``-1`` = zero). Index tensors stay small
+    (``n_t'`` and ``n_x' · n_s'`` entries); peak extra memory is two buffers of one output class
+    row, ``n_t' · n_x' · n_s'`` elements.
+    """
+    n_x, n_s = src.shape[1], src.shape[3]
+    dev = src.device
+    col_valid = (class_x >= 0) & (kernel_x >= 0)
+    col_flat = (class_x.clamp(min=0) * n_s + kernel_x.clamp(min=0)).reshape(-1).to(dev)
+    col_mask = None if bool(col_valid.all()) else col_valid.reshape(-1).to(dev, src.dtype)
+    n_xo, n_so = class_x.shape
+    rows = []
+    for n in range(class_y.shape[0]):
+        r_valid = (class_y[n] >= 0) & (kernel_y[n] >= 0)
+        sel = src[class_y[n].clamp(min=0).to(dev), :, kernel_y[n].clamp(min=0).to(dev), :]  # (n_t', n_x, n_s)
+        vals = sel.reshape(sel.shape[0], n_x * n_s).index_select(1, col_flat)
+        if col_mask is not None:
+            vals = vals * col_mask
+        if not bool(r_valid.all()):
+            vals = vals * r_valid.to(dev, src.dtype)[:, None]
+        rows.append(vals.reshape(-1, n_xo, n_so).permute(1, 0, 2))
+    return torch.stack(rows, 0)

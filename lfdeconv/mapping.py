@@ -1,0 +1,281 @@
+"""The index mapping between ``H`` and ``Ht`` and the transpose built from it (SPEC §4).
+
+The exact mapping (0-based, odd kernel sizes, ``c_t = n_t // 2``, ``c_s = n_s // 2``)::
+
+    Ht[z, n', m', j', i'] = H[z, (n' + j' - c_t) mod n_y, (m' + i' - c_s) mod n_x,
+                              n_t - 1 - j', n_s - 1 - i']
+
+It is separable: the row pair ``(n', j')`` alone decides the source row pair ``(N, J)`` and the
+column pair ``(m', i')`` alone decides ``(M, I)``. The gather index is therefore two small
+tables, ``(n_y, n_t)`` and ``(n_x, n_s)``, never a full-size tensor. The mapping is a bijection
+and an involution: transposing ``Ht`` gives back ``H`` bit for bit. It is exact for every shape
+(any ``n_x``, ``n_y``, odd or even; ``n_s < n_x``; non-square) — it is what makes the back
+projection of SPEC §3 the exact adjoint of the forward projection of SPEC §2.
+
+Even kernel sizes are padded by one zero row/column at the high end first
+(:func:`lfdeconv.psf.pad_kernel_to_odd`), so ``transpose_psf`` returns shape
+``(n_z, n_y, n_x, n_t | 1, n_s | 1)``. The padding is virtual: the tables point at it with ``-1``
+and nothing is copied.
+
+``mode="prevedel"`` reproduces, bit for bit, the unpadded literal loops of the paper's
+eqs. (4)–(9) — the ``Ht`` of Prevedel et al.'s ``calcHt.m``. That array has a zero border and is
+**not** the exact adjoint; :func:`prevedel_dropped_mass` says how much of ``H``'s mass it loses.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Iterator, Literal, NamedTuple
+
+import numpy as np
+import torch
+
+from . import _gather
+from .psf import ArrayLike, PSFShape, odd_kernel_shape, psf_shape
+
+TransposeMode = Literal["exact", "prevedel"]
+_MODES = ("exact", "prevedel")
+
+
+class CompatibilityWarning(UserWarning):
+    """Emitted by ``mode="prevedel"``: the result is not the exact adjoint; it says how much mass is lost."""
+
+
+class TransposeIndex(NamedTuple):
+    """The separable gather index of ``Ht`` from ``H``.
+
+    ``Ht[z, n', m', j', i'] = H[z, class_y[n', j'], class_x[m', i'], kernel_y[n', j'], kernel_x[m', i']]``
+    and zero wherever any of the four entries is ``-1``.
+
+    Attributes
+    ----------
+    class_y, kernel_y : ndarray of int64, shape ``(n_y, n_t_out)``
+        Source class row ``N`` and kernel row ``J`` for each output row pair ``(n', j')``.
+    class_x, kernel_x : ndarray of int64, shape ``(n_x, n_s_out)``
+        Source class column ``M`` and kernel column ``I`` for each output column pair ``(m', i')``.
+    in_shape, out_shape : PSFShape
+        Shapes of ``H`` and ``Ht`` (``out_shape`` has odd kernel sizes in exact mode).
+    mode : str
+    """
+
+    class_y: np.ndarray
+    kernel_y: np.ndarray
+    class_x: np.ndarray
+    kernel_x: np.ndarray
+    in_shape: PSFShape
+    out_shape: PSFShape
+    mode: str
+
+    def offsets(self) -> tuple[np.ndarray, np.ndarray]:
+        """Flat source offsets within one C-contiguous depth of ``H``: ``(row_off, col_off)``.
+
+        ``row_off[n', j'] = N · (n_x n_t n_s) + J · n_s`` and ``col_off[m', i'] = M · (n_t n_s) + I``,
+        so the source of ``Ht[z, n', m', j', i']`` is ``H[z].ravel()[row_off + col_off]``; ``-1``
+        marks zeros.
+        """
+        s = self.in_shape
+        row = np.where(
+            (self.class_y >= 0) & (self.kernel_y >= 0),
+            self.class_y * (s.n_x * s.n_t * s.n_s) + self.kernel_y * s.n_s,
+            -1,
+        )
+        col = np.where(
+            (self.class_x >= 0) & (self.kernel_x >= 0),
+            self.class_x * (s.n_t * s.n_s) + self.kernel_x,
+            -1,
+        )
+        return np.ascontiguousarray(row, np.int64), np.ascontiguousarray(col, np.int64)
+
+    def source_mask(self) -> tuple[np.ndarray, np.ndarray]:
+        """Which source row pairs ``(N, J)`` ``(n_y, n_t)`` and column pairs ``(M, I)`` ``(n_x, n_s)`` are read."""
+        s = self.in_shape
+        rows = np.zeros((s.n_y, s.n_t), bool)
+        ok = (self.class_y >= 0) & (self.kernel_y >= 0)
+        rows[self.class_y[ok], self.kernel_y[ok]] = True
+        cols = np.zeros((s.n_x, s.n_s), bool)
+        ok = (self.class_x >= 0) & (self.kernel_x >= 0)
+        cols[self.class_x[ok], self.kernel_x[ok]] = True
+        return rows, cols
+
+
+def _exact_axis(n_class: int, n_kernel: int) -> tuple[np.ndarray, np.ndarray]:
+    """One axis of the exact mapping on the odd-padded kernel size; ``-1`` where the source is padding."""
+    n_odd = n_kernel | 1
+    c = n_odd // 2
+    out_class = np.arange(n_class)[:, None]
+    out_tap = np.arange(n_odd)[None, :]
+    src_class = (out_class + out_tap - c) % n_class
+    src_tap = np.broadcast_to(n_odd - 1 - out_tap, src_class.shape).copy()
+    src_tap[src_tap >= n_kernel] = -1  # the virtual zero padding at the high end
+    src_class = np.where(src_tap >= 0, src_class, -1)
+    return src_class.astype(np.int64), src_tap.astype(np.int64)
+
+
+def _prevedel_axis(n_class: int, n_kernel: int) -> tuple[np.ndarray, np.ndarray]:
+    """One axis of the paper's literal loops, eqs. (4)–(9), 1-based as printed, without padding.
+
+    For columns: ``n_class = n_x``, ``n_kernel = n_s``, loop variable ``m`` over the extended
+    classes and ``i`` over kernel columns; rows are the same with ``n_y``, ``n_t``, ``n``, ``j``.
+    """
+    src_class = np.full((n_class, n_kernel), -1, np.int64)
+    src_tap = np.full((n_class, n_kernel), -1, np.int64)
+    shift = (n_kernel - n_class) // 2  # ⌊(n_s − n_x)/2⌋, a floor also when negative
+    for m in range(1, n_kernel + 1):  # m = 1 .. n_x + (n_s − n_x)
+        alpha = m - shift  # eq. (4)
+        M = (alpha - 1) % n_class + 1  # eq. (5), with the ceiling its second case needs
+        for i in range(1, n_kernel + 1):
+            i_out = n_kernel - i + (n_kernel % 2)  # eq. (8)
+            m_out = i - n_class + alpha + (n_class - 1) // 2 - shift  # eq. (6)
+            if i_out > 0 and 0 < m_out <= n_class:
+                src_class[m_out - 1, i_out - 1] = M - 1
+                src_tap[m_out - 1, i_out - 1] = i - 1
+    return src_class, src_tap
+
+
+def transpose_index(shape: tuple[int, ...] | torch.Size, mode: TransposeMode = "exact") -> TransposeIndex:
+    """The gather index that builds ``Ht`` from a PSF of ``shape`` (two small tables, see :class:`TransposeIndex`)."""
+    s = psf_shape(shape)
+    if mode == "exact":
+        out = odd_kernel_shape(s)
+        cy, ky = _exact_axis(s.n_y, s.n_t)
+        cx, kx = _exact_axis(s.n_x, s.n_s)
+    elif mode == "prevedel":
+        out = s
+        cy, ky = _prevedel_axis(s.n_y, s.n_t)
+        cx, kx = _prevedel_axis(s.n_x, s.n_s)
+    else:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    return TransposeIndex(cy, ky, cx, kx, s, out, mode)
+
+
+def prevedel_dropped_mass(H: ArrayLike) -> float:
+    """Fraction of ``sum(H)`` that the compatibility mode (``mode="prevedel"``) leaves out of ``Ht``.
+
+    The exact mode is a bijection and drops nothing.
+    """
+    index = transpose_index(H.shape, "prevedel")
+    rows, cols = index.source_mask()
+    t = torch.as_tensor(H).detach()
+    total = float(t.sum(dtype=torch.float64))
+    if total == 0.0:
+        return 0.0
+    r = torch.as_tensor(rows, dtype=torch.float64)
+    c = torch.as_tensor(cols, dtype=torch.float64)
+    kept = sum(float(torch.einsum("ymts,yt,ms->", t[z].to(torch.float64), r, c)) for z in range(t.shape[0]))
+    return max(0.0, 1.0 - kept / total)
+
+
+def _transpose_depth(src: ArrayLike, index: TransposeIndex, offsets, out_z: ArrayLike | None) -> ArrayLike:
+    """``Ht[z]`` from ``H[z]`` (4-D), writing into ``out_z`` when given."""
+    o = index.out_shape
+    depth_shape = (o.n_y, o.n_x, o.n_t, o.n_s)
+    if isinstance(src, np.ndarray) and _gather.numba_supports(src):
+        target = out_z if out_z is not None and out_z.flags.c_contiguous else np.empty(depth_shape, src.dtype)
+        _gather.gather_depth_numba(src, target, *offsets)
+        if out_z is not None and target is not out_z:
+            out_z[...] = target
+        return out_z if out_z is not None else target
+    if isinstance(src, torch.Tensor) and src.device.type == "cpu" and not src.requires_grad:
+        try:
+            src_np = src.numpy()
+        except TypeError:  # dtypes numpy lacks (bfloat16)
+            src_np = None
+        if src_np is not None and _gather.numba_supports(src_np):
+            target = out_z if out_z is not None and out_z.is_contiguous() else torch.empty(depth_shape, dtype=src.dtype)
+            _gather.gather_depth_numba(src_np, target.numpy(), *offsets)
+            if out_z is not None and target is not out_z:
+                out_z.copy_(target)
+            return out_z if out_z is not None else target
+    as_tensor = torch.as_tensor(src)
+    tables = [torch.as_tensor(t) for t in (index.class_y, index.kernel_y, index.class_x, index.kernel_x)]
+    result = _gather.gather_depth_torch(as_tensor, *tables)
+    if isinstance(src, np.ndarray):
+        result = result.numpy()
+        if out_z is not None:
+            out_z[...] = result
+            return out_z
+        return result
+    if out_z is not None:
+        out_z.copy_(result)
+        return out_z
+    return result
+
+
+def _check_mode(mode: str, H: ArrayLike) -> None:
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    if mode == "prevedel":
+        dropped = prevedel_dropped_mass(H)
+        warnings.warn(
+            f"mode='prevedel' reproduces calcHt.m's unpadded loops; it is not the exact adjoint and "
+            f"drops {100 * dropped:.3g}% of the PSF's mass. Use mode='exact' (the default) for the "
+            "true transpose.",
+            CompatibilityWarning,
+            stacklevel=3,
+        )
+
+
+def transpose_psf_by_depth(H: ArrayLike, mode: TransposeMode = "exact") -> Iterator[tuple[int, ArrayLike]]:
+    """Yield ``(z, Ht[z])`` one depth at a time, reading only ``H[z]`` for each.
+
+    With a memory-mapped ``H`` (``np.load(..., mmap_mode="r")``, ``tifffile.memmap``) this streams
+    a PSF larger than memory: peak memory is one input and one output depth. Each ``Ht[z]`` has
+    shape ``(n_y, n_x, n_t | 1, n_s | 1)`` in exact mode.
+    """
+    index = transpose_index(H.shape, mode)
+    _check_mode(mode, H)
+    offsets = index.offsets()
+    for z in range(index.in_shape.n_z):
+        yield z, _transpose_depth(H[z], index, offsets, None)
+
+
+def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | None = None) -> ArrayLike:
+    """The transposed PSF ``Ht`` of SPEC §3–4, built by the separable gather index.
+
+    Parameters
+    ----------
+    H : torch.Tensor or numpy.ndarray, shape ``(n_z, n_y, n_x, n_t, n_s)``
+        The PSF in lfdeconv's layout (see :mod:`lfdeconv.psf`). Any dtype and device.
+    mode : {"exact", "prevedel"}
+        ``"exact"`` (default): the true adjoint mapping; even kernel sizes are padded at the high
+        end, so the result has shape ``(n_z, n_y, n_x, n_t | 1, n_s | 1)``. ``"prevedel"``: the
+        paper's unpadded literal loops, bit for bit the ``Ht`` of Prevedel et al.'s ``calcHt.m``
+        (same shape as ``H``; not the exact adjoint; a :class:`CompatibilityWarning` gives the
+        fraction of mass it drops).
+    out : same kind as ``H``, optional
+        Preallocated result (for example a ``np.memmap`` on disk), written depth by depth.
+
+    Returns
+    -------
+    Ht : same kind, dtype and device as ``H``.
+
+    Notes
+    -----
+    The transpose is a pure rearrangement: every value of ``Ht`` is a value of ``H`` (or an exact
+    zero), so it is exact in every dtype. Transposing twice gives ``H`` back bit for bit for odd
+    kernel sizes. CPU tensors and arrays use a compiled parallel loop that runs near the speed of a
+    memory copy; other devices, dtypes numba lacks, and tensors that require grad use torch ops
+    (differentiable).
+    """
+    if not isinstance(H, (torch.Tensor, np.ndarray)):
+        raise TypeError(f"H must be a torch.Tensor or numpy.ndarray, got {type(H).__name__}")
+    index = transpose_index(H.shape, mode)
+    _check_mode(mode, H)
+    o = index.out_shape
+    if out is None:
+        if isinstance(H, torch.Tensor):
+            if H.requires_grad or H.device.type != "cpu":
+                offsets = None
+                depths = [_transpose_depth(H[z], index, offsets, None) for z in range(o.n_z)]
+                return torch.stack(depths, 0)
+            out = torch.empty(tuple(o), dtype=H.dtype, device=H.device)
+        else:
+            out = np.empty(tuple(o), dtype=H.dtype)
+    else:
+        if tuple(out.shape) != tuple(o):
+            raise ValueError(f"out has shape {tuple(out.shape)}; transpose_psf(mode={mode!r}) needs {tuple(o)}")
+        if type(out) is not type(H) and not (isinstance(out, np.ndarray) and isinstance(H, np.ndarray)):
+            raise TypeError(f"out must be the same kind as H ({type(H).__name__}), got {type(out).__name__}")
+    offsets = index.offsets()
+    for z in range(o.n_z):
+        _transpose_depth(H[z], index, offsets, out[z])
+    return out

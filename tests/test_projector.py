@@ -1,0 +1,186 @@
+"""The projector: forward against the definition, back projection against autograd, dot tests, errors."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import lfdeconv
+from lfdeconv import LightFieldProjector, transpose_psf
+from lfdeconv.functional import back_project_direct, forward_project_direct
+from lfdeconv.testing import autograd_adjoint, dot_test
+
+from .conftest import random_psf
+
+# (PSF shape, image size): sizes the period does not divide, even kernels, n_s < n_x, kernel > image
+CASES = [
+    ((2, 3, 3, 7, 7), (12, 12)),
+    ((2, 3, 5, 9, 7), (10, 13)),
+    ((1, 5, 3, 9, 4), (7, 8)),
+    ((3, 2, 2, 3, 3), (5, 5)),
+    ((1, 1, 1, 1, 1), (3, 4)),
+    ((2, 4, 6, 11, 3), (9, 20)),
+    ((1, 4, 4, 6, 6), (9, 11)),
+    ((2, 3, 3, 15, 15), (4, 5)),
+]
+
+
+@pytest.mark.parametrize("shape,image", CASES)
+def test_forward_matches_direct_definition(shape, image, gen):
+    H = random_psf(shape, gen)
+    g = torch.rand((shape[0], *image), generator=gen, dtype=torch.float64)
+    P = LightFieldProjector(H)
+    out = P(g)
+    assert out.shape == image
+    ref = forward_project_direct(g, H)
+    assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("shape,image", CASES)
+def test_backproject_matches_direct_definition_with_Ht(shape, image, gen):
+    H = random_psf(shape, gen)
+    f = torch.rand(image, generator=gen, dtype=torch.float64)
+    P = LightFieldProjector(H)
+    ref = back_project_direct(f, transpose_psf(H))
+    out = P.backproject(f)
+    assert out.shape == (shape[0], *image)
+    assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("shape,image", CASES)
+def test_backproject_equals_autograd_vjp(shape, image, gen):
+    H = random_psf(shape, gen)
+    P = LightFieldProjector(H)
+    g = torch.rand((shape[0], *image), generator=gen, dtype=torch.float64)
+    f = torch.randn(image, generator=gen, dtype=torch.float64)
+    vjp = autograd_adjoint(P.project, g, f)
+    ours = P.backproject(f)
+    assert float((ours - vjp).abs().max()) < 1e-12 * float(vjp.abs().max())
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-6)])
+@pytest.mark.parametrize("shape,image", CASES)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dot_test(shape, image, dtype, tol, seed):
+    gen = torch.Generator().manual_seed(seed)
+    P = LightFieldProjector(random_psf(shape, gen, dtype))
+    for data in ("gaussian", "nonnegative"):
+        draw = torch.randn if data == "gaussian" else torch.rand
+        g = draw((shape[0], *image), generator=gen, dtype=dtype)
+        f = draw(image, generator=gen, dtype=dtype)
+        err = dot_test(P.project, P.backproject, g, f)
+        assert err <= tol, f"{data}: {err}"
+
+
+def test_dot_test_catches_a_wrong_adjoint(gen):
+    """The prevedel compatibility Ht is not the adjoint, nor is a per-class kernel flip: the dot test sees both."""
+    H = random_psf((1, 5, 5, 15, 15), gen)
+    with pytest.warns(lfdeconv.CompatibilityWarning):
+        P_compat = LightFieldProjector(H, transpose_mode="prevedel")
+    g = torch.randn((1, 20, 20), generator=gen, dtype=torch.float64)
+    f = torch.randn((20, 20), generator=gen, dtype=torch.float64)
+    assert dot_test(P_compat.project, P_compat.backproject, g, f) > 1e-2
+    naive_Ht = H.flip(-1, -2)  # the classic trap: flip each class's kernel, keep the classes
+    w = lfdeconv.polyphase_weight(naive_Ht, depth_in_input=False)
+    P = LightFieldProjector(H)
+    naive_back = lambda y: lfdeconv.back_project(y[None], w, P.period, (15, 15))[0]
+    assert dot_test(P.project, naive_back, g, f) > 1e-2
+    assert dot_test(P.project, P.backproject, g, f) < 1e-14
+
+
+def test_batched_equals_unbatched(gen):
+    H = random_psf((2, 3, 4, 7, 9), gen)
+    P = LightFieldProjector(H, background=0.5)
+    g = torch.rand((3, 2, 10, 11), generator=gen, dtype=torch.float64)
+    out = P(g)
+    assert out.shape == (3, 10, 11)
+    for b in range(3):
+        assert torch.equal(out[b], P(g[b]))
+    back = P.backproject(out)
+    assert back.shape == (3, 2, 10, 11)
+    for b in range(3):
+        assert torch.allclose(back[b], P.backproject(out[b]), rtol=1e-14, atol=0)
+
+
+def test_background_stays_in_the_model(gen):
+    H = random_psf((1, 3, 3, 5, 5), gen)
+    g = torch.rand((1, 6, 6), generator=gen, dtype=torch.float64)
+    b_img = torch.rand((6, 6), generator=gen, dtype=torch.float64)
+    assert torch.allclose(LightFieldProjector(H, background=2.0)(g), LightFieldProjector(H)(g) + 2.0)
+    P = LightFieldProjector(H, background=b_img)
+    assert torch.allclose(P(g), P.project(g) + b_img)
+    with pytest.raises(ValueError, match="background image has shape"):
+        P(torch.rand((1, 7, 6), dtype=torch.float64))
+
+
+def test_gradcheck_volume_and_psf(gen):
+    H = torch.nn.Parameter(random_psf((2, 2, 3, 3, 5), gen))
+    P = LightFieldProjector(H)
+    g = torch.rand((2, 4, 5), generator=gen, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: P(v), (g,))
+    assert torch.autograd.gradcheck(lambda v: P.backproject(v), (torch.rand((4, 5), generator=gen, dtype=torch.float64, requires_grad=True),))
+    # gradient with respect to the PSF, through forward and through Ht in the back projection
+    g0 = g.detach()
+    f0 = torch.rand((4, 5), generator=gen, dtype=torch.float64)
+
+    def via_psf(h):
+        Q = LightFieldProjector(h)
+        return Q(g0).sum() + (Q.backproject(f0) ** 2).sum()
+
+    assert torch.autograd.gradcheck(via_psf, (H,))
+
+
+def test_module_device_dtype_and_state(gen):
+    H = random_psf((1, 3, 3, 5, 5), gen)
+    P = LightFieldProjector(H).to(torch.float32)
+    assert P.dtype == torch.float32 and P.weight_forward.dtype == torch.float32
+    g = torch.rand((1, 6, 6), generator=gen)
+    assert P(g).dtype == torch.float32
+    assert list(P.state_dict()) == ["H"]  # derived weights are not saved
+    assert "period=(3, 3)" in repr(P)
+
+
+def test_numpy_psf_is_accepted(rng):
+    H = rng.random((1, 3, 3, 5, 5)).astype(np.float32)
+    P = LightFieldProjector(H)
+    assert P.dtype == torch.float32
+    assert P(torch.ones((1, 6, 6))).shape == (6, 6)
+
+
+def test_sensitivity_is_backprojection_of_ones(gen):
+    H = random_psf((2, 3, 3, 5, 5), gen)
+    P = LightFieldProjector(H)
+    s = P.sensitivity((9, 9))
+    assert torch.allclose(s, P.backproject(torch.ones((9, 9), dtype=torch.float64)))
+    # interior voxels see the whole kernel: sensitivity = kernel sum of their class
+    assert torch.allclose(s[:, 4, 4], H[:, 1, 1].sum(dim=(-1, -2)))
+
+
+def test_bad_input_errors(gen):
+    H = random_psf((2, 3, 3, 5, 5), gen)
+    P = LightFieldProjector(H)
+    with pytest.raises(ValueError, match=r"volume must be \(n_z, Y, X\) or \(B, n_z, Y, X\); got 2-D"):
+        P(torch.zeros((6, 6), dtype=torch.float64))
+    with pytest.raises(ValueError, match="volume has 3 depths but the PSF has n_z=2"):
+        P(torch.zeros((3, 6, 6), dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"image must be \(Y, X\) or \(B, Y, X\); got 4-D"):
+        P.backproject(torch.zeros((1, 1, 6, 6), dtype=torch.float64))
+    with pytest.raises(TypeError, match="has dtype torch.int64"):
+        P(torch.zeros((2, 6, 6), dtype=torch.int64))
+    with pytest.raises(TypeError, match="projector is torch.float64"):
+        P(torch.zeros((2, 6, 6), dtype=torch.float32))
+    with pytest.raises(ValueError, match="must be 5-D"):
+        LightFieldProjector(torch.zeros((3, 3, 5, 5)))
+    bad = H.clone()
+    bad[0, 0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        LightFieldProjector(bad)
+    bad[0, 0, 0, 0, 0] = -1.0
+    with pytest.raises(ValueError, match="negative values"):
+        LightFieldProjector(bad)
+    with pytest.raises(TypeError, match="must be floating point"):
+        LightFieldProjector(torch.ones((1, 3, 3, 5, 5), dtype=torch.int32))
+    with pytest.raises(ValueError, match="background must be finite and nonnegative"):
+        LightFieldProjector(H, background=-1.0)
+    with pytest.raises(ValueError, match="background must be a scalar or an image"):
+        LightFieldProjector(H, background=torch.zeros(3))
