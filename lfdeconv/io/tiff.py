@@ -1,0 +1,299 @@
+"""ImageJ-compatible TIFF files for volumes (ZYX) and images (YX or a time series TYX).
+
+Volumes are written as ImageJ hyperstacks with the voxel spacing in the resolution tags and the
+``spacing``/``unit`` entries of the ImageJ description, so that Fiji opens them with the right
+calibration. The depths of the planes (which need not be evenly spaced) are kept in an extra
+``lfdeconv`` entry and as slice labels. ImageJ stores only uint8, uint16 and float32 samples;
+other dtypes are written as float32 (float64 loses precision, never scale).
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import tifffile
+
+from .atomic import PathLike, atomic_path
+from .errors import FormatError
+
+__all__ = ["TiffInfo", "write_volume", "read_volume", "write_image", "read_image", "open_tiff", "tiff_info"]
+
+_IMAGEJ_DTYPES = (np.uint8, np.uint16, np.float32)
+
+
+@dataclass(frozen=True)
+class TiffInfo:
+    """What a TIFF file holds, read from its metadata without loading the pixels.
+
+    Attributes
+    ----------
+    shape, dtype : the first series' shape and sample type.
+    axes : tifffile's axes letters for the series, for example ``"ZYX"``, ``"TYX"``, ``"YX"``.
+    spacing_um : (dy, dx) or (dz, dy, dx) in micrometres where the file records a calibration.
+    depths_um : the depths of the planes of a volume written by lfdeconv, else None.
+    metadata : lfdeconv's own metadata entry (a dict), empty when absent.
+    imagej : whether the file is an ImageJ hyperstack.
+    """
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    axes: str
+    spacing_um: tuple[float, ...] | None = None
+    depths_um: tuple[float, ...] | None = None
+    unit: str | None = None
+    metadata: dict = field(default_factory=dict)
+    imagej: bool = False
+
+
+def _to_numpy(array: Any) -> np.ndarray:
+    if hasattr(array, "detach"):  # torch.Tensor, without importing torch here
+        array = array.detach().cpu().numpy()
+    return np.asarray(array)
+
+
+def _imagej_dtype(array: np.ndarray) -> np.ndarray:
+    if array.dtype.type in _IMAGEJ_DTYPES:
+        return array
+    if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool) or np.iscomplexobj(array):
+        raise TypeError(f"cannot store {array.dtype} samples in an ImageJ TIFF; give real numbers")
+    return array.astype(np.float32)
+
+
+def _check_complete(tif: tifffile.TiffFile, path: PathLike) -> None:
+    """Raise :class:`FormatError` if the pixel data of the first series run past the file's end."""
+    size = os.path.getsize(path)
+    if not tif.series:
+        raise FormatError(f"{path}: the TIFF holds no image data")
+    series = tif.series[0]
+    ij = tif.imagej_metadata or {}
+    declared = ij.get("images")
+    if declared is not None:
+        samples = 1 if "S" not in series.axes else series.shape[series.axes.index("S")]
+        planes = int(np.prod(series.shape)) // max(1, samples * int(np.prod(series.shape[-2:])))
+        if "S" in series.axes[-1:]:
+            planes = int(np.prod(series.shape[:-3]))
+        if planes != int(declared):
+            raise FormatError(f"{path}: the TIFF is truncated or corrupt: its ImageJ header declares {declared} "
+                              f"planes but {planes} can be read; write or copy it again")
+    shaped = tif.shaped_metadata
+    if shaped and isinstance(shaped[0], dict) and shaped[0].get("shape") is not None:
+        if tuple(shaped[0]["shape"]) != tuple(series.shape):
+            raise FormatError(f"{path}: the TIFF is truncated or corrupt: it declares shape "
+                              f"{tuple(shaped[0]['shape'])} but holds {tuple(series.shape)}; write or copy it again")
+    offset = getattr(series, "dataoffset", None)
+    if offset is not None:
+        end = offset + series.nbytes
+        expected = None
+        if declared is not None:
+            expected = int(declared)
+        elif shaped and "S" not in series.axes:
+            expected = int(np.prod(series.shape[:-2]))
+        if expected is not None and len(tif.pages) < expected:
+            raise FormatError(f"{path}: the TIFF is truncated: {len(tif.pages)} of {expected} pages can be read; "
+                              "write or copy it again")
+    else:
+        end = 0
+        for page in series.pages:
+            if page is None:
+                continue
+            for off, count in zip(page.dataoffsets, page.databytecounts):
+                end = max(end, off + count)
+        n_pages = len(series.pages)
+        page_size = int(np.prod(series.pages[0].shape)) if series.pages and series.pages[0] is not None else 0
+        if page_size and n_pages * page_size < int(np.prod(series.shape)):
+            raise FormatError(f"{path}: the TIFF is truncated ({n_pages} pages for shape {series.shape}); "
+                              "write or copy it again")
+    if end > size:
+        raise FormatError(f"{path}: the TIFF is truncated: its pixel data need {end} bytes but the file has "
+                          f"{size}; write or copy it again")
+
+
+def open_tiff(path: PathLike) -> tifffile.TiffFile:
+    """Open ``path`` with tifffile after checking it exists, is a TIFF and is complete.
+
+    The caller closes the returned file (use it in a ``with`` block).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        tif = tifffile.TiffFile(path)
+    except Exception as exc:  # tifffile raises several types for garbage
+        raise FormatError(f"{path}: not a readable TIFF file ({exc})") from exc
+    try:
+        _check_complete(tif, path)
+    except Exception:
+        tif.close()
+        raise
+    return tif
+
+
+def _lfdeconv_meta(tif: tifffile.TiffFile) -> dict:
+    ij = tif.imagej_metadata or {}
+    raw = ij.get("lfdeconv")
+    if isinstance(raw, str):
+        try:
+            meta = json.loads(raw)
+        except json.JSONDecodeError:
+            return {}
+        return meta if isinstance(meta, dict) else {}
+    shaped = tif.shaped_metadata
+    if shaped and isinstance(shaped[0], dict) and isinstance(shaped[0].get("lfdeconv"), dict):
+        return dict(shaped[0]["lfdeconv"])
+    return {}
+
+
+def _spacing(tif: tifffile.TiffFile, ndim_lateral_plus: int) -> tuple[tuple[float, ...] | None, str | None]:
+    page = tif.pages[0]
+    ij = tif.imagej_metadata or {}
+    unit = ij.get("unit")
+    try:
+        rx, ry = page.resolution
+    except Exception:
+        return None, unit
+    if not rx or not ry or (rx == 1 and ry == 1 and unit is None):
+        return None, unit
+    dy, dx = 1.0 / ry, 1.0 / rx
+    if ndim_lateral_plus == 3:
+        dz = float(ij.get("spacing", 1.0))
+        return (dz, dy, dx), unit
+    return (dy, dx), unit
+
+
+def tiff_info(path: PathLike) -> TiffInfo:
+    """Describe a TIFF file without reading its pixels (see :class:`TiffInfo`)."""
+    with open_tiff(path) as tif:
+        series = tif.series[0]
+        meta = _lfdeconv_meta(tif)
+        axes = meta.get("axes", series.axes) if meta.get("axes") and len(meta["axes"]) == len(series.shape) else series.axes
+        spacing, unit = _spacing(tif, 3 if "Z" in axes else 2)
+        depths = meta.get("depths_um")
+        return TiffInfo(
+            shape=tuple(series.shape), dtype=np.dtype(series.dtype), axes=axes, spacing_um=spacing,
+            depths_um=tuple(float(d) for d in depths) if depths else None, unit=unit,
+            metadata=meta, imagej=bool(tif.is_imagej),
+        )
+
+
+def write_volume(
+    path: PathLike,
+    volume: Any,
+    *,
+    voxel_um: Sequence[float] | None = None,
+    depths_um: Sequence[float] | None = None,
+    metadata: dict | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a volume as an ImageJ hyperstack (ZYX) with voxel spacing; atomic, no clobbering.
+
+    Parameters
+    ----------
+    path : output ``.tif``.
+    volume : array or tensor, shape (n_z, Y, X).
+    voxel_um : (dz, dy, dx) in micrometres. dz defaults to the mean step of ``depths_um``.
+    depths_um : the depth of each plane in micrometres, length n_z (kept exactly, even uneven).
+    metadata : extra JSON-serialisable entries kept in the ``lfdeconv`` metadata entry.
+    overwrite : replace an existing file.
+    """
+    vol = _to_numpy(volume)
+    if vol.ndim != 3:
+        raise ValueError(f"a volume must have 3 dimensions (z, y, x); got shape {vol.shape}")
+    vol = _imagej_dtype(vol)
+    meta = dict(metadata or {})
+    meta["axes"] = "ZYX"
+    if depths_um is not None:
+        depths = [float(d) for d in depths_um]
+        if len(depths) != vol.shape[0]:
+            raise ValueError(f"depths_um has {len(depths)} values for a volume of {vol.shape[0]} planes")
+        meta["depths_um"] = depths
+    else:
+        depths = None
+    if voxel_um is None:
+        dz = float(np.mean(np.diff(depths))) if depths and len(depths) > 1 else 1.0
+        dz = abs(dz) or 1.0
+        spacing = (dz, 1.0, 1.0)
+    else:
+        spacing = tuple(float(v) for v in voxel_um)
+        if len(spacing) != 3 or min(spacing) <= 0:
+            raise ValueError(f"voxel_um must be three positive sizes (dz, dy, dx) in um; got {voxel_um}")
+    ij: dict[str, Any] = {"axes": "ZYX", "spacing": spacing[0], "unit": "um", "lfdeconv": json.dumps(meta)}
+    if depths is not None:
+        ij["Labels"] = [f"z={d:g} um" for d in depths]
+    with atomic_path(path, overwrite) as tmp:
+        tifffile.imwrite(tmp, vol, imagej=True, resolution=(1.0 / spacing[2], 1.0 / spacing[1]), metadata=ij)
+    return Path(path)
+
+
+def read_volume(path: PathLike) -> tuple[np.ndarray, TiffInfo]:
+    """Read a ZYX volume (as :func:`write_volume` writes it, or any 3-D TIFF).
+
+    Returns the array of shape (n_z, Y, X) and its :class:`TiffInfo`. Time series, channels and
+    RGB files are refused with a message; a single-plane volume written by lfdeconv comes back
+    with n_z = 1.
+    """
+    info = tiff_info(path)
+    with open_tiff(path) as tif:
+        data = tif.series[0].asarray()
+    if info.metadata.get("axes") == "ZYX" and data.ndim == 2:
+        data = data[None]
+    if data.ndim != 3:
+        raise FormatError(f"{path}: expected a volume with 3 dimensions (z, y, x); the file holds shape "
+                          f"{data.shape} (axes {info.axes}). Save one ZYX stack per file.")
+    if info.axes not in ("ZYX", "IYX", "QYX") and info.metadata.get("axes") != "ZYX":
+        raise FormatError(f"{path}: expected a ZYX volume; the file's axes are {info.axes}")
+    return data, info
+
+
+def write_image(
+    path: PathLike,
+    image: Any,
+    *,
+    pixel_um: Sequence[float] | float | None = None,
+    frame_interval_s: float | None = None,
+    metadata: dict | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a light-field image (Y, X) or a time series (T, Y, X) as an ImageJ TIFF.
+
+    ``pixel_um`` is the pixel size (dy, dx) or one number in micrometres; ``frame_interval_s``
+    the time between frames in seconds.
+    """
+    img = _to_numpy(image)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"an image must be (y, x) or a time series (t, y, x); got shape {img.shape}")
+    img = _imagej_dtype(img)
+    axes = "YX" if img.ndim == 2 else "TYX"
+    meta = dict(metadata or {})
+    meta["axes"] = axes
+    ij: dict[str, Any] = {"axes": axes, "lfdeconv": json.dumps(meta)}
+    kwargs: dict[str, Any] = {}
+    if pixel_um is not None:
+        dy, dx = (float(pixel_um),) * 2 if np.isscalar(pixel_um) else tuple(float(p) for p in pixel_um)
+        kwargs["resolution"] = (1.0 / dx, 1.0 / dy)
+        ij["unit"] = "um"
+    if frame_interval_s is not None:
+        ij["finterval"] = float(frame_interval_s)
+    with atomic_path(path, overwrite) as tmp:
+        tifffile.imwrite(tmp, img, imagej=True, metadata=ij, **kwargs)
+    return Path(path)
+
+
+def read_image(path: PathLike) -> tuple[np.ndarray, TiffInfo]:
+    """Read a light-field image: shape (Y, X), or (T, Y, X) for a time series.
+
+    A 3-D file is read as frames whatever ImageJ calls its third axis. RGB and files with more
+    than three dimensions are refused.
+    """
+    info = tiff_info(path)
+    if "S" in info.axes:
+        raise FormatError(f"{path}: an RGB/multi-sample image (axes {info.axes}); save a single-channel image")
+    with open_tiff(path) as tif:
+        data = tif.series[0].asarray()
+    if data.ndim not in (2, 3):
+        raise FormatError(f"{path}: expected an image (y, x) or a time series (t, y, x); the file holds shape "
+                          f"{data.shape} (axes {info.axes})")
+    return data, info
