@@ -64,8 +64,10 @@ def polyphase_weight(K: torch.Tensor, depth_in_input: bool) -> torch.Tensor:
     K : tensor ``(n_z, n_y, n_x, n_t, n_s)``
     depth_in_input : bool
         ``True`` for the forward projector (depths stack into the *input* channels):
-        weight ``(n_y·n_x, n_z·n_y·n_x, T_y, T_x)``. ``False`` for the back projector (depths
-        stack into the *output* channels): weight ``(n_z·n_y·n_x, n_y·n_x, T_y, T_x)``.
+        weight ``(T_y, T_x, n_y·n_x, n_z·n_y·n_x)``. ``False`` for the back projector (depths
+        stack into the *output* channels): weight ``(T_y, T_x, n_z·n_y·n_x, n_y·n_x)``.
+        The layout is tap-major, one ``(C_out, C_in)`` matrix per tap; ``weight.permute(2, 3, 0, 1)``
+        is the ordinary ``conv2d`` weight.
 
     Peak memory: the weight plus one copy of ``K`` (zero-padded by one row and column).
     """
@@ -74,25 +76,52 @@ def polyphase_weight(K: torch.Tensor, depth_in_input: bool) -> torch.Tensor:
     iy = _axis_kernel_index(ty).to(K.device)  # (u_y, m_y, t_y)
     ix = _axis_kernel_index(tx).to(K.device)  # (u_x, m_x, t_x)
     K_pad = F.pad(K, (0, 1, 0, 1))
-    # Axis order of the result before reshape: (u_y, u_x, z, m_y, m_x, t_y, t_x) or (z, u_y, u_x, ...)
+    # Result axes before reshape: (t_y, t_x, u_y, u_x, z, m_y, m_x), or (t_y, t_x, z, u_y, u_x, m_y, m_x).
+    T_y, T_x = ty.n_taps, tx.n_taps
+    iy = iy.permute(2, 0, 1)  # (t_y, u_y, m_y)
+    ix = ix.permute(2, 0, 1)  # (t_x, u_x, m_x)
     z = torch.arange(n_z, device=K.device)
     my = torch.arange(n_y, device=K.device)
     mx = torch.arange(n_x, device=K.device)
     if depth_in_input:
-        zi = z.view(1, 1, n_z, 1, 1, 1, 1)
-        myi = my.view(1, 1, 1, n_y, 1, 1, 1)
-        mxi = mx.view(1, 1, 1, 1, n_x, 1, 1)
-        ri = iy.view(n_y, 1, 1, n_y, 1, ty.n_taps, 1)
-        ci = ix.view(1, n_x, 1, 1, n_x, 1, tx.n_taps)
-        w = K_pad[zi, myi, mxi, ri, ci]
-        return w.reshape(n_y * n_x, n_z * n_y * n_x, ty.n_taps, tx.n_taps)
-    zi = z.view(n_z, 1, 1, 1, 1, 1, 1)
-    myi = my.view(1, 1, 1, n_y, 1, 1, 1)
-    mxi = mx.view(1, 1, 1, 1, n_x, 1, 1)
-    ri = iy.view(1, n_y, 1, n_y, 1, ty.n_taps, 1)
-    ci = ix.view(1, 1, n_x, 1, n_x, 1, tx.n_taps)
-    w = K_pad[zi, myi, mxi, ri, ci]
-    return w.reshape(n_z * n_y * n_x, n_y * n_x, ty.n_taps, tx.n_taps)
+        zi = z.view(1, 1, 1, 1, n_z, 1, 1)
+        ri = iy.reshape(T_y, 1, n_y, 1, 1, n_y, 1)
+        ci = ix.reshape(1, T_x, 1, n_x, 1, 1, n_x)
+        w = K_pad[zi, my.view(1, 1, 1, 1, 1, n_y, 1), mx.view(1, 1, 1, 1, 1, 1, n_x), ri, ci]
+        return w.reshape(T_y, T_x, n_y * n_x, n_z * n_y * n_x)
+    zi = z.view(1, 1, n_z, 1, 1, 1, 1)
+    ri = iy.reshape(T_y, 1, 1, n_y, 1, n_y, 1)
+    ci = ix.reshape(1, T_x, 1, 1, n_x, 1, n_x)
+    w = K_pad[zi, my.view(1, 1, 1, 1, 1, n_y, 1), mx.view(1, 1, 1, 1, 1, 1, n_x), ri, ci]
+    return w.reshape(T_y, T_x, n_z * n_y * n_x, n_y * n_x)
+
+
+def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Multichannel 2-D cross-correlation (``conv2d`` semantics, 'valid') as one matmul per tap.
+
+    ``x`` ``(B, C_in, A_y + T_y − 1, A_x + T_x − 1)`` and tap-major ``weight``
+    ``(T_y, T_x, C_out, C_in)`` → ``(B, C_out, A_y, A_x)``. Equal to
+    ``F.conv2d(x, weight.permute(2, 3, 0, 1))``. Each column shift is copied once and every row
+    shift of it is a zero-copy strided view, so the work is ``T_y · T_x`` large GEMMs; on CPU this
+    runs faster than ``conv2d`` for these channel-heavy, small-spatial shapes (see
+    ``scripts/bench_projector.py``). Differentiable.
+    """
+    B, C_in, Hp, Wp = x.shape
+    T_y, T_x, C_out, _ = weight.shape
+    A_y, A_x = Hp - T_y + 1, Wp - T_x + 1
+    out = x.new_zeros((B, C_out, A_y * A_x))
+    track = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+    for t_x in range(T_x):
+        shifted = x[:, :, :, t_x : t_x + A_x].contiguous()  # (B, C_in, Hp, A_x)
+        flat = shifted.view(B, C_in, Hp * A_x)
+        for t_y in range(T_y):
+            rows = flat[:, :, t_y * A_x : (t_y + A_y) * A_x]  # rows t_y .. t_y + A_y − 1, a view
+            w = weight[t_y, t_x]
+            if track:
+                out = out + torch.matmul(w, rows)
+            else:  # accumulate in place: no temporaries
+                out.baddbmm_(w.expand(B, C_out, C_in), rows)
+    return out.view(B, C_out, A_y, A_x)
 
 
 def space_to_depth(x: torch.Tensor, period: tuple[int, int]) -> torch.Tensor:
@@ -121,7 +150,7 @@ def _polyphase_apply(x: torch.Tensor, weight: torch.Tensor, period: tuple[int, i
     x = F.pad(x, (0, Ax * n_x - X, 0, Ay * n_y - Y))  # zero outside the bounds
     x = space_to_depth(x, period)
     x = F.pad(x, (tx.d_max, -tx.d_min, ty.d_max, -ty.d_min))
-    y = F.conv2d(x, weight)
+    y = polyphase_correlate(x, weight)
     return depth_to_space(y, period)[:, :, :Y, :X]  # nothing is recorded outside the image
 
 

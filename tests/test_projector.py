@@ -184,3 +184,19 @@ def test_bad_input_errors(gen):
         LightFieldProjector(H, background=-1.0)
     with pytest.raises(ValueError, match="background must be a scalar or an image"):
         LightFieldProjector(H, background=torch.zeros(3))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_tap_matmul_correlation_equals_conv2d(batch, gen):
+    x = torch.randn((batch, 6, 9, 11), generator=gen, dtype=torch.float64)
+    w = torch.randn((3, 4, 5, 6), generator=gen, dtype=torch.float64)  # (T_y, T_x, C_out, C_in)
+    ref = torch.nn.functional.conv2d(x, w.permute(2, 3, 0, 1))
+    out = lfdeconv.functional.polyphase_correlate(x, w)
+    assert out.shape == ref.shape == (batch, 5, 7, 8)
+    assert torch.allclose(out, ref, rtol=1e-13, atol=1e-13)
+    # and its gradients (the tracked branch)
+    xg, wg = x.clone().requires_grad_(), w.clone().requires_grad_()
+    cot = torch.randn(ref.shape, generator=gen, dtype=torch.float64)
+    gx, gw = torch.autograd.grad(lfdeconv.functional.polyphase_correlate(xg, wg), (xg, wg), cot)
+    rx, rw = torch.autograd.grad(torch.nn.functional.conv2d(xg, wg.permute(2, 3, 0, 1)), (xg, wg), cot)
+    assert torch.allclose(gx, rx, rtol=1e-12, atol=1e-12) and torch.allclose(gw, rw, rtol=1e-12, atol=1e-12)

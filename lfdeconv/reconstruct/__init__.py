@@ -1,0 +1,1 @@
+"""Reconstruction algorithms: Richardson–Lucy and gradient-based, as nn.Modules."""

@@ -1,0 +1,83 @@
+"""Checks and dtype policy for measured images, shared by every reconstruction method.
+
+Policy (as scikit-image does it): float32 and float64 are kept; float16 and bfloat16 are
+computed in float32, integer images (photon counts, uint16 camera frames) in float32 unless a
+dtype is asked for. The result says which dtype was used. Nothing is ever rescaled or clipped
+silently: negative values are an error unless the caller asks to clamp them.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..psf import ArrayLike
+
+
+class PreparedImage(NamedTuple):
+    """An image ready for reconstruction, with a note of what was done to it."""
+
+    image: torch.Tensor  # (Y, X) or (B, Y, X), compute dtype
+    input_dtype: str
+    compute_dtype: torch.dtype
+    clamped_pixels: int
+
+
+def compute_dtype_for(dtype: torch.dtype) -> torch.dtype:
+    """float64 stays float64; float32 stays float32; everything else (float16, bfloat16, ints) is float32."""
+    return dtype if dtype in (torch.float32, torch.float64) else torch.float32
+
+
+def prepare_image(
+    image: ArrayLike,
+    *,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+    clamp_negative: bool = False,
+) -> PreparedImage:
+    """Validate a measured image ``(Y, X)`` or batch ``(B, Y, X)`` and convert it to the compute dtype.
+
+    Raises
+    ------
+    TypeError
+        For non-numeric or complex data.
+    ValueError
+        For the wrong number of dimensions, NaN or Inf, or negative values (unless
+        ``clamp_negative=True``, which sets them to 0 and reports how many).
+    """
+    if isinstance(image, np.ndarray):
+        input_dtype = str(image.dtype)
+        if image.dtype.kind not in "fiub":
+            raise TypeError(f"image has dtype {image.dtype}; expected real numbers (float or integer counts)")
+        # integer counts go through float64, which holds every count exactly
+        t = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float64 if image.dtype.kind in "iub" else None))
+        if image.dtype.kind in "iub":
+            t = t.to(torch.float32)
+    elif isinstance(image, torch.Tensor):
+        input_dtype = str(image.dtype).replace("torch.", "")
+        if image.is_complex():
+            raise TypeError(f"image has dtype {image.dtype}; expected real numbers (float or integer counts)")
+        t = image.detach()
+    else:
+        raise TypeError(f"image must be a torch.Tensor or numpy.ndarray, got {type(image).__name__}")
+    if t.ndim not in (2, 3):
+        raise ValueError(f"image must be (Y, X) or a batch (B, Y, X); got {t.ndim}-D shape {tuple(t.shape)}")
+    target = dtype if dtype is not None else compute_dtype_for(t.dtype)
+    t = t.to(device=device, dtype=target)
+    finite = torch.isfinite(t)
+    if not bool(finite.all()):
+        raise ValueError(
+            f"image holds {int((~finite).sum())} NaN or Inf value(s); remove or mask them before reconstructing"
+        )
+    negative = t < 0
+    n_negative = int(negative.sum())
+    if n_negative:
+        if not clamp_negative:
+            raise ValueError(
+                f"image holds {n_negative} negative value(s) (minimum {float(t.min()):.3g}). Photon data are "
+                "nonnegative: do not subtract the background from the data, model it with background=...; "
+                "or pass clamp_negative=True to set negative pixels to 0."
+            )
+        t = t.clamp(min=0)
+    return PreparedImage(t, input_dtype, target, n_negative)

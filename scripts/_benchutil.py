@@ -1,0 +1,63 @@
+"""Small helpers shared by the benchmark scripts: best-of timing, RSS peak sampling, matmul reference."""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from typing import Callable
+
+import torch
+
+
+def best_time(fn: Callable[[], object], repeats: int = 3) -> float:
+    """Best wall time of ``repeats`` calls, in seconds (the result of each call is dropped)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = fn()
+        best = min(best, time.perf_counter() - t0)
+        del result
+    return best
+
+
+def rss_bytes() -> int:
+    """Resident set size of this process, from /proc (Linux)."""
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def available_bytes() -> int:
+    with open("/proc/meminfo") as fh:
+        for line in fh:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    return 8 << 30
+
+
+class PeakRSS:
+    """Context manager sampling the RSS every 2 ms; ``.peak`` is the highest value seen, in bytes."""
+
+    def __enter__(self) -> "PeakRSS":
+        self.peak = rss_bytes()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, rss_bytes())
+            time.sleep(0.002)
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, rss_bytes())
+
+
+def matmul_rate(n: int = 4096, repeats: int = 3) -> float:
+    """Multiply–accumulates per second of a float32 ``n × n`` matmul, timed now (the same-run reference)."""
+    a = torch.randn(n, n)
+    b = torch.randn(n, n)
+    a @ b
+    return n**3 / best_time(lambda: a @ b, repeats)
