@@ -1,0 +1,432 @@
+"""Run configurations: one YAML file describes a whole reconstruction.
+
+A run config has the sections ``psf``, ``scene``, ``reconstruction``, ``data`` and ``output`` and
+the keys ``dtype``, ``device`` and ``seed``. Each section is a frozen dataclass built with
+:func:`lfdeconv.schema.from_mapping`: unknown keys and wrong types are errors that name the key
+path and the allowed keys or values. Command-line overrides (``--set reconstruction.iterations=50``)
+are applied to the mapping before validation, so they are checked the same way.
+
+Relative input paths (``psf.file``, ``psf.ht_file``, ``data.images``, ``scene.background`` when
+it is a file, ``psf.simulate.optics`` when it is a file) are relative to the config file's
+folder; ``output.dir`` is relative to the working directory. :func:`load_config` returns a config
+with every path made absolute, which is what :func:`provenance` records.
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import math
+import os
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence
+
+import yaml
+
+from ._version import __version__
+from .schema import ConfigError, from_mapping, to_mapping
+
+__all__ = [
+    "ConfigError", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig", "RegularizerConfig",
+    "ReconstructionConfig", "SyntheticDataConfig", "DataConfig", "OutputConfig", "RunConfig",
+    "load_config", "config_from_mapping", "apply_overrides", "parse_override", "provenance", "METHODS",
+]
+
+CONFIG_VERSION = 1
+METHODS = ("rl", "rl_accelerated", "gradient")
+
+
+def _positive(value: float | int | None, key: str, allow_zero: bool = False) -> None:
+    if value is None:
+        return
+    ok = value >= 0 if allow_zero else value > 0
+    if not ok or (isinstance(value, float) and not math.isfinite(value)):
+        raise ConfigError(f"{key}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SimulatedPsfConfig:
+    """Simulate the PSF with :func:`lfdeconv.simulate.simulate_psf`.
+
+    optics : a preset name (``small``, ``small_hex``, ``hex``, ``lfm_10x_na03``), a YAML file,
+        or an inline mapping of optical parameters.
+    options : extra keyword arguments for ``simulate_psf`` (for example the kernel size).
+    The depths are ``scene.depths_um``.
+    """
+
+    optics: str | dict[str, Any] = "small"
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PsfConfig:
+    """Where the PSF comes from: exactly one of ``file`` and ``simulate``.
+
+    file : a PSF file (.npz, .tif/.tiff, .mat v5 or v7.3) holding H.
+    ht_file : optional precomputed Hᵀ for ``file``; computed exactly when absent.
+    simulate : a simulation (see :class:`SimulatedPsfConfig`).
+    transpose : how Hᵀ is computed: ``exact`` (the true adjoint) or ``prevedel`` (calcHt.m's).
+    save : optional file name (under ``output.dir``) to save the PSF used, e.g. ``psf.npz``.
+    """
+
+    file: str | None = None
+    ht_file: str | None = None
+    simulate: SimulatedPsfConfig | None = None
+    transpose: Literal["exact", "prevedel"] = "exact"
+    save: str | None = None
+
+    def __post_init__(self) -> None:
+        if (self.file is None) == (self.simulate is None):
+            raise ConfigError("psf: give exactly one of psf.file (a PSF file to load) and psf.simulate "
+                              "(a simulation to run)")
+        if self.ht_file is not None and self.file is None:
+            raise ConfigError("psf.ht_file: a precomputed Ht goes with psf.file; remove it for a simulated PSF")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What is modelled.
+
+    depths_um : depths of the volume planes in µm. Required for a simulated PSF; for a PSF file it
+        labels the depths (if the file records none) or selects a subset of the recorded ones.
+    roi : ``[y0, y1, x0, x1]``, a half-open pixel crop of the images. y0 and x0 must be multiples of
+        the lenslet period (the lattice starts at index 0).
+    background : the background ``b`` in image units: a number, or an image file (.tif).
+    """
+
+    depths_um: list[float] | None = None
+    roi: list[int] | None = None
+    background: float | str = 0.0
+
+    def __post_init__(self) -> None:
+        if self.depths_um is not None:
+            if not self.depths_um:
+                raise ConfigError("scene.depths_um: give at least one depth (µm), or leave it out")
+            if len(set(self.depths_um)) != len(self.depths_um):
+                raise ConfigError(f"scene.depths_um: depths must be distinct, got {self.depths_um}")
+        if self.roi is not None:
+            if len(self.roi) != 4:
+                raise ConfigError(f"scene.roi: expected [y0, y1, x0, x1], got {self.roi}")
+            y0, y1, x0, x1 = self.roi
+            if not (0 <= y0 < y1 and 0 <= x0 < x1):
+                raise ConfigError(f"scene.roi: need 0 <= y0 < y1 and 0 <= x0 < x1, got {self.roi}")
+        if isinstance(self.background, float):
+            _positive(self.background, "scene.background", allow_zero=True)
+
+
+@dataclass(frozen=True)
+class StopConfig:
+    """Stopping rules (besides ``reconstruction.iterations``, the maximum).
+
+    rel_change : stop when ``‖g_k − g_{k−1}‖ / ‖g_{k−1}‖`` falls below this.
+    min_iterations : never stop before this many iterations.
+    """
+
+    rel_change: float | None = None
+    min_iterations: int = 1
+
+    def __post_init__(self) -> None:
+        _positive(self.rel_change, "reconstruction.stop.rel_change")
+        _positive(self.min_iterations, "reconstruction.stop.min_iterations", allow_zero=True)
+
+
+@dataclass(frozen=True)
+class RegularizerConfig:
+    """A penalty added to the data term (gradient method).
+
+    kind : ``none``, ``tv`` (total variation, lateral and axial), ``l1`` or ``l2`` (Tikhonov).
+    weight : its weight (≥ 0).
+    """
+
+    kind: Literal["none", "tv", "l1", "l2"] = "none"
+    weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        _positive(self.weight, "reconstruction.regularizer.weight", allow_zero=True)
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig:
+    """How the volume is reconstructed.
+
+    method : ``rl`` (Richardson–Lucy), ``rl_accelerated`` (Biggs–Andrews) or ``gradient``.
+    iterations : the most iterations to run.
+    stop : early stopping (:class:`StopConfig`).
+    regularizer : penalty for the gradient method (:class:`RegularizerConfig`).
+    loss : data term of the gradient method, ``poisson`` or ``least_squares``.
+    step_size : the gradient method's step (None: the method's default).
+    options : extra keyword arguments for the method's class, passed as they are.
+    """
+
+    method: Literal["rl", "rl_accelerated", "gradient"] = "rl"
+    iterations: int = 30
+    stop: StopConfig = field(default_factory=StopConfig)
+    regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
+    loss: Literal["poisson", "least_squares"] = "poisson"
+    step_size: float | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1:
+            raise ConfigError(f"reconstruction.iterations: must be at least 1, got {self.iterations}")
+        _positive(self.step_size, "reconstruction.step_size")
+        if self.regularizer.kind != "none" and self.method != "gradient":
+            raise ConfigError(f"reconstruction.regularizer: {self.regularizer.kind!r} needs method 'gradient' "
+                              f"(method is {self.method!r}); set reconstruction.regularizer.kind to 'none'")
+
+
+@dataclass(frozen=True)
+class SyntheticDataConfig:
+    """A phantom imaged through the PSF, for demos and tests (no files needed).
+
+    phantom : ``beads`` (Gaussian blobs of random size) or ``shells`` (hollow spheres).
+    size : image size ``[Y, X]`` in pixels.
+    count : number of beads or shells.
+    photons : expected photons at the brightest pixel of the noise-free image.
+    noise : ``poisson`` or ``none``.
+    """
+
+    phantom: Literal["beads", "shells"] = "beads"
+    size: list[int] = field(default_factory=lambda: [63, 63])
+    count: int = 12
+    photons: float = 200.0
+    noise: Literal["poisson", "none"] = "poisson"
+
+    def __post_init__(self) -> None:
+        if len(self.size) != 2 or min(self.size) < 1:
+            raise ConfigError(f"data.synthetic.size: expected [Y, X] with positive sizes, got {self.size}")
+        _positive(self.count, "data.synthetic.count")
+        _positive(self.photons, "data.synthetic.photons")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The measured images: exactly one of ``images`` and ``synthetic``.
+
+    images : TIFF files, each an image (Y, X) or a time series (T, Y, X); every frame is
+        reconstructed on its own.
+    frames : which frames (0-based) of each time series to reconstruct (None: all).
+    clamp_negative : set negative pixels to 0 instead of refusing the data.
+    synthetic : a phantom to image (see :class:`SyntheticDataConfig`).
+    """
+
+    images: list[str] = field(default_factory=list)
+    frames: list[int] | None = None
+    clamp_negative: bool = False
+    synthetic: SyntheticDataConfig | None = None
+
+    def __post_init__(self) -> None:
+        if bool(self.images) == (self.synthetic is not None):
+            raise ConfigError("data: give exactly one of data.images (a list of TIFF files) and data.synthetic "
+                              "(a phantom)")
+        if self.frames is not None and any(f < 0 for f in self.frames):
+            raise ConfigError(f"data.frames: frame numbers are 0-based and >= 0, got {self.frames}")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """Where results go. File names are relative to ``dir``.
+
+    dir : output folder (relative to the working directory), created if needed.
+    volume : the reconstructed volume, an ImageJ ZYX TIFF (time series: one file per frame,
+        ``_t0000`` etc. before the suffix).
+    metrics : JSON metrics and timings. config : the resolved config with the lfdeconv version.
+    figure : optional PNG summary picture.
+    overwrite : replace existing outputs (otherwise an existing output stops the run first).
+    """
+
+    dir: str = "runs/run"
+    volume: str = "volume.tif"
+    metrics: str = "metrics.json"
+    config: str = "config.yaml"
+    figure: str | None = None
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        for key in ("volume", "metrics", "config", "figure"):
+            name = getattr(self, key)
+            if name is not None and (not name or Path(name).name != name):
+                raise ConfigError(f"output.{key}: a plain file name inside output.dir, got {name!r}")
+        if self.figure is not None and not self.figure.endswith(".png"):
+            raise ConfigError(f"output.figure: must end in .png, got {self.figure!r}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A complete run. ``version`` is the config format's version (currently 1)."""
+
+    psf: PsfConfig
+    data: DataConfig
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    dtype: Literal["float32", "float64"] = "float32"
+    device: str = "cpu"
+    seed: int = 0
+    version: int = CONFIG_VERSION
+
+    def __post_init__(self) -> None:
+        if self.version != CONFIG_VERSION:
+            raise ConfigError(f"version: this lfdeconv reads config version {CONFIG_VERSION}, got {self.version}")
+        dev = self.device
+        if not (dev in ("cpu", "cuda", "mps", "auto") or (dev.startswith("cuda:") and dev[5:].isdigit())):
+            raise ConfigError(f"device: {dev!r} is not allowed; choose one of ['cpu', 'cuda', 'cuda:N', 'mps', 'auto']")
+        if self.psf.simulate is not None and self.scene.depths_um is None:
+            raise ConfigError("scene.depths_um: a simulated PSF needs the depths to model (µm), e.g. [-6, 0, 6]")
+
+
+# ---------------------------------------------------------------------------------------------
+# YAML: plain PyYAML reads 1e-3 as a string (YAML 1.1 wants 1.0e-3); accept YAML 1.2 floats.
+
+
+class _Loader(yaml.SafeLoader):
+    pass
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def load_yaml(text: str) -> Any:
+    """Parse YAML text as the config loader does (safe, with ``1e-3`` read as a number)."""
+    return yaml.load(text, Loader=_Loader)
+
+
+# ---------------------------------------------------------------------------------------------
+# overrides
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"a.b.c=value"`` -> (``["a", "b", "c"]``, value parsed as YAML: numbers, lists, null...)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. reconstruction.iterations=50")
+    key, _, raw = text.partition("=")
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ConfigError(f"--set {text!r}: the key {key!r} has an empty part")
+    try:
+        value = load_yaml(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {text!r}: the value is not valid YAML ({exc})") from exc
+    return parts, value
+
+
+def apply_overrides(mapping: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """A deep copy of ``mapping`` with each ``KEY=VALUE`` override set (sections are created)."""
+    import copy
+
+    out = copy.deepcopy(dict(mapping))
+    for text in overrides:
+        parts, value = parse_override(text)
+        node: Any = out
+        for depth, part in enumerate(parts[:-1]):
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            elif not isinstance(child, dict):
+                where = ".".join(parts[: depth + 1])
+                raise ConfigError(f"--set {text!r}: {where} is a value ({child!r}), not a section")
+            node = child
+        node[parts[-1]] = value
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# loading
+
+
+def _absolute(path: str | None, base: Path) -> str | None:
+    if path is None:
+        return None
+    p = Path(os.path.expanduser(path))
+    return str(p if p.is_absolute() else (base / p).resolve())
+
+
+def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
+    psf = cfg.psf
+    sim = psf.simulate
+    if sim is not None and isinstance(sim.optics, str):
+        from_base = base / sim.optics
+        if sim.optics.endswith((".yaml", ".yml")) or from_base.is_file():
+            sim = dataclasses.replace(sim, optics=_absolute(sim.optics, base))
+    psf = dataclasses.replace(psf, file=_absolute(psf.file, base), ht_file=_absolute(psf.ht_file, base), simulate=sim)
+    data = dataclasses.replace(cfg.data, images=[_absolute(p, base) for p in cfg.data.images])
+    scene = cfg.scene
+    if isinstance(scene.background, str):
+        scene = dataclasses.replace(scene, background=_absolute(scene.background, base))
+    output = dataclasses.replace(cfg.output, dir=str(Path(os.path.expanduser(cfg.output.dir)).resolve()))
+    return dataclasses.replace(cfg, psf=psf, data=data, scene=scene, output=output)
+
+
+_OPTIONAL_SECTIONS = {("psf", "simulate"): SimulatedPsfConfig, ("data", "synthetic"): SyntheticDataConfig}
+
+
+def config_from_mapping(mapping: Mapping[str, Any] | None, overrides: Sequence[str] = (),
+                        base_dir: str | os.PathLike | None = None) -> RunConfig:
+    """Validate a run-config mapping (after ``overrides``) into a :class:`RunConfig`.
+
+    Relative input paths are resolved against ``base_dir`` (default: the working directory).
+    Raises :class:`ConfigError` naming the offending key.
+    """
+    if mapping is None:
+        mapping = {}
+    if not isinstance(mapping, Mapping):
+        raise ConfigError(f"config: expected a mapping of sections, got {type(mapping).__name__}")
+    mapping = apply_overrides(mapping, overrides)
+    mapping.pop("lfdeconv_version", None)  # provenance files can be run again
+    mapping.pop("created", None)
+    mapping.pop("provenance", None)
+    # Validate optional sub-sections on their own first, so that their errors name the inner key
+    # (from_mapping reports a failed ``X | None`` only as a whole).
+    for (section, key), cls in _OPTIONAL_SECTIONS.items():
+        sub = mapping.get(section)
+        if isinstance(sub, Mapping) and isinstance(sub.get(key), Mapping):
+            from_mapping(cls, sub[key], where=f"{section}.{key}")
+    cfg = from_mapping(RunConfig, mapping)
+    return _resolve_paths(cfg, Path(base_dir) if base_dir is not None else Path.cwd())
+
+
+def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> RunConfig:
+    """Read and validate a YAML run config (see the module docstring); overrides are ``KEY=VALUE``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such config file")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            mapping = load_yaml(fh.read())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+    try:
+        return config_from_mapping(mapping, overrides, base_dir=path.resolve().parent)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def provenance(cfg: RunConfig, **extra: Any) -> dict[str, Any]:
+    """The resolved config as plain data, with the lfdeconv version, time and command line.
+
+    The result can be written as YAML and run again with ``lfdeconv run``.
+    """
+    out: dict[str, Any] = {
+        "lfdeconv_version": __version__,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    out.update(to_mapping(cfg))
+    if extra:
+        out["provenance"] = extra
+    return out
+
+
+def dump_yaml(data: Mapping[str, Any]) -> str:
+    """YAML text for a provenance mapping (keys in the order given)."""
+    return yaml.safe_dump(dict(data), sort_keys=False, default_flow_style=None, allow_unicode=True)
+
+
+def command_line() -> str:
+    """The command line of this process, for provenance."""
+    return " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
