@@ -6,7 +6,7 @@ the keys ``dtype``, ``device`` and ``seed``. Each section is a frozen dataclass 
 path and the allowed keys or values. Command-line overrides (``--set reconstruction.iterations=50``)
 are applied to the mapping before validation, so they are checked the same way.
 
-Relative input paths (``psf.file``, ``psf.ht_file``, ``data.images``, ``scene.background`` when
+Relative input paths (``psf.file``, ``data.images``, ``scene.background`` when
 it is a file, ``psf.simulate.optics`` when it is a file) are relative to the config file's
 folder; ``output.dir`` is relative to the working directory. :func:`load_config` returns a config
 with every path made absolute, which is what :func:`provenance` records.
@@ -26,10 +26,11 @@ from typing import Any, Literal, Mapping, Sequence
 import yaml
 
 from ._version import __version__
+from .reconstruct.regularizers import RegularizerConfig
 from .schema import ConfigError, from_mapping, to_mapping
 
 __all__ = [
-    "ConfigError", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig", "RegularizerConfig",
+    "ConfigError", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig",
     "ReconstructionConfig", "SyntheticDataConfig", "DataConfig", "OutputConfig", "RunConfig",
     "load_config", "config_from_mapping", "apply_overrides", "parse_override", "provenance", "METHODS",
 ]
@@ -65,14 +66,12 @@ class PsfConfig:
     """Where the PSF comes from: exactly one of ``file`` and ``simulate``.
 
     file : a PSF file (.npz, .tif/.tiff, .mat v5 or v7.3) holding H.
-    ht_file : optional precomputed Hᵀ for ``file``; computed exactly when absent.
     simulate : a simulation (see :class:`SimulatedPsfConfig`).
     transpose : how Hᵀ is computed: ``exact`` (the true adjoint) or ``prevedel`` (calcHt.m's).
     save : optional file name (under ``output.dir``) to save the PSF used, e.g. ``psf.npz``.
     """
 
     file: str | None = None
-    ht_file: str | None = None
     simulate: SimulatedPsfConfig | None = None
     transpose: Literal["exact", "prevedel"] = "exact"
     save: str | None = None
@@ -81,8 +80,6 @@ class PsfConfig:
         if (self.file is None) == (self.simulate is None):
             raise ConfigError("psf: give exactly one of psf.file (a PSF file to load) and psf.simulate "
                               "(a simulation to run)")
-        if self.ht_file is not None and self.file is None:
-            raise ConfigError("psf.ht_file: a precomputed Ht goes with psf.file; remove it for a simulated PSF")
 
 
 @dataclass(frozen=True)
@@ -94,11 +91,14 @@ class SceneConfig:
     roi : ``[y0, y1, x0, x1]``, a half-open pixel crop of the images. y0 and x0 must be multiples of
         the lenslet period (the lattice starts at index 0).
     background : the background ``b`` in image units: a number, or an image file (.tif).
+    voxel_um : lateral voxel size ``[dy, dx]`` in µm, for the TIFF calibration (default: from the
+        simulation's optics or the PSF file's metadata; else 1).
     """
 
     depths_um: list[float] | None = None
     roi: list[int] | None = None
     background: float | str = 0.0
+    voxel_um: list[float] | None = None
 
     def __post_init__(self) -> None:
         if self.depths_um is not None:
@@ -114,6 +114,8 @@ class SceneConfig:
                 raise ConfigError(f"scene.roi: need 0 <= y0 < y1 and 0 <= x0 < x1, got {self.roi}")
         if isinstance(self.background, float):
             _positive(self.background, "scene.background", allow_zero=True)
+        if self.voxel_um is not None and (len(self.voxel_um) != 2 or min(self.voxel_um) <= 0):
+            raise ConfigError(f"scene.voxel_um: expected [dy, dx] in µm, both > 0, got {self.voxel_um}")
 
 
 @dataclass(frozen=True)
@@ -121,30 +123,15 @@ class StopConfig:
     """Stopping rules (besides ``reconstruction.iterations``, the maximum).
 
     rel_change : stop when ``‖g_k − g_{k−1}‖ / ‖g_{k−1}‖`` falls below this.
-    min_iterations : never stop before this many iterations.
+    time_limit_s : stop after this many seconds (per frame).
     """
 
     rel_change: float | None = None
-    min_iterations: int = 1
+    time_limit_s: float | None = None
 
     def __post_init__(self) -> None:
         _positive(self.rel_change, "reconstruction.stop.rel_change")
-        _positive(self.min_iterations, "reconstruction.stop.min_iterations", allow_zero=True)
-
-
-@dataclass(frozen=True)
-class RegularizerConfig:
-    """A penalty added to the data term (gradient method).
-
-    kind : ``none``, ``tv`` (total variation, lateral and axial), ``l1`` or ``l2`` (Tikhonov).
-    weight : its weight (≥ 0).
-    """
-
-    kind: Literal["none", "tv", "l1", "l2"] = "none"
-    weight: float = 0.0
-
-    def __post_init__(self) -> None:
-        _positive(self.weight, "reconstruction.regularizer.weight", allow_zero=True)
+        _positive(self.time_limit_s, "reconstruction.stop.time_limit_s")
 
 
 @dataclass(frozen=True)
@@ -152,12 +139,16 @@ class ReconstructionConfig:
     """How the volume is reconstructed.
 
     method : ``rl`` (Richardson–Lucy), ``rl_accelerated`` (Biggs–Andrews) or ``gradient``.
-    iterations : the most iterations to run.
+    iterations : the most iterations (gradient: optimizer steps) to run.
     stop : early stopping (:class:`StopConfig`).
-    regularizer : penalty for the gradient method (:class:`RegularizerConfig`).
+    regularizer : TV and L1 weights for the gradient method
+        (:class:`lfdeconv.reconstruct.regularizers.RegularizerConfig`: ``tv``, ``tv_kind``,
+        ``tv_lateral``, ``tv_axial``, ``tv_smoothing``, ``l1``).
     loss : data term of the gradient method, ``poisson`` or ``least_squares``.
-    step_size : the gradient method's step (None: the method's default).
-    options : extra keyword arguments for the method's class, passed as they are.
+    optimizer : the gradient method's optimizer (``adam``, ``lbfgs``, ...).
+    step_size : the gradient method's learning rate (None: the optimizer's default).
+    options : extra keyword arguments for the method's class (``RichardsonLucy`` or
+        ``GradientReconstruction``), passed as they are.
     """
 
     method: Literal["rl", "rl_accelerated", "gradient"] = "rl"
@@ -165,6 +156,7 @@ class ReconstructionConfig:
     stop: StopConfig = field(default_factory=StopConfig)
     regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
     loss: Literal["poisson", "least_squares"] = "poisson"
+    optimizer: str = "adam"
     step_size: float | None = None
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -172,9 +164,9 @@ class ReconstructionConfig:
         if self.iterations < 1:
             raise ConfigError(f"reconstruction.iterations: must be at least 1, got {self.iterations}")
         _positive(self.step_size, "reconstruction.step_size")
-        if self.regularizer.kind != "none" and self.method != "gradient":
-            raise ConfigError(f"reconstruction.regularizer: {self.regularizer.kind!r} needs method 'gradient' "
-                              f"(method is {self.method!r}); set reconstruction.regularizer.kind to 'none'")
+        if self.regularizer.active and self.method != "gradient":
+            raise ConfigError(f"reconstruction.regularizer: TV/L1 weights need method 'gradient' (method is "
+                              f"{self.method!r}); set their weights to 0 or use method 'gradient'")
 
 
 @dataclass(frozen=True)
@@ -354,7 +346,7 @@ def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
         from_base = base / sim.optics
         if sim.optics.endswith((".yaml", ".yml")) or from_base.is_file():
             sim = dataclasses.replace(sim, optics=_absolute(sim.optics, base))
-    psf = dataclasses.replace(psf, file=_absolute(psf.file, base), ht_file=_absolute(psf.ht_file, base), simulate=sim)
+    psf = dataclasses.replace(psf, file=_absolute(psf.file, base), simulate=sim)
     data = dataclasses.replace(cfg.data, images=[_absolute(p, base) for p in cfg.data.images])
     scene = cfg.scene
     if isinstance(scene.background, str):

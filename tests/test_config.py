@@ -39,10 +39,13 @@ def test_minimal_config_defaults_and_paths():
         ({**MINIMAL, "reconstruction": {"iterations": "many"}}, r"reconstruction.iterations: expected a whole number"),
         ({**MINIMAL, "reconstruction": {"iterations": 0}}, r"reconstruction.iterations: must be at least 1"),
         ({**MINIMAL, "reconstruction": {"stop": {"rel_change": -1.0}}}, r"reconstruction.stop.rel_change: must be > 0"),
-        ({**MINIMAL, "reconstruction": {"regularizer": {"kind": "tv", "weight": 0.1}}},
-         r"reconstruction.regularizer: 'tv' needs method 'gradient'"),
-        ({**MINIMAL, "reconstruction": {"regularizer": {"kind": "huber"}}},
-         r"reconstruction.regularizer.kind: 'huber' is not allowed; choose one of \['none', 'tv', 'l1', 'l2'\]"),
+        ({**MINIMAL, "reconstruction": {"regularizer": {"tv": 0.1}}},
+         r"reconstruction.regularizer: TV/L1 weights need method 'gradient'"),
+        ({**MINIMAL, "reconstruction": {"method": "gradient", "regularizer": {"tv": -1.0}}},
+         r"reconstruction.regularizer: tv must be a finite number"),
+        ({**MINIMAL, "reconstruction": {"regularizer": {"huber": 1.0}}},
+         r"unknown key reconstruction.regularizer.huber; allowed keys in reconstruction.regularizer: \['l1', 'tv'"),
+        ({**MINIMAL, "scene": {"voxel_um": [0.3]}}, r"scene.voxel_um: expected \[dy, dx\]"),
         ({**MINIMAL, "dtype": "float16"}, r"dtype: 'float16' is not allowed; choose one of \['float32', 'float64'\]"),
         ({**MINIMAL, "device": "gpu"}, r"device: 'gpu' is not allowed; choose one of \['cpu', 'cuda', 'cuda:N'"),
         ({**MINIMAL, "seed": 1.5}, r"seed: expected a whole number"),
@@ -95,7 +98,7 @@ def test_overrides_do_not_change_the_input_mapping():
 
 
 def test_provenance_round_trips(tmp_path):
-    c = cfg(reconstruction={"method": "gradient", "regularizer": {"kind": "tv", "weight": 0.01}})
+    c = cfg(reconstruction={"method": "gradient", "regularizer": {"tv": 0.01}})
     prov = provenance(c, command="lfdeconv run x.yaml")
     from lfdeconv import __version__
 
