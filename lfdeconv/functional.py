@@ -119,8 +119,9 @@ def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
             w = weight[t_y, t_x]
             if track:
                 out = out + torch.matmul(w, rows)
-            else:  # accumulate in place: no temporaries
-                out.baddbmm_(w.expand(B, C_out, C_in), rows)
+            else:  # accumulate in place, one GEMM per batch item (a stride-0 batched GEMM is slow)
+                for b in range(B):
+                    out[b].addmm_(w, rows[b])
     return out.view(B, C_out, A_y, A_x)
 
 

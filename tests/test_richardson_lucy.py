@@ -1,0 +1,207 @@
+"""Richardson–Lucy: monotone likelihood, and numerics at the extremes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lfdeconv import LightFieldProjector
+from lfdeconv.reconstruct import RichardsonLucy, ZeroSensitivityWarning, poisson_nll
+
+from .conftest import random_psf
+
+
+def problem(gen, dtype=torch.float64, shape=(2, 3, 3, 9, 9), image=(12, 12), photons=100.0, background=None):
+    H = random_psf(shape, gen, dtype)
+    P = LightFieldProjector(H, background=background)
+    truth = torch.rand((shape[0], *image), generator=gen, dtype=dtype)
+    f = torch.poisson(P(truth).double() * photons, generator=gen).to(dtype)
+    return P, truth * photons, f
+
+
+def test_plain_rl_likelihood_never_increases_over_500_iterations(gen):
+    P, _, f = problem(gen)
+    hist = RichardsonLucy(P, max_iter=500).reconstruct(f).history
+    nll = np.array(hist.nll + [hist.final_nll])
+    assert len(nll) == 501
+    increases = np.diff(nll)
+    assert increases.max() <= 1e-12 * abs(nll[0]), increases.max()
+    assert nll[-1] < nll[0]
+
+
+def test_update_matches_the_formula(gen):
+    """One iteration is g · Hᵀ(f / (H g + b)) / Hᵀ1 from the mean-flux start."""
+    P, _, f = problem(gen, background=0.7)
+    g1 = RichardsonLucy(P, max_iter=1)(f)
+    sens = P.backproject(torch.ones_like(f))
+    c = (f.sum() - 0.7 * f.numel()) / sens.sum()
+    g0 = torch.full_like(sens, float(c))
+    expected = g0 * P.backproject(f / P(g0)) / sens
+    assert torch.allclose(g1, expected, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("accelerate", [False, True])
+def test_no_nan_or_inf_after_1000_iterations(dtype, accelerate, gen):
+    P, _, f = problem(gen, dtype=dtype, shape=(2, 3, 3, 7, 7), image=(9, 9), photons=20.0)
+    vol = RichardsonLucy(P, max_iter=1000, accelerate=accelerate)(f)
+    assert bool(torch.isfinite(vol).all()) and bool((vol >= 0).all())
+    assert vol.dtype == dtype
+
+
+def test_all_zero_image_gives_zero_volume(gen):
+    P, _, f = problem(gen)
+    rl = RichardsonLucy(P, max_iter=20)
+    vol = rl(torch.zeros_like(f))
+    assert bool((vol == 0).all())
+    assert np.isfinite(rl.history.nll).all()
+
+
+def test_single_hot_pixel(gen):
+    P, _, f = problem(gen)
+    hot = torch.zeros_like(f)
+    hot[5, 7] = 1000.0
+    rl = RichardsonLucy(P, max_iter=200)
+    vol = rl(hot)
+    assert bool(torch.isfinite(vol).all()) and bool((vol >= 0).all()) and float(vol.sum()) > 0
+    model = P(vol)
+    assert float(model[5, 7]) > float(model.mean())  # the light is put back near the hot pixel
+    assert float(model.sum()) == pytest.approx(1000.0, rel=1e-9)  # RL conserves the flux
+    assert np.all(np.diff(rl.history.nll) <= 1e-12 * abs(rl.history.nll[0]))
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1e30])
+def test_extreme_intensity_scales_give_the_same_reconstruction(scale, gen):
+    P, _, f = problem(gen, dtype=torch.float32)
+    rl = RichardsonLucy(P, max_iter=50)
+    ref = rl(f)
+    scaled = rl(f * scale)
+    assert bool(torch.isfinite(scaled).all())
+    assert torch.allclose(scaled.double() / scale, ref.double(), rtol=1e-4, atol=1e-6 * float(ref.max()))
+
+
+def test_saturated_uint16_counts(gen):
+    P, truth, _ = problem(gen, dtype=torch.float32)
+    counts = (P(truth / truth.max()) * 65535 / P(truth / truth.max()).max()).round().clamp(max=65535)
+    data = counts.numpy().astype(np.uint16)
+    assert data.max() == 65535
+    rl = RichardsonLucy(P, max_iter=100)
+    vol = rl(data)
+    assert bool(torch.isfinite(vol).all())
+    assert rl.history.input_dtype == "uint16" and rl.history.compute_dtype == "float32"
+    # flux is conserved where everything is seen: Σ H g ≈ Σ f
+    assert float(P(vol).sum()) == pytest.approx(float(data.astype(np.float64).sum()), rel=1e-3)
+
+
+def test_denormal_psf_values_neither_nan_nor_change_the_result(gen):
+    H = random_psf((2, 3, 3, 9, 9), gen, torch.float32)
+    H[:, :, :, :2, :] = 1e-42  # denormal in float32 (smallest normal is 1.2e-38)
+    assert 0 < float(H[0, 0, 0, 0, 0]) < torch.finfo(torch.float32).tiny
+    clean = H.clone()
+    clean[:, :, :, :2, :] = 0
+    truth = torch.rand((2, 12, 12), generator=gen)
+    f = torch.poisson(LightFieldProjector(clean)(truth) * 50, generator=gen)
+    vol = RichardsonLucy(LightFieldProjector(H), max_iter=100)(f)
+    ref = RichardsonLucy(LightFieldProjector(clean), max_iter=100)(f)
+    assert bool(torch.isfinite(vol).all())
+    assert torch.allclose(vol, ref, rtol=1e-4, atol=1e-5 * float(ref.max()))
+    assert not torch.is_flush_denormal_enabled() if hasattr(torch, "is_flush_denormal_enabled") else True
+
+
+def test_voxels_no_pixel_sees_are_zero_with_a_warning(gen):
+    H = random_psf((2, 3, 3, 5, 5), gen)
+    H[1, 1, 2] = 0.0  # depth 1, class (1, 2): dark
+    P = LightFieldProjector(H)
+    f = torch.poisson(P(torch.rand((2, 9, 9), generator=gen, dtype=torch.float64)) * 100, generator=gen)
+    rl = RichardsonLucy(P, max_iter=30)
+    with pytest.warns(ZeroSensitivityWarning, match="9 voxel"):
+        vol = rl(f)
+    assert rl.history.zero_sensitivity_voxels == 9
+    assert bool((vol[1, 1::3, 2::3] == 0).all())
+    assert bool(torch.isfinite(vol).all())
+
+
+def test_bad_data_errors(gen):
+    P, _, f = problem(gen)
+    rl = RichardsonLucy(P, max_iter=3)
+    bad = f.clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        rl(bad)
+    bad[0, 0] = float("inf")
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        rl(bad)
+    bad[0, 0] = -3.0
+    with pytest.raises(ValueError, match="negative value.*do not subtract the background"):
+        rl(bad)
+    clamped = RichardsonLucy(P, max_iter=3, clamp_negative=True)
+    vol = clamped(bad)
+    assert clamped.history.clamped_pixels == 1 and bool(torch.isfinite(vol).all())
+    with pytest.raises(ValueError, match=r"image must be \(Y, X\) or a batch"):
+        rl(f[None, None])
+    with pytest.raises(ValueError, match="init has shape"):
+        rl(f, init=torch.ones((1, 12, 12), dtype=torch.float64))
+    with pytest.raises(TypeError, match="must be a LightFieldProjector"):
+        RichardsonLucy(lambda v: v)
+
+
+def test_batched_equals_unbatched(gen):
+    P, truth, f = problem(gen)
+    f2 = torch.poisson(P(truth.flip(-1)).double(), generator=gen)
+    batch = torch.stack([f, f2])
+    vols = RichardsonLucy(P, max_iter=40)(batch)
+    assert vols.shape == (2, 2, 12, 12)
+    for b, img in enumerate((f, f2)):
+        assert torch.allclose(vols[b], RichardsonLucy(P, max_iter=40)(img), rtol=1e-10, atol=0)
+
+
+@pytest.mark.parametrize("low", [torch.float16, torch.bfloat16])
+def test_half_precision_input_is_computed_in_float32(low, gen):
+    P, _, f = problem(gen, dtype=torch.float32)
+    rl = RichardsonLucy(P, max_iter=10)
+    vol = rl(f.to(low))
+    assert vol.dtype == torch.float32
+    assert rl.history.input_dtype == str(low).replace("torch.", "") and rl.history.compute_dtype == "float32"
+    assert torch.allclose(vol, rl(f.to(low).float()), rtol=0, atol=0)
+
+
+def test_stopping_rules_and_callback(gen):
+    P, _, f = problem(gen)
+    calls = []
+    rl = RichardsonLucy(P, max_iter=1000, rel_tol=1e-3)
+    vol = rl(f, callback=lambda k, v, s: calls.append((k, v.shape, s["nll"])))
+    h = rl.history
+    assert h.stop_reason == "rel_tol" and h.iterations < 1000 and h.rel_change[-1] < 1e-3
+    assert [c[0] for c in calls] == list(range(h.iterations)) and calls[0][1] == vol.shape
+    assert [c[2] for c in calls] == h.nll
+    rl = RichardsonLucy(P, max_iter=1000, time_limit_s=0.0)
+    rl(f)
+    assert rl.history.stop_reason == "time_limit" and rl.history.iterations == 1
+    rl = RichardsonLucy(P, max_iter=1000)
+    rl(f, callback=lambda k, v, s: k == 4)
+    assert rl.history.stop_reason == "callback" and rl.history.iterations == 5
+
+
+def test_acceleration_reaches_a_lower_likelihood_sooner(gen):
+    P, _, f = problem(gen, photons=1000.0)
+    plain = RichardsonLucy(P, max_iter=40).reconstruct(f).history
+    fast = RichardsonLucy(P, max_iter=40, accelerate=True).reconstruct(f).history
+    assert fast.final_nll < plain.final_nll
+    assert max(fast.alpha) > 0 and all(0 <= a <= 1 for a in fast.alpha)
+
+
+def test_background_is_modelled_not_subtracted(gen):
+    P, truth, f = problem(gen, background=5.0)
+    f_before = f.clone()
+    rl = RichardsonLucy(P, max_iter=100)
+    vol = rl(f)
+    assert torch.equal(f, f_before)
+    # the model with background explains the data better than the start
+    assert float(poisson_nll(P(vol), f)) < rl.history.nll[0]
+    assert float(P(vol).sum()) == pytest.approx(float(f.sum()), rel=1e-6)
+
+
+def test_custom_start_volume(gen):
+    P, truth, f = problem(gen)
+    rl = RichardsonLucy(P, max_iter=0)
+    assert torch.equal(rl(f, init=truth), truth)
