@@ -1,0 +1,83 @@
+"""Modelling only what the scene needs: depths, region, background, cropped kernels."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lfdeconv import LightFieldProjector
+from lfdeconv.scene import Scene, crop_kernels, kernel_support, restrict_psf
+
+from .conftest import random_psf
+
+
+def test_region_of_interest_is_exact_for_a_volume_inside_it(gen):
+    """Arbitrary (unaligned) origin: the rolled lattice reproduces the full model exactly."""
+    H = random_psf((2, 3, 4, 7, 9), gen)
+    full = LightFieldProjector(H)
+    roi = (5, 19, 7, 22)  # y0, y1, x0, x1: not multiples of the period
+    vol = torch.zeros((2, 24, 30), dtype=torch.float64)
+    vol[:, roi[0] : roi[1], roi[2] : roi[3]] = torch.rand((2, 14, 15), generator=gen, dtype=torch.float64)
+    scene = Scene(roi=roi)
+    P, _ = scene.projector(H)
+    inside = P(scene.crop_image(vol))
+    assert torch.allclose(inside, full(vol)[roi[0] : roi[1], roi[2] : roi[3]], rtol=1e-13, atol=1e-13)
+    back = scene.embed_volume(P.backproject(inside), 2, (24, 30))
+    assert back.shape == (2, 24, 30) and bool((back[:, :5] == 0).all())
+
+
+def test_depth_subset_equals_full_model_with_empty_depths(gen):
+    H = random_psf((5, 3, 3, 7, 7), gen)
+    vol = torch.zeros((5, 12, 12), dtype=torch.float64)
+    vol[[1, 3]] = torch.rand((2, 12, 12), generator=gen, dtype=torch.float64)
+    scene = Scene(depths=[1, 3])
+    P, _ = scene.projector(H)
+    assert P.n_z == 2
+    assert torch.allclose(P(vol[[1, 3]]), LightFieldProjector(H)(vol), rtol=1e-13, atol=1e-14)
+    # the projector's memory follows the modelled depths
+    assert P.weight_forward.numel() * 5 == LightFieldProjector(H).weight_forward.numel() * 2
+
+
+def test_kernel_crop_without_loss_is_exact(gen):
+    H = torch.zeros((2, 3, 3, 15, 15), dtype=torch.float64)
+    H[:, :, :, 4:11, 5:10] = random_psf((2, 3, 3, 7, 5), gen)  # support: rows 4..10, cols 5..9 around centre 7
+    cropped, report = crop_kernels(H, 0.0)
+    assert cropped.shape == (2, 3, 3, 7, 5)
+    assert report.kernel_before == (15, 15) and report.kernel_after == (7, 5)
+    assert report.max_dropped_energy == 0.0
+    vol = torch.rand((2, 10, 11), generator=gen, dtype=torch.float64)
+    assert torch.allclose(LightFieldProjector(cropped)(vol), LightFieldProjector(H)(vol), rtol=1e-13, atol=1e-14)
+
+
+def test_kernel_crop_reports_the_energy_it_drops(gen):
+    # a kernel that decays from the centre: a threshold crops its tails
+    n = 21
+    r2 = (torch.arange(n) - n // 2).double() ** 2
+    blob = torch.exp(-(r2[:, None] + r2[None, :]) / (2 * 3.0**2))
+    H = blob.expand(2, 3, 3, n, n).clone() * torch.tensor([1.0, 2.0], dtype=torch.float64).view(2, 1, 1, 1, 1)
+    H[1] = torch.exp(-(r2[:, None] + r2[None, :]) / (2 * 1.5**2))  # depth 1 is narrower
+    half = kernel_support(H, 0.01)
+    assert half[0][0] > half[1][0]  # the wider depth has the larger support
+    cropped, report = crop_kernels(H, 0.01)
+    assert report.kernel_after == (2 * half[0][0] + 1, 2 * half[0][1] + 1)
+    # flux of a constant volume over whole lattice cells, far from the borders, loses exactly the reported fraction
+    vol = torch.zeros((2, 60, 60), dtype=torch.float64)
+    vol[:, 24:36, 24:36] = 1.0
+    full, crop = LightFieldProjector(H)(vol).sum(), LightFieldProjector(cropped)(vol).sum()
+    assert 0 < report.dropped_energy[0] < 0.01
+    assert float(1 - crop / full) == pytest.approx(
+        sum(report.dropped_energy[z] * float(H[z].sum()) for z in range(2)) / float(H.sum()), rel=1e-9
+    )
+
+
+def test_scene_errors(gen):
+    H = random_psf((3, 3, 3, 5, 5), gen)
+    with pytest.raises(ValueError, match=r"scene.depths \[5\] out of range for a PSF with n_z=3"):
+        restrict_psf(H, Scene(depths=[0, 5]))
+    with pytest.raises(ValueError, match="lists a depth twice"):
+        restrict_psf(H, Scene(depths=[1, 1]))
+    with pytest.raises(ValueError, match="scene.depths is empty"):
+        restrict_psf(H, Scene(depths=[]))
+    with pytest.raises(ValueError, match="kernel threshold must be in"):
+        restrict_psf(H, Scene(kernel_threshold=1.5))
+    with pytest.raises(ValueError, match="does not lie inside the image"):
+        Scene(roi=(0, 50, 0, 5)).crop_image(torch.zeros((10, 10)))
