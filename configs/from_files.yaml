@@ -1,0 +1,22 @@
+# Reconstruct from files: the PSF and the image that `lfdeconv demo` writes to runs/demo
+# (run the demo first). Paths are relative to this file; output.dir to the working folder.
+#   lfdeconv demo && lfdeconv run configs/from_files.yaml
+seed: 0
+dtype: float32
+device: cpu
+psf:
+  file: ../runs/demo/psf.npz        # .npz, .tif or a Prevedel-style .mat (v5 or v7.3) holding H
+  transpose: exact
+scene:
+  depths_um: null                   # all depths the PSF file records
+  roi: null                         # e.g. [0, 63, 0, 63]; y0 and x0 multiples of the lenslet period
+  background: 2.0
+reconstruction:
+  method: rl_accelerated
+  iterations: 60
+  stop:
+    rel_change: 1.0e-4
+data:
+  images: [../runs/demo/image.tif]  # each (y, x) or a time series (t, y, x), frame by frame
+output:
+  dir: runs/from_files

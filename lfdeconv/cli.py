@@ -1,0 +1,749 @@
+"""The ``lfdeconv`` command line: ``run``, ``demo``, ``transpose`` and ``info``.
+
+User errors (bad configs, bad files, existing outputs) print one message on stderr and exit with
+status 2, without a traceback; ``--debug`` shows the traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ._version import __version__
+
+__all__ = ["main", "build_parser"]
+
+EXIT_USER_ERROR = 2
+
+
+class UserError(Exception):
+    """An error in what the user asked for; printed without a traceback."""
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from .io.errors import FormatError, OutputExistsError
+    from .schema import ConfigError
+
+    return (UserError, ConfigError, FormatError, OutputExistsError, FileNotFoundError, PermissionError,
+            IsADirectoryError, NotADirectoryError, ValueError, TypeError)
+
+
+def _say(message: str, quiet: bool = False) -> None:
+    if not quiet:
+        print(message, flush=True)
+
+
+def _format_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
+        n /= 1024
+    return f"{n:.2f} TiB"
+
+
+class Timer:
+    """Wall-clock times of named steps, in order."""
+
+    def __init__(self) -> None:
+        self.steps: dict[str, float] = {}
+
+    def __call__(self, name: str) -> "_Step":
+        return _Step(self, name)
+
+    def table(self) -> str:
+        width = max((len(k) for k in self.steps), default=4)
+        lines = [f"  {k:<{width}}  {v:8.3f} s" for k, v in self.steps.items()]
+        lines.append(f"  {'total':<{width}}  {sum(self.steps.values()):8.3f} s")
+        return "\n".join(lines)
+
+
+class _Step:
+    def __init__(self, timer: Timer, name: str) -> None:
+        self.timer, self.name = timer, name
+
+    def __enter__(self) -> "_Step":
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.timer.steps[self.name] = self.timer.steps.get(self.name, 0.0) + time.perf_counter() - self.t0
+
+
+# ---------------------------------------------------------------------------------------------
+# transpose
+
+
+def _transpose_depths(psf: Any, mode: str) -> tuple[Callable[[int], np.ndarray], float | None]:
+    """A function giving depth z of the transposed PSF, reading only depth z of the input."""
+    import lfdeconv
+
+    dropped = [0.0, 0.0]  # dropped mass, total mass (compatibility mode only)
+
+    def depth(z: int) -> np.ndarray:
+        d = psf.depth(z)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", lfdeconv.CompatibilityWarning)
+            out = lfdeconv.transpose_psf(d[None], mode=mode)[0]
+        if mode == "prevedel":
+            total = float(d.sum(dtype=np.float64))
+            dropped[0] += lfdeconv.prevedel_dropped_mass(d[None]) * total
+            dropped[1] += total
+        return out
+
+    return depth, dropped
+
+
+def cmd_transpose(args: argparse.Namespace) -> int:
+    """``lfdeconv transpose PSF_IN -o HT_OUT``."""
+    import lfdeconv
+    from .io import PsfWriter, check_output, open_psf
+
+    src, dst = Path(args.input), Path(args.output)
+    check_output(dst, args.overwrite, inputs=[src])
+    t0 = time.perf_counter()
+    with open_psf(src, mmap=args.by_depth) as psf:
+        out_kind = "Ht" if psf.kind == "H" else "H"
+        _say(f"{src}: {psf.kind} {psf.shape} {psf.dtype} ({psf.format}"
+             f"{', memory-mapped' if psf.memory_mapped and args.by_depth else ''}) -> {out_kind} in {dst}", args.quiet)
+        if args.by_depth and not psf.memory_mapped:
+            _say(f"note: {psf.format} files cannot be memory-mapped; each depth is read as it is needed"
+                 if psf.format != "mat5" else "note: MATLAB v5 files are read whole (use v7.3, npz or TIFF for "
+                 "PSFs larger than memory)", args.quiet)
+        meta = {"transpose_mode": args.mode, "source": str(src.resolve()), "source_kind": psf.kind}
+        dropped = None
+        if args.by_depth:
+            depth, dropped = _transpose_depths(psf, args.mode)
+            first = depth(0)
+            shape = (psf.n_z, *first.shape)
+            with PsfWriter(dst, shape, first.dtype, out_kind, depths_um=psf.depths_um, metadata=meta,
+                           overwrite=args.overwrite, inputs=[src], mat_version=args.mat_version) as writer:
+                writer.write_depth(0, first)
+                del first
+                for z in _progress(range(1, psf.n_z), args.quiet, "depths", initial=1, total=psf.n_z):
+                    writer.write_depth(z, depth(z))
+        else:
+            H = psf.load()
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", lfdeconv.CompatibilityWarning)
+                Ht = lfdeconv.transpose_psf(H, mode=args.mode)
+            if args.mode == "prevedel":
+                dropped = [lfdeconv.prevedel_dropped_mass(H), 1.0]
+            del H, caught
+            with PsfWriter(dst, Ht.shape, Ht.dtype, out_kind, depths_um=psf.depths_um, metadata=meta,
+                           overwrite=args.overwrite, inputs=[src], mat_version=args.mat_version) as writer:
+                for z in range(Ht.shape[0]):
+                    writer.write_depth(z, Ht[z])
+    if dropped is not None and dropped[1] > 0:
+        _say(f"warning: mode 'prevedel' reproduces calcHt.m; it is not the exact adjoint and drops "
+             f"{100 * dropped[0] / dropped[1]:.3g}% of the PSF's mass", args.quiet)
+    _say(f"wrote {dst} in {time.perf_counter() - t0:.2f} s", args.quiet)
+    return 0
+
+
+def _progress(iterable: Any, quiet: bool, desc: str, **kw: Any) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(iterable, desc=desc, disable=quiet or not sys.stderr.isatty(), file=sys.stderr, leave=False, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# info
+
+
+def _is_psf_tiff(path: Path) -> bool:
+    from .io import tiff_info
+
+    meta = tiff_info(path).metadata
+    return meta.get("kind") in ("H", "Ht")
+
+
+def _psf_report(path: Path) -> tuple[str, Any]:
+    from .io import kernel_support, open_psf
+
+    lines = []
+    with open_psf(path, mmap=True) as psf:
+        n_z, n_y, n_x, n_t, n_s = psf.shape
+        axes = ("z", "pixel_class_y", "pixel_class_x", "kernel_y", "kernel_x") if psf.kind == "Ht" else \
+            ("z", "class_y", "class_x", "kernel_y", "kernel_x")
+        lines.append(f"file:    {path} ({psf.format}{', memory-mapped' if psf.memory_mapped else ''})")
+        lines.append(f"holds:   {psf.kind} ({'transposed PSF' if psf.kind == 'Ht' else 'PSF'})")
+        lines.append(f"shape:   {psf.shape}  dtype {psf.dtype}")
+        lines.append(f"layout:  ({', '.join(axes)})")
+        lines.append(f"period:  {n_y} x {n_x} pixels (classes); kernel {n_t} x {n_s} pixels")
+        lines.append(f"memory:  {_format_bytes(psf.nbytes)}"
+                     + (f" (Ht with odd kernel: {_format_bytes(psf.nbytes / (n_t * n_s) * (n_t | 1) * (n_s | 1))})"
+                        if psf.kind == "H" and (n_t % 2 == 0 or n_s % 2 == 0) else ""))
+        if psf.metadata.get("extra", {}).get("transpose_mode"):
+            lines.append(f"made by: transpose mode {psf.metadata['extra']['transpose_mode']!r}")
+        if psf.ca_index is not None:
+            lines.append("CAindex: " + ", ".join(f"[{a + 1}, {b}]" for a, b in psf.ca_index) + " (1-based, honoured)")
+        lines.append("depths and support (nonzero kernel taps, rows x cols):")
+        sums = []
+        for z in range(n_z):
+            d = psf.depth(z)
+            sup = kernel_support(d)
+            sums.append(d.sum(axis=(0, 1), dtype=np.float64))
+            label = f"{psf.depths_um[z]:+9.3f} um" if psf.depths_um else f"z[{z}]".rjust(12)
+            if sup is None:
+                lines.append(f"  {label}: all zero")
+            else:
+                (r0, r1), (c0, c1) = sup
+                lines.append(f"  {label}: rows {r0}..{r1}, cols {c0}..{c1} ({r1 - r0 + 1} x {c1 - c0 + 1} of "
+                             f"{n_t} x {n_s}); sum {float(sums[-1].sum()):.4g}")
+        data = {"kind": psf.kind, "depths_um": psf.depths_um, "class_sums": np.stack(sums), "shape": psf.shape}
+    return "\n".join(lines), data
+
+
+def _image_report(path: Path) -> tuple[str, Any]:
+    from .io import open_tiff, tiff_info
+
+    info = tiff_info(path)
+    with open_tiff(path) as tif:
+        data = tif.series[0].asarray()
+    kind = {"ZYX": "volume", "TYX": "time series of images", "YX": "image"}.get(info.axes, "stack")
+    if info.axes not in ("ZYX", "TYX", "YX") and data.ndim == 3:
+        kind = "3-D stack (read as frames TYX when used as data)"
+    lines = [f"file:    {path} (TIFF{', ImageJ' if info.imagej else ''})",
+             f"holds:   {kind}",
+             f"shape:   {tuple(data.shape)}  dtype {data.dtype}  axes {info.axes}",
+             f"memory:  {_format_bytes(data.nbytes)}"]
+    if info.spacing_um:
+        lines.append(f"spacing: {' x '.join(f'{s:g}' for s in info.spacing_um)} {info.unit or ''} "
+                     f"({'dz, dy, dx' if len(info.spacing_um) == 3 else 'dy, dx'})")
+    if info.depths_um:
+        lines.append("depths:  " + ", ".join(f"{d:g}" for d in info.depths_um) + " um")
+    if data.size:
+        lines.append(f"values:  min {float(data.min()):.4g}, max {float(data.max()):.4g}, "
+                     f"mean {float(data.mean(dtype=np.float64)):.4g}")
+    return "\n".join(lines), {"array": data, "info": info}
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    """``lfdeconv info FILE [--plot [PNG]]``."""
+    from .io import psf_format
+
+    path = Path(args.file)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix in (".tif", ".tiff"):
+        is_psf = _is_psf_tiff(path)
+    else:
+        psf_format(path)  # raises for unknown types
+        is_psf = True
+    plot = None
+    if args.plot is not None:
+        from .io import check_output
+
+        plot = Path(args.plot) if args.plot != "auto" else Path(f"{path.stem}_info.png")
+        check_output(plot, args.overwrite, inputs=[path])
+    text, data = _psf_report(path) if is_psf else _image_report(path)
+    print(text)
+    if plot is not None:
+        from . import figures
+
+        if is_psf:
+            figures.psf_info_figure(data["class_sums"], plot, kind=data["kind"], depths_um=data["depths_um"],
+                                    title=path.name, overwrite=args.overwrite)
+        else:
+            figures.image_info_figure(data["array"], plot, info=data["info"], title=path.name,
+                                      overwrite=args.overwrite)
+        print(f"wrote {plot}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# run and demo
+
+#: The built-in demo; ``configs/demo.yaml`` holds the same run (a test keeps them equal).
+DEMO_CONFIG: dict[str, Any] = {
+    "seed": 0,
+    "dtype": "float32",
+    "device": "cpu",
+    "psf": {"simulate": {"optics": "small"}, "transpose": "exact", "save": "psf.npz"},
+    "scene": {"depths_um": [-6.0, -3.0, 0.0, 3.0, 6.0], "background": 2.0},
+    "reconstruction": {"method": "rl", "iterations": 40},
+    "data": {"synthetic": {"phantom": "beads", "size": [63, 63], "count": 12, "photons": 300.0}},
+    "output": {"dir": "runs/demo", "figure": "demo.png"},
+}
+
+
+def make_phantom(kind: str, shape: tuple[int, int, int], count: int, rng: np.random.Generator,
+                 z_scale_px: float = 4.0) -> np.ndarray:
+    """A test volume (n_z, Y, X) with values in [0, 1] (float64).
+
+    ``beads``: Gaussian blobs (lateral σ 0.8–2 px, axial σ 0.6 planes) of random brightness;
+    ``shells``: hollow spheres of radius 3–6 px, one plane counting ``z_scale_px`` pixels.
+    Objects keep a margin from the lateral edges.
+    """
+    n_z, Y, X = shape
+    z, y, x = np.meshgrid(np.arange(n_z), np.arange(Y), np.arange(X), indexing="ij")
+    vol = np.zeros(shape, dtype=np.float64)
+    margin = min(6, Y // 4, X // 4)
+    for _ in range(count):
+        cz = rng.uniform(0, n_z - 1) if n_z > 1 else 0.0
+        cy = rng.uniform(margin, Y - 1 - margin)
+        cx = rng.uniform(margin, X - 1 - margin)
+        amp = rng.uniform(0.4, 1.0)
+        if kind == "beads":
+            s = rng.uniform(0.8, 2.0)
+            vol += amp * np.exp(-((y - cy) ** 2 + (x - cx) ** 2) / (2 * s**2) - (z - cz) ** 2 / (2 * 0.6**2))
+        elif kind == "shells":
+            r = rng.uniform(3.0, 6.0)
+            d = np.sqrt((y - cy) ** 2 + (x - cx) ** 2 + ((z - cz) * z_scale_px) ** 2)
+            vol += amp * np.exp(-((d - r) ** 2) / (2 * 0.7**2))
+        else:
+            raise ValueError(f"unknown phantom {kind!r}; choose 'beads' or 'shells'")
+    peak = vol.max()
+    return vol / peak if peak > 0 else vol
+
+
+def volume_metrics(truth: np.ndarray, estimate: np.ndarray) -> dict[str, float]:
+    """PSNR (dB, data range of the truth), SSIM (mean over depth planes) and NRMSE of a volume."""
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+    truth = np.asarray(truth, dtype=np.float64)
+    estimate = np.asarray(estimate, dtype=np.float64)
+    data_range = float(truth.max() - truth.min()) or 1.0
+    psnr = float(peak_signal_noise_ratio(truth, estimate, data_range=data_range))
+    win = min(7, *(s if s % 2 else s - 1 for s in truth.shape[1:]))
+    ssim = float(np.mean([structural_similarity(t, e, data_range=data_range, win_size=max(win, 3))
+                          for t, e in zip(truth, estimate)]))
+    nrmse = float(np.linalg.norm(estimate - truth) / (np.linalg.norm(truth) or 1.0))
+    return {"psnr_db": psnr, "ssim": ssim, "nrmse": nrmse}
+
+
+def _torch_device(name: str) -> Any:
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"device: {name!r} is not available on this machine; use device: cpu (or auto)")
+    if name == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise UserError("device: 'mps' is not available on this machine; use device: cpu (or auto)")
+    return torch.device(name)
+
+
+def _select_depths(file_depths: tuple[float, ...] | None, wanted: list[float] | None, n_z: int,
+                   path: str) -> tuple[list[int], list[float]]:
+    from .schema import ConfigError
+
+    if wanted is None:
+        return list(range(n_z)), list(file_depths) if file_depths else [float(i) for i in range(n_z)]
+    if file_depths is None:
+        if len(wanted) != n_z:
+            raise ConfigError(f"scene.depths_um: {path} records no depths and holds {n_z}; give exactly {n_z} "
+                              f"depths (got {len(wanted)}) or leave scene.depths_um out")
+        return list(range(n_z)), list(wanted)
+    index = []
+    for d in wanted:
+        hits = [i for i, f in enumerate(file_depths) if abs(f - d) <= 1e-6 * max(1.0, abs(d))]
+        if not hits:
+            raise ConfigError(f"scene.depths_um: {d:g} µm is not among the depths of {path}: "
+                              f"{[round(f, 6) for f in file_depths]}")
+        index.append(hits[0])
+    return index, list(wanted)
+
+
+def _frames(cfg: Any) -> list[tuple[str, str, int | None]]:
+    """(label, file, frame or None) for every image to reconstruct, from the headers only."""
+    from .io import tiff_info
+
+    out = []
+    many_files = len(cfg.data.images) > 1
+    for path in cfg.data.images:
+        info = tiff_info(path)
+        if len(info.shape) == 2:
+            frames: list[int | None] = [None]
+        elif len(info.shape) == 3 and "S" not in info.axes:
+            frames = list(range(info.shape[0]))
+            if cfg.data.frames is not None:
+                bad = [f for f in cfg.data.frames if f >= info.shape[0]]
+                if bad:
+                    from .schema import ConfigError
+
+                    raise ConfigError(f"data.frames: {path} has {info.shape[0]} frames; frames {bad} do not exist")
+                frames = list(cfg.data.frames)
+        else:
+            from .io import FormatError
+
+            raise FormatError(f"{path}: expected an image (y, x) or a time series (t, y, x); the file holds shape "
+                              f"{info.shape} (axes {info.axes})")
+        for f in frames:
+            parts = [Path(path).stem] if many_files else []
+            if f is not None and len(frames) > 1 or (f is not None and cfg.data.frames is not None):
+                parts.append(f"t{f:04d}")
+            out.append(("_".join(parts), path, f))
+    return out
+
+
+def _crop(image: np.ndarray, roi: list[int] | None, period: tuple[int, int], what: str) -> np.ndarray:
+    if roi is None:
+        return image
+    y0, y1, x0, x1 = roi
+    Y, X = image.shape[-2:]
+    from .schema import ConfigError
+
+    if y1 > Y or x1 > X:
+        raise ConfigError(f"scene.roi: {roi} reaches outside the {what} of {Y} x {X} pixels")
+    if y0 % period[0] or x0 % period[1]:
+        raise ConfigError(f"scene.roi: the crop must start on the lenslet lattice, so y0 and x0 must be multiples "
+                          f"of the period {period} (got y0={y0}, x0={x0}); the lattice starts at pixel 0")
+    return image[..., y0:y1, x0:x1]
+
+
+def _reconstruct(projector: Any, image: Any, rc: Any, clamp_negative: bool, progress: bool) -> tuple[Any, dict]:
+    """Run the configured method on one image; returns (volume tensor, summary dict)."""
+    from .schema import ConfigError
+
+    if rc.method in ("rl", "rl_accelerated"):
+        from .reconstruct import RichardsonLucy
+
+        try:
+            rl = RichardsonLucy(projector, max_iter=rc.iterations, rel_tol=rc.stop.rel_change,
+                                time_limit_s=rc.stop.time_limit_s, accelerate=rc.method == "rl_accelerated",
+                                progress=progress, clamp_negative=clamp_negative, **rc.options)
+        except TypeError as exc:
+            raise ConfigError(f"reconstruction.options: {exc}") from exc
+        volume, hist = rl.reconstruct(image)
+        summary = {"iterations": hist.iterations, "stop_reason": hist.stop_reason,
+                   "final_nll": hist.final_nll,
+                   "last_rel_change": hist.rel_change[-1] if hist.rel_change else None,
+                   "zero_sensitivity_voxels": hist.zero_sensitivity_voxels, "clamped_pixels": hist.clamped_pixels,
+                   "nll": hist.nll}
+        return volume, summary
+    import torch
+
+    from .reconstruct.gradient import GradientReconstruction
+
+    try:
+        model = GradientReconstruction(projector, image, loss=rc.loss, regularizer=rc.regularizer,
+                                       clamp_negative=clamp_negative, **rc.options)
+    except TypeError as exc:
+        raise ConfigError(f"reconstruction.options: {exc}") from exc
+    state = {"prev": model.volume().detach().clone(), "t0": time.perf_counter(), "rel": None, "why": "iterations"}
+
+    def callback(step: int, loss: float, m: Any) -> bool:
+        with torch.no_grad():
+            v = m.volume().detach()
+            rel = float(torch.linalg.vector_norm(v - state["prev"]) / torch.linalg.vector_norm(state["prev"]).clamp_min(1e-30))
+            state["prev"] = v.clone()
+        state["rel"] = rel
+        if rc.stop.rel_change is not None and rel < rc.stop.rel_change:
+            state["why"] = f"relative change {rel:.3g} < {rc.stop.rel_change:g}"
+            return True
+        if rc.stop.time_limit_s is not None and time.perf_counter() - state["t0"] > rc.stop.time_limit_s:
+            state["why"] = f"time limit {rc.stop.time_limit_s:g} s"
+            return True
+        return False
+
+    hist = model.fit(rc.iterations, rc.optimizer, lr=rc.step_size, callback=callback, progress=progress)
+    summary = {"iterations": hist.steps, "stop_reason": state["why"], "final_loss": hist.final_loss,
+               "last_rel_change": state["rel"], "loss": hist.loss, "notes": hist.notes}
+    return model.volume().detach(), summary
+
+
+def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[str, Any]:
+    """Run a validated :class:`~lfdeconv.config.RunConfig`; returns the metrics written.
+
+    Every output is checked before any work starts, so an existing output (without ``overwrite``)
+    stops the run at once.
+    """
+    import json
+
+    import torch
+
+    import lfdeconv
+    from .config import command_line, dump_yaml, provenance
+    from .io import check_output, open_psf, read_image, write_image, write_psf, write_text, write_volume
+    from .schema import ConfigError, to_mapping
+
+    timer = Timer()
+    overwrite = overwrite or cfg.output.overwrite
+    out_dir = Path(cfg.output.dir)
+    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
+    device = _torch_device(cfg.device)
+    progress = not quiet and sys.stderr.isatty()
+    synthetic = cfg.data.synthetic
+    inputs = [p for p in [cfg.psf.file, *cfg.data.images,
+                          cfg.scene.background if isinstance(cfg.scene.background, str) else None] if p]
+
+    # --- outputs first: never start work that cannot be written ---------------------------------
+    frames = [("", None, None)] if synthetic else _frames(cfg)
+    vol_name = Path(cfg.output.volume)
+    outputs = {"config": out_dir / cfg.output.config, "metrics": out_dir / cfg.output.metrics}
+    volume_paths = [out_dir / (vol_name.name if not label else f"{vol_name.stem}_{label}{vol_name.suffix}")
+                    for label, _, _ in frames]
+    if synthetic:
+        outputs["truth"] = out_dir / "truth.tif"
+        outputs["image"] = out_dir / "image.tif"
+    if cfg.psf.save:
+        outputs["psf"] = out_dir / cfg.psf.save
+    if cfg.output.figure:
+        outputs["figure"] = out_dir / cfg.output.figure
+    all_out = [*volume_paths, *outputs.values()]
+    if len(set(all_out)) != len(all_out):
+        raise ConfigError(f"output: two outputs share a name in {out_dir}: {sorted(str(p.name) for p in all_out)}")
+    for p in all_out:
+        check_output(p, overwrite, inputs)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+
+    # --- PSF ----------------------------------------------------------------------------------
+    meta: dict[str, Any] = {}
+    if cfg.psf.simulate is not None:
+        from .simulate import load_optics, simulate_psf
+
+        optics = load_optics(cfg.psf.simulate.optics)
+        _say(f"simulating the PSF ({cfg.psf.simulate.optics if isinstance(cfg.psf.simulate.optics, str) else 'inline optics'}, "
+             f"{len(cfg.scene.depths_um)} depths)...", quiet)
+        with timer("simulate PSF"):
+            try:
+                sim = simulate_psf(optics, cfg.scene.depths_um, dtype=dtype, **cfg.psf.simulate.options)
+            except TypeError as exc:
+                raise ConfigError(f"psf.simulate.options: {exc}") from exc
+        H = sim.H.detach().to(dtype)
+        depths = [float(d) for d in sim.depths_um]
+        voxel = tuple(float(v) for v in optics.voxel_pitch_um)
+        meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
+    else:
+        with timer("read PSF"):
+            with open_psf(cfg.psf.file, mmap=False) as psf:
+                if psf.kind != "H":
+                    raise UserError(f"psf.file: {cfg.psf.file} holds {psf.kind}; a run needs H "
+                                    f"(`lfdeconv transpose` turns Ht back into H)")
+                index, depths = _select_depths(psf.depths_um, cfg.scene.depths_um, psf.n_z, cfg.psf.file)
+                H = torch.from_numpy(np.stack([psf.depth(i) for i in index])).to(dtype)
+                voxel_meta = psf.metadata.get("extra", {}).get("voxel_um")
+        voxel = tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0))
+    if cfg.scene.voxel_um:
+        voxel = tuple(cfg.scene.voxel_um)
+    lfdeconv.validate_psf(H)
+    n_z, n_y, n_x, n_t, n_s = H.shape
+    period = (n_y, n_x)
+    dz = float(np.mean(np.abs(np.diff(depths)))) if len(depths) > 1 else 1.0
+    voxel_um = (dz or 1.0, voxel[0], voxel[1])
+    _say(f"PSF H {tuple(H.shape)} ({cfg.dtype}), period {n_y} x {n_x} px, kernel {n_t} x {n_s} px", quiet)
+
+    with timer("compute Ht"):
+        Ht = lfdeconv.transpose_psf(H, mode=cfg.psf.transpose)
+
+    # --- background ---------------------------------------------------------------------------
+    background: Any = None
+    if isinstance(cfg.scene.background, str):
+        bg, _ = read_image(cfg.scene.background)
+        if bg.ndim != 2:
+            raise ConfigError(f"scene.background: {cfg.scene.background} must be one image (y, x), got {bg.shape}")
+        background = torch.from_numpy(np.ascontiguousarray(_crop(bg, cfg.scene.roi, period, "background"),
+                                                           dtype=np.float64)).to(dtype)
+    elif cfg.scene.background:
+        background = float(cfg.scene.background)
+
+    with timer("build projector"):
+        projector = lfdeconv.LightFieldProjector(H, background=None, transpose_mode=cfg.psf.transpose).to(device)
+
+    # --- data ---------------------------------------------------------------------------------
+    truth = None
+    images: list[Any] = []
+    if synthetic:
+        Y, X = synthetic.size
+        with timer("phantom"):
+            g = make_phantom(synthetic.phantom, (n_z, Y, X), synthetic.count, rng,
+                             z_scale_px=dz / max(voxel[1], 1e-12) if cfg.scene.voxel_um or cfg.psf.simulate else 4.0)
+        with timer("project + Poisson noise"):
+            with torch.no_grad():
+                clean = projector.project(torch.from_numpy(g).to(dtype=dtype, device=device))
+            scale = synthetic.photons / float(clean.max())
+            truth = g * scale
+            bg_t = background if background is not None else 0.0
+            mu = (clean * scale + (bg_t.to(device) if isinstance(bg_t, torch.Tensor) else bg_t)).double().clamp_min(0)
+            if synthetic.noise == "poisson":
+                gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
+                image = torch.poisson(mu.cpu(), generator=gen)
+            else:
+                image = mu.cpu()
+        images.append(image.numpy().astype(np.float32))
+    else:
+        for label, path, frame in frames:
+            arr, _ = read_image(path)
+            img = arr if frame is None else arr[frame]
+            images.append(_crop(img, cfg.scene.roi, period, f"image {path}"))
+    Y, X = images[0].shape
+    if isinstance(background, torch.Tensor) and tuple(background.shape) != (Y, X):
+        raise ConfigError(f"scene.background: the background image is {tuple(background.shape)} but the images are "
+                          f"{(Y, X)} (after scene.roi)")
+    projector.set_background(background.to(device) if isinstance(background, torch.Tensor) else background)
+
+    # --- reconstruct --------------------------------------------------------------------------
+    method = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy",
+              "gradient": "gradient"}[cfg.reconstruction.method]
+    results = []
+    volumes = []
+    for (label, path, frame), image in zip(frames, images):
+        t0 = time.perf_counter()
+        with timer(f"reconstruct ({method})"):
+            vol, summary = _reconstruct(projector, torch.from_numpy(np.ascontiguousarray(image)).to(device),
+                                        cfg.reconstruction, cfg.data.clamp_negative, progress)
+        summary = {"image": path, "frame": frame, "seconds": time.perf_counter() - t0, **summary}
+        vol_np = vol.detach().cpu().numpy()
+        volumes.append(vol_np)
+        _say(f"reconstructed {label or 'image'} {tuple(images[0].shape)} -> volume {vol_np.shape}: "
+             f"{summary['iterations']} iterations ({summary['stop_reason']}) in {summary['seconds']:.2f} s", quiet)
+        results.append(summary)
+
+    metrics: dict[str, Any] = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
+                               "psf_shape": list(H.shape), "depths_um": depths, "voxel_um": list(voxel_um),
+                               "frames": results}
+    if truth is not None:
+        with timer("metrics"):
+            metrics.update(volume_metrics(truth, volumes[0]))
+        _say(f"PSNR {metrics['psnr_db']:.2f} dB, SSIM {metrics['ssim']:.3f}, NRMSE {metrics['nrmse']:.3f} "
+             "(reconstruction vs ground truth)", quiet)
+
+    # --- write ------------------------------------------------------------------------------------
+    with timer("write outputs"):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for p, vol_np, res in zip(volume_paths, volumes, results):
+            write_volume(p, vol_np, voxel_um=voxel_um, depths_um=depths, overwrite=overwrite,
+                         metadata={"method": cfg.reconstruction.method, "image": res["image"], "frame": res["frame"]})
+        if truth is not None:
+            write_volume(outputs["truth"], truth.astype(np.float32), voxel_um=voxel_um, depths_um=depths,
+                         overwrite=overwrite, metadata={"what": "ground truth (photons per voxel)"})
+            write_image(outputs["image"], images[0], pixel_um=voxel, overwrite=overwrite,
+                        metadata={"what": "simulated light-field image with Poisson noise (photons)"})
+        if "psf" in outputs:
+            write_psf(outputs["psf"], H.cpu().numpy(), "H", depths_um=depths, metadata=meta, overwrite=overwrite)
+    if "figure" in outputs:
+        from . import figures
+
+        with timer("figure"):
+            figures.demo_figure(outputs["figure"], truth, volumes[0], H.cpu().numpy(), Ht.cpu().numpy(),
+                                depths_um=depths, voxel_um=voxel, image=images[0], overwrite=overwrite,
+                                metrics={"PSNR (dB)": metrics["psnr_db"], "SSIM": metrics["ssim"]}
+                                if truth is not None else None)
+    metrics["timings_s"] = dict(timer.steps)
+    write_text(outputs["metrics"], json.dumps(metrics, indent=2, default=float) + "\n", overwrite=overwrite)
+    prov = provenance(cfg, command=command_line(), outputs=[str(p) for p in [*volume_paths, *outputs.values()]])
+    write_text(outputs["config"], dump_yaml(prov), overwrite=overwrite)
+    _say("times:\n" + timer.table(), quiet)
+    _say(f"wrote {len(volume_paths) + len(outputs)} files to {out_dir}", quiet)
+    return metrics
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    """``lfdeconv run CONFIG [--set KEY=VALUE ...]``."""
+    from .config import load_config
+
+    cfg = load_config(args.config, args.overrides)
+    execute(cfg, overwrite=args.overwrite, quiet=args.quiet)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    """``lfdeconv demo``: the built-in demo run (no files needed)."""
+    from .config import config_from_mapping
+
+    overrides = list(args.overrides)
+    if args.out:
+        overrides.append(f"output.dir={args.out}")
+    cfg = config_from_mapping(DEMO_CONFIG, overrides, base_dir=Path.cwd())
+    execute(cfg, overwrite=args.overwrite, quiet=args.quiet)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# parser and entry point
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``lfdeconv``."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    common.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+
+    parser = argparse.ArgumentParser(
+        prog="lfdeconv", parents=[common],
+        description="Exact, fast 3D light-field deconvolution. Start with `lfdeconv demo`.")
+    parser.add_argument("--version", action="version", version=f"lfdeconv {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("run", parents=[common], help="run a reconstruction described by a YAML config",
+                       description="Run the reconstruction described by CONFIG; writes the volume, the resolved "
+                                   "config (with the lfdeconv version) and the metrics to output.dir.")
+    p.add_argument("config", help="run config (YAML), e.g. configs/demo.yaml")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set reconstruction.iterations=50 (repeatable)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("demo", parents=[common], help="simulate, reconstruct and plot a small example (no files needed)",
+                       description="Simulate a small light-field PSF, image a phantom with Poisson noise, compute "
+                                   "Ht, reconstruct with Richardson-Lucy, print PSNR/SSIM and timings, and write "
+                                   "TIFFs and a PNG figure.")
+    p.add_argument("--out", default=None, help="output folder (default: runs/demo)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value of the built-in demo config (see configs/demo.yaml)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("transpose", parents=[common], help="compute the transposed PSF Ht of a PSF file",
+                       description="Read H from PSF_IN (.npz, .tif, .mat v5/v7.3) and write Ht to -o (format from "
+                                   "its extension). Applied to Ht it gives H back.")
+    p.add_argument("input", metavar="PSF_IN")
+    p.add_argument("-o", "--output", required=True, metavar="HT_OUT")
+    p.add_argument("--mode", choices=["exact", "prevedel"], default="exact",
+                   help="exact (default): the true adjoint; prevedel: reproduce calcHt.m")
+    p.add_argument("--by-depth", action="store_true",
+                   help="stream depth by depth from a memory-mapped input (for PSFs larger than memory)")
+    p.add_argument("--mat-version", choices=["auto", "5", "7.3"], default="auto",
+                   help="MAT-file version of a .mat output (auto: v5 below 2 GiB, else v7.3)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_transpose)
+
+    p = sub.add_parser("info", parents=[common], help="describe a PSF, image or volume file",
+                       description="Print shape, dtype, layout, depths, support per depth and memory of a PSF file, "
+                                   "or the shape, calibration and values of an image or volume.")
+    p.add_argument("file", metavar="FILE")
+    p.add_argument("--plot", nargs="?", const="auto", default=None, metavar="PNG",
+                   help="also write a picture (default name: FILE's stem + _info.png, in the working folder)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing picture")
+    p.set_defaults(func=cmd_info)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``lfdeconv`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return EXIT_USER_ERROR
+    if not args.debug:
+        logging.getLogger("tifffile").setLevel(logging.CRITICAL)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("lfdeconv: interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as exc:
+        if args.debug:
+            raise
+        print(f"lfdeconv {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except Exception as exc:  # a bug: say so, briefly
+        if args.debug:
+            raise
+        print(f"lfdeconv {args.command}: internal error: {type(exc).__name__}: {exc} "
+              "(run again with --debug for the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

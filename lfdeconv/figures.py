@@ -1,0 +1,255 @@
+"""Matplotlib pictures: the demo summary, ``lfdeconv info --plot`` and trade-off plots.
+
+Every function draws on its own :class:`matplotlib.figure.Figure` (no pyplot state, no display
+needed), labels axes with units, and writes the PNG atomically without clobbering.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .io.atomic import PathLike, atomic_path
+
+__all__ = ["demo_figure", "psf_info_figure", "image_info_figure", "tradeoff_figure", "class_sum", "mips"]
+
+
+def _figure(width: float, height: float) -> Any:
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width, height), dpi=110, layout="constrained")
+
+
+def _save(fig: Any, path: PathLike, overwrite: bool) -> Path:
+    with atomic_path(path, overwrite) as tmp:
+        fig.savefig(tmp, format="png")
+    return Path(path)
+
+
+def _np(a: Any) -> np.ndarray:
+    if hasattr(a, "detach"):
+        a = a.detach().cpu().numpy()
+    return np.asarray(a)
+
+
+def class_sum(psf: Any, z: int) -> np.ndarray:
+    """``H[z]`` summed over the classes: an ``(n_t, n_s)`` image (the paper's Fig. 3)."""
+    return _np(psf)[z].sum(axis=(0, 1), dtype=np.float64)
+
+
+def mips(volume: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Maximum-intensity projections of a (z, y, x) volume: along z (y, x), along y (z, x), along x (z, y)."""
+    v = _np(volume)
+    return v.max(axis=0), v.max(axis=1), v.max(axis=2)
+
+
+def _kernel_extent(n_t: int, n_s: int) -> list[float]:
+    """imshow extent putting tap (c_t, c_s) at offset 0 (pixels)."""
+    c_t, c_s = n_t // 2, n_s // 2
+    return [-c_s - 0.5, n_s - 1 - c_s + 0.5, n_t - 1 - c_t + 0.5, -c_t - 0.5]
+
+
+def demo_figure(
+    path: PathLike,
+    truth: Any,
+    reconstruction: Any,
+    H: Any,
+    Ht: Any,
+    *,
+    depths_um: Sequence[float],
+    voxel_um: tuple[float, float],
+    image: Any | None = None,
+    depth_index: int | None = None,
+    metrics: Mapping[str, float] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """The demo's summary picture.
+
+    Top: maximum-intensity projections (xy above xz) of the ground truth and the reconstruction,
+    and the noisy light-field image. Bottom: two slices of Hᵀ at one depth, for the central and an
+    off-centre pixel class (as the paper's Fig. 10), and H summed over all classes at that depth
+    (as its Fig. 3).
+
+    Parameters
+    ----------
+    truth, reconstruction : (n_z, Y, X) volumes (truth may be None for measured data).
+    H, Ht : (n_z, n_y, n_x, n_t, n_s) PSF and transposed PSF.
+    depths_um : depth of each plane (µm); voxel_um : lateral voxel size (dy, dx) in µm.
+    image : optional (Y, X) light-field image. depth_index : depth of the PSF panels
+        (default: the deepest plane, where the PSF is widest).
+    metrics : numbers to print in the title (e.g. PSNR, SSIM).
+    """
+    recon = _np(reconstruction)
+    truth = None if truth is None else _np(truth)
+    H, Ht = _np(H), _np(Ht)
+    n_z, Y, X = recon.shape
+    dy, dx = voxel_um
+    depths = [float(d) for d in depths_um]
+    z = n_z - 1 if depth_index is None else depth_index
+    fig = _figure(13, 7.6)
+    grid = fig.add_gridspec(3, 4, height_ratios=[3, 1.4, 3])
+    vmax = float(max(recon.max(), truth.max() if truth is not None else 0.0)) or 1.0
+    extent_xy = [-0.5 * dx, (X - 0.5) * dx, (Y - 0.5) * dy, -0.5 * dy]
+    z_lo, z_hi = min(depths), max(depths)
+    half = (z_hi - z_lo) / max(n_z - 1, 1) / 2 if n_z > 1 else 0.5
+    panels = [("ground truth", truth), ("reconstruction", recon)] if truth is not None else [("reconstruction", recon)]
+    for col, (name, vol) in enumerate(panels):
+        xy, xz, _ = mips(vol)
+        ax = fig.add_subplot(grid[0, col])
+        ax.imshow(xy, cmap="magma", vmin=0, vmax=vmax, extent=extent_xy)
+        ax.set_title(f"{name}: MIP along z")
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("y (µm)")
+        ax = fig.add_subplot(grid[1, col])
+        order = np.argsort(depths)
+        ax.imshow(xz[order], cmap="magma", vmin=0, vmax=vmax, aspect="auto",
+                  extent=[extent_xy[0], extent_xy[1], z_hi + half, z_lo - half])
+        ax.set_title(f"{name}: MIP along y", fontsize=9)
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("z (µm)")
+    if image is not None:
+        img = _np(image)
+        ax = fig.add_subplot(grid[0:2, 2:4])
+        im = ax.imshow(img, cmap="gray", extent=[-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5])
+        ax.set_title("light-field image (Poisson noise)")
+        ax.set_xlabel("x (pixels)")
+        ax.set_ylabel("y (pixels)")
+        fig.colorbar(im, ax=ax, label="photons", shrink=0.8)
+    n_y, n_x, n_t, n_s = Ht.shape[1:]
+    ext_t = _kernel_extent(n_t, n_s)
+    centre_cls = (n_y // 2, n_x // 2)
+    off_cls = (0, 0) if centre_cls != (0, 0) else (n_y - 1, n_x - 1)
+    for col, (cls, label) in enumerate(((centre_cls, "central"), (off_cls, "off-centre"))):
+        ax = fig.add_subplot(grid[2, col])
+        ax.imshow(Ht[z, cls[0], cls[1]], cmap="inferno", extent=ext_t)
+        ax.set_title(f"Hᵀ slice, {label} pixel class {cls}\nz = {depths[z]:+.1f} µm", fontsize=9)
+        ax.set_xlabel("x offset (pixels)")
+        ax.set_ylabel("y offset (pixels)")
+    summed = class_sum(H, z)
+    ax = fig.add_subplot(grid[2, 2])
+    im = ax.imshow(summed, cmap="viridis", extent=_kernel_extent(*summed.shape))
+    ax.set_title(f"H summed over classes (power)\nz = {depths[z]:+.1f} µm", fontsize=9)
+    ax.set_xlabel("x offset (pixels)")
+    ax.set_ylabel("y offset (pixels)")
+    fig.colorbar(im, ax=ax, shrink=0.8)
+    ax = fig.add_subplot(grid[2, 3])
+    order = np.argsort(depths)
+    if truth is not None:
+        ax.plot(np.asarray(depths)[order], truth.sum(axis=(1, 2))[order], "o-", label="ground truth")
+    ax.plot(np.asarray(depths)[order], recon.sum(axis=(1, 2))[order], "s--", label="reconstruction")
+    ax.set_xlabel("z (µm)")
+    ax.set_ylabel("intensity per plane (photons)")
+    ax.set_title("axial intensity", fontsize=9)
+    ax.legend(fontsize=8)
+    if metrics:
+        fig.suptitle("lfdeconv demo: " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()))
+    return _save(fig, path, overwrite)
+
+
+def psf_info_figure(
+    class_sums: Any,
+    path: PathLike,
+    *,
+    kind: str = "H",
+    depths_um: Sequence[float] | None = None,
+    title: str = "",
+    max_panels: int = 8,
+    overwrite: bool = False,
+) -> Path:
+    """``lfdeconv info --plot`` for a PSF: each depth's kernel summed over classes (Fig. 3 style).
+
+    ``class_sums`` is ``(n_z, n_t, n_s)``; at most ``max_panels`` depths are drawn, evenly chosen.
+    """
+    sums = _np(class_sums)
+    n_z, n_t, n_s = sums.shape
+    picks = np.unique(np.linspace(0, n_z - 1, min(n_z, max_panels)).round().astype(int))
+    cols = min(4, len(picks))
+    rows = int(np.ceil(len(picks) / cols))
+    fig = _figure(3.2 * cols, 3.0 * rows + 0.4)
+    for i, z in enumerate(picks):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        im = ax.imshow(sums[z], cmap="viridis", extent=_kernel_extent(n_t, n_s))
+        label = f"z = {depths_um[z]:+.2f} µm" if depths_um else f"depth {z}"
+        ax.set_title(label, fontsize=9)
+        ax.set_xlabel("x offset (pixels)")
+        ax.set_ylabel("y offset (pixels)")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.suptitle(f"{title}: {kind} summed over {'pixel ' if kind == 'Ht' else ''}classes")
+    return _save(fig, path, overwrite)
+
+
+def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: str = "",
+                      overwrite: bool = False) -> Path:
+    """``lfdeconv info --plot`` for an image (shown), time series (first frame) or volume (MIPs)."""
+    a = _np(array).astype(np.float64)
+    axes = getattr(info, "axes", "YX" if a.ndim == 2 else "ZYX")
+    spacing = getattr(info, "spacing_um", None)
+    unit = "µm" if spacing else "pixels"
+    dy, dx = (spacing[-2], spacing[-1]) if spacing else (1.0, 1.0)
+    if a.ndim == 3 and axes == "ZYX":
+        fig = _figure(10, 4.2)
+        xy, xz, yz = mips(a)
+        dz = spacing[0] if spacing and len(spacing) == 3 else 1.0
+        for i, (img, ext, lab) in enumerate((
+                (xy, [0, a.shape[2] * dx, a.shape[1] * dy, 0], ("x", "y")),
+                (xz, [0, a.shape[2] * dx, a.shape[0] * dz, 0], ("x", "z")),
+                (yz, [0, a.shape[1] * dy, a.shape[0] * dz, 0], ("y", "z")))):
+            ax = fig.add_subplot(1, 3, i + 1)
+            ax.imshow(img, cmap="magma", extent=ext, aspect="auto" if i else "equal")
+            ax.set_title(f"MIP along {'zyx'[i]}", fontsize=9)
+            ax.set_xlabel(f"{lab[0]} ({unit})")
+            ax.set_ylabel(f"{lab[1]} ({unit if lab[1] != 'z' or spacing else 'planes'})")
+    else:
+        img = a if a.ndim == 2 else a[0]
+        fig = _figure(6, 5)
+        ax = fig.add_subplot(1, 1, 1)
+        im = ax.imshow(img, cmap="gray", extent=[0, img.shape[1] * dx, img.shape[0] * dy, 0])
+        ax.set_xlabel(f"x ({unit})")
+        ax.set_ylabel(f"y ({unit})")
+        fig.colorbar(im, ax=ax, label="value")
+        if a.ndim == 3:
+            ax.set_title(f"frame 0 of {a.shape[0]}", fontsize=9)
+    fig.suptitle(title)
+    return _save(fig, path, overwrite)
+
+
+def tradeoff_figure(
+    records: Sequence[Mapping[str, Any]],
+    path: PathLike,
+    *,
+    x: str,
+    y: str,
+    label: str | None = None,
+    xlabel: str | None = None,
+    ylabel: str | None = None,
+    logx: bool = False,
+    logy: bool = False,
+    title: str = "",
+    overwrite: bool = False,
+) -> Path:
+    """A scatter/line plot of measured trade-offs (e.g. time vs memory vs accuracy of projectors).
+
+    ``records`` are rows such as ``{"method": "fft", "seconds": 0.4, "memory_mib": 800}``; points
+    with the same ``label`` value are joined in the order given. Give ``xlabel``/``ylabel`` with
+    units, e.g. ``"time per projection (s)"``.
+    """
+    groups: dict[str, list[tuple[float, float]]] = {}
+    for r in records:
+        groups.setdefault(str(r[label]) if label else "", []).append((float(r[x]), float(r[y])))
+    fig = _figure(6.4, 4.6)
+    ax = fig.add_subplot(1, 1, 1)
+    for name, pts in groups.items():
+        xs, ys = zip(*pts)
+        ax.plot(xs, ys, "o-", label=name or None)
+    ax.set_xlabel(xlabel or x)
+    ax.set_ylabel(ylabel or y)
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    if label:
+        ax.legend(title=label)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    return _save(fig, path, overwrite)
