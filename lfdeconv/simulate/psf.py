@@ -1,0 +1,462 @@
+"""Wave-optics light-field PSF (Broxton et al. 2013) in the SPEC layout, computing only what is asked.
+
+Chain, per requested depth:
+
+1. NIP field of the point source from the Debye integral (:mod:`.debye`), centred on the voxel;
+2. times the microlens array's phase (:mod:`.microlens`), placed for the voxel's class;
+3. propagated to the sensor by the transfer-function method (:mod:`.propagate`);
+4. intensity integrated over each sensor pixel;
+5. cropped to the depth's support and stored in ``H[z, a, b]`` (``(n_z, n_y, n_x, n_t, n_s)``).
+
+Conventions: voxel ``(y, x)`` lies over pixel ``(y, x)``; its class is ``(y mod n_y, x mod n_x)``;
+the origin lenslet is centred on the centre of pixel ``(n_y // 2, n_x // 2)`` of the period cell;
+the kernel is centred on the voxel's own pixel. Depths are object-space offsets from the native
+focal plane, ``z > 0`` farther from the objective. Intensities are in units of the emitted power
+(an isotropic emitter of power 1), so each pattern sums to the fraction of the light that the
+sensor collects.
+
+Sampling: the field is sampled ``q`` times per pixel and axis, ``q`` the smallest whole number
+above ``2·f_max·pixel``, where ``f_max = NA/(M·λ) + h/(λ·f_microlens)`` is the highest local spatial
+frequency of the field behind the lenslets (``h`` the lenslet's half extent along that axis).
+Sampling at the pixel pitch aliases whenever ``q > 1`` is needed.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence, Union
+
+import torch
+import torch.nn.functional as F
+
+from .debye import collected_fraction, native_image_field
+from .microlens import (
+    lenslet_circumradius_um,
+    lenslet_half_extent_um,
+    microlens_transmittance,
+    square_microlens_factors,
+)
+from .params import OpticsParams, load_optics
+from .propagate import pixel_intensity, propagate, transfer_function
+from .symmetry import ClassOp, apply_to_kernel, class_orbits, symmetry_group
+
+Scalar = Union[float, torch.Tensor]
+
+#: Parameters that may be replaced by tensors (for gradients) in :func:`simulate_psf`.
+DIFFERENTIABLE_PARAMETERS = (
+    "magnification", "na", "wavelength_um", "immersion_index", "pitch_um", "f_microlens_um",
+    "microlens_distance_um", "defocus_offset_um",
+)
+
+_MAX_GROWTHS = 3
+
+
+@dataclass(frozen=True)
+class SimulatedPSF:
+    """A simulated light-field PSF and its bookkeeping.
+
+    Attributes
+    ----------
+    H : (n_z, n_y, n_x, n_t, n_s) tensor, SPEC layout; power per pixel in units of emitted power.
+    depths_um : the requested depths (object space, µm), one per ``H[z]``.
+    supports : per depth, the ``(rows, cols)`` of its cropped kernel (odd), centred in ``(n_t, n_s)``.
+    collected_fraction : (n_z, n_y, n_x) sum of each pattern (after cropping).
+    collected_fraction_theory : ``(1 − cos α) / 2``, the fraction inside the aperture cone.
+    cropped_energy : (n_z, n_y, n_x) power dropped by cropping to the support.
+    truncated_energy : (n_z, n_y, n_x) power of the NIP field outside the simulated window
+        (``theory − window sum``; diffraction tails that would land farther away).
+    clamped_energy : (n_z, n_y, n_x) power removed by the optional relative clamp (zeros if none).
+    pixel_um : effective pixel size ``(dy, dx)`` at the microlens focal plane.
+    period : ``(n_y, n_x)`` in pixels.
+    lenslet_centre_px : pixel of the period cell centred under the origin lenslet.
+    oversampling : field samples per pixel and axis.
+    grid : ``"square"`` or ``"hex"``.
+    computed_classes : classes that were simulated (the rest were mirrored / copied).
+    optics : the parameters used.
+    """
+
+    H: torch.Tensor
+    depths_um: tuple[float, ...]
+    supports: tuple[tuple[int, int], ...]
+    collected_fraction: torch.Tensor
+    collected_fraction_theory: float
+    cropped_energy: torch.Tensor
+    truncated_energy: torch.Tensor
+    clamped_energy: torch.Tensor
+    pixel_um: tuple[float, float]
+    period: tuple[int, int]
+    lenslet_centre_px: tuple[int, int]
+    oversampling: int
+    grid: str
+    computed_classes: int
+    optics: OpticsParams = field(repr=False)
+
+    @property
+    def kernel_shape(self) -> tuple[int, int]:
+        """``(n_t, n_s)``."""
+        return (int(self.H.shape[-2]), int(self.H.shape[-1]))
+
+    def summary(self) -> str:
+        """A few lines describing sizes, sampling and energy bookkeeping."""
+        theory = self.collected_fraction_theory
+        lines = [
+            f"H {tuple(self.H.shape)} ({self.grid} grid, period {self.period}, oversampling {self.oversampling}, "
+            f"{self.computed_classes} of {self.period[0] * self.period[1]} classes computed)",
+            f"collected fraction: theory {theory:.5f}, patterns {float(self.collected_fraction.min()):.5f}"
+            f"–{float(self.collected_fraction.max()):.5f}",
+            f"largest loss per voxel / theory: cropping {float(self.cropped_energy.max()) / theory:.2e}, "
+            f"window truncation {float(self.truncated_energy.max()) / theory:.2e}, "
+            f"clamp {float(self.clamped_energy.max()) / theory:.2e}",
+        ]
+        for z, sup in zip(self.depths_um, self.supports):
+            lines.append(f"  z = {z:+.2f} µm: support {sup[0]} × {sup[1]} px")
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- helpers
+def required_oversampling(optics: OpticsParams) -> int:
+    """Smallest samples-per-pixel ``q`` (per axis) for which the field behind the lenslets is not aliased."""
+    f_nip = optics.na / (optics.magnification * optics.wavelength_um)
+    half_y, half_x = lenslet_half_extent_um(optics.pitch_um, optics.grid)
+    lens = 1.0 / (optics.wavelength_um * optics.f_microlens_um)
+    dy, dx = optics.pixel_size_um
+    q_y = math.floor(2.0 * (f_nip + half_y * lens) * dy) + 1
+    q_x = math.floor(2.0 * (f_nip + half_x * lens) * dx) + 1
+    return max(q_y, q_x, 1)
+
+
+def predicted_support_radius_um(optics: OpticsParams, depth_um: float) -> float:
+    """Radius (µm, sensor plane, from the voxel) that holds a depth's pattern, by geometric optics.
+
+    NIP blur ``M·|z|·tan α``, plus the farthest lenslet centre that the blur touches, plus the
+    spread behind a lenslet ``d·NA/M + |1 − d/f|·r_cell``, plus a diffraction margin of three
+    Airy diameters of the NIP spot and two pixels.
+    """
+    z = abs(depth_um + optics.defocus_offset_um)
+    tan_a = optics.na / math.sqrt(optics.immersion_index ** 2 - optics.na ** 2)
+    d, f = optics.sensor_distance_um, optics.f_microlens_um
+    r_cell = lenslet_circumradius_um(optics.pitch_um, optics.grid)
+    spread = d * optics.na / optics.magnification + abs(1.0 - d / f) * r_cell
+    margin = 3.0 * 1.22 * optics.wavelength_um * optics.magnification / optics.na + 2.0 * max(optics.pixel_size_um)
+    return optics.magnification * z * tan_a + r_cell + spread + margin
+
+
+def _guard_um(optics: OpticsParams) -> float:
+    """Band around the kept kernel into which light may walk during propagation (µm)."""
+    return optics.sensor_distance_um * optics.na / optics.magnification + 0.5 * optics.pitch_um
+
+
+def _smooth(n: int) -> bool:
+    for p in (2, 3, 5, 7):
+        while n % p == 0:
+            n //= p
+    return n == 1
+
+
+def _window_half(radius_px: int, q: int) -> int:
+    """Smallest ``W ≥ radius_px`` with ``(2W + 1)·q`` a 7-smooth FFT size."""
+    w = radius_px
+    while not _smooth((2 * w + 1) * q):
+        w += 1
+    return w
+
+
+class _Physics:
+    """The continuous optical parameters as tensors (or floats), with overrides applied."""
+
+    def __init__(self, optics: OpticsParams, overrides: Mapping[str, torch.Tensor] | None,
+                 dtype: torch.dtype, device: torch.device | str | None) -> None:
+        overrides = dict(overrides or {})
+        unknown = sorted(set(overrides) - set(DIFFERENTIABLE_PARAMETERS))
+        if unknown:
+            raise ValueError(f"overrides: {unknown[0]!r} is not one of {list(DIFFERENTIABLE_PARAMETERS)}")
+        values: dict[str, Any] = {}
+        for name in DIFFERENTIABLE_PARAMETERS:
+            if name in overrides:
+                values[name] = torch.as_tensor(overrides[name], device=device).to(dtype).reshape(())
+            elif name == "microlens_distance_um" and optics.microlens_distance_um is None:
+                values[name] = values["f_microlens_um"] if "f_microlens_um" in values else optics.sensor_distance_um
+            else:
+                values[name] = float(getattr(optics, name))
+        self.values = values
+        self.has_pitch_override = "pitch_um" in overrides
+        # The structural decisions (windows, sampling) use the float values.
+        plain = {k: float(v) for k, v in values.items()}
+        if optics.microlens_distance_um is None and "microlens_distance_um" not in overrides:
+            plain["microlens_distance_um"] = None
+        self.nominal = optics.replace(**{k: v for k, v in plain.items() if k in (
+            "magnification", "na", "wavelength_um", "immersion_index", "f_microlens_um",
+            "microlens_distance_um", "defocus_offset_um")})
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self.__dict__["values"][name]
+        except KeyError as exc:
+            raise AttributeError(name) from exc
+
+
+def _class_patterns(
+    physics: _Physics,
+    optics: OpticsParams,
+    depth_um: float,
+    classes: Sequence[tuple[int, int]],
+    half_window: tuple[int, int],
+    q: int,
+    dtype: torch.dtype,
+    device: torch.device | str | None,
+    transfer_cache: dict,
+    max_chunk_elements: int,
+) -> torch.Tensor:
+    """Sensor patterns of one depth for the given classes on a ``(2W_t+1) × (2W_s+1)`` pixel window.
+
+    Returns
+    -------
+    (len(classes), 2W_t+1, 2W_s+1) real tensor, power per pixel, centred on each voxel's pixel.
+    """
+    w_t, w_s = half_window
+    dy, dx = optics.pixel_size_um
+    n_y_s, n_x_s = (2 * w_t + 1) * q, (2 * w_s + 1) * q
+    i_y = torch.arange(n_y_s, dtype=dtype, device=device)
+    i_x = torch.arange(n_x_s, dtype=dtype, device=device)
+    y_rel = ((i_y + 0.5) / q - w_t - 0.5) * dy
+    x_rel = ((i_x + 0.5) / q - w_s - 0.5) * dx
+    z = torch.as_tensor([depth_um], dtype=dtype, device=device) + physics.defocus_offset_um
+    nip = native_image_field(
+        y_rel, x_rel, z, na=physics.na, magnification=physics.magnification,
+        wavelength_um=physics.wavelength_um, immersion_index=physics.immersion_index,
+        apodization=optics.apodization)[0]
+    key = (n_y_s, n_x_s)
+    if key not in transfer_cache:
+        transfer_cache[key] = transfer_function(
+            n_y_s, n_x_s, dy / q, dx / q, distance_um=physics.microlens_distance_um,
+            wavelength_um=physics.wavelength_um, dtype=dtype, device=device)
+    transfer = transfer_cache[key]
+    c_y, c_x = optics.lenslet_centre_px
+    origin = (c_y * dy, c_x * dx)
+    chunk = max(1, max_chunk_elements // (n_y_s * n_x_s))
+    out = []
+    for start in range(0, len(classes), chunk):
+        batch = classes[start:start + chunk]
+        a = torch.as_tensor([c[0] for c in batch], dtype=dtype, device=device)
+        b = torch.as_tensor([c[1] for c in batch], dtype=dtype, device=device)
+        y_abs = a[:, None] * dy + y_rel[None, :]
+        x_abs = b[:, None] * dx + x_rel[None, :]
+        if optics.grid == "square":
+            t_y, t_x = square_microlens_factors(
+                y_abs, x_abs, pitch_um=physics.pitch_um, f_microlens_um=physics.f_microlens_um,
+                wavelength_um=physics.wavelength_um, origin_um=origin)
+            behind = (nip[None] * t_y[:, :, None]) * t_x[:, None, :]
+        else:
+            behind = nip[None] * microlens_transmittance(
+                y_abs, x_abs, pitch_um=physics.pitch_um, f_microlens_um=physics.f_microlens_um,
+                wavelength_um=physics.wavelength_um, grid=optics.grid, origin_um=origin)
+        sensor = propagate(behind, transfer)
+        del behind
+        out.append(pixel_intensity(sensor, q, (dy / q) * (dx / q)))
+    return torch.cat(out, dim=0)
+
+
+def _support(patterns: torch.Tensor, threshold: float) -> tuple[int, int]:
+    """Half-sizes ``(r_t, r_s)`` of the centred box holding every value above ``threshold·max``."""
+    peak = patterns.detach().amax()
+    mask = patterns.detach() > threshold * peak
+    rows = mask.flatten(0, -3).any(dim=0).any(dim=1).nonzero().flatten()
+    cols = mask.flatten(0, -3).any(dim=0).any(dim=0).nonzero().flatten()
+    w_t = (patterns.shape[-2] - 1) // 2
+    w_s = (patterns.shape[-1] - 1) // 2
+    if rows.numel() == 0:
+        return (0, 0)
+    r_t = int(max(w_t - int(rows.min()), int(rows.max()) - w_t))
+    r_s = int(max(w_s - int(cols.min()), int(cols.max()) - w_s))
+    return (r_t, r_s)
+
+
+def _centre_crop(x: torch.Tensor, half: tuple[int, int]) -> torch.Tensor:
+    w_t = (x.shape[-2] - 1) // 2
+    w_s = (x.shape[-1] - 1) // 2
+    r_t, r_s = half
+    return x[..., w_t - r_t:w_t + r_t + 1, w_s - r_s:w_s + r_s + 1]
+
+
+def simulate_psf(
+    optics: Union[OpticsParams, str, Mapping[str, Any]],
+    depths_um: Sequence[float] | torch.Tensor,
+    *,
+    support_threshold: float = 1e-3,
+    kernel_shape: tuple[int, int] | None = None,
+    oversampling: int | None = None,
+    allow_aliasing: bool = False,
+    use_symmetry: bool = True,
+    clamp_relative: float | None = None,
+    overrides: Mapping[str, torch.Tensor] | None = None,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    max_chunk_elements: int = 1 << 22,
+) -> SimulatedPSF:
+    """Simulate the wave-optics light-field PSF ``H`` for the requested depths.
+
+    Parameters
+    ----------
+    optics : :class:`OpticsParams`, a preset name, a YAML path or a mapping.
+    depths_um : (n_z,) object-space depths in µm (``z > 0`` farther from the objective); only these
+        are computed, each on a window sized for its own blur.
+    support_threshold : each depth's kernel is cropped to the centred box holding every value above
+        ``support_threshold × (that depth's maximum)``; the dropped power is reported.
+    kernel_shape : force ``(n_t, n_s)`` (odd) for every depth instead of cropping to the support.
+    oversampling : field samples per pixel and axis; ``None`` picks the smallest unaliased value.
+    allow_aliasing : accept an ``oversampling`` below the required one (for comparisons only).
+    use_symmetry : compute each symmetry orbit of classes once and mirror / copy the rest.
+    clamp_relative : optionally zero values below ``clamp_relative × (depth maximum)``; the removed
+        power is reported in ``clamped_energy``.
+    overrides : tensors replacing optical parameters (names in :data:`DIFFERENTIABLE_PARAMETERS`)
+        so that gradients flow to them; sampling and windows follow their current values.
+    dtype : real dtype of the computation and of ``H`` (``float64`` or ``float32``).
+    device : torch device.
+    max_chunk_elements : bound on complex samples held per FFT batch (memory).
+
+    Returns
+    -------
+    SimulatedPSF
+
+    Raises
+    ------
+    ValueError : ``oversampling`` too coarse, even ``kernel_shape``, or an unknown override.
+    """
+    optics = load_optics(optics)
+    depths = [float(z) for z in (depths_um.tolist() if isinstance(depths_um, torch.Tensor) else depths_um)]
+    if not depths:
+        raise ValueError("depths_um: at least one depth is needed")
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype: {dtype} must be torch.float32 or torch.float64")
+    physics = _Physics(optics, overrides, dtype, device)
+    nominal = physics.nominal
+    q_needed = required_oversampling(nominal)
+    if oversampling is None:
+        q = q_needed
+    else:
+        q = int(oversampling)
+        if q < 1:
+            raise ValueError(f"oversampling: {oversampling} must be at least 1")
+        if q < q_needed and not allow_aliasing:
+            raise ValueError(
+                f"oversampling: {q} sample(s) per pixel is too coarse; the field behind the lenslets "
+                f"has spatial frequencies up to NA/(Mλ) + h/(λf) and needs at least {q_needed} "
+                f"(pass oversampling=None to choose it automatically)")
+    if kernel_shape is not None:
+        n_t, n_s = (int(v) for v in kernel_shape)
+        if n_t % 2 == 0 or n_s % 2 == 0 or n_t < 1 or n_s < 1:
+            raise ValueError(f"kernel_shape: {kernel_shape} must be two odd positive sizes")
+
+    period = optics.period
+    centre = optics.lenslet_centre_px
+    dy, dx = optics.pixel_size_um
+    if use_symmetry and not physics.has_pitch_override:
+        group = symmetry_group(period, optics.grid, square_pixels=math.isclose(dy, dx, rel_tol=1e-12))
+    else:
+        group = [ClassOp()]
+    orbits = class_orbits(period, centre, group)
+    reps = list(orbits)
+    guard = (math.ceil(_guard_um(nominal) / dy) + 1, math.ceil(_guard_um(nominal) / dx) + 1)
+    transfer_cache: dict = {}
+    theory = collected_fraction(physics.na, physics.immersion_index)
+
+    half_extent = lenslet_half_extent_um(optics.pitch_um, optics.grid)
+    cell_px = (math.ceil(half_extent[0] / dy), math.ceil(half_extent[1] / dx))
+    square = optics.grid == "square" and math.isclose(dy, dx, rel_tol=1e-12)
+
+    def compute(z: float, classes: Sequence[tuple[int, int]], box: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Patterns cropped to ``box`` (half-sizes) and the power on the whole window, per class."""
+        half_window = (_window_half(box[0] + guard[0], q), _window_half(box[1] + guard[1], q))
+        patterns = _class_patterns(physics, optics, z, classes, half_window, q, dtype, device,
+                                   transfer_cache, max_chunk_elements)
+        return _centre_crop(patterns, box), patterns.sum(dim=(-2, -1))
+
+    def per_class(values: torch.Tensor) -> torch.Tensor:
+        """Spread one value per representative to ``(n_y, n_x)``."""
+        return _assemble(values[:, None, None], orbits, period)[..., 0, 0]
+
+    # The lenslet-centre class and the cell-corner class bound how far the patterns reach.
+    probe_classes = [centre, (0, 0)] if centre != (0, 0) else [centre]
+    kernels, supports, window_sums, clamped = [], [], [], []
+    for z in depths:
+        if kernel_shape is not None:
+            support = ((n_t - 1) // 2, (n_s - 1) // 2)
+            rep_patterns, rep_window = compute(z, reps, support)
+        else:
+            # Probe: two classes give the support; the others' supports differ by up to the
+            # lenslet's half extent (and faint tails reach a little farther, hence the 15 %
+            # margin; the final check below enlarges the window if needed).
+            radius = predicted_support_radius_um(nominal, z)
+            for _ in range(_MAX_GROWTHS + 1):
+                probe_box = (math.ceil(radius / dy), math.ceil(radius / dx))
+                probe, _ = compute(z, probe_classes, probe_box)
+                probe_support = _support(probe, support_threshold)
+                if probe_support[0] < probe_box[0] and probe_support[1] < probe_box[1]:
+                    break
+                radius *= 1.5
+            box = (math.ceil(1.15 * probe_support[0]) + cell_px[0] + 1,
+                   math.ceil(1.15 * probe_support[1]) + cell_px[1] + 1)
+            if square:
+                box = (max(box), max(box))
+            for attempt in range(_MAX_GROWTHS + 1):
+                rep_patterns, rep_window = compute(z, reps, box)
+                support = _support(rep_patterns, support_threshold)
+                if support[0] < box[0] and support[1] < box[1]:
+                    break
+                if attempt == _MAX_GROWTHS:
+                    warnings.warn(f"z = {z} µm: the support above the threshold still reaches the "
+                                  f"simulated window; the kernel is cut there", stacklevel=2)
+                    break
+                box = (math.ceil(box[0] * 1.3), math.ceil(box[1] * 1.3))
+            if square:
+                support = (max(support), max(support))
+            rep_patterns = _centre_crop(rep_patterns, support)
+        window_sums.append(per_class(rep_window))
+        kernel = _assemble(rep_patterns, orbits, period)
+        if clamp_relative is not None:
+            keep = kernel.detach() >= clamp_relative * kernel.detach().amax()
+            clamped_kernel = kernel * keep
+            clamped.append((kernel - clamped_kernel).sum(dim=(-2, -1)))
+            kernel = clamped_kernel
+        else:
+            clamped.append(torch.zeros_like(window_sums[-1]))
+        kernels.append(kernel)
+        supports.append(support)
+
+    r_t = max(s[0] for s in supports)
+    r_s = max(s[1] for s in supports)
+    padded = [F.pad(k, (r_s - s[1], r_s - s[1], r_t - s[0], r_t - s[0])) for k, s in zip(kernels, supports)]
+    H = torch.stack(padded, dim=0)
+    window_sum = torch.stack(window_sums, dim=0)
+    clamped_energy = torch.stack(clamped, dim=0)
+    kernel_sum = H.sum(dim=(-2, -1))
+    theory_f = float(theory)
+    return SimulatedPSF(
+        H=H,
+        depths_um=tuple(depths),
+        supports=tuple((2 * s[0] + 1, 2 * s[1] + 1) for s in supports),
+        collected_fraction=kernel_sum,
+        collected_fraction_theory=theory_f,
+        cropped_energy=(window_sum - kernel_sum - clamped_energy).detach(),
+        truncated_energy=(theory_f - window_sum).detach(),
+        clamped_energy=clamped_energy.detach(),
+        pixel_um=(dy, dx),
+        period=period,
+        lenslet_centre_px=centre,
+        oversampling=q,
+        grid=optics.grid,
+        computed_classes=len(reps),
+        optics=optics,
+    )
+
+
+def _assemble(rep_patterns: torch.Tensor, orbits: dict[tuple[int, int], list[tuple[tuple[int, int], ClassOp]]],
+              period: tuple[int, int]) -> torch.Tensor:
+    """Fill ``(n_y, n_x, n_t, n_s)`` from the representatives' patterns through the symmetries."""
+    n_y, n_x = period
+    slots: list[torch.Tensor | None] = [None] * (n_y * n_x)
+    for index, (rep, members) in enumerate(orbits.items()):
+        for cls, op in members:
+            slots[cls[0] * n_x + cls[1]] = apply_to_kernel(op, rep_patterns[index])
+    return torch.stack(slots, dim=0).reshape(n_y, n_x, *rep_patterns.shape[-2:])  # type: ignore[arg-type]

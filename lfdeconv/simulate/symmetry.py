@@ -1,0 +1,91 @@
+"""Symmetries of the lenslet lattice that map voxel classes onto each other.
+
+Around the origin lenslet (centred on pixel ``(c_y, c_x) = (n_y // 2, n_x // 2)``) the lattice
+is mirror-symmetric in rows and columns. A square lattice with ``n_y = n_x`` is also symmetric
+under transposition. A hexagonal lattice whose period rectangle has even ``n_y`` and ``n_x`` is
+invariant under the half-period shift ``(n_y / 2, n_x / 2)``. The NIP field is radially symmetric
+and free-space propagation is isotropic, so each symmetry maps the sensor pattern of one class to
+that of another:
+
+* row mirror ``a → (2·c_y − a) mod n_y``: kernel flipped along its rows;
+* column mirror ``b → (2·c_x − b) mod n_x``: kernel flipped along its columns;
+* transposition ``(a, b) → (b, a)``: kernel transposed;
+* half-period shift (hexagonal): kernel unchanged.
+
+The kernels must have odd sizes centred on the voxel (``c_t = n_t // 2``), which holds here.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class ClassOp:
+    """One symmetry: optional transposition, then row / column mirrors (and hex shift)."""
+
+    transpose: bool = False
+    flip_rows: bool = False
+    flip_cols: bool = False
+    shift_half: bool = False
+
+
+def apply_to_class(op: ClassOp, cls: tuple[int, int], period: tuple[int, int],
+                   centre: tuple[int, int]) -> tuple[int, int]:
+    """Image of class ``cls = (a, b)`` under ``op``."""
+    n_y, n_x = period
+    a, b = cls
+    if op.transpose:
+        a, b = b, a
+    if op.flip_rows:
+        a = (2 * centre[0] - a) % n_y
+    if op.flip_cols:
+        b = (2 * centre[1] - b) % n_x
+    if op.shift_half:
+        a, b = (a + n_y // 2) % n_y, (b + n_x // 2) % n_x
+    return (a, b)
+
+
+def apply_to_kernel(op: ClassOp, kernel: torch.Tensor) -> torch.Tensor:
+    """Image of ``kernel`` (..., n_t, n_s) under ``op`` (transposition needs ``n_t = n_s``)."""
+    if op.transpose:
+        kernel = kernel.transpose(-2, -1)
+    dims = [d for d, flag in ((-2, op.flip_rows), (-1, op.flip_cols)) if flag]
+    return kernel.flip(dims) if dims else kernel
+
+
+def symmetry_group(period: tuple[int, int], grid: str, square_pixels: bool) -> list[ClassOp]:
+    """The class symmetries that hold for this lattice (always including the identity)."""
+    n_y, n_x = period
+    transposes = [False, True] if (grid == "square" and n_y == n_x and square_pixels) else [False]
+    shifts = [False, True] if (grid == "hex" and n_y % 2 == 0 and n_x % 2 == 0) else [False]
+    return [ClassOp(t, fr, fc, sh) for t, fr, fc, sh in
+            itertools.product(transposes, [False, True], [False, True], shifts)]
+
+
+def class_orbits(period: tuple[int, int], centre: tuple[int, int],
+                 group: list[ClassOp]) -> dict[tuple[int, int], list[tuple[tuple[int, int], ClassOp]]]:
+    """Representatives and how to reach every class from one.
+
+    Returns
+    -------
+    ``{representative: [(class, op), ...]}`` such that ``H[class] = apply_to_kernel(op, H[rep])``;
+    every class of the period cell appears exactly once.
+    """
+    n_y, n_x = period
+    orbits: dict[tuple[int, int], list[tuple[tuple[int, int], ClassOp]]] = {}
+    assigned: set[tuple[int, int]] = set()
+    for a in range(n_y):
+        for b in range(n_x):
+            if (a, b) in assigned:
+                continue
+            members = []
+            for op in group:
+                image = apply_to_class(op, (a, b), period, centre)
+                if image not in assigned:
+                    assigned.add(image)
+                    members.append((image, op))
+            orbits[(a, b)] = members
+    return orbits
