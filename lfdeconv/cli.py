@@ -384,21 +384,6 @@ def _frames(cfg: Any) -> list[tuple[str, str, int | None]]:
     return out
 
 
-def _crop(image: np.ndarray, roi: list[int] | None, period: tuple[int, int], what: str) -> np.ndarray:
-    if roi is None:
-        return image
-    y0, y1, x0, x1 = roi
-    Y, X = image.shape[-2:]
-    from .schema import ConfigError
-
-    if y1 > Y or x1 > X:
-        raise ConfigError(f"scene.roi: {roi} reaches outside the {what} of {Y} x {X} pixels")
-    if y0 % period[0] or x0 % period[1]:
-        raise ConfigError(f"scene.roi: the crop must start on the lenslet lattice, so y0 and x0 must be multiples "
-                          f"of the period {period} (got y0={y0}, x0={x0}); the lattice starts at pixel 0")
-    return image[..., y0:y1, x0:x1]
-
-
 def _reconstruct(projector: Any, image: Any, rc: Any, clamp_negative: bool, progress: bool) -> tuple[Any, dict]:
     """Run the configured method on one image; returns (volume tensor, summary dict)."""
     from .schema import ConfigError
@@ -513,6 +498,7 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
         depths = [float(d) for d in sim.depths_um]
         voxel = tuple(float(v) for v in optics.voxel_pitch_um)
         meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
+        index = None
     else:
         with timer("read PSF"):
             with open_psf(cfg.psf.file, mmap=False) as psf:
@@ -521,48 +507,60 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
                                     f"(`lfdeconv transpose` turns Ht back into H)")
                 index, depths = _select_depths(psf.depths_um, cfg.scene.depths_um, psf.n_z, cfg.psf.file)
                 H = torch.from_numpy(np.stack([psf.depth(i) for i in index])).to(dtype)
+                index = None  # only the wanted depths were read
                 voxel_meta = psf.metadata.get("extra", {}).get("voxel_um")
         voxel = tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0))
     if cfg.scene.voxel_um:
         voxel = tuple(cfg.scene.voxel_um)
     lfdeconv.validate_psf(H)
-    n_z, n_y, n_x, n_t, n_s = H.shape
-    period = (n_y, n_x)
+    n_y, n_x = int(H.shape[1]), int(H.shape[2])
     dz = float(np.mean(np.abs(np.diff(depths)))) if len(depths) > 1 else 1.0
     voxel_um = (dz or 1.0, voxel[0], voxel[1])
-    _say(f"PSF H {tuple(H.shape)} ({cfg.dtype}), period {n_y} x {n_x} px, kernel {n_t} x {n_s} px", quiet)
 
-    with timer("compute Ht"):
-        Ht = lfdeconv.transpose_psf(H, mode=cfg.psf.transpose)
+    # --- background and scene ---------------------------------------------------------------------
+    from .scene import Scene
 
-    # --- background ---------------------------------------------------------------------------
     background: Any = None
     if isinstance(cfg.scene.background, str):
         bg, _ = read_image(cfg.scene.background)
         if bg.ndim != 2:
             raise ConfigError(f"scene.background: {cfg.scene.background} must be one image (y, x), got {bg.shape}")
-        background = torch.from_numpy(np.ascontiguousarray(_crop(bg, cfg.scene.roi, period, "background"),
-                                                           dtype=np.float64)).to(dtype)
+        background = torch.from_numpy(np.ascontiguousarray(bg, dtype=np.float64)).to(dtype)
     elif cfg.scene.background:
         background = float(cfg.scene.background)
-
+    roi = tuple(cfg.scene.roi) if cfg.scene.roi is not None else None
+    scene = Scene(depths=index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold)
     with timer("build projector"):
-        projector = lfdeconv.LightFieldProjector(H, background=None, transpose_mode=cfg.psf.transpose).to(device)
+        projector, crop_report = scene.projector(H, dtype=dtype)
+        projector = projector.to(device)
+    H = projector.H.detach()
+    n_z, n_y, n_x, n_t, n_s = H.shape
+    _say(f"PSF H {tuple(H.shape)} ({cfg.dtype}), period {n_y} x {n_x} px, kernel {n_t} x {n_s} px"
+         + (f"; kernels cropped at {cfg.scene.kernel_threshold:g} of the peak, dropping at most "
+            f"{100 * crop_report.max_dropped_energy:.3g}% of a depth's energy" if crop_report else ""), quiet)
+    with timer("compute Ht"):
+        Ht = lfdeconv.transpose_psf(H.cpu(), mode=cfg.psf.transpose)
 
     # --- data ---------------------------------------------------------------------------------
     truth = None
     images: list[Any] = []
     if synthetic:
         Y, X = synthetic.size
+        if roi is not None:
+            raise ConfigError("scene.roi: a synthetic phantom is made at the region's size; set data.synthetic.size "
+                              "instead of scene.roi")
         with timer("phantom"):
             g = make_phantom(synthetic.phantom, (n_z, Y, X), synthetic.count, rng,
-                             z_scale_px=dz / max(voxel[1], 1e-12) if cfg.scene.voxel_um or cfg.psf.simulate else 4.0)
+                             z_scale_px=dz / max(voxel[1], 1e-12) if voxel != (1.0, 1.0) else 4.0)
         with timer("project + Poisson noise"):
             with torch.no_grad():
                 clean = projector.project(torch.from_numpy(g).to(dtype=dtype, device=device))
             scale = synthetic.photons / float(clean.max())
             truth = g * scale
             bg_t = background if background is not None else 0.0
+            if isinstance(bg_t, torch.Tensor) and tuple(bg_t.shape) != (Y, X):
+                raise ConfigError(f"scene.background: the background image is {tuple(bg_t.shape)}, the synthetic "
+                                  f"images are {(Y, X)}")
             mu = (clean * scale + (bg_t.to(device) if isinstance(bg_t, torch.Tensor) else bg_t)).double().clamp_min(0)
             if synthetic.noise == "poisson":
                 gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
@@ -574,12 +572,19 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
         for label, path, frame in frames:
             arr, _ = read_image(path)
             img = arr if frame is None else arr[frame]
-            images.append(_crop(img, cfg.scene.roi, period, f"image {path}"))
+            try:
+                images.append(np.asarray(scene.crop_image(img)))
+            except ValueError as exc:
+                raise ConfigError(f"scene.roi: {exc}") from exc
     Y, X = images[0].shape
-    if isinstance(background, torch.Tensor) and tuple(background.shape) != (Y, X):
-        raise ConfigError(f"scene.background: the background image is {tuple(background.shape)} but the images are "
-                          f"{(Y, X)} (after scene.roi)")
-    projector.set_background(background.to(device) if isinstance(background, torch.Tensor) else background)
+    if isinstance(background, torch.Tensor):
+        if roi is not None and tuple(background.shape) != (Y, X):
+            background = scene.crop_image(background)
+        if tuple(background.shape) != (Y, X):
+            raise ConfigError(f"scene.background: the background image is {tuple(background.shape)} but the images "
+                              f"are {(Y, X)} (after scene.roi)")
+        background = background.to(device)
+    projector.set_background(background)
 
     # --- reconstruct --------------------------------------------------------------------------
     method = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy",
@@ -664,12 +669,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``lfdeconv``."""
+    top = argparse.ArgumentParser(add_help=False)
+    top.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    top.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    # the same options after the command; SUPPRESS keeps a value given before the command
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", help="show tracebacks of errors")
-    common.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks of errors")
+    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="print only errors")
 
     parser = argparse.ArgumentParser(
-        prog="lfdeconv", parents=[common],
+        prog="lfdeconv", parents=[top],
         description="Exact, fast 3D light-field deconvolution. Start with `lfdeconv demo`.")
     parser.add_argument("--version", action="version", version=f"lfdeconv {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -88,17 +88,20 @@ class SceneConfig:
 
     depths_um : depths of the volume planes in µm. Required for a simulated PSF; for a PSF file it
         labels the depths (if the file records none) or selects a subset of the recorded ones.
-    roi : ``[y0, y1, x0, x1]``, a half-open pixel crop of the images. y0 and x0 must be multiples of
-        the lenslet period (the lattice starts at index 0).
+    roi : ``[y0, y1, x0, x1]``, a half-open pixel crop of the images; the PSF's classes are rolled
+        so that the crop may start anywhere (light from outside the region is not modelled).
     background : the background ``b`` in image units: a number, or an image file (.tif).
     voxel_um : lateral voxel size ``[dy, dx]`` in µm, for the TIFF calibration (default: from the
         simulation's optics or the PSF file's metadata; else 1).
+    kernel_threshold : crop each depth's kernels to their support above this fraction of the
+        depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
     """
 
     depths_um: list[float] | None = None
     roi: list[int] | None = None
     background: float | str = 0.0
     voxel_um: list[float] | None = None
+    kernel_threshold: float | None = None
 
     def __post_init__(self) -> None:
         if self.depths_um is not None:
@@ -114,6 +117,8 @@ class SceneConfig:
                 raise ConfigError(f"scene.roi: need 0 <= y0 < y1 and 0 <= x0 < x1, got {self.roi}")
         if isinstance(self.background, float):
             _positive(self.background, "scene.background", allow_zero=True)
+        if self.kernel_threshold is not None and not 0 < self.kernel_threshold < 1:
+            raise ConfigError(f"scene.kernel_threshold: a fraction of the peak in (0, 1), got {self.kernel_threshold}")
         if self.voxel_um is not None and (len(self.voxel_um) != 2 or min(self.voxel_um) <= 0):
             raise ConfigError(f"scene.voxel_um: expected [dy, dx] in µm, both > 0, got {self.voxel_um}")
 

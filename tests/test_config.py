@@ -125,7 +125,8 @@ def test_load_config_resolves_relative_to_file(tmp_path):
         load_config(tmp_path / "nope.yaml")
 
 
-@pytest.mark.parametrize("path", sorted((REPO / "configs").glob("*.yaml")), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [REPO / "configs" / n for n in ("demo.yaml", "from_files.yaml", "hex.yaml")],
+                         ids=lambda p: p.name)
 def test_shipped_configs_are_valid(path):
     c = load_config(path)
     assert isinstance(c, RunConfig)

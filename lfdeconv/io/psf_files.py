@@ -271,7 +271,7 @@ class PsfFile:
                 self._h5_shape)[z]
             d = np.ascontiguousarray(raw.transpose(1, 0, 3, 2))
         else:
-            d = np.asarray(self._array[z])
+            d = np.array(self._array[z])  # a writable in-memory copy, also of a memory map
         if self.ca_index is not None:
             d = _honour_ca(d, self.ca_index[z], z, self.path)
         return d

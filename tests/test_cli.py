@@ -1,0 +1,235 @@
+"""The lfdeconv command line: every command in a subprocess on small files made here, and the
+error paths (message, exit status, no traceback, nothing clobbered) in-process."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.io
+import tifffile
+
+import lfdeconv
+from lfdeconv.cli import DEMO_CONFIG, main
+from lfdeconv.config import config_from_mapping, load_config, load_yaml
+from lfdeconv.io import read_psf, read_volume, write_image, write_psf
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", "lfdeconv.cli", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@pytest.fixture
+def psf_file(tmp_path, rng) -> tuple[Path, np.ndarray]:
+    H = rng.random((3, 3, 2, 7, 6)).astype(np.float32)  # even kernel width: Ht gets 7
+    H[..., :2, :] = 0.0  # not symmetric, so a wrong flip would show
+    return write_psf(tmp_path / "h.npz", H, "H", depths_um=[-2.0, 0.0, 2.0]), H
+
+
+def test_transpose_in_memory_and_by_depth(tmp_path, psf_file):
+    src, H = psf_file
+    before = digest(src)
+    expected = lfdeconv.transpose_psf(H)
+    r1 = cli("transpose", str(src), "-o", "ht.npz", cwd=tmp_path)
+    r2 = cli("transpose", str(src), "-o", "ht_stream.tif", "--by-depth", cwd=tmp_path)
+    assert r1.returncode == 0, r1.stderr
+    assert r2.returncode == 0, r2.stderr
+    assert "memory-mapped" in r2.stdout
+    a, info_a = read_psf(tmp_path / "ht.npz")
+    b, info_b = read_psf(tmp_path / "ht_stream.tif")
+    np.testing.assert_array_equal(a, expected)
+    np.testing.assert_array_equal(b, a)  # streaming gives exactly the in-memory result
+    assert info_a.kind == info_b.kind == "Ht"
+    assert info_b.depths_um == (-2.0, 0.0, 2.0)
+    assert info_b.metadata["extra"]["transpose_mode"] == "exact"
+    assert digest(src) == before  # the input is never modified
+
+
+def test_transpose_matlab_v73_by_depth_and_back(tmp_path, rng):
+    H = rng.random((2, 3, 3, 5, 5))
+    src = tmp_path / "prevedel.mat"
+    scipy.io.savemat(src, {"H": H.transpose(3, 4, 1, 2, 0)})  # MATLAB order, written independently
+    r = cli("transpose", str(src), "-o", "ht.mat", "--by-depth", "--mat-version", "7.3", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    ht, info = read_psf(tmp_path / "ht.mat")
+    assert info.format == "mat73" and info.kind == "Ht"
+    np.testing.assert_array_equal(ht, lfdeconv.transpose_psf(H))
+    # the mapping is an involution: transposing Ht gives H back, bit for bit
+    assert main(["-q", "transpose", str(tmp_path / "ht.mat"), "-o", str(tmp_path / "back.npz")]) == 0
+    back, info = read_psf(tmp_path / "back.npz")
+    assert info.kind == "H"
+    np.testing.assert_array_equal(back, H)
+
+
+def test_transpose_compatibility_mode_reports_dropped_mass(tmp_path, psf_file, capsys):
+    src, H = psf_file
+    odd = write_psf(tmp_path / "odd.npz", H[..., :5], "H")
+    assert main(["transpose", str(odd), "-o", str(tmp_path / "p.npz"), "--mode", "prevedel", "--by-depth"]) == 0
+    out = capsys.readouterr().out
+    assert "not the exact adjoint" in out and "% of the PSF's mass" in out
+    with pytest.warns(lfdeconv.CompatibilityWarning):
+        expected = lfdeconv.transpose_psf(H[..., :5], mode="prevedel")
+    np.testing.assert_array_equal(read_psf(tmp_path / "p.npz")[0], expected)
+
+
+def test_existing_output_is_never_clobbered(tmp_path, psf_file):
+    src, _ = psf_file
+    out = tmp_path / "ht.npz"
+    out.write_bytes(b"precious")
+    r = cli("transpose", str(src), "-o", str(out), cwd=tmp_path)
+    assert r.returncode == 2
+    assert "already exists" in r.stderr and "--overwrite" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert out.read_bytes() == b"precious"
+    assert main(["-q", "transpose", str(src), "-o", str(out), "--overwrite"]) == 0
+    assert read_psf(out)[1].kind == "Ht"
+
+
+def test_output_may_not_be_the_input(tmp_path, psf_file, capsys):
+    src, _ = psf_file
+    before = digest(src)
+    assert main(["transpose", str(src), "-o", str(src), "--overwrite"]) == 2
+    assert "also an input" in capsys.readouterr().err
+    assert digest(src) == before
+
+
+def test_bad_files_give_messages_and_debug_gives_tracebacks(tmp_path, capsys):
+    noh = tmp_path / "noh.mat"
+    scipy.io.savemat(noh, {"PSF": np.zeros((5, 5))})
+    assert main(["transpose", str(noh), "-o", str(tmp_path / "x.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "no variable 'H'" in err and "PSF" in err
+    assert not (tmp_path / "x.npz").exists()
+    with pytest.raises(Exception, match="no variable 'H'"):
+        main(["--debug", "transpose", str(noh), "-o", str(tmp_path / "x.npz")])
+    trunc = tmp_path / "t.tif"
+    tifffile.imwrite(trunc, np.zeros((4, 16, 16), np.float32), imagej=True)
+    trunc.write_bytes(trunc.read_bytes()[:-700])
+    assert main(["info", str(trunc)]) == 2
+    assert "truncated" in capsys.readouterr().err
+    assert main(["info", str(tmp_path / "missing.npz")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_info_psf_and_volume(tmp_path, psf_file):
+    src, _ = psf_file
+    write_image(tmp_path / "img.tif", np.arange(12 * 14, dtype=np.uint16).reshape(12, 14), pixel_um=6.5)
+    r = cli("info", str(src), "--plot", "psf.png", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for text in ("holds:   H", "shape:   (3, 3, 2, 7, 6)", "float32", "layout:  (z, class_y, class_x, kernel_y, "
+                 "kernel_x)", "memory:", "-2.000 um: rows 2..6", "Ht with odd kernel"):
+        assert text in r.stdout
+    assert (tmp_path / "psf.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["info", str(tmp_path / "img.tif"), "--plot", str(tmp_path / "img.png")]) == 0
+    assert (tmp_path / "img.png").exists()
+    assert main(["info", str(tmp_path / "img.tif"), "--plot", str(tmp_path / "img.png")]) == 2  # no clobbering
+
+
+def _write_run(tmp_path: Path, rng, extra: str = "") -> Path:
+    H = np.zeros((2, 3, 3, 7, 7), np.float32)
+    H[:, :, :, 2:5, 2:5] = rng.random((2, 3, 3, 3, 3))
+    write_psf(tmp_path / "psf.npz", H, "H", depths_um=[-1.0, 1.0], metadata={"voxel_um": [0.5, 0.5]})
+    frames = rng.poisson(20.0, size=(2, 12, 15)).astype(np.uint16)
+    write_image(tmp_path / "series.tif", frames)
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(f"""
+psf: {{file: psf.npz}}
+scene: {{background: 1.0}}
+reconstruction: {{method: rl, iterations: 3}}
+data: {{images: [series.tif]}}
+output: {{dir: {tmp_path / 'out'}}}
+{extra}
+""")
+    return cfg
+
+
+def test_run_from_files_writes_volume_config_and_metrics(tmp_path, rng):
+    cfg = _write_run(tmp_path, rng)
+    r = cli("run", str(cfg), "--set", "reconstruction.iterations=4", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "metrics.json", "volume_t0000.tif",
+                                                     "volume_t0001.tif"]
+    vol, info = read_volume(out / "volume_t0001.tif")
+    assert vol.shape == (2, 12, 15)
+    assert info.depths_um == (-1.0, 1.0)
+    assert info.spacing_um == pytest.approx((2.0, 0.5, 0.5))  # voxel size from the PSF file's metadata
+    prov = load_yaml((out / "config.yaml").read_text())
+    assert prov["lfdeconv_version"] == lfdeconv.__version__
+    assert prov["reconstruction"]["iterations"] == 4  # the override is recorded
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [f["frame"] for f in metrics["frames"]] == [0, 1]
+    assert all(f["iterations"] == 4 for f in metrics["frames"])
+    # the recorded config runs again as it was (paths are absolute)
+    again = load_config(out / "config.yaml")
+    assert again.reconstruction.iterations == 4 and again.psf.file == str(tmp_path / "psf.npz")
+    # a second run refuses to overwrite and leaves everything as it was
+    before = {p.name: digest(p) for p in out.iterdir()}
+    assert main(["run", str(cfg)]) == 2
+    assert {p.name: digest(p) for p in out.iterdir()} == before
+
+
+def test_run_config_errors_name_the_key(tmp_path, rng, capsys):
+    cfg = _write_run(tmp_path, rng)
+    assert main(["run", str(cfg), "--set", "reconstruction.iteratons=5"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key reconstruction.iteratons" in err and "'iterations'" in err and "Traceback" not in err
+    assert main(["run", str(cfg), "--set", "reconstruction.method=sgd"]) == 2
+    assert "choose one of ['rl', 'rl_accelerated', 'gradient']" in capsys.readouterr().err
+    assert main(["run", str(cfg), "--set", "scene.depths_um=[5.0]"]) == 2
+    assert "5 µm is not among the depths" in capsys.readouterr().err
+    assert main(["run", str(cfg), "--set", "scene.roi=[0, 99, 0, 5]"]) == 2
+    assert "scene.roi" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_run_gradient_with_roi_and_tv(tmp_path, rng):
+    cfg = _write_run(tmp_path, rng)
+    assert main(["-q", "run", str(cfg), "--set", "reconstruction.method=gradient", "--set",
+                 "reconstruction.regularizer.tv=0.01", "--set", "scene.roi=[2, 11, 4, 15]", "--set",
+                 "data.frames=[1]", "--set", "reconstruction.iterations=2"]) == 0
+    vol, _ = read_volume(tmp_path / "out" / "volume_t0001.tif")
+    assert vol.shape == (2, 9, 11)
+    assert np.isfinite(vol).all() and vol.min() >= 0
+
+
+def test_demo_tiny(tmp_path):
+    r = cli("demo", "--out", "d", "--set", "data.synthetic.size=[21, 21]", "--set", "scene.depths_um=[-3, 3]",
+            "--set", "reconstruction.iterations=3", "--set", "data.synthetic.count=3", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for text in ("PSNR", "SSIM", "simulate PSF", "compute Ht", "reconstruct", "total"):
+        assert text in r.stdout
+    out = tmp_path / "d"
+    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "demo.png", "image.tif", "metrics.json",
+                                                     "psf.npz", "truth.tif", "volume.tif"]
+    truth, _ = read_volume(out / "truth.tif")
+    vol, _ = read_volume(out / "volume.tif")
+    assert truth.shape == vol.shape == (2, 21, 21)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert np.isfinite(metrics["psnr_db"]) and -1 <= metrics["ssim"] <= 1
+    assert set(metrics["timings_s"]) >= {"simulate PSF", "compute Ht", "project + Poisson noise"}
+
+
+def test_demo_config_file_matches_the_built_in_demo():
+    shipped = load_config(REPO / "configs" / "demo.yaml")
+    built_in = config_from_mapping(DEMO_CONFIG, base_dir=REPO / "configs")
+    assert shipped == built_in
+
+
+def test_no_command_prints_help(capsys):
+    assert main([]) == 2
+    assert "demo" in capsys.readouterr().out
