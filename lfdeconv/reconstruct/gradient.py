@@ -30,9 +30,10 @@ Nonnegativity, ``φ``:
 
 * ``"softplus"``: ``φ(θ) = log(1 + e^θ)``. Smooth and > 0; additive steps for bright voxels
   (``φ ≈ θ``), multiplicative near 0. Never exactly 0.
-* ``"exp"``: ``φ(θ) = e^θ``. Multiplicative updates like Richardson–Lucy, so a fixed step size
-  covers a large dynamic range quickly; > 0, never exactly 0; overflows first when the step is
-  far too large (which the finiteness check reports).
+* ``"exp"`` (the default): ``φ(θ) = e^θ``. Multiplicative updates like Richardson–Lucy, so a
+  fixed step size covers a large dynamic range quickly (Adam at lr 0.1 changes a voxel by at
+  most about 10 % per step); > 0, never exactly 0; overflows first when the step is far too
+  large (which the finiteness check reports).
 * ``"square"``: ``φ(θ) = θ²``. Smooth, can reach 0; a voxel at exactly ``θ = 0`` has zero
   gradient and stays there (zeros in a given start volume are raised to a tiny value).
 * ``"clamp"``: ``θ`` is projected onto ``θ ≥ 0`` after every optimizer step (projected
@@ -72,7 +73,7 @@ SchedulerFactory = Callable[[torch.optim.Optimizer], object]
 Callback = Callable[[int, float, "GradientReconstruction"], Union[bool, None]]
 
 #: Learning rates used when an optimizer is given by name without ``lr`` (for the latent ``θ``).
-DEFAULT_LR: dict[str, float] = {"adam": 0.05, "adamw": 0.05, "nadam": 0.05, "radam": 0.05, "lbfgs": 1.0}
+DEFAULT_LR: dict[str, float] = {"adam": 0.1, "adamw": 0.1, "nadam": 0.1, "radam": 0.1, "lbfgs": 1.0}
 
 #: Smallest value of ``g / s`` a given start volume is raised to for the parametrizations that
 #: cannot represent 0 (softplus, exp) or that stay stuck at 0 (square).
@@ -237,7 +238,9 @@ class GradientReconstruction(nn.Module):
         errors; float16, bfloat16 and integers are computed in the projector's dtype, and
         :attr:`notes` says so).
     loss : ``"poisson"`` (default) or ``"least_squares"``.
-    nonnegativity : ``"softplus"`` (default), ``"exp"``, ``"square"`` or ``"clamp"``.
+    nonnegativity : ``"exp"`` (default), ``"softplus"``, ``"square"`` or ``"clamp"``. ``"exp"`` is
+        the default because bright sparse objects (beads, cells) lie orders of magnitude above
+        the mean flux, which multiplicative steps reach in far fewer steps than additive ones.
     regularizer : RegularizerConfig, optional
         TV and L1 weights; default none.
     init : None, float, or tensor ``([B,] n_z, Y, X)``
@@ -264,7 +267,7 @@ class GradientReconstruction(nn.Module):
         image: torch.Tensor | np.ndarray,
         *,
         loss: DataLoss = "poisson",
-        nonnegativity: Nonnegativity = "softplus",
+        nonnegativity: Nonnegativity = "exp",
         regularizer: RegularizerConfig | None = None,
         init: float | torch.Tensor | np.ndarray | None = None,
         intensity_floor: float = 1e-6,
