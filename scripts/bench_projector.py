@@ -19,6 +19,8 @@ from _benchutil import best_time, matmul_rate
 
 import lfdeconv
 
+TARGET_FRACTION = 0.60  # effective MAC rate ≥ 60 % of a float32 matmul in the same run
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -46,10 +48,12 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; PSF {tuple(shape)}, image {args.image}², float32")
     print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} / {rate_mm2 / 1e9:.1f} GMAC/s (before / after)")
     print(f"projector set-up (Ht + both polyphase weights): {t_build:.2f} s")
-    print("| operation | seconds | effective GMAC/s | fraction of matmul rate |")
-    print("|---|---|---|---|")
+    print(f"target: ≥ {TARGET_FRACTION:g} of the matmul rate")
+    print("| operation | seconds | effective GMAC/s | fraction of matmul rate | target met |")
+    print("|---|---|---|---|---|")
     for name, t in (("forward H g", t_fwd), ("back projection Hᵀ f", t_back)):
-        print(f"| {name} | {t:.3f} | {macs / t / 1e9:.1f} | **{macs / t / rate_ref:.2f}** |")
+        frac = macs / t / rate_ref
+        print(f"| {name} | {t:.3f} | {macs / t / 1e9:.1f} | **{frac:.2f}** | {'yes' if frac >= TARGET_FRACTION else '**no**'} |")
     # float32 accuracy against float64 on the same operator
     P64 = lfdeconv.LightFieldProjector(H.double())
     with torch.no_grad():

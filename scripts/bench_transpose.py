@@ -26,32 +26,35 @@ TABLE1 = [  # (n_s = n_t, n_x = n_y, paper's seconds for n_z = 11)
     (1101, 11, 42.6), (127, 21, 1.2), (187, 31, 5.3), (307, 51, 74.7),
 ]
 PAPER_R29_SECONDS = 24.4
+TARGET_RATIO = 3.0  # transpose time ≤ 3 × copy time
+TARGET_PEAK = 1.1  # peak memory ≤ 1.1 × (|H| + |Ht|)
 
 
 def run_case(name: str, n_z: int, n_y: int, n_x: int, n_k: int, repeats: int, max_bytes: float, paper_s: float | None):
     per_depth = n_y * n_x * n_k * n_k * 4
     nz_used = max(1, min(n_z, int(max_bytes // (2.2 * per_depth))))
     if 2.2 * per_depth > max_bytes:
-        return f"| {name} | {n_z} | – | – | – | – | – | skipped: one depth needs {2 * per_depth / 1e9:.1f} GB |"
+        return f"| {name} | {n_z} | – | – | – | – | – | skipped: one depth needs {2 * per_depth / 1e9:.1f} GB | – |"
     gc.collect()
     base = rss_bytes()
     H = torch.rand((nz_used, n_y, n_x, n_k, n_k), dtype=torch.float32)
     size = H.numel() * 4
-    t_clone = best_time(lambda: H.clone(), repeats)
+    t_clone = best_time(lambda H=H: H.clone(), repeats)
     gc.collect()
     with PeakRSS() as peak:
         Ht = lfdeconv.transpose_psf(H)
     del Ht
     gc.collect()
-    t_tr = best_time(lambda: lfdeconv.transpose_psf(H), repeats)
+    t_tr = best_time(lambda H=H: lfdeconv.transpose_psf(H), repeats)
     peak_ratio = (peak.peak - base) / (2 * size)
     seconds_11 = t_tr * 11 / nz_used
     paper = f"{paper_s:.1f}" if paper_s is not None else "–"
     del H
     gc.collect()
+    meets = "yes" if t_tr <= TARGET_RATIO * t_clone and peak_ratio <= TARGET_PEAK else "**no**"
     return (
         f"| {name} | {nz_used} | {size / 1e9:.2f} | {t_clone:.3f} | {t_tr:.3f} | **{t_tr / t_clone:.2f}** | "
-        f"{peak_ratio:.2f} | {seconds_11:.2f} s (paper: {paper} s) |"
+        f"{peak_ratio:.2f} | {seconds_11:.2f} s (paper: {paper} s) | {meets} |"
     )
 
 
@@ -64,9 +67,10 @@ def main() -> None:
     args = parser.parse_args()
     max_bytes = (args.max_gb * 1e9) if args.max_gb else 0.6 * available_bytes()
     lfdeconv.transpose_psf(torch.rand((1, 3, 3, 5, 5)))  # compile the kernel once (cached on disk)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; budget {max_bytes / 1e9:.1f} GB for H + Ht")
-    print("| geometry (n_y x n_x, kernel) | n_z | |H| GB | clone s | transpose s | ratio | peak / (|H|+|Ht|) | scaled to n_z = 11 |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; budget {max_bytes / 1e9:.1f} GB for H + Ht; "
+          f"targets: transpose ≤ {TARGET_RATIO:g} × clone, peak ≤ {TARGET_PEAK:g} × (|H| + |Ht|)")
+    print("| geometry (n_y x n_x, kernel) | n_z | |H| GB | clone s | transpose s | ratio | peak / (|H|+|Ht|) | scaled to n_z = 11 | target met |")
+    print("|---|---|---|---|---|---|---|---|---|")
     if args.only in ("r29", "all"):
         for name, n_y, n_x, n_k in R29:
             print(run_case(f"{name}, {n_k}²", args.nz, n_y, n_x, n_k, args.repeats, max_bytes, PAPER_R29_SECONDS), flush=True)
