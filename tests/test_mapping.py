@@ -220,3 +220,15 @@ def test_no_warning_in_exact_mode(rng):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         transpose_psf(rng.random((1, 3, 3, 5, 5)))
+
+
+def test_non_contiguous_inputs_and_outputs(rng):
+    H = rng.random((2, 3, 4, 5, 7))
+    expected = direct_transpose(H)
+    np.testing.assert_array_equal(transpose_psf(np.asfortranarray(H)), expected)
+    strided = torch.from_numpy(np.ascontiguousarray(H.transpose(4, 1, 2, 3, 0))).permute(4, 1, 2, 3, 0)
+    assert not strided.is_contiguous()
+    np.testing.assert_array_equal(transpose_psf(strided).numpy(), expected)
+    out = np.asfortranarray(np.zeros_like(H))
+    transpose_psf(H, out=out)
+    np.testing.assert_array_equal(out, expected)
