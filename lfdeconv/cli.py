@@ -274,51 +274,6 @@ DEMO_CONFIG: dict[str, Any] = {
 }
 
 
-def make_phantom(kind: str, shape: tuple[int, int, int], count: int, rng: np.random.Generator,
-                 z_scale_px: float = 4.0) -> np.ndarray:
-    """A test volume (n_z, Y, X) with values in [0, 1] (float64).
-
-    ``beads``: Gaussian blobs (lateral σ 0.8–2 px, axial σ 0.6 planes) of random brightness;
-    ``shells``: hollow spheres of radius 3–6 px, one plane counting ``z_scale_px`` pixels.
-    Objects keep a margin from the lateral edges.
-    """
-    n_z, Y, X = shape
-    z, y, x = np.meshgrid(np.arange(n_z), np.arange(Y), np.arange(X), indexing="ij")
-    vol = np.zeros(shape, dtype=np.float64)
-    margin = min(6, Y // 4, X // 4)
-    for _ in range(count):
-        cz = rng.uniform(0, n_z - 1) if n_z > 1 else 0.0
-        cy = rng.uniform(margin, Y - 1 - margin)
-        cx = rng.uniform(margin, X - 1 - margin)
-        amp = rng.uniform(0.4, 1.0)
-        if kind == "beads":
-            s = rng.uniform(0.8, 2.0)
-            vol += amp * np.exp(-((y - cy) ** 2 + (x - cx) ** 2) / (2 * s**2) - (z - cz) ** 2 / (2 * 0.6**2))
-        elif kind == "shells":
-            r = rng.uniform(3.0, 6.0)
-            d = np.sqrt((y - cy) ** 2 + (x - cx) ** 2 + ((z - cz) * z_scale_px) ** 2)
-            vol += amp * np.exp(-((d - r) ** 2) / (2 * 0.7**2))
-        else:
-            raise ValueError(f"unknown phantom {kind!r}; choose 'beads' or 'shells'")
-    peak = vol.max()
-    return vol / peak if peak > 0 else vol
-
-
-def volume_metrics(truth: np.ndarray, estimate: np.ndarray) -> dict[str, float]:
-    """PSNR (dB, data range of the truth), SSIM (mean over depth planes) and NRMSE of a volume."""
-    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
-
-    truth = np.asarray(truth, dtype=np.float64)
-    estimate = np.asarray(estimate, dtype=np.float64)
-    data_range = float(truth.max() - truth.min()) or 1.0
-    psnr = float(peak_signal_noise_ratio(truth, estimate, data_range=data_range))
-    win = min(7, *(s if s % 2 else s - 1 for s in truth.shape[1:]))
-    ssim = float(np.mean([structural_similarity(t, e, data_range=data_range, win_size=max(win, 3))
-                          for t, e in zip(truth, estimate)]))
-    nrmse = float(np.linalg.norm(estimate - truth) / (np.linalg.norm(truth) or 1.0))
-    return {"psnr_db": psnr, "ssim": ssim, "nrmse": nrmse}
-
-
 def _torch_device(name: str) -> Any:
     import torch
 
@@ -402,7 +357,7 @@ def _reconstruct(projector: Any, image: Any, rc: Any, clamp_negative: bool, prog
                    "final_nll": hist.final_nll,
                    "last_rel_change": hist.rel_change[-1] if hist.rel_change else None,
                    "zero_sensitivity_voxels": hist.zero_sensitivity_voxels, "clamped_pixels": hist.clamped_pixels,
-                   "nll": hist.nll}
+                   "nll": hist.nll, "rel_change": hist.rel_change}
         return volume, summary
     import torch
 
@@ -447,6 +402,8 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
 
     import lfdeconv
     from .config import command_line, dump_yaml, provenance
+    from .metrics import volume_metrics
+    from .phantom import make_phantom
     from .io import check_output, open_psf, read_image, write_image, write_psf, write_text, write_volume
     from .schema import ConfigError, to_mapping
 
@@ -632,7 +589,11 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
             figures.demo_figure(outputs["figure"], truth, volumes[0], H.cpu().numpy(), Ht.cpu().numpy(),
                                 depths_um=depths, voxel_um=voxel, image=images[0], overwrite=overwrite,
                                 metrics={"PSNR (dB)": metrics["psnr_db"], "SSIM": metrics["ssim"]}
-                                if truth is not None else None)
+                                if truth is not None else None,
+                                convergence=results[0].get("rel_change") or results[0].get("loss"),
+                                convergence_label="relative change of the volume" if "rel_change" in results[0]
+                                else "objective",
+                                title=f"lfdeconv {cfg.reconstruction.method}")
     metrics["timings_s"] = dict(timer.steps)
     write_text(outputs["metrics"], json.dumps(metrics, indent=2, default=float) + "\n", overwrite=overwrite)
     prov = provenance(cfg, command=command_line(), outputs=[str(p) for p in [*volume_paths, *outputs.values()]])

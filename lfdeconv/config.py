@@ -178,14 +178,15 @@ class ReconstructionConfig:
 class SyntheticDataConfig:
     """A phantom imaged through the PSF, for demos and tests (no files needed).
 
-    phantom : ``beads`` (Gaussian blobs of random size) or ``shells`` (hollow spheres).
+    phantom : ``beads`` (Gaussian blobs of random size), ``filaments`` (thin tubes within one
+        plane), ``beads+filaments`` or ``shells`` (hollow spheres); see :mod:`lfdeconv.phantom`.
     size : image size ``[Y, X]`` in pixels.
     count : number of beads or shells.
     photons : expected photons at the brightest pixel of the noise-free image.
     noise : ``poisson`` or ``none``.
     """
 
-    phantom: Literal["beads", "shells"] = "beads"
+    phantom: Literal["beads", "filaments", "beads+filaments", "shells"] = "beads"
     size: list[int] = field(default_factory=lambda: [63, 63])
     count: int = 12
     photons: float = 200.0

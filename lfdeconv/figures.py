@@ -62,6 +62,9 @@ def demo_figure(
     image: Any | None = None,
     depth_index: int | None = None,
     metrics: Mapping[str, float] | None = None,
+    convergence: Sequence[float] | None = None,
+    convergence_label: str = "relative change",
+    title: str = "lfdeconv",
     overwrite: bool = False,
 ) -> Path:
     """The demo's summary picture.
@@ -79,6 +82,8 @@ def demo_figure(
     image : optional (Y, X) light-field image. depth_index : depth of the PSF panels
         (default: the deepest plane, where the PSF is widest).
     metrics : numbers to print in the title (e.g. PSNR, SSIM).
+    convergence : a number per iteration (the relative change of the estimate, or the objective),
+        plotted against the iteration (optional); ``convergence_label`` names it.
     """
     recon = _np(reconstruction)
     truth = None if truth is None else _np(truth)
@@ -86,7 +91,7 @@ def demo_figure(
     n_z, Y, X = recon.shape
     dy, dx = voxel_um
     depths = [float(d) for d in depths_um]
-    z = n_z - 1 if depth_index is None else depth_index
+    z = int(np.argmax(np.abs(depths))) if depth_index is None else depth_index
     fig = _figure(13, 7.6)
     grid = fig.add_gridspec(3, 4, height_ratios=[3, 1.4, 3])
     vmax = float(max(recon.max(), truth.max() if truth is not None else 0.0)) or 1.0
@@ -110,12 +115,12 @@ def demo_figure(
         ax.set_ylabel("z (µm)")
     if image is not None:
         img = _np(image)
-        ax = fig.add_subplot(grid[0:2, 2:4])
+        ax = fig.add_subplot(grid[0:2, 2])
         im = ax.imshow(img, cmap="gray", extent=[-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5])
         ax.set_title("light-field image (Poisson noise)")
         ax.set_xlabel("x (pixels)")
         ax.set_ylabel("y (pixels)")
-        fig.colorbar(im, ax=ax, label="photons", shrink=0.8)
+        fig.colorbar(im, ax=ax, label="photons", shrink=0.7)
     n_y, n_x, n_t, n_s = Ht.shape[1:]
     ext_t = _kernel_extent(n_t, n_s)
     centre_cls = (n_y // 2, n_x // 2)
@@ -133,7 +138,7 @@ def demo_figure(
     ax.set_xlabel("x offset (pixels)")
     ax.set_ylabel("y offset (pixels)")
     fig.colorbar(im, ax=ax, shrink=0.8)
-    ax = fig.add_subplot(grid[2, 3])
+    ax = fig.add_subplot(grid[0:2, 3])
     order = np.argsort(depths)
     if truth is not None:
         ax.plot(np.asarray(depths)[order], truth.sum(axis=(1, 2))[order], "o-", label="ground truth")
@@ -142,8 +147,17 @@ def demo_figure(
     ax.set_ylabel("intensity per plane (photons)")
     ax.set_title("axial intensity", fontsize=9)
     ax.legend(fontsize=8)
-    if metrics:
-        fig.suptitle("lfdeconv demo: " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()))
+    if convergence:
+        ax = fig.add_subplot(grid[2, 3])
+        values = np.asarray(convergence, dtype=np.float64)
+        ax.plot(np.arange(1, values.size + 1), values)
+        if np.all(values > 0):
+            ax.set_yscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(convergence_label)
+        ax.set_title("convergence", fontsize=9)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title + (": " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()) if metrics else ""))
     return _save(fig, path, overwrite)
 
 

@@ -233,3 +233,21 @@ def test_demo_config_file_matches_the_built_in_demo():
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "demo" in capsys.readouterr().out
+
+
+def test_figures_without_truth_and_tradeoff(tmp_path, rng):
+    from lfdeconv import figures
+    from lfdeconv.io import OutputExistsError
+
+    H = rng.random((2, 3, 3, 5, 5))
+    vol = rng.random((2, 9, 9))
+    p = figures.demo_figure(tmp_path / "f.png", None, vol, H, lfdeconv.transpose_psf(H), depths_um=[-1, 1],
+                            voxel_um=(0.5, 0.5), image=rng.random((9, 9)), convergence=[1.0, 0.5, 0.2])
+    assert p.read_bytes()[:4] == b"\x89PNG"
+    rows = [{"method": m, "seconds": s, "psnr": q} for m, s, q in [("rl", 1, 20), ("rl", 2, 25), ("adam", 3, 22)]]
+    t = figures.tradeoff_figure(rows, tmp_path / "t.png", x="seconds", y="psnr", label="method",
+                                xlabel="time (s)", ylabel="PSNR (dB)")
+    assert t.exists()
+    with pytest.raises(OutputExistsError):
+        figures.tradeoff_figure(rows, t, x="seconds", y="psnr")
+    np.testing.assert_allclose(figures.class_sum(H, 1), H[1].sum(axis=(0, 1)))
