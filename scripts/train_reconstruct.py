@@ -26,7 +26,6 @@ for the synthetic problem also ``truth.tif`` and ``image.tif``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import json
 import math
@@ -250,7 +249,7 @@ def config_differences(saved: Mapping, current: Mapping) -> list[str]:
 @dataclass
 class Problem:
     projector: LightFieldProjector
-    image: torch.Tensor
+    image: torch.Tensor | np.ndarray  # as read; GradientReconstruction validates it (prepare_image)
     truth: torch.Tensor | None
     depths_um: tuple[float, ...] | None
     source: str
@@ -341,7 +340,7 @@ def file_problem(cfg: DataConfig, dtype: torch.dtype) -> Problem:
     if image.ndim != 2:
         raise ConfigError(f"data.image: {cfg.image} holds shape {image.shape}; give one image (Y, X)")
     projector = LightFieldProjector(torch.as_tensor(np.asarray(H)).to(dtype), background=cfg.background or None)
-    return Problem(projector, torch.as_tensor(image), None, info.depths_um, f"files: PSF {cfg.psf}, image {cfg.image}")
+    return Problem(projector, image, None, info.depths_um, f"files: PSF {cfg.psf}, image {cfg.image}")
 
 
 def build_problem(cfg: RunConfig) -> Problem:
@@ -351,10 +350,11 @@ def build_problem(cfg: RunConfig) -> Problem:
     return synthetic_problem(cfg.synthetic, cfg.seed, dtype)
 
 
-def data_fingerprint(image: torch.Tensor) -> str:
-    """SHA-1 of the image's shape and bytes (to check that a resumed run has the same data)."""
-    digest = hashlib.sha1(str(tuple(image.shape)).encode())
-    digest.update(np.ascontiguousarray(image.detach().cpu().numpy()).tobytes())
+def data_fingerprint(image: torch.Tensor | np.ndarray) -> str:
+    """SHA-1 of the image's shape, dtype and bytes (to check that a resumed run has the same data)."""
+    array = np.ascontiguousarray(image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else image)
+    digest = hashlib.sha1(f"{array.shape} {array.dtype}".encode())
+    digest.update(array.tobytes())
     return digest.hexdigest()
 
 
@@ -420,15 +420,9 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def write_tiff(path: Path, volume: torch.Tensor, depths_um: Sequence[float] | None, metadata: dict, overwrite: bool) -> None:
-    """The volume as an ImageJ TIFF, axes ZYX (through lfdeconv.io when available)."""
-    try:
-        from lfdeconv.io import write_volume
-    except ImportError:  # pragma: no cover - lfdeconv.io is part of the package
-        import tifffile
+    """The volume as an ImageJ TIFF, axes ZYX, float32 (:func:`lfdeconv.io.write_volume`, atomic)."""
+    from lfdeconv.io import write_volume
 
-        tifffile.imwrite(path, volume.detach().cpu().numpy().astype(np.float32), imagej=True,
-                         metadata={"axes": "ZYX", "lfdeconv": json.dumps(metadata)})
-        return
     write_volume(path, volume.detach().cpu(), depths_um=depths_um, metadata=metadata, overwrite=overwrite)
 
 
@@ -489,10 +483,23 @@ def overrides_from_args(args: argparse.Namespace) -> list[tuple[str, Any]]:
 
 
 def run(cfg: RunConfig, resume: Path | None = None, stop_after: int | None = None) -> dict[str, Any]:
-    """Run (or resume) the reconstruction of ``cfg``; returns the summary written to history.json."""
-    if cfg.train.threads is not None:
-        torch.set_num_threads(cfg.train.threads)
-    torch.use_deterministic_algorithms(True)
+    """Run (or resume) the reconstruction of ``cfg``; returns the summary written to history.json.
+
+    Seeds the global RNGs from ``cfg.seed``; torch's thread count and deterministic mode are set
+    for the run and put back afterwards.
+    """
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    try:
+        if cfg.train.threads is not None:
+            torch.set_num_threads(cfg.train.threads)
+        torch.use_deterministic_algorithms(True)
+        return _run(cfg, resume, stop_after)
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _run(cfg: RunConfig, resume: Path | None, stop_after: int | None) -> dict[str, Any]:
     out = Path(cfg.output_dir)
     tiff_path = out / "reconstruction.tif"
     if tiff_path.exists() and not cfg.overwrite:
@@ -549,7 +556,11 @@ def run(cfg: RunConfig, resume: Path | None = None, stop_after: int | None = Non
     t0 = time.perf_counter()
     for step in range(start, end):
         lr = float(optimizer.param_groups[0]["lr"])
-        obj = model.step(optimizer)  # NonFiniteError propagates with its message
+        try:
+            obj = model.step(optimizer)
+        except NonFiniteError as exc:
+            raise NonFiniteError(f"step {step + 1}: {exc} Last checkpoint: {out / 'checkpoints' / 'last.pt'}"
+                                 if (out / "checkpoints" / "last.pt").exists() else f"step {step + 1}: {exc}") from None
         scheduler.step()
         history["loss"].append(float(obj.total))
         history["data_term"].append(float(obj.data.sum()))
