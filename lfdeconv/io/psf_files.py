@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import io
 import json
+import mmap as mmap_module
 import os
 import struct
 import time
@@ -217,6 +218,28 @@ def _npz_header(path: PathLike, name: str) -> tuple[tuple[int, ...], np.dtype]:
     return tuple(shape), dtype
 
 
+def _release_pages(array: Any, z: int) -> None:
+    """Drop the pages of ``array[z]`` of a memory map from this process (they stay in the page cache).
+
+    Without this, streaming a large PSF through a memory map keeps every page it touched counted
+    in the process's resident memory, although the kernel could reclaim them. Dirty pages must
+    be flushed first.
+    """
+    mm = getattr(array, "_mmap", None)
+    if mm is None or not hasattr(mm, "madvise") or not hasattr(mmap_module, "MADV_DONTNEED"):
+        return
+    try:
+        depth_bytes = int(np.prod(array.shape[1:])) * array.dtype.itemsize
+        offset = int(getattr(array, "offset", 0))
+        begin = offset - (offset - offset % mmap_module.ALLOCATIONGRANULARITY) + z * depth_bytes
+        first = begin - begin % mmap_module.PAGESIZE
+        end = min(begin + depth_bytes, len(mm))
+        if end > first:
+            mm.madvise(mmap_module.MADV_DONTNEED, first, end - first)
+    except (ValueError, OSError):
+        pass
+
+
 # --------------------------------------------------------------------------------------------
 # reading
 
@@ -272,9 +295,13 @@ class PsfFile:
             d = np.ascontiguousarray(raw.transpose(1, 0, 3, 2))
         else:
             d = np.array(self._array[z])  # a writable in-memory copy, also of a memory map
+            self._release(z)
         if self.ca_index is not None:
             d = _honour_ca(d, self.ca_index[z], z, self.path)
         return d
+
+    def _release(self, z: int) -> None:
+        _release_pages(self._array, z)
 
     def load(self) -> np.ndarray:
         """The whole 5-D array in memory (a copy; the file is never modified)."""
@@ -678,6 +705,8 @@ class PsfWriter:
             self._member.write(memoryview(a).cast("B"))
         elif self.format == "tiff":
             self._mm[z] = a
+            self._mm.flush()
+            _release_pages(self._mm, z)
         elif self.format == "mat73":
             self._ds[z] = a.transpose(1, 0, 3, 2)
         else:
