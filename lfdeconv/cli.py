@@ -109,8 +109,13 @@ def cmd_transpose(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with open_psf(src, mmap=args.by_depth) as psf:
         out_kind = "Ht" if psf.kind == "H" else "H"
-        _say(f"{src}: {psf.kind} {psf.shape} {psf.dtype} ({psf.format}"
-             f"{', memory-mapped' if psf.memory_mapped and args.by_depth else ''}) -> {out_kind} in {dst}", args.quiet)
+        how = ""
+        if args.by_depth:
+            how = ", read depth by depth" if psf.format == "mat73" else ", memory-mapped" if psf.memory_mapped else ""
+        _say(f"{src}: {psf.kind} {psf.shape} {psf.dtype} ({psf.format}{how}) -> {out_kind} in {dst}", args.quiet)
+        if args.with_input and (args.by_depth or dst.suffix.lower() != ".mat"):
+            raise UserError("--with-input writes a Prevedel-style .mat holding both arrays; it needs a .mat output "
+                            "and works without --by-depth")
         if args.by_depth and not psf.memory_mapped:
             _say(f"note: {psf.format} files cannot be memory-mapped; each depth is read as it is needed"
                  if psf.format != "mat5" else "note: MATLAB v5 files are read whole (use v7.3, npz or TIFF for "
@@ -134,7 +139,15 @@ def cmd_transpose(args: argparse.Namespace) -> int:
                 Ht = lfdeconv.transpose_psf(H, mode=args.mode)
             if args.mode == "prevedel":
                 dropped = [lfdeconv.prevedel_dropped_mass(H), 1.0]
-            del H, caught
+            del caught
+            if args.with_input:
+                from .io import write_matlab
+
+                write_matlab(dst, **{psf.kind: H, out_kind: Ht}, depths_um=psf.depths_um, version=args.mat_version,
+                             overwrite=args.overwrite)
+                Ht = None
+            del H
+        if not args.by_depth and Ht is not None:
             with PsfWriter(dst, Ht.shape, Ht.dtype, out_kind, depths_um=psf.depths_um, metadata=meta,
                            overwrite=args.overwrite, inputs=[src], mat_version=args.mat_version) as writer:
                 for z in range(Ht.shape[0]):
@@ -171,7 +184,8 @@ def _psf_report(path: Path) -> tuple[str, Any]:
         n_z, n_y, n_x, n_t, n_s = psf.shape
         axes = ("z", "pixel_class_y", "pixel_class_x", "kernel_y", "kernel_x") if psf.kind == "Ht" else \
             ("z", "class_y", "class_x", "kernel_y", "kernel_x")
-        lines.append(f"file:    {path} ({psf.format}{', memory-mapped' if psf.memory_mapped else ''})")
+        how = ", read depth by depth" if psf.format == "mat73" else ", memory-mapped" if psf.memory_mapped else ""
+        lines.append(f"file:    {path} ({psf.format}{how})")
         lines.append(f"holds:   {psf.kind} ({'transposed PSF' if psf.kind == 'Ht' else 'PSF'})")
         lines.append(f"shape:   {psf.shape}  dtype {psf.dtype}")
         lines.append(f"layout:  ({', '.join(axes)})")
@@ -674,6 +688,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stream depth by depth from a memory-mapped input (for PSFs larger than memory)")
     p.add_argument("--mat-version", choices=["auto", "5", "7.3"], default="auto",
                    help="MAT-file version of a .mat output (auto: v5 below 2 GiB, else v7.3)")
+    p.add_argument("--with-input", action="store_true",
+                   help="for a .mat output: store the input too (H and Ht in one file, as Prevedel's code does)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_transpose)
 

@@ -73,6 +73,14 @@ def test_transpose_matlab_v73_by_depth_and_back(tmp_path, rng):
     back, info = read_psf(tmp_path / "back.npz")
     assert info.kind == "H"
     np.testing.assert_array_equal(back, H)
+    # a Prevedel-style file with H, Ht and CAindex together
+    assert main(["-q", "transpose", str(src), "-o", str(tmp_path / "both.mat"), "--with-input"]) == 0
+    both = scipy.io.loadmat(tmp_path / "both.mat")
+    assert {"H", "Ht", "CAindex"} <= set(both)
+    np.testing.assert_array_equal(both["CAindex"], [[1, 5], [1, 5]])
+    np.testing.assert_array_equal(read_psf(tmp_path / "both.mat", kind="Ht")[0], lfdeconv.transpose_psf(H))
+    np.testing.assert_array_equal(read_psf(tmp_path / "both.mat", kind="H")[0], H)
+    assert main(["transpose", str(src), "-o", str(tmp_path / "x.npz"), "--with-input"]) == 2
 
 
 def test_transpose_compatibility_mode_reports_dropped_mass(tmp_path, psf_file, capsys):
