@@ -17,6 +17,14 @@ from .mapping import (
     transpose_psf_by_depth,
 )
 from .projector import LightFieldProjector
+from .reconstruct import (
+    GradientReconstruction,
+    NonFiniteError,
+    RegularizerConfig,
+    RichardsonLucy,
+    reconstruct_gradient,
+)
+from .scene import Scene
 from .psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
 
 __all__ = [
@@ -24,13 +32,19 @@ __all__ = [
     "PSF_AXES",
     "PSFShape",
     "CompatibilityWarning",
+    "GradientReconstruction",
     "LightFieldProjector",
+    "NonFiniteError",
+    "RegularizerConfig",
+    "RichardsonLucy",
+    "Scene",
     "TransposeIndex",
     "back_project",
     "forward_project",
     "pad_kernel_to_odd",
     "polyphase_weight",
     "prevedel_dropped_mass",
+    "reconstruct_gradient",
     "transpose_index",
     "transpose_psf",
     "transpose_psf_by_depth",

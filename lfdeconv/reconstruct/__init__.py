@@ -1,15 +1,36 @@
 """Reconstruction algorithms: Richardson–Lucy and gradient-based, as nn.Modules."""
 from .data import PreparedImage, prepare_image
+from .gradient import (
+    FitHistory,
+    GradientReconstruction,
+    NonFiniteError,
+    Objective,
+    make_optimizer,
+    mean_flux,
+    reconstruct_gradient,
+)
 from .losses import least_squares, poisson_nll
+from .regularizers import RegularizerConfig, l1_norm, regularization_terms, total_variation
 from .richardson_lucy import RichardsonLucy, RLHistory, RLResult, ZeroSensitivityWarning
 
 __all__ = [
+    "FitHistory",
+    "GradientReconstruction",
+    "NonFiniteError",
+    "Objective",
     "PreparedImage",
     "RLHistory",
     "RLResult",
+    "RegularizerConfig",
     "RichardsonLucy",
     "ZeroSensitivityWarning",
+    "l1_norm",
     "least_squares",
+    "make_optimizer",
+    "mean_flux",
     "poisson_nll",
     "prepare_image",
+    "reconstruct_gradient",
+    "regularization_terms",
+    "total_variation",
 ]
