@@ -67,7 +67,7 @@ def run_rl(P, f, truth, iters, every, accelerate=False, embed=None):
 def run_gradient(P, f, truth, steps, every, optimizer, lr, options=None):
     rec = Recorder(truth, every)
     rec.t0 = time.perf_counter()
-    model = GradientReconstruction(P, f.to(P.dtype), nonnegativity="softplus")
+    model = GradientReconstruction(P, f.to(P.dtype))  # default: exp parametrization
     model.fit(steps, optimizer, lr=lr, optimizer_options=options, callback=lambda k, loss, m: rec(k, m.volume()))
     return rec, model.volume().detach()
 
