@@ -4,12 +4,14 @@ Public API
 ----------
 :class:`OpticsParams`, :func:`load_optics`, :data:`PRESETS` – validated optical parameters.
 :func:`simulate_psf` -> :class:`SimulatedPSF` – the PSF ``H`` in the SPEC layout.
-:func:`required_oversampling` – the field sampling the simulator chooses.
+:func:`required_oversampling`, :func:`minimum_oversampling` – the field sampling chosen / allowed.
 """
 from .params import CONFIG_DIR, PRESETS, OpticsParams, load_optics
 from .psf import (
     DIFFERENTIABLE_PARAMETERS,
+    NYQUIST_FRACTION,
     SimulatedPSF,
+    minimum_oversampling,
     predicted_support_radius_um,
     required_oversampling,
     simulate_psf,
@@ -20,7 +22,9 @@ __all__ = [
     "DIFFERENTIABLE_PARAMETERS",
     "PRESETS",
     "OpticsParams",
+    "NYQUIST_FRACTION",
     "SimulatedPSF",
+    "minimum_oversampling",
     "load_optics",
     "predicted_support_radius_um",
     "required_oversampling",

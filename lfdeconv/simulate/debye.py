@@ -164,10 +164,10 @@ def debye_radial_field(
     beta = 2.0 * math.pi * na_t / (wavelength_t * _as_tensor(magnification, radii_um))
     k0n = 2.0 * math.pi * n_t / wavelength_t
     if n_nodes is None:
-        na_f, n_f, lam_f = float(na_t), float(n_t), float(wavelength_t)
+        na_f, n_f, lam_f = (float(v.detach()) for v in (na_t, n_t, wavelength_t))
         cos_a = math.sqrt(1.0 - (na_f / n_f) ** 2)
-        max_w = 2 * math.pi * n_f / lam_f * float(depths_um.abs().max()) * (1.0 - cos_a) if depths_um.numel() else 0.0
-        n_nodes = quadrature_nodes_needed(float(beta) * float(radii_um.abs().max()), max_w)
+        max_w = 2 * math.pi * n_f / lam_f * float(depths_um.detach().abs().max()) * (1.0 - cos_a) if depths_um.numel() else 0.0
+        n_nodes = quadrature_nodes_needed(float(beta.detach()) * float(radii_um.detach().abs().max()), max_w)
     s, w = gauss_legendre_unit(n_nodes, dtype=real, device=device)
     cos_t = cos_theta(s, na_t, n_t)
     amp = pupil_amplitude(s, na_t, n_t, apodization)

@@ -5,6 +5,7 @@ import math
 from typing import Union
 
 import torch
+import torch.nn.functional as F
 
 Scalar = Union[float, torch.Tensor]
 
@@ -47,12 +48,21 @@ def propagate(field: torch.Tensor, transfer: torch.Tensor) -> torch.Tensor:
     return torch.fft.ifft2(torch.fft.fft2(field).mul_(transfer))
 
 
-def pixel_intensity(field: torch.Tensor, oversampling: int, sample_area_um2: Scalar) -> torch.Tensor:
+def pixel_intensity(field: torch.Tensor, oversampling: int, sample_area_um2: Scalar,
+                    corrected: bool = True) -> torch.Tensor:
     """``|field|²`` integrated over pixels of ``oversampling × oversampling`` samples.
+
+    The samples sit at the midpoints of ``q × q`` sub-cells. The plain midpoint rule has an error
+    of order ``(pixel / q)²``; with ``corrected=True`` the Euler–Maclaurin end correction
+    ``+δ²/24·[∂I]`` (first differences at the pixel's edges, along each axis) makes it fourth
+    order. Samples beyond the array count as zero (the window edge is a guard band).
 
     Parameters
     ----------
     field : (..., P_y·q, P_x·q) complex, √(power / µm²).
+    oversampling : ``q``.
+    sample_area_um2 : area of one sample (µm²).
+    corrected : apply the end correction.
 
     Returns
     -------
@@ -60,24 +70,18 @@ def pixel_intensity(field: torch.Tensor, oversampling: int, sample_area_um2: Sca
     """
     q = int(oversampling)
     *lead, n_y, n_x = field.shape
-    parts = torch.view_as_real(field).reshape(*lead, n_y // q, q, n_x // q, q * 2)
-    return parts.square().sum(dim=(-3, -1)) * sample_area_um2
-
-
-def integrate_pixels(intensity: torch.Tensor, oversampling: int, sample_area_um2: Scalar) -> torch.Tensor:
-    """Integrate an intensity sampled ``oversampling`` times per pixel along each axis.
-
-    Parameters
-    ----------
-    intensity : (..., P_y·q, P_x·q) power per µm².
-    oversampling : samples per pixel per axis, ``q``.
-    sample_area_um2 : area of one sample (µm²).
-
-    Returns
-    -------
-    (..., P_y, P_x) power per pixel.
-    """
-    q = int(oversampling)
-    *lead, n_y, n_x = intensity.shape
-    blocks = intensity.reshape(*lead, n_y // q, q, n_x // q, q)
-    return blocks.sum(dim=(-3, -1)) * sample_area_um2
+    intensity = field.real.square() + field.imag.square()
+    pixels = intensity.reshape(*lead, n_y // q, q, n_x // q, q).sum(dim=(-3, -1))
+    if corrected:
+        # Along y: first differences across each pixel's lower and upper edge, summed over its columns.
+        cols = intensity.reshape(*lead, n_y, n_x // q, q).sum(dim=-1)            # (..., N_y, P_x)
+        padded = F.pad(cols, (0, 0, 1, 1))
+        diff = padded[..., 1:, :] - padded[..., :-1, :]                          # (..., N_y + 1, P_x)
+        upper = diff[..., q::q, :]                                               # I[Pq+q] − I[Pq+q−1]
+        lower = diff[..., 0:-1:q, :]                                             # I[Pq] − I[Pq−1]
+        pixels = pixels + (upper - lower) / 24.0
+        rows = intensity.reshape(*lead, n_y // q, q, n_x).sum(dim=-2)             # (..., P_y, N_x)
+        padded = F.pad(rows, (1, 1))
+        diff = padded[..., 1:] - padded[..., :-1]
+        pixels = pixels + (diff[..., q::q] - diff[..., 0:-1:q]) / 24.0
+    return pixels * sample_area_um2

@@ -15,10 +15,11 @@ focal plane, ``z > 0`` farther from the objective. Intensities are in units of t
 (an isotropic emitter of power 1), so each pattern sums to the fraction of the light that the
 sensor collects.
 
-Sampling: the field is sampled ``q`` times per pixel and axis, ``q`` the smallest whole number
-above ``2·f_max·pixel``, where ``f_max = NA/(M·λ) + h/(λ·f_microlens)`` is the highest local spatial
-frequency of the field behind the lenslets (``h`` the lenslet's half extent along that axis).
-Sampling at the pixel pitch aliases whenever ``q > 1`` is needed.
+Sampling: the field is sampled ``q`` times per pixel and axis. ``f_max = NA/(M·λ) + h/(λ·f_microlens)``
+is the highest local spatial frequency of the field behind the lenslets (``h`` the lenslet's half
+extent along that axis); ``q ≤ 2·f_max·pixel`` aliases and is refused. By default the spacing is at
+most :data:`NYQUIST_FRACTION` of the Nyquist spacing, which keeps the patterns within 1 % of those at
+twice the sampling. Sampling at the pixel pitch aliases whenever ``q > 1`` is needed.
 """
 from __future__ import annotations
 
@@ -115,15 +116,36 @@ class SimulatedPSF:
 
 
 # --------------------------------------------------------------------------- helpers
-def required_oversampling(optics: OpticsParams) -> int:
-    """Smallest samples-per-pixel ``q`` (per axis) for which the field behind the lenslets is not aliased."""
+#: Largest sample spacing as a fraction of the Nyquist spacing ``1 / (2·f_max)`` chosen by default.
+NYQUIST_FRACTION = 0.35
+
+
+def _max_frequency_px(optics: OpticsParams) -> float:
+    """``2·f_max·pixel``: the Nyquist sample count per pixel of the field behind the lenslets."""
     f_nip = optics.na / (optics.magnification * optics.wavelength_um)
     half_y, half_x = lenslet_half_extent_um(optics.pitch_um, optics.grid)
     lens = 1.0 / (optics.wavelength_um * optics.f_microlens_um)
     dy, dx = optics.pixel_size_um
-    q_y = math.floor(2.0 * (f_nip + half_y * lens) * dy) + 1
-    q_x = math.floor(2.0 * (f_nip + half_x * lens) * dx) + 1
-    return max(q_y, q_x, 1)
+    return max(2.0 * (f_nip + half_y * lens) * dy, 2.0 * (f_nip + half_x * lens) * dx)
+
+
+def minimum_oversampling(optics: OpticsParams) -> int:
+    """Smallest samples-per-pixel ``q`` (per axis) at which the field behind the lenslets is not aliased.
+
+    ``q > 2·f_max·pixel`` with ``f_max = NA/(M·λ) + h/(λ·f_microlens)`` along each axis (``h`` the
+    lenslet's half extent). Coarser grids are refused unless ``allow_aliasing``.
+    """
+    return math.floor(_max_frequency_px(optics)) + 1
+
+
+def required_oversampling(optics: OpticsParams) -> int:
+    """Samples per pixel chosen by default: spacing at most :data:`NYQUIST_FRACTION` of Nyquist.
+
+    The phase of a fill-factor-one array has kinks where lenslets meet; the transfer-function step
+    then converges like ``δ^1.5`` rather than spectrally, and this margin keeps the change of the
+    patterns under a doubling of the sampling below 1 % (see the refinement test).
+    """
+    return max(minimum_oversampling(optics), math.ceil(_max_frequency_px(optics) / NYQUIST_FRACTION))
 
 
 def predicted_support_radius_um(optics: OpticsParams, depth_um: float) -> float:
@@ -182,7 +204,7 @@ class _Physics:
         self.values = values
         self.has_pitch_override = "pitch_um" in overrides
         # The structural decisions (windows, sampling) use the float values.
-        plain = {k: float(v) for k, v in values.items()}
+        plain = {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in values.items()}
         if optics.microlens_distance_um is None and "microlens_distance_um" not in overrides:
             plain["microlens_distance_um"] = None
         self.nominal = optics.replace(**{k: v for k, v in plain.items() if k in (
@@ -304,8 +326,9 @@ def simulate_psf(
     support_threshold : each depth's kernel is cropped to the centred box holding every value above
         ``support_threshold × (that depth's maximum)``; the dropped power is reported.
     kernel_shape : force ``(n_t, n_s)`` (odd) for every depth instead of cropping to the support.
-    oversampling : field samples per pixel and axis; ``None`` picks the smallest unaliased value.
-    allow_aliasing : accept an ``oversampling`` below the required one (for comparisons only).
+    oversampling : field samples per pixel and axis; ``None`` picks :func:`required_oversampling`;
+        values below :func:`minimum_oversampling` (aliased) raise ``ValueError``.
+    allow_aliasing : accept an aliased ``oversampling`` (for comparisons only).
     use_symmetry : compute each symmetry orbit of classes once and mirror / copy the rest.
     clamp_relative : optionally zero values below ``clamp_relative × (depth maximum)``; the removed
         power is reported in ``clamped_energy``.
@@ -331,9 +354,9 @@ def simulate_psf(
         raise ValueError(f"dtype: {dtype} must be torch.float32 or torch.float64")
     physics = _Physics(optics, overrides, dtype, device)
     nominal = physics.nominal
-    q_needed = required_oversampling(nominal)
+    q_needed = minimum_oversampling(nominal)
     if oversampling is None:
-        q = q_needed
+        q = required_oversampling(nominal)
     else:
         q = int(oversampling)
         if q < 1:
