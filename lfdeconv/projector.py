@@ -37,6 +37,11 @@ class LightFieldProjector(nn.Module):
     Voxel ``(y, x)`` sits over pixel ``(y, x)``; the lenslet lattice starts at index 0.
 
     Device and dtype follow the module (``.to()``); inputs must match the module's dtype.
+
+    Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
+    where ``T ≈ n_t / n_y + 1`` taps per axis (SPEC §6; 3.3 × |H| for 15 × 15 classes and 181²
+    kernels). Construction briefly adds one copy of ``Ht`` and of a zero-padded ``H``. See
+    :attr:`nbytes`.
     """
 
     def __init__(self, H: torch.Tensor | np.ndarray, background: Background = None, *, transpose_mode: TransposeMode = "exact") -> None:
@@ -74,6 +79,13 @@ class LightFieldProjector(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.H.device
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by this projector's tensors (PSF, cached weights, background)."""
+        return sum(t.numel() * t.element_size() for t in self.buffers()) + sum(
+            p.numel() * p.element_size() for p in self.parameters()
+        )
 
     def set_background(self, background: Background) -> None:
         """Set ``b``: None (no background), a nonnegative scalar, or a nonnegative image ``(Y, X)``."""

@@ -200,3 +200,10 @@ def test_tap_matmul_correlation_equals_conv2d(batch, gen):
     gx, gw = torch.autograd.grad(lfdeconv.functional.polyphase_correlate(xg, wg), (xg, wg), cot)
     rx, rw = torch.autograd.grad(torch.nn.functional.conv2d(xg, wg.permute(2, 3, 0, 1)), (xg, wg), cot)
     assert torch.allclose(gx, rx, rtol=1e-12, atol=1e-12) and torch.allclose(gw, rw, rtol=1e-12, atol=1e-12)
+
+
+def test_nbytes_counts_psf_and_weights(gen):
+    H = random_psf((2, 3, 3, 7, 7), gen)
+    P = LightFieldProjector(H)
+    expected = (H.numel() + P.weight_forward.numel() + P.weight_back.numel()) * 8
+    assert P.nbytes == expected
