@@ -454,7 +454,7 @@ def simulate_psf(
     window_sum = torch.stack(window_sums, dim=0)
     clamped_energy = torch.stack(clamped, dim=0)
     kernel_sum = H.sum(dim=(-2, -1))
-    theory_f = float(theory)
+    theory_f = float(theory.detach()) if isinstance(theory, torch.Tensor) else float(theory)
     return SimulatedPSF(
         H=H,
         depths_um=tuple(depths),
