@@ -205,10 +205,15 @@ def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: st
         fig = _figure(10, 4.2)
         xy, xz, yz = mips(a)
         dz = spacing[0] if spacing and len(spacing) == 3 else 1.0
+        depths = getattr(info, "depths_um", None)
+        if depths and len(depths) == a.shape[0] and np.all(np.diff(depths) > 0):
+            z_ext = [depths[-1] + dz / 2, depths[0] - dz / 2]
+        else:
+            z_ext = [a.shape[0] * dz, 0]
         for i, (img, ext, lab) in enumerate((
                 (xy, [0, a.shape[2] * dx, a.shape[1] * dy, 0], ("x", "y")),
-                (xz, [0, a.shape[2] * dx, a.shape[0] * dz, 0], ("x", "z")),
-                (yz, [0, a.shape[1] * dy, a.shape[0] * dz, 0], ("y", "z")))):
+                (xz, [0, a.shape[2] * dx, *z_ext], ("x", "z")),
+                (yz, [0, a.shape[1] * dy, *z_ext], ("y", "z")))):
             ax = fig.add_subplot(1, 3, i + 1)
             ax.imshow(img, cmap="magma", extent=ext, aspect="auto" if i else "equal")
             ax.set_title(f"MIP along {'zyx'[i]}", fontsize=9)
