@@ -21,9 +21,13 @@ import torch
 Scalar = Union[float, torch.Tensor]
 
 
+def _plain(value: Scalar) -> float:
+    return float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
+
+
 def _nearest_offset(position_um: torch.Tensor, origin_um: float, spacing_um: Scalar) -> torch.Tensor:
     """Signed offset from the nearest lattice site ``origin + k·spacing`` (1-D)."""
-    index = torch.round((position_um.detach() - origin_um) / float(spacing_um))
+    index = torch.round((position_um.detach() - origin_um) / _plain(spacing_um))
     return position_um - origin_um - index * spacing_um
 
 
@@ -59,12 +63,12 @@ def squared_distance_to_lenslet(
     row_spacing = math.sqrt(3.0) * pitch_um
     dya = _nearest_offset(y_um, y0, row_spacing)
     dxa = _nearest_offset(x_um, x0, pitch_um)
-    dyb = _nearest_offset(y_um, y0 + 0.5 * float(row_spacing), row_spacing)
-    dxb = _nearest_offset(x_um, x0 + 0.5 * float(pitch_um), pitch_um)
+    dyb = _nearest_offset(y_um, y0 + 0.5 * _plain(row_spacing), row_spacing)
+    dxb = _nearest_offset(x_um, x0 + 0.5 * _plain(pitch_um), pitch_um)
     # Keep the sub-lattice B origin differentiable in the pitch as well.
     if isinstance(pitch_um, torch.Tensor):
-        dyb = dyb - 0.5 * (row_spacing - float(row_spacing))
-        dxb = dxb - 0.5 * (pitch_um - float(pitch_um))
+        dyb = dyb - 0.5 * (row_spacing - _plain(row_spacing))
+        dxb = dxb - 0.5 * (pitch_um - _plain(pitch_um))
     d2a = dya[:, :, None] ** 2 + dxa[:, None, :] ** 2
     d2b = dyb[:, :, None] ** 2 + dxb[:, None, :] ** 2
     return torch.minimum(d2a, d2b)
