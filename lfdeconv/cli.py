@@ -483,6 +483,7 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
         voxel = tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0))
     if cfg.scene.voxel_um:
         voxel = tuple(cfg.scene.voxel_um)
+    meta["voxel_um"] = list(voxel)
     lfdeconv.validate_psf(H)
     n_y, n_x = int(H.shape[1]), int(H.shape[2])
     dz = float(np.mean(np.abs(np.diff(depths)))) if len(depths) > 1 else 1.0
