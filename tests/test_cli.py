@@ -259,3 +259,13 @@ def test_figures_without_truth_and_tradeoff(tmp_path, rng):
     with pytest.raises(OutputExistsError):
         figures.tradeoff_figure(rows, t, x="seconds", y="psnr")
     np.testing.assert_allclose(figures.class_sum(H, 1), H[1].sum(axis=(0, 1)))
+
+
+def test_info_matlab_with_ca_index(tmp_path, rng, capsys):
+    H = rng.random((2, 2, 2, 5, 5))
+    p = tmp_path / "ca.mat"
+    scipy.io.savemat(p, {"H": H.transpose(3, 4, 1, 2, 0), "CAindex": np.array([[1, 5], [2, 4]])})
+    assert main(["info", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "(mat5)" in out and "CAindex: [1, 5], [2, 4] (1-based, honoured)" in out
+    assert "z[1]: rows 1..3, cols 1..3 (3 x 3 of 5 x 5)" in out

@@ -48,12 +48,16 @@ def write_v73_by_hand(path, variables: dict) -> None:
 @pytest.mark.parametrize("kind", ["H", "Ht"])
 def test_round_trip_keeps_values_kind_and_depths(tmp_path, suffix, kind):
     H = encoded().astype(np.float32)
-    p = write_psf(tmp_path / f"psf{suffix}", H, kind, depths_um=[-5.0, 12.5], ca_index=None)
+    p = write_psf(tmp_path / f"psf{suffix}", H, kind, depths_um=[-5.0, 12.5], ca_index=None,
+                  metadata={"voxel_um": [0.25, 0.5], "note": "µ"})
     back, info = read_psf(p)
     np.testing.assert_array_equal(back, H)
     assert back.dtype == np.float32
     assert info.kind == kind and info.shape == SHAPE
     assert info.depths_um == (-5.0, 12.5)
+    if suffix != ".mat":  # MAT-files hold the arrays only
+        assert info.metadata["extra"] == {"voxel_um": [0.25, 0.5], "note": "µ"}
+        assert info.metadata["axes"][0] == "z" and info.metadata["shape"] == list(SHAPE)
 
 
 @pytest.mark.parametrize("version", ["5", "7.3"])
