@@ -31,7 +31,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from .schema import ConfigError
 
     return (UserError, ConfigError, FormatError, OutputExistsError, FileNotFoundError, PermissionError,
-            IsADirectoryError, NotADirectoryError, ValueError, TypeError)
+            IsADirectoryError, NotADirectoryError, ValueError, TypeError, FloatingPointError)
 
 
 def _say(message: str, quiet: bool = False) -> None:
