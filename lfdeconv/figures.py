@@ -234,41 +234,29 @@ def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: st
 
 
 def tradeoff_figure(
-    records: Sequence[Mapping[str, Any]],
+    curves: Mapping[str, Sequence[Sequence[float]]],
     path: PathLike,
     *,
-    x: str,
-    y: str,
-    label: str | None = None,
-    xlabel: str | None = None,
-    ylabel: str | None = None,
-    logx: bool = False,
-    logy: bool = False,
     title: str = "",
     overwrite: bool = False,
 ) -> Path:
-    """A scatter/line plot of measured trade-offs (e.g. time vs memory vs accuracy of projectors).
+    """Quality against time and iteration for several reconstruction methods (``scripts/tradeoff.py``).
 
-    ``records`` are rows such as ``{"method": "fft", "seconds": 0.4, "memory_mib": 800}``; points
-    with the same ``label`` value are joined in the order given. Give ``xlabel``/``ylabel`` with
-    units, e.g. ``"time per projection (s)"``.
+    ``curves[method]`` are rows ``(iteration, seconds, psnr_db, ssim)``. Three panels: PSNR and
+    SSIM against seconds (log axis), and PSNR against iteration.
     """
-    groups: dict[str, list[tuple[float, float]]] = {}
-    for r in records:
-        groups.setdefault(str(r[label]) if label else "", []).append((float(r[x]), float(r[y])))
-    fig = _figure(6.4, 4.6)
-    ax = fig.add_subplot(1, 1, 1)
-    for name, pts in groups.items():
-        xs, ys = zip(*pts)
-        ax.plot(xs, ys, "o-", label=name or None)
-    ax.set_xlabel(xlabel or x)
-    ax.set_ylabel(ylabel or y)
-    if logx:
-        ax.set_xscale("log")
-    if logy:
-        ax.set_yscale("log")
-    if label:
-        ax.legend(title=label)
-    ax.grid(alpha=0.3)
-    ax.set_title(title)
+    fig = _figure(16, 4.8)
+    axes = [fig.add_subplot(1, 3, k + 1) for k in range(3)]
+    for name, rows in curves.items():
+        r = np.asarray(rows, dtype=float)
+        axes[0].plot(r[:, 1], r[:, 2], marker=".", label=name)
+        axes[1].plot(r[:, 1], r[:, 3], marker=".", label=name)
+        axes[2].plot(r[:, 0], r[:, 2], marker=".", label=name)
+    axes[0].set(xlabel="time (s, metrics excluded)", ylabel="PSNR (dB)", title="PSNR against time", xscale="log")
+    axes[1].set(xlabel="time (s, metrics excluded)", ylabel="SSIM (mean over depth planes)", title="SSIM against time", xscale="log")
+    axes[2].set(xlabel="iteration (optimizer step)", ylabel="PSNR (dB)", title="PSNR against iteration")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[2].legend(fontsize=7, loc="lower right")
+    fig.suptitle(title)
     return _save(fig, path, overwrite)

@@ -7,8 +7,8 @@ PSF and reports what was left out, and :meth:`Scene.projector` builds the restri
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Optional, Sequence, Union
+from dataclasses import dataclass
+from typing import Optional, Sequence
 
 import numpy as np
 import torch

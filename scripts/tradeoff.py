@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 import lfdeconv
+from lfdeconv.figures import tradeoff_figure
 from lfdeconv.metrics import volume_metrics
 from lfdeconv.phantom import make_phantom
 from lfdeconv.reconstruct import RichardsonLucy
@@ -176,27 +177,8 @@ def main() -> None:
     (args.out / "tradeoff.json").write_text(json.dumps(
         {"curves": {n: r.rows for n, r in results.items()}, "scaling": scaling, "crops": crops, "float32_vs_64": diff64}, indent=1))
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6))
-    for name, rec in results.items():
-        r = np.array(rec.rows)
-        axes[0].plot(r[:, 1], r[:, 2], marker=".", label=name)
-        axes[1].plot(r[:, 1], r[:, 3], marker=".", label=name)
-        axes[2].plot(r[:, 0], r[:, 2], marker=".", label=name)
-    axes[0].set(xlabel="time (s, metrics excluded)", ylabel="PSNR (dB)", title="PSNR against time")
-    axes[1].set(xlabel="time (s, metrics excluded)", ylabel="SSIM (mean over depths)", title="SSIM against time")
-    axes[2].set(xlabel="iteration (optimizer step)", ylabel="PSNR (dB)", title="PSNR against iteration")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    axes[0].set_xscale("log"); axes[1].set_xscale("log")
-    axes[2].legend(fontsize=7, loc="lower right")
-    fig.suptitle(f"Speed/accuracy on a simulated scene ({Y}×{X} image, {n_z} depths, {args.photons:g} photons)")
-    fig.tight_layout()
-    fig.savefig(args.out / "tradeoff.png", dpi=110)
+    tradeoff_figure({n: r.rows for n, r in results.items()}, args.out / "tradeoff.png", overwrite=True,
+                    title=f"Speed/accuracy on a simulated scene ({Y}×{X} image, {n_z} depths, {args.photons:g} photons)")
     print(f"wrote {args.out / 'tradeoff.md'}, {args.out / 'tradeoff.png'}, {args.out / 'tradeoff.json'}")
 
 

@@ -252,12 +252,11 @@ def test_figures_without_truth_and_tradeoff(tmp_path, rng):
     p = figures.demo_figure(tmp_path / "f.png", None, vol, H, lfdeconv.transpose_psf(H), depths_um=[-1, 1],
                             voxel_um=(0.5, 0.5), image=rng.random((9, 9)), convergence=[1.0, 0.5, 0.2])
     assert p.read_bytes()[:4] == b"\x89PNG"
-    rows = [{"method": m, "seconds": s, "psnr": q} for m, s, q in [("rl", 1, 20), ("rl", 2, 25), ("adam", 3, 22)]]
-    t = figures.tradeoff_figure(rows, tmp_path / "t.png", x="seconds", y="psnr", label="method",
-                                xlabel="time (s)", ylabel="PSNR (dB)")
-    assert t.exists()
+    curves = {"rl": [(1, 0.5, 20.0, 0.6), (2, 1.0, 25.0, 0.7)], "adam": [(1, 0.7, 22.0, 0.65)]}
+    t = figures.tradeoff_figure(curves, tmp_path / "t.png", title="trade-off")
+    assert t.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(OutputExistsError):
-        figures.tradeoff_figure(rows, t, x="seconds", y="psnr")
+        figures.tradeoff_figure(curves, t)
     np.testing.assert_allclose(figures.class_sum(H, 1), H[1].sum(axis=(0, 1)))
 
 
