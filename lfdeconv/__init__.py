@@ -25,9 +25,12 @@ from .reconstruct import (
     reconstruct_gradient,
 )
 from .scene import Scene
+from . import config, io  # noqa: E402  (subpackages: lfdeconv.io.read_psf, lfdeconv.config.load_config, ...)
 from .psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
 
 __all__ = [
+    "config",
+    "io",
     "__version__",
     "PSF_AXES",
     "PSFShape",
