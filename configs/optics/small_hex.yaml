@@ -1,5 +1,6 @@
 # Small hexagonal preset for tests: 8-pixel hexagonal lenslets (52 µm), period 14 x 8 pixels
-# (sqrt(3)*8 = 13.86: rows resampled by 1 %). Depths within about ±8 µm.
+# (sqrt(3)*8 = 13.86: rows resampled by 1 %). Depths within about ±6 µm; support_threshold=1e-2
+# gives 39 x 39 px kernels.
 magnification: 20.0
 na: 0.5
 immersion_index: 1.33
