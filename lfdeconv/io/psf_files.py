@@ -39,7 +39,7 @@ from .errors import FormatError
 
 __all__ = [
     "PSF_AXES", "HT_AXES", "PsfFile", "PsfWriter", "open_psf", "read_psf", "write_psf", "write_matlab",
-    "psf_format", "ca_index_from_support", "kernel_support",
+    "psf_format", "ca_index_from_support", "kernel_bounding_box",
 ]
 
 PSF_AXES = ("z", "class_y", "class_x", "kernel_y", "kernel_x")  # as lfdeconv.PSF_AXES
@@ -142,7 +142,7 @@ def _honour_ca(depth: np.ndarray, window: tuple[int, int], z: int, path: PathLik
     return out
 
 
-def kernel_support(depth: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]] | None:
+def kernel_bounding_box(depth: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]] | None:
     """Bounding box of the nonzero kernel taps of one depth (n_y, n_x, n_t, n_s).
 
     Returns ``((row_first, row_last), (col_first, col_last))``, 0-based inclusive, or None when
@@ -700,7 +700,7 @@ class PsfWriter:
             raise ValueError(f"depth {z} has shape {a.shape}; expected {self.shape[1:]}")
         a = np.ascontiguousarray(a, dtype=self.dtype)
         if self.format.startswith("mat") and isinstance(self._ca, str) and self._ca == "auto":
-            self._supports.append(kernel_support(a))
+            self._supports.append(kernel_bounding_box(a))
         if self.format == "npz":
             self._member.write(memoryview(a).cast("B"))
         elif self.format == "tiff":
@@ -834,7 +834,7 @@ def write_matlab(path: PathLike, *, H: Any = None, Ht: Any = None, ca_index: Any
         raise ValueError(f"{path}: a MAT-file name must end in .mat")
     first = next(iter(arrays.values()))
     if isinstance(ca_index, str) and ca_index == "auto":
-        ca = ca_index_from_support([kernel_support(first[z]) for z in range(first.shape[0])], *first.shape[3:])
+        ca = ca_index_from_support([kernel_bounding_box(first[z]) for z in range(first.shape[0])], *first.shape[3:])
     else:
         ca = None if ca_index is None else np.asarray(ca_index, dtype=np.float64)
     total = max(a.nbytes for a in arrays.values())
