@@ -43,10 +43,10 @@ def main() -> None:
         t_fwd = best_time(lambda: P.project(g), args.repeats)
         t_back = best_time(lambda: P.backproject(f), args.repeats)
     rate_mm2 = matmul_rate()  # again after, to see drift
-    rate_ref = 0.5 * (rate_mm + rate_mm2)
+    rate_ref = max(rate_mm, rate_mm2)  # the conservative reference: the faster of the two
     macs = args.nz * args.image**2 * args.kernel**2
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; PSF {tuple(shape)}, image {args.image}², float32")
-    print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} / {rate_mm2 / 1e9:.1f} GMAC/s (before / after)")
+    print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} / {rate_mm2 / 1e9:.1f} GMAC/s (before / after; fractions use the faster)")
     print(f"projector set-up (Ht + both polyphase weights): {t_build:.2f} s")
     print(f"target: ≥ {TARGET_FRACTION:g} of the matmul rate")
     print("| operation | seconds | effective GMAC/s | fraction of matmul rate | target met |")
