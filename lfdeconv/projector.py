@@ -61,7 +61,36 @@ class LightFieldProjector(nn.Module):
             self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True), persistent=False)
             self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False), persistent=False)
         del Ht
+        self.flushed_subnormals = self._flush_subnormal_weights()
         self.set_background(background)
+
+    def _flush_subnormal_weights(self) -> int:
+        """Set subnormal weight entries (``0 < |w| < finfo.tiny``) to 0; return how many there were.
+
+        Subnormal operands slow CPU GEMMs 15–20×, and their contribution is below the dtype's
+        resolution relative to any normal PSF value. Called again after every ``.to()``, since a
+        float64 → float32 conversion can create them.
+        """
+        if self.psf_requires_grad:
+            return 0
+        count = 0
+        for w in (self.weight_forward, self.weight_back):
+            if not w.is_floating_point():
+                continue
+            tiny = torch.finfo(w.dtype).tiny
+            for tap in w:  # one tap at a time keeps the temporary mask small
+                mask = (tap != 0) & (tap.abs() < tiny)
+                n = int(mask.sum())
+                if n:
+                    tap.masked_fill_(mask, 0)
+                    count += n
+        return count
+
+    def _apply(self, fn, *args, **kwargs):  # type: ignore[override]
+        out = super()._apply(fn, *args, **kwargs)
+        if hasattr(self, "weight_forward"):
+            self.flushed_subnormals = self._flush_subnormal_weights()
+        return out
 
     # -- configuration -------------------------------------------------------------------------
     @property

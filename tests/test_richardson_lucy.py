@@ -95,17 +95,31 @@ def test_saturated_uint16_counts(gen):
 
 def test_denormal_psf_values_neither_nan_nor_change_the_result(gen):
     H = random_psf((2, 3, 3, 9, 9), gen, torch.float32)
-    H[:, :, :, :2, :] = 1e-42  # denormal in float32 (smallest normal is 1.2e-38)
+    H[:, :, :, :2, :] = 1e-42  # subnormal in float32 (smallest normal is 1.2e-38)
     assert 0 < float(H[0, 0, 0, 0, 0]) < torch.finfo(torch.float32).tiny
     clean = H.clone()
     clean[:, :, :, :2, :] = 0
     truth = torch.rand((2, 12, 12), generator=gen)
     f = torch.poisson(LightFieldProjector(clean)(truth) * 50, generator=gen)
-    vol = RichardsonLucy(LightFieldProjector(H), max_iter=100)(f)
+    P = LightFieldProjector(H)
+    # the slow operands never reach the GEMMs (scripts/bench_denormals.py times the difference)
+    assert P.flushed_subnormals > 0
+    tiny = torch.finfo(torch.float32).tiny
+    for w in (P.weight_forward, P.weight_back):
+        assert not bool(((w != 0) & (w.abs() < tiny)).any())
+    vol = RichardsonLucy(P, max_iter=100)(f)
     ref = RichardsonLucy(LightFieldProjector(clean), max_iter=100)(f)
     assert bool(torch.isfinite(vol).all())
-    assert torch.allclose(vol, ref, rtol=1e-4, atol=1e-5 * float(ref.max()))
-    assert not torch.is_flush_denormal_enabled() if hasattr(torch, "is_flush_denormal_enabled") else True
+    assert torch.equal(vol, ref)
+
+
+def test_float32_conversion_flushes_new_subnormals(gen):
+    H = random_psf((1, 3, 3, 5, 5), gen)
+    H[0, 0, 0, 0, 0] = 1e-40  # normal in float64, subnormal in float32
+    P = LightFieldProjector(H)
+    assert P.flushed_subnormals == 0
+    P = P.to(torch.float32)
+    assert P.flushed_subnormals > 0
 
 
 def test_voxels_no_pixel_sees_are_zero_with_a_warning(gen):

@@ -10,7 +10,9 @@ The update is the paper's eq. (2) with the background inside the model::
 * The guard on ``H g + b`` scales with the data and the dtype: denominators are clamped at
   ``eps(dtype) · max(f)``, so photon counts, 1e-30 and 1e30 images behave alike. The data are
   also scaled internally by a power of two (exact in floating point) so that ``f`` is of order 1.
-* The estimate stays ≥ 0. Denormal arithmetic is flushed to zero on the CPU during the run.
+* The estimate stays ≥ 0. Subnormal PSF values are flushed to zero by the projector (they slow
+  CPU arithmetic 15–20×; see ``scripts/bench_denormals.py``), and the data scaling keeps the
+  iterates in the normal range.
 * Biggs–Andrews acceleration (``accelerate=True``): vector extrapolation with ``α ∈ [0, 1]``
   computed from float64 dot products.
 """
@@ -184,7 +186,6 @@ class RichardsonLucy(nn.Module):
         def nll_of(mu: torch.Tensor) -> float:
             return float(poisson_nll(mu.to(torch.float64) * scale.double(), f.to(torch.float64)))
 
-        flushed = P.device.type == "cpu" and torch.set_flush_denormal(True)
         progress_bar = None
         if self.progress:
             from tqdm.auto import tqdm
@@ -241,8 +242,6 @@ class RichardsonLucy(nn.Module):
                     break
             hist.final_nll = nll_of(expected(g))
         finally:
-            if flushed:
-                torch.set_flush_denormal(False)
             if progress_bar is not None:
                 progress_bar.close()
         volume = g * scale.view(B, 1, 1, 1)
