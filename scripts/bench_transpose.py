@@ -69,7 +69,7 @@ def main() -> None:
     lfdeconv.transpose_psf(torch.rand((1, 3, 3, 5, 5)))  # compile the kernel once (cached on disk)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; budget {max_bytes / 1e9:.1f} GB for H + Ht; "
           f"targets: transpose ≤ {TARGET_RATIO:g} × clone, peak ≤ {TARGET_PEAK:g} × (|H| + |Ht|)")
-    print("| geometry (n_y x n_x, kernel) | n_z | |H| GB | clone s | transpose s | ratio | peak / (|H|+|Ht|) | scaled to n_z = 11 | target met |")
+    print("| geometry (n_y x n_x, kernel) | n_z | H GB | clone s | transpose s | ratio | peak / (H + Ht) | scaled to n_z = 11 | target met |")
     print("|---|---|---|---|---|---|---|---|---|")
     if args.only in ("r29", "all"):
         for name, n_y, n_x, n_k in R29:
