@@ -20,9 +20,12 @@ class LightFieldProjector(nn.Module):
     Parameters
     ----------
     H : tensor or ndarray ``(n_z, n_y, n_x, n_t, n_s)``
-        The PSF (float32 or float64, finite, nonnegative). Stored as the buffer ``H``; pass an
-        ``nn.Parameter`` to make the projector differentiable with respect to the PSF (the
-        polyphase weights are then rebuilt on every call).
+        The PSF (float32 or float64, finite, nonnegative). Stored as the buffer ``H`` (the same
+        tensor, not a copy). To make the projector differentiable with respect to the PSF, pass
+        an ``nn.Parameter`` (registered as this module's parameter ``H``) or any tensor that
+        requires grad, such as the output of a differentiable PSF simulator (kept as the buffer
+        ``H``, so gradients reach it and whatever it was computed from). The polyphase weights
+        are then rebuilt on every call.
     background : None, float, or tensor ``(Y, X)``
         The background ``b`` of the model ``f = H g + b``, in image units. It stays inside the
         model: :meth:`forward` adds it, :meth:`project` and :meth:`backproject` (the linear part
@@ -48,10 +51,12 @@ class LightFieldProjector(nn.Module):
         super().__init__()
         self.shape: PSFShape = validate_psf(H)
         H_t = torch.as_tensor(H)
-        self.psf_requires_grad = isinstance(H, nn.Parameter) or bool(getattr(H, "requires_grad", False))
-        if self.psf_requires_grad:
-            self.H = H if isinstance(H, nn.Parameter) else nn.Parameter(H_t)
+        self.psf_requires_grad = isinstance(H, nn.Parameter) or bool(H_t.requires_grad)
+        if isinstance(H, nn.Parameter):
+            self.H = H
         else:
+            # Kept as given: wrapping a tensor that requires grad in a new nn.Parameter would cut
+            # it from its graph (and from the caller's leaf), so no gradient would reach it.
             self.register_buffer("H", H_t)
         self.transpose_mode = transpose_mode
         Ht = transpose_psf(H_t.detach(), mode=transpose_mode)

@@ -207,3 +207,24 @@ def test_nbytes_counts_psf_and_weights(gen):
     P = LightFieldProjector(H)
     expected = (H.numel() + P.weight_forward.numel() + P.weight_back.numel()) * 8
     assert P.nbytes == expected
+
+
+def test_gradient_reaches_a_psf_that_requires_grad_without_being_a_parameter(gen):
+    """A PSF computed by differentiable code (a non-leaf) or a plain leaf with requires_grad gets its gradient."""
+    raw = random_psf((2, 2, 3, 3, 5), gen).requires_grad_(True)
+    g = torch.rand((2, 4, 5), generator=gen, dtype=torch.float64)
+    f = torch.rand((4, 5), generator=gen, dtype=torch.float64)
+
+    def loss(P):
+        return P(g).sum() + (P.backproject(f) ** 2).sum()
+
+    reference = torch.nn.Parameter(2.0 * raw.detach())
+    loss(LightFieldProjector(reference)).backward()
+    expected = 2.0 * reference.grad  # d/d raw of H = 2 raw
+    loss(LightFieldProjector(2.0 * raw)).backward()  # non-leaf PSF
+    assert raw.grad is not None and torch.allclose(raw.grad, expected, rtol=1e-12, atol=0)
+    leaf = (2.0 * raw.detach()).requires_grad_(True)
+    P = LightFieldProjector(leaf)
+    assert P.psf_requires_grad and P.H is leaf
+    loss(P).backward()
+    assert leaf.grad is not None and torch.allclose(leaf.grad, reference.grad, rtol=1e-12, atol=0)
