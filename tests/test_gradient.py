@@ -375,6 +375,22 @@ def test_user_start_volume_and_set_data(problem):
         model.set_data(f[:5])
 
 
+@pytest.mark.parametrize("nonnegativity", NONNEGATIVITY)
+def test_set_data_keeps_the_volume(problem, nonnegativity):
+    """New data give a new reference scale s; the volume g = s · φ(θ) must stay what it was."""
+    P, truth, f = problem
+    model = GradientReconstruction(P, f, init=truth, nonnegativity=nonnegativity)
+    opt = torch.optim.Adam(model.parameters(), lr=0.05)
+    model.step(opt)
+    before = model.volume().detach().clone()
+    scale_before = model.scale.clone()
+    model.set_data(3.0 * f)
+    assert float((model.scale / scale_before).min()) > 2.5  # the scale did change
+    assert torch.allclose(model.volume().detach(), before, rtol=1e-12, atol=0)
+    model.step(opt)  # the optimizer still drives the same parameter
+    assert not torch.equal(model.volume().detach(), before)
+
+
 def test_projector_is_used_not_copied_or_saved(problem):
     P, truth, f = problem
     model = GradientReconstruction(P, f)

@@ -299,7 +299,9 @@ class GradientReconstruction(nn.Module):
         """(Re)set the measured image; the volume is kept (a new image must have the same shape).
 
         Computes the buffers derived from the data: ``data`` ``(B, Y, X)``, ``scale`` ``s``
-        ``(B, 1, 1, 1)``, and the normalizers of the data term.
+        ``(B, 1, 1, 1)``, and the normalizers of the data term. The new data give a new ``s``, so
+        the latent is re-expressed in it (in place: an optimizer built on it stays usable) so that
+        :meth:`volume` is unchanged, up to rounding and :data:`MIN_RELATIVE_START`.
         """
         P = self.projector
         prepared = prepare_image(image, dtype=P.dtype, device=P.device, clamp_negative=clamp_negative)
@@ -316,6 +318,7 @@ class GradientReconstruction(nn.Module):
             empty = [int(i) for i in torch.nonzero(counts <= 0).flatten()]
             raise ValueError(f"image{'s' if len(empty) > 1 else ''} {empty if batched else ''} hold no counts (all zeros); "
                              "there is nothing to reconstruct")
+        previous_volume = self.volume().detach() if "latent" in self._parameters else None
         self.batched = batched
         self.input_dtype = prepared.input_dtype
         self.compute_dtype = prepared.compute_dtype
@@ -327,7 +330,10 @@ class GradientReconstruction(nn.Module):
             self.notes.append(f"{prepared.clamped_pixels} negative pixel(s) were set to 0 (clamp_negative=True)")
         self.data = f
         self.scale = mean_flux(P, f).to(P.dtype).view(-1, 1, 1, 1)
-        self._counts = counts
+        if previous_volume is not None:
+            s = self.scale if self.batched else self.scale[0]
+            with torch.no_grad():
+                self.latent.copy_(latent_from_volume(previous_volume / s, self.nonnegativity))
         self._floor = (self.intensity_floor * counts / (f.shape[-2] * f.shape[-1])).to(P.dtype).view(-1, 1, 1)
         if self.loss_name == "poisson":
             self._data_offset = poisson_nll(f, f, reduce_dims=(-2, -1))  # NLL of the perfect model
