@@ -402,3 +402,26 @@ def test_reconstruct_gradient_convenience(noiseless):
     P, truth, f = noiseless
     volume, history = reconstruct_gradient(P, f, steps=10, optimizer="adam", nonnegativity="square")
     assert volume.shape == truth.shape and not volume.requires_grad and history.steps == 10
+
+
+def test_poisson_nll_gradient_is_finite_where_model_and_data_are_zero(gen):
+    """A dark pixel that the model also predicts dark: the term is μ, with gradient 1, not NaN."""
+    from lfdeconv.reconstruct import poisson_nll
+
+    mu = torch.tensor([0.0, 0.0, 2.0, 3.0], dtype=F64, requires_grad=True)
+    f = torch.tensor([0.0, 1.0, 0.0, 4.0], dtype=F64)
+    value = poisson_nll(mu[[0, 2, 3]], f[[0, 2, 3]])
+    assert float(value.detach()) == pytest.approx(2.0 + 3.0 - 4.0 * np.log(3.0), rel=1e-15)
+    value.backward()
+    assert mu.grad.tolist() == pytest.approx([1.0, 0.0, 1.0, 1.0 - 4.0 / 3.0], rel=1e-15)
+    assert float(poisson_nll(mu.detach(), f)) == float("inf")  # μ = 0 where f > 0
+    # through the reconstruction: no background, no floor, a start volume with a dark region
+    H = random_psf((1, 3, 3, 3, 3), gen)
+    P = LightFieldProjector(H)
+    truth = torch.zeros((1, 12, 12), dtype=F64)
+    truth[:, :6] = 1.0
+    data = P(truth)
+    assert bool((data[-3:] == 0).all())
+    model = GradientReconstruction(P, data, init=truth, nonnegativity="clamp", intensity_floor=0.0)
+    model.objective().total.backward()
+    assert bool(torch.isfinite(model.latent.grad).all())
