@@ -158,8 +158,8 @@ def prevedel_dropped_mass(H: ArrayLike) -> float:
     total = float(t.sum(dtype=torch.float64))
     if total == 0.0:
         return 0.0
-    r = torch.as_tensor(rows, dtype=torch.float64)
-    c = torch.as_tensor(cols, dtype=torch.float64)
+    r = torch.as_tensor(rows, dtype=torch.float64, device=t.device)
+    c = torch.as_tensor(cols, dtype=torch.float64, device=t.device)
     kept = sum(float(torch.einsum("ymts,yt,ms->", t[z].to(torch.float64), r, c)) for z in range(t.shape[0]))
     return max(0.0, 1.0 - kept / total)
 
@@ -273,7 +273,8 @@ def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | 
     else:
         if tuple(out.shape) != tuple(o):
             raise ValueError(f"out has shape {tuple(out.shape)}; transpose_psf(mode={mode!r}) needs {tuple(o)}")
-        if type(out) is not type(H) and not (isinstance(out, np.ndarray) and isinstance(H, np.ndarray)):
+        same_kind = isinstance(out, torch.Tensor) if isinstance(H, torch.Tensor) else isinstance(out, np.ndarray)
+        if not same_kind:
             raise TypeError(f"out must be the same kind as H ({type(H).__name__}), got {type(out).__name__}")
     offsets = index.offsets()
     for z in range(o.n_z):

@@ -197,6 +197,10 @@ def test_out_and_by_depth_streaming_to_disk(tmp_path, rng):
     t_out = torch.empty(expected.shape)
     assert transpose_psf(torch.from_numpy(H), out=t_out) is t_out
     np.testing.assert_array_equal(t_out.numpy(), expected)
+    # a Parameter (a tensor subclass) writes into a plain tensor
+    p_out = torch.empty(expected.shape)
+    assert transpose_psf(torch.nn.Parameter(torch.from_numpy(H), requires_grad=False), out=p_out) is p_out
+    np.testing.assert_array_equal(p_out.numpy(), expected)
     # the input is never modified
     np.testing.assert_array_equal(np.load(tmp_path / "H.npy"), H)
 
