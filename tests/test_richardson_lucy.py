@@ -157,6 +157,9 @@ def test_bad_data_errors(gen):
         rl(f, init=torch.ones((1, 12, 12), dtype=torch.float64))
     with pytest.raises(TypeError, match="must be a LightFieldProjector"):
         RichardsonLucy(lambda v: v)
+    P_bg = LightFieldProjector(P.H, background=torch.ones((12, 12), dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"background image has shape \(12, 12\) but the image is \(9, 10\)"):
+        RichardsonLucy(P_bg, max_iter=2)(torch.ones((9, 10), dtype=torch.float64))
 
 
 def test_batched_equals_unbatched(gen):

@@ -155,6 +155,8 @@ class RichardsonLucy(nn.Module):
         if not batched:
             f = f[None]
         B, Y, X = f.shape
+        if P.background is not None and P.background.ndim == 2 and tuple(P.background.shape) != (Y, X):
+            raise ValueError(f"the projector's background image has shape {tuple(P.background.shape)} but the image is {(Y, X)}")
         hist = RLHistory(input_dtype=prepared.input_dtype, compute_dtype=str(P.dtype).replace("torch.", ""), clamped_pixels=prepared.clamped_pixels)
 
         sens = self.sensitivity((Y, X))
