@@ -363,6 +363,9 @@ def test_bad_data_are_refused(problem):
         GradientReconstruction(P, f, init=-truth)
     with pytest.raises(ValueError, match="loss"):
         GradientReconstruction(P, f, loss="l2")
+    P_bg = LightFieldProjector(P.H, background=torch.ones((12, 12), dtype=F64))
+    with pytest.raises(ValueError, match=r"background image has shape \(12, 12\) but the image is \(10, 11\)"):
+        GradientReconstruction(P_bg, f)
 
 
 def test_user_start_volume_and_set_data(problem):

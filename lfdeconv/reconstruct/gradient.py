@@ -193,6 +193,8 @@ def mean_flux(projector: LightFieldProjector, image: torch.Tensor) -> torch.Tens
     above = counts.clone()
     if projector.background is not None:
         b = projector.background.to(torch.float64)
+        if b.ndim == 2 and tuple(b.shape) != tuple(f.shape[-2:]):
+            raise ValueError(f"the projector's background image has shape {tuple(b.shape)} but the image is {tuple(f.shape[-2:])}")
         b_total = b * f.shape[-2] * f.shape[-1] if b.ndim == 0 else b.sum()
         above = counts - b_total
     above = torch.maximum(above, 0.01 * counts)
