@@ -37,6 +37,10 @@ def make_phantom(
     if kind not in PHANTOM_KINDS:
         raise ValueError(f"unknown phantom {kind!r}; choose one of {list(PHANTOM_KINDS)}")
     n_z, Y, X = shape
+    if depths is not None:
+        if not len(depths) or any(not -n_z <= int(d) < n_z for d in depths):
+            raise ValueError(f"depths {list(depths)} must be a non-empty list of plane indices in 0..{n_z - 1}")
+        depths = [int(d) % n_z for d in depths]  # order kept: it decides the random draws
     planes = list(range(n_z)) if depths is None else list(depths)
     z, y, x = np.meshgrid(np.arange(n_z), np.arange(Y), np.arange(X), indexing="ij")
     vol = np.zeros(shape, dtype=np.float64)
@@ -62,6 +66,6 @@ def make_phantom(
         else:
             r = rng.uniform(3.0, 6.0)
             d = np.sqrt((y - cy) ** 2 + (x - cx) ** 2 + ((z - cz) * z_scale_px) ** 2)
-            vol += amp * np.exp(-((d - r) ** 2) / (2 * 0.7**2))
+            vol += amp * np.exp(-((d - r) ** 2) / (2 * 0.7**2)) * (np.isin(z, planes) if depths is not None else 1.0)
     peak = vol.max()
     return vol / peak if peak > 0 else vol

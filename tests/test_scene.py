@@ -81,3 +81,31 @@ def test_scene_errors(gen):
         restrict_psf(H, Scene(kernel_threshold=1.5))
     with pytest.raises(ValueError, match="does not lie inside the image"):
         Scene(roi=(0, 50, 0, 5)).crop_image(torch.zeros((10, 10)))
+
+
+def test_phantom_objects_stay_on_the_scene_depths():
+    """make_phantom(depths=...) leaves the other planes empty for every kind, shells included."""
+    import numpy as np
+
+    from lfdeconv.phantom import PHANTOM_KINDS, make_phantom
+
+    for kind in PHANTOM_KINDS:
+        vol = make_phantom(kind, (5, 24, 24), 6, np.random.default_rng(3), depths=[1, -2])
+        assert vol.max() == 1.0
+        assert np.all(vol[[0, 2, 4]] == 0), kind
+        assert vol[1].max() > 0 or vol[3].max() > 0
+    with pytest.raises(ValueError, match="plane indices"):
+        make_phantom("beads", (5, 24, 24), 2, np.random.default_rng(3), depths=[5])
+
+
+def test_volume_metrics_on_planes_too_small_for_an_ssim_window():
+    import numpy as np
+
+    from lfdeconv.metrics import volume_metrics
+
+    rng = np.random.default_rng(0)
+    truth = rng.random((2, 2, 9))
+    m = volume_metrics(truth, truth + 0.01)
+    assert np.isnan(m["ssim"]) and np.isfinite(m["psnr_db"]) and m["nrmse"] > 0
+    big = rng.random((2, 8, 9))
+    assert 0 < volume_metrics(big, big + 0.01 * rng.random((2, 8, 9)))["ssim"] <= 1
