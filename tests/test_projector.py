@@ -12,8 +12,12 @@ from lfdeconv.testing import autograd_adjoint, dot_test
 
 from .conftest import random_psf
 
-# (PSF shape, image size): sizes the period does not divide, even kernels, n_s < n_x, kernel > image
+# (PSF shape, image size): sizes the period does not divide, even kernels, n_s < n_x, kernel > image,
+# kernel smaller than the period in both axes, a one-pixel image, an image smaller than one period
 CASES = [
+    ((2, 5, 4, 3, 2), (11, 9)),
+    ((1, 3, 3, 5, 5), (1, 1)),
+    ((2, 6, 6, 4, 4), (2, 3)),
     ((2, 3, 3, 7, 7), (12, 12)),
     ((2, 3, 5, 9, 7), (10, 13)),
     ((1, 5, 3, 9, 4), (7, 8)),
@@ -58,7 +62,7 @@ def test_backproject_equals_autograd_vjp(shape, image, gen):
     assert float((ours - vjp).abs().max()) < 1e-12 * float(vjp.abs().max())
 
 
-@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-6)])
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-14), (torch.float32, 1e-6)])
 @pytest.mark.parametrize("shape,image", CASES)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_dot_test(shape, image, dtype, tol, seed):
