@@ -159,6 +159,17 @@ def test_memory_mapped_reading(tmp_path, suffix):
         np.testing.assert_array_equal(psf.depth(1), H[1])
 
 
+@pytest.mark.parametrize("ca_index", [None, "auto"])
+def test_array_of_v73_file_is_in_our_layout(tmp_path, ca_index):
+    # h5py sees the axes reversed; array() must not hand out the raw HDF5 dataset
+    H = encoded().astype(np.float32)
+    p = write_psf(tmp_path / "h.mat", H, "H", mat_version="7.3", ca_index=ca_index)
+    with open_psf(p) as psf:
+        arr = psf.array()
+        assert isinstance(arr, np.ndarray)
+        np.testing.assert_array_equal(arr, H)
+
+
 def test_compressed_npz_is_read_without_mmap(tmp_path):
     H = encoded()
     p = tmp_path / "c.npz"

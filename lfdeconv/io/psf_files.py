@@ -313,8 +313,11 @@ class PsfFile:
         return out
 
     def array(self) -> np.ndarray:
-        """The 5-D array: a read-only memory map where possible, else :meth:`load`."""
-        if self.memory_mapped and self.ca_index is None:
+        """The 5-D array in our layout: a read-only memory map where possible, else :meth:`load`.
+
+        A v7.3 file is read lazily through HDF5 in its own (reversed) axis order, so it is loaded.
+        """
+        if self.memory_mapped and self.ca_index is None and self._h5 is None:
             return self._array
         return self.load()
 
