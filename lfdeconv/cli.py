@@ -57,13 +57,29 @@ def _transpose_depths(psf: Any, mode: str) -> tuple[Callable[[int], np.ndarray],
     return depth, dropped
 
 
+def _check_mat_output(dst: Path, psf: Any, mat_version: str) -> None:
+    """Refuse a MAT-file output that cannot hold the result, before anything is computed."""
+    from .io.psf_files import _MAT_V5_LIMIT, _matlab_class
+
+    try:
+        _matlab_class(psf.dtype)
+    except TypeError as exc:
+        raise UserError(f"{dst}: {exc}") from None
+    n_z, n_y, n_x, n_t, n_s = psf.shape
+    nbytes = n_z * n_y * n_x * (n_t | 1) * (n_s | 1) * psf.dtype.itemsize
+    if mat_version == "5" and nbytes >= _MAT_V5_LIMIT:
+        raise UserError(f"{dst}: the result takes {nbytes / 2**30:.1f} GiB, more than a v5 MAT-file holds (2 GiB "
+                        "per variable); use --mat-version 7.3 (or auto)")
+
+
 def cmd_transpose(args: argparse.Namespace) -> int:
     """``lfdeconv transpose PSF_IN -o HT_OUT``."""
     import lfdeconv
-    from .io import PsfWriter, check_output, open_psf
+    from .io import PsfWriter, check_output, open_psf, psf_format
 
     src, dst = Path(args.input), Path(args.output)
     check_output(dst, args.overwrite, inputs=[src])
+    psf_format(dst)  # an unknown output type is refused before any work
     t0 = time.perf_counter()
     with open_psf(src, mmap=args.by_depth) as psf:
         out_kind = "Ht" if psf.kind == "H" else "H"
@@ -78,7 +94,11 @@ def cmd_transpose(args: argparse.Namespace) -> int:
             _say(f"note: {psf.format} files cannot be memory-mapped; each depth is read as it is needed"
                  if psf.format != "mat5" else "note: MATLAB v5 files are read whole (use v7.3, npz or TIFF for "
                  "PSFs larger than memory)", args.quiet)
-        meta = {"transpose_mode": args.mode, "source": str(src.resolve()), "source_kind": psf.kind}
+        if dst.suffix.lower() == ".mat":
+            _check_mat_output(dst, psf, args.mat_version)
+        # keep the source's provenance (voxel size, optics, ...) so that H -> Ht -> H loses nothing
+        meta = {**psf.metadata.get("extra", {}), "transpose_mode": args.mode, "source": str(src.resolve()),
+                "source_kind": psf.kind}
         dropped = None
         if args.by_depth:
             depth, dropped = _transpose_depths(psf, args.mode)

@@ -115,6 +115,32 @@ def test_output_may_not_be_the_input(tmp_path, psf_file, capsys):
     assert digest(src) == before
 
 
+def test_transpose_keeps_the_source_provenance(tmp_path, rng):
+    H = rng.random((2, 3, 3, 5, 5)).astype(np.float32)
+    src = write_psf(tmp_path / "h.npz", H, "H", depths_um=[0.0, 1.0], metadata={"voxel_um": [0.5, 0.25]})
+    assert main(["-q", "transpose", str(src), "-o", str(tmp_path / "ht.tif")]) == 0
+    assert main(["-q", "transpose", str(tmp_path / "ht.tif"), "-o", str(tmp_path / "back.npz"), "--by-depth"]) == 0
+    back, info = read_psf(tmp_path / "back.npz")
+    np.testing.assert_array_equal(back, H)
+    assert info.metadata["extra"]["voxel_um"] == [0.5, 0.25]  # `lfdeconv run` reads the voxel size from here
+    assert info.depths_um == (0.0, 1.0)
+
+
+def test_transpose_refuses_a_bad_output_before_any_work(tmp_path, psf_file, capsys, monkeypatch):
+    src, _ = psf_file
+
+    def must_not_run(*a, **k):
+        raise AssertionError("transposed before the output was checked")
+
+    monkeypatch.setattr(lfdeconv, "transpose_psf", must_not_run)
+    assert main(["transpose", str(src), "-o", str(tmp_path / "ht.h5")]) == 2
+    assert "unknown PSF file type '.h5'" in capsys.readouterr().err
+    np.savez(tmp_path / "h16.npz", H=np.ones((1, 1, 1, 3, 3), np.float16))
+    assert main(["transpose", str(tmp_path / "h16.npz"), "-o", str(tmp_path / "ht.mat")]) == 2
+    assert "cannot store float16 in a MAT-file" in capsys.readouterr().err
+    assert not list(tmp_path.glob("ht*"))
+
+
 def test_bad_files_give_messages_and_debug_gives_tracebacks(tmp_path, capsys):
     noh = tmp_path / "noh.mat"
     scipy.io.savemat(noh, {"PSF": np.zeros((5, 5))})
