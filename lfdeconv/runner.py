@@ -210,7 +210,13 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
     inputs = [p for p in [cfg.psf.file, *cfg.data.images,
                           cfg.scene.background if isinstance(cfg.scene.background, str) else None] if p]
 
-    # --- outputs first: never start work that cannot be written ---------------------------------
+    # --- inputs and outputs first: never start work that cannot finish ---------------------------
+    named = [("psf.file", cfg.psf.file), *(("data.images", p) for p in cfg.data.images),
+             ("scene.background", cfg.scene.background if isinstance(cfg.scene.background, str) else None)]
+    for key, p in named:
+        if p and not Path(p).is_file():
+            raise FileNotFoundError(f"{key}: {p}: no such file (a relative path in a config file is relative to "
+                                    "that file's folder)")
     frames = [("", None, None)] if synthetic else _frames(cfg)
     vol_name = Path(cfg.output.volume)
     outputs = {"config": out_dir / cfg.output.config, "metrics": out_dir / cfg.output.metrics}

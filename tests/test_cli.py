@@ -231,6 +231,24 @@ def test_run_config_errors_name_the_key(tmp_path, rng, capsys):
     assert not (tmp_path / "out").exists()
 
 
+def test_run_missing_inputs_are_named_before_any_work(tmp_path, rng, capsys, monkeypatch):
+    cfg = _write_run(tmp_path, rng)
+    import lfdeconv.simulate
+
+    def must_not_run(*a, **k):
+        raise AssertionError("simulated before the inputs were checked")
+
+    monkeypatch.setattr(lfdeconv.simulate, "simulate_psf", must_not_run)
+    demo = ["demo", "--out", str(tmp_path / "demo"), "--set", "scene.background=nosuch_bg.tif"]
+    assert main(demo) == 2
+    err = capsys.readouterr().err
+    assert "scene.background" in err and "nosuch_bg.tif: no such file" in err and "Traceback" not in err
+    assert main(["run", str(cfg), "--set", "psf.file=nosuch.npz"]) == 2
+    err = capsys.readouterr().err
+    assert "psf.file" in err and "nosuch.npz: no such file" in err and "relative to that file's folder" in err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "demo").exists()
+
+
 def test_run_gradient_with_roi_and_tv(tmp_path, rng):
     cfg = _write_run(tmp_path, rng)
     assert main(["-q", "run", str(cfg), "--set", "reconstruction.method=gradient", "--set",
