@@ -69,6 +69,21 @@ class LightFieldProjector(nn.Module):
         self.flushed_subnormals = self._flush_subnormal_weights()
         self.set_background(background)
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+        """Load ``H`` (and the background) and rebuild the cached weights from the loaded ``H``.
+
+        The weights are not in the state dict; without the rebuild, a projector that loads
+        another PSF would keep projecting with the one it was built with.
+        """
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        if not self.psf_requires_grad and prefix + "H" in state_dict:
+            validate_psf(self.H)
+            with torch.no_grad():
+                Ht = transpose_psf(self.H, mode=self.transpose_mode)
+                self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True)
+                self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False)
+            self.flushed_subnormals = self._flush_subnormal_weights()
+
     def _flush_subnormal_weights(self) -> int:
         """Set subnormal weight entries (``0 < |w| < finfo.tiny``) to 0; return how many there were.
 

@@ -144,6 +144,23 @@ def test_module_device_dtype_and_state(gen):
     assert "period=(3, 3)" in repr(P)
 
 
+def test_loading_a_state_dict_rebuilds_the_weights(gen):
+    """The weights are derived from H and not saved: loading another H must change what is projected."""
+    H1, H2 = random_psf((2, 3, 3, 5, 5), gen), random_psf((2, 3, 3, 5, 5), gen)
+    reference = LightFieldProjector(H2)
+    P = LightFieldProjector(H1.clone())
+    P.load_state_dict(reference.state_dict())
+    g = torch.rand((2, 7, 8), generator=gen, dtype=torch.float64)
+    f = torch.rand((7, 8), generator=gen, dtype=torch.float64)
+    assert torch.equal(P.H, H2)
+    assert torch.equal(P(g), reference(g)) and torch.equal(P.backproject(f), reference.backproject(f))
+    # a float32 projector loading a float64 state dict keeps its dtype
+    P32 = LightFieldProjector(H1.float())
+    P32.load_state_dict(reference.state_dict())
+    assert P32.weight_forward.dtype == torch.float32
+    assert torch.allclose(P32(g.float()).double(), reference(g), rtol=1e-5)
+
+
 def test_numpy_psf_is_accepted(rng):
     H = rng.random((1, 3, 3, 5, 5)).astype(np.float32)
     P = LightFieldProjector(H)
