@@ -8,6 +8,7 @@ import pytest
 import torch
 from scipy import integrate, special
 
+from lfdeconv import LightFieldProjector
 from lfdeconv.schema import ConfigError
 from lfdeconv.simulate import (
     PRESETS,
@@ -161,6 +162,51 @@ def test_in_focus_edge_voxel_lands_on_lenslet_axis_not_near_voxel(small):
     assert aliased < 0.5 * axis  # the failure mode the automatic sampling prevents
 
 
+def _projected_point(optics: OpticsParams, voxel: tuple[int, int], shape: tuple[int, int],
+                     kernel: int) -> tuple[torch.Tensor, OpticsParams]:
+    """Image of an in-focus point at ``voxel``, through :class:`LightFieldProjector` and the simulated H."""
+    psf = simulate_psf(optics, [0.0], kernel_shape=(kernel, kernel))
+    projector = LightFieldProjector(psf.H)
+    volume = torch.zeros(1, *shape, dtype=psf.H.dtype)
+    volume[0, voxel[0], voxel[1]] = 1.0
+    return projector.project(volume), psf
+
+
+@pytest.mark.parametrize("case, voxel", [
+    ("small", (10, 17)),            # odd period 7: the voxel is on lenslet (1, 2)'s axis
+    ("square_even", (12, 20)),      # period 8: lenslet (1, 2)'s axis is at (11.5, 19.5)
+    ("square_even", (11, 19)),
+    ("small_hex", (21, 20)),        # period 14 x 8: lenslet A of rectangle (1, 2) at (20.5, 19.5)
+    ("small_hex", (20, 19)),
+])
+def test_projector_images_in_focus_point_under_its_lenslet(case, voxel):
+    """End to end: simulate_psf's H in LightFieldProjector, point in focus near a lenslet axis.
+
+    The lattice starts at pixel 0 (SPEC §1), so the lenslet over voxel ``(y, x)`` covers pixels
+    ``k·n … k·n + n − 1`` with ``k = y // n``; in focus, the light fills that lenslet's cell and is
+    centred on its axis ``k·n + (n − 1)/2`` (the pupil image), for odd and even periods alike.
+    """
+    optics = (load_optics("small").replace(pitch_um=52.0, f_microlens_um=1040.0) if case == "square_even"
+              else load_optics(case))
+    n_y, n_x = optics.period
+    shape = (3 * n_y, 5 * n_x)
+    image, psf = _projected_point(optics, voxel, shape, 2 * max(n_y, n_x) + 1)
+    assert psf.lenslet_axis_px == optics.lenslet_axis_px == ((n_y - 1) / 2, (n_x - 1) / 2)
+    total = image.sum()
+    # The projector conserves the voxel's collected light (the kernel lies inside the image).
+    a, b = voxel[0] % n_y, voxel[1] % n_x
+    assert float(total) == pytest.approx(float(psf.collected_fraction[0, a, b]), rel=1e-10)
+    k_y, k_x = voxel[0] // n_y, voxel[1] // n_x
+    axis = (k_y * n_y + (n_y - 1) / 2, k_x * n_x + (n_x - 1) / 2)
+    rows = torch.arange(shape[0], dtype=image.dtype)
+    cols = torch.arange(shape[1], dtype=image.dtype)
+    centroid = (float((image.sum(1) * rows).sum() / total), float((image.sum(0) * cols).sum() / total))
+    # The half-pixel lenslet offset of the old even-period convention moved this by 0.5 px.
+    assert abs(centroid[0] - axis[0]) < 0.15 and abs(centroid[1] - axis[1]) < 0.15, (centroid, axis)
+    cell = image[k_y * n_y:(k_y + 1) * n_y, k_x * n_x:(k_x + 1) * n_x].sum() / total
+    assert float(cell) > 0.9
+
+
 def test_defocus_spreads_light_over_a_disc_growing_with_depth_and_na(small):
     n, rings = small.period[0], 4
     c = small.lenslet_centre_px
@@ -208,9 +254,10 @@ def test_refinement_changes_patterns_by_under_one_percent(small):
     assert float((aliased - fine).norm() / fine.norm()) > 3 * change
 
 
-@pytest.mark.parametrize("preset", ["small", "small_hex"])
+@pytest.mark.parametrize("preset", ["small", "small_hex", "square_even"])
 def test_symmetry_shortcut_equals_direct_computation(preset):
-    optics = load_optics(preset)
+    optics = (load_optics("small").replace(pitch_um=52.0, f_microlens_um=1040.0) if preset == "square_even"
+              else load_optics(preset))
     depths = [-5.0, 3.0]
     fast = simulate_psf(optics, depths, kernel_shape=(31, 31))
     direct = simulate_psf(optics, depths, kernel_shape=(31, 31), use_symmetry=False)

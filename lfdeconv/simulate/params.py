@@ -167,11 +167,24 @@ class OpticsParams:
         return dy / dx
 
     @property
-    def lenslet_centre_px(self) -> tuple[int, int]:
-        """Pixel of the period cell whose centre is a lenslet centre: ``(n_y // 2, n_x // 2)``.
+    def lenslet_axis_px(self) -> tuple[float, float]:
+        """Position of the origin lenslet's axis in the period cell, in pixels: ``((n_y − 1)/2, (n_x − 1)/2)``.
 
-        On a hexagonal grid the second lenslet of the rectangle sits at
-        ``(n_y // 2 + n_y / 2, n_x // 2 + n_x / 2)`` modulo the period (possibly half pixels).
+        The lattice starts at pixel 0 (SPEC §1): the origin lenslet's cell spans pixels
+        ``0 … n − 1`` along each axis, so its axis is the centre of that cell. That is the centre of
+        pixel ``n // 2`` for an odd period and the edge between pixels ``n/2 − 1`` and ``n/2`` for an
+        even one. On a hexagonal grid the second lenslet of the rectangle sits at
+        ``(n_y − 1/2, n_x − 1/2)`` modulo the period: the rectangle's corners.
+        """
+        n_y, n_x = self.period
+        return ((n_y - 1) / 2.0, (n_x - 1) / 2.0)
+
+    @property
+    def lenslet_centre_px(self) -> tuple[int, int]:
+        """The pixel (voxel class) nearest the origin lenslet's axis: ``(n_y // 2, n_x // 2)``.
+
+        Exactly on the axis (:attr:`lenslet_axis_px`) for odd periods; half a pixel past it along
+        an axis whose period is even.
         """
         n_y, n_x = self.period
         return (n_y // 2, n_x // 2)

@@ -9,7 +9,8 @@ Chain, per requested depth:
 5. cropped to the depth's support and stored in ``H[z, a, b]`` (``(n_z, n_y, n_x, n_t, n_s)``).
 
 Conventions: voxel ``(y, x)`` lies over pixel ``(y, x)``; its class is ``(y mod n_y, x mod n_x)``;
-the origin lenslet is centred on the centre of pixel ``(n_y // 2, n_x // 2)`` of the period cell;
+the lattice starts at pixel 0, so the origin lenslet's cell is pixels ``0 … n − 1`` and its axis
+is at ``((n_y − 1)/2, (n_x − 1)/2)`` (a pixel centre for odd periods, a pixel edge for even ones);
 the kernel is centred on the voxel's own pixel. Depths are object-space offsets from the native
 focal plane, ``z > 0`` farther from the objective. Intensities are in units of the emitted power
 (an isotropic emitter of power 1), so each pattern sums to the fraction of the light that the
@@ -70,7 +71,8 @@ class SimulatedPSF:
     clamped_energy : (n_z, n_y, n_x) power removed by the optional relative clamp (zeros if none).
     pixel_um : effective pixel size ``(dy, dx)`` at the microlens focal plane.
     period : ``(n_y, n_x)`` in pixels.
-    lenslet_centre_px : pixel of the period cell centred under the origin lenslet.
+    lenslet_centre_px : pixel of the period cell nearest the origin lenslet's axis (on it for odd
+        periods); the axis itself is :attr:`lenslet_axis_px`.
     oversampling : field samples per pixel and axis.
     grid : ``"square"`` or ``"hex"``.
     computed_classes : classes that were simulated (the rest were mirrored / copied).
@@ -92,6 +94,11 @@ class SimulatedPSF:
     grid: str
     computed_classes: int
     optics: OpticsParams = field(repr=False)
+
+    @property
+    def lenslet_axis_px(self) -> tuple[float, float]:
+        """The origin lenslet's axis in the period cell, ``((n_y − 1)/2, (n_x − 1)/2)`` pixels."""
+        return ((self.period[0] - 1) / 2.0, (self.period[1] - 1) / 2.0)
 
     @property
     def kernel_shape(self) -> tuple[int, int]:
@@ -254,7 +261,7 @@ def _class_patterns(
             n_y_s, n_x_s, dy / q, dx / q, distance_um=physics.microlens_distance_um,
             wavelength_um=physics.wavelength_um, dtype=dtype, device=device)
     transfer = transfer_cache[key]
-    c_y, c_x = optics.lenslet_centre_px
+    c_y, c_x = optics.lenslet_axis_px
     origin = (c_y * dy, c_x * dx)
     chunk = max(1, max_chunk_elements // (n_y_s * n_x_s))
     out = []
@@ -378,7 +385,7 @@ def simulate_psf(
         group = symmetry_group(period, optics.grid, square_pixels=math.isclose(dy, dx, rel_tol=1e-12))
     else:
         group = [ClassOp()]
-    orbits = class_orbits(period, centre, group)
+    orbits = class_orbits(period, optics.lenslet_axis_px, group)
     reps = list(orbits)
     guard = (math.ceil(_guard_um(nominal) / dy) + 1, math.ceil(_guard_um(nominal) / dx) + 1)
     transfer_cache: dict = {}

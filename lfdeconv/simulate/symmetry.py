@@ -1,13 +1,14 @@
 """Symmetries of the lenslet lattice that map voxel classes onto each other.
 
-Around the origin lenslet (centred on pixel ``(c_y, c_x) = (n_y // 2, n_x // 2)``) the lattice
-is mirror-symmetric in rows and columns. A square lattice with ``n_y = n_x`` is also symmetric
+Around the origin lenslet's axis ``(c_y, c_x) = ((n_y − 1)/2, (n_x − 1)/2)`` (pixel units; a pixel
+centre for odd periods, a pixel edge for even ones) the lattice is mirror-symmetric in rows and
+columns. A square lattice with ``n_y = n_x`` is also symmetric
 under transposition. A hexagonal lattice whose period rectangle has even ``n_y`` and ``n_x`` is
 invariant under the half-period shift ``(n_y / 2, n_x / 2)``. The NIP field is radially symmetric
 and free-space propagation is isotropic, so each symmetry maps the sensor pattern of one class to
 that of another:
 
-* row mirror ``a → (2·c_y − a) mod n_y``: kernel flipped along its rows;
+* row mirror ``a → (2·c_y − a) mod n_y = (n_y − 1 − a) mod n_y``: kernel flipped along its rows;
 * column mirror ``b → (2·c_x − b) mod n_x``: kernel flipped along its columns;
 * transposition ``(a, b) → (b, a)``: kernel transposed;
 * half-period shift (hexagonal): kernel unchanged.
@@ -32,17 +33,26 @@ class ClassOp:
     shift_half: bool = False
 
 
+def _doubled(centre: tuple[float, float]) -> tuple[int, int]:
+    """``2·centre`` as integers; the mirror axis must lie on a pixel centre or a pixel edge."""
+    doubled = tuple(int(round(2 * c)) for c in centre)
+    if any(abs(2 * c - d) > 1e-9 for c, d in zip(centre, doubled)):
+        raise ValueError(f"centre: {centre} is not on a pixel centre or pixel edge")
+    return doubled  # type: ignore[return-value]
+
+
 def apply_to_class(op: ClassOp, cls: tuple[int, int], period: tuple[int, int],
-                   centre: tuple[int, int]) -> tuple[int, int]:
-    """Image of class ``cls = (a, b)`` under ``op``."""
+                   centre: tuple[float, float]) -> tuple[int, int]:
+    """Image of class ``cls = (a, b)`` under ``op`` (mirrors about the axis ``centre``, pixels)."""
     n_y, n_x = period
+    two_c = _doubled(centre)
     a, b = cls
     if op.transpose:
         a, b = b, a
     if op.flip_rows:
-        a = (2 * centre[0] - a) % n_y
+        a = (two_c[0] - a) % n_y
     if op.flip_cols:
-        b = (2 * centre[1] - b) % n_x
+        b = (two_c[1] - b) % n_x
     if op.shift_half:
         a, b = (a + n_y // 2) % n_y, (b + n_x // 2) % n_x
     return (a, b)
@@ -65,7 +75,7 @@ def symmetry_group(period: tuple[int, int], grid: str, square_pixels: bool) -> l
             itertools.product(transposes, [False, True], [False, True], shifts)]
 
 
-def class_orbits(period: tuple[int, int], centre: tuple[int, int],
+def class_orbits(period: tuple[int, int], centre: tuple[float, float],
                  group: list[ClassOp]) -> dict[tuple[int, int], list[tuple[tuple[int, int], ClassOp]]]:
     """Representatives and how to reach every class from one.
 
