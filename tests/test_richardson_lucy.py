@@ -218,6 +218,19 @@ def test_background_is_modelled_not_subtracted(gen):
     assert float(P(vol).sum()) == pytest.approx(float(f.sum()), rel=1e-6)
 
 
+def test_sensitivity_follows_a_new_psf(gen):
+    """Hᵀ1 is cached per image shape; loading another PSF into the projector must not reuse it."""
+    P, _, f = problem(gen)
+    H2 = 3.0 * random_psf(tuple(P.H.shape), gen)
+    rl = RichardsonLucy(P, max_iter=5)
+    rl(f)
+    rl.projector.load_state_dict({"H": H2})
+    assert torch.equal(rl.sensitivity(tuple(f.shape)), LightFieldProjector(H2).sensitivity(tuple(f.shape)))
+    assert torch.allclose(rl(f), RichardsonLucy(LightFieldProjector(H2), max_iter=5)(f), rtol=1e-12, atol=0)
+    cached = rl.sensitivity(tuple(f.shape))
+    assert rl.sensitivity(tuple(f.shape)) is cached  # unchanged projector: the cache is used
+
+
 def test_custom_start_volume(gen):
     P, truth, f = problem(gen)
     rl = RichardsonLucy(P, max_iter=0)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple, Optional
 
@@ -128,18 +129,30 @@ class RichardsonLucy(nn.Module):
         self.accelerate = accelerate
         self.progress = progress
         self.clamp_negative = clamp_negative
-        self._sensitivity: dict[tuple[int, int], torch.Tensor] = {}
+        self._sensitivity: dict[tuple[int, int], tuple[tuple, torch.Tensor]] = {}  # shape -> (sources, Hᵀ1)
         self.history: RLHistory | None = None
 
     def sensitivity(self, image_shape: tuple[int, int]) -> torch.Tensor:
-        """``Hᵀ1`` for this image shape, ``(n_z, Y, X)``; computed once and cached."""
+        """``Hᵀ1`` for this image shape, ``(n_z, Y, X)``; computed once and cached.
+
+        The cache is recomputed when the projector's weights change (``.to()``, a loaded state
+        dict, an in-place edit of the weights).
+        """
         key = tuple(int(s) for s in image_shape)
-        cached = self._sensitivity.get(key)
-        if cached is None or cached.dtype != self.projector.dtype or cached.device != self.projector.device:
+        P = self.projector
+        # what the back projection reads: by identity (weak references, so no stale id can match
+        # and nothing is kept alive) and by in-place version
+        sources = [t for t in (P.H, getattr(P, "weight_back", None)) if t is not None]
+        entry = self._sensitivity.get(key)
+        current = entry is not None and len(entry[0]) == len(sources) and all(
+            ref() is t and version == t._version for (ref, version), t in zip(entry[0], sources)
+        )
+        if not current:
             with torch.no_grad():
-                cached = self.projector.sensitivity(key)
-            self._sensitivity[key] = cached
-        return cached
+                sens = P.sensitivity(key)
+            entry = (tuple((weakref.ref(t), t._version) for t in sources), sens)
+            self._sensitivity[key] = entry
+        return entry[1]
 
     def forward(self, image: torch.Tensor | np.ndarray, init: torch.Tensor | None = None, callback: Callback | None = None) -> torch.Tensor:
         """Reconstruct and return the volume; the history is kept in ``self.history``."""
