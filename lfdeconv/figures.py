@@ -44,6 +44,32 @@ def mips(volume: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return v.max(axis=0), v.max(axis=1), v.max(axis=2)
 
 
+def _depth_edges(depths: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(order sorting the planes by depth, plane boundaries in µm) for drawing planes at their true depths.
+
+    Each plane spans half-way to its neighbours, so uneven depths are drawn where they are.
+    """
+    d = np.asarray(depths, dtype=np.float64)
+    order = np.argsort(d, kind="stable")
+    d = d[order]
+    if d.size == 1:
+        return order, np.array([d[0] - 0.5, d[0] + 0.5])
+    mids = (d[1:] + d[:-1]) / 2
+    return order, np.concatenate([[d[0] - (mids[0] - d[0])], mids, [d[-1] + (d[-1] - mids[-1])]])
+
+
+def _widest_depth(H: np.ndarray) -> int:
+    """The depth whose class-summed kernel has the largest spread (RMS radius) about the kernel centre."""
+    n_t, n_s = H.shape[-2:]
+    r2 = (np.arange(n_t)[:, None] - n_t // 2) ** 2 + (np.arange(n_s)[None, :] - n_s // 2) ** 2
+    spread = []
+    for z in range(H.shape[0]):
+        w = np.abs(class_sum(H, z))
+        total = w.sum()
+        spread.append(float((w * r2).sum() / total) if total > 0 else -1.0)
+    return int(np.argmax(spread))
+
+
 def _kernel_extent(n_t: int, n_s: int) -> list[float]:
     """imshow extent putting tap (c_t, c_s) at offset 0 (pixels)."""
     c_t, c_s = n_t // 2, n_s // 2
@@ -80,7 +106,7 @@ def demo_figure(
     H, Ht : (n_z, n_y, n_x, n_t, n_s) PSF and transposed PSF.
     depths_um : depth of each plane (µm); voxel_um : lateral voxel size (dy, dx) in µm.
     image : optional (Y, X) light-field image. depth_index : depth of the PSF panels
-        (default: the deepest plane, where the PSF is widest).
+        (default: the plane where the class-summed PSF is widest).
     metrics : numbers to print in the title (e.g. PSNR, SSIM).
     convergence : a number per iteration (the relative change of the estimate, or the objective),
         plotted against the iteration (optional); ``convergence_label`` names it.
@@ -91,13 +117,13 @@ def demo_figure(
     n_z, Y, X = recon.shape
     dy, dx = voxel_um
     depths = [float(d) for d in depths_um]
-    z = int(np.argmax(np.abs(depths))) if depth_index is None else depth_index
+    z = _widest_depth(H) if depth_index is None else depth_index
     fig = _figure(13, 7.6)
     grid = fig.add_gridspec(3, 4, height_ratios=[3, 1.4, 3])
     vmax = float(max(recon.max(), truth.max() if truth is not None else 0.0)) or 1.0
     extent_xy = [-0.5 * dx, (X - 0.5) * dx, (Y - 0.5) * dy, -0.5 * dy]
-    z_lo, z_hi = min(depths), max(depths)
-    half = (z_hi - z_lo) / max(n_z - 1, 1) / 2 if n_z > 1 else 0.5
+    order, z_edges = _depth_edges(depths)
+    x_edges = (np.arange(X + 1) - 0.5) * dx
     panels = [("ground truth", truth), ("reconstruction", recon)] if truth is not None else [("reconstruction", recon)]
     for col, (name, vol) in enumerate(panels):
         xy, xz, _ = mips(vol)
@@ -107,9 +133,8 @@ def demo_figure(
         ax.set_xlabel("x (µm)")
         ax.set_ylabel("y (µm)")
         ax = fig.add_subplot(grid[1, col])
-        order = np.argsort(depths)
-        ax.imshow(xz[order], cmap="magma", vmin=0, vmax=vmax, aspect="auto",
-                  extent=[extent_xy[0], extent_xy[1], z_hi + half, z_lo - half])
+        ax.pcolormesh(x_edges, z_edges, xz[order], cmap="magma", vmin=0, vmax=vmax, rasterized=True)
+        ax.set_ylim(z_edges[-1], z_edges[0])
         ax.set_title(f"{name}: MIP along y", fontsize=9)
         ax.set_xlabel("x (µm)")
         ax.set_ylabel("z (µm)")
@@ -178,8 +203,8 @@ def psf_info_figure(
     sums = _np(class_sums)
     n_z, n_t, n_s = sums.shape
     picks = np.unique(np.linspace(0, n_z - 1, min(n_z, max_panels)).round().astype(int))
-    cols = min(4, len(picks))
-    rows = int(np.ceil(len(picks) / cols))
+    rows = int(np.ceil(len(picks) / 5))  # at most 5 a row, rows filled evenly (no needless empty slots)
+    cols = int(np.ceil(len(picks) / rows))
     fig = _figure(3.2 * cols, 3.0 * rows + 0.4)
     for i, z in enumerate(picks):
         ax = fig.add_subplot(rows, cols, i + 1)
@@ -206,19 +231,27 @@ def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: st
         xy, xz, yz = mips(a)
         dz = spacing[0] if spacing and len(spacing) == 3 else 1.0
         depths = getattr(info, "depths_um", None)
-        if depths and len(depths) == a.shape[0] and np.all(np.diff(depths) > 0):
-            z_ext = [depths[-1] + dz / 2, depths[0] - dz / 2]
+        if depths and len(depths) == a.shape[0] and len(set(depths)) == len(depths):
+            order, z_edges = _depth_edges(depths)  # the recorded depths, in depth order
+            z_unit = "µm"
         else:
-            z_ext = [a.shape[0] * dz, 0]
-        for i, (img, ext, lab) in enumerate((
-                (xy, [0, a.shape[2] * dx, a.shape[1] * dy, 0], ("x", "y")),
-                (xz, [0, a.shape[2] * dx, *z_ext], ("x", "z")),
-                (yz, [0, a.shape[1] * dy, *z_ext], ("y", "z")))):
+            order, z_edges = np.arange(a.shape[0]), np.arange(a.shape[0] + 1) * dz
+            z_unit = unit if spacing else "planes"
+        vmax = float(a.max()) if a.size else 1.0
+        for i, (img, lab) in enumerate(((xy, ("x", "y")), (xz, ("x", "z")), (yz, ("y", "z")))):
             ax = fig.add_subplot(1, 3, i + 1)
-            ax.imshow(img, cmap="magma", extent=ext, aspect="auto" if i else "equal")
+            if i == 0:
+                im = ax.imshow(img, cmap="magma", vmin=0 if a.min() >= 0 else None, vmax=vmax,
+                               extent=[0, a.shape[2] * dx, a.shape[1] * dy, 0])
+            else:
+                lateral = np.arange(img.shape[1] + 1) * (dx if lab[0] == "x" else dy)
+                ax.pcolormesh(lateral, z_edges, img[order], cmap="magma", vmin=im.norm.vmin, vmax=vmax,
+                              rasterized=True)
+                ax.set_ylim(z_edges[-1], z_edges[0])
             ax.set_title(f"MIP along {'zyx'[i]}", fontsize=9)
             ax.set_xlabel(f"{lab[0]} ({unit})")
-            ax.set_ylabel(f"{lab[1]} ({unit if lab[1] != 'z' or spacing else 'planes'})")
+            ax.set_ylabel(f"{lab[1]} ({z_unit if lab[1] == 'z' else unit})")
+        fig.colorbar(im, ax=fig.axes, label="value", shrink=0.8)
     else:
         img = a if a.ndim == 2 else a[0]
         fig = _figure(6, 5)

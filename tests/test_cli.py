@@ -304,6 +304,47 @@ def test_figures_without_truth_and_tradeoff(tmp_path, rng):
     np.testing.assert_allclose(figures.class_sum(H, 1), H[1].sum(axis=(0, 1)))
 
 
+@pytest.fixture
+def drawn(monkeypatch):
+    """The figures each drawing function saves, instead of the PNG files."""
+    from lfdeconv import figures
+
+    figs = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path, overwrite: figs.append(fig) or Path(path))
+    return figs
+
+
+def test_volume_figure_draws_planes_at_their_recorded_depths(tmp_path, rng, drawn):
+    from lfdeconv import figures
+    from lfdeconv.io import tiff_info, write_volume
+
+    vol = np.zeros((3, 8, 10), np.float32)
+    vol[0] = 5.0  # the plane recorded at +7.5 µm
+    p = write_volume(tmp_path / "v.tif", vol, voxel_um=(5.0, 0.5, 0.5), depths_um=[7.5, -5.0, 0.0])
+    figures.image_info_figure(vol, tmp_path / "v.png", info=tiff_info(p))
+    xz = drawn[0].axes[1]
+    assert xz.get_ylabel() == "z (µm)"
+    assert sorted(xz.get_ylim()) == pytest.approx([-7.5, 11.25])  # true depths, not plane numbers
+    mesh = xz.collections[0]
+    rows = np.asarray(mesh.get_array()).reshape(3, 10)
+    assert rows[-1].max() == 5.0 and rows[:-1].max() == 0.0  # the +7.5 µm plane drawn last (deepest)
+
+
+def test_psf_figures_leave_no_empty_slots_and_show_the_widest_depth(tmp_path, rng, drawn):
+    from lfdeconv import figures
+
+    for n_z in (5, 6):
+        figures.psf_info_figure(rng.random((n_z, 9, 9)), tmp_path / f"p{n_z}.png", depths_um=list(range(n_z)))
+        rows, cols = drawn[-1].axes[0].get_subplotspec().get_geometry()[:2]
+        assert rows * cols == n_z
+    H = np.zeros((3, 2, 2, 9, 9))
+    H[:, :, :, 4, 4] = 1.0
+    H[1, :, :, 0, :] = 0.5  # depth 1 (not the deepest) is the widest
+    figures.demo_figure(tmp_path / "d.png", None, rng.random((3, 6, 6)), H, lfdeconv.transpose_psf(H),
+                        depths_um=[-4.0, 1.0, 4.0], voxel_um=(0.5, 0.5))
+    assert any("z = +1.0 µm" in ax.get_title() for ax in drawn[-1].axes)
+
+
 def test_info_matlab_with_ca_index(tmp_path, rng, capsys):
     H = rng.random((2, 2, 2, 5, 5))
     p = tmp_path / "ca.mat"
