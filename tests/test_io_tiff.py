@@ -103,3 +103,26 @@ def test_rgb_image_is_refused(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such file"):
         read_image(tmp_path / "nope.tif")
+
+
+@pytest.mark.parametrize("unit, resolution, spacing, expected", [
+    ("nm", 1 / 100.0, 500.0, (0.5, 0.1, 0.1)),      # Fiji calibrated in nanometres
+    ("micron", 2.0, 2.0, (2.0, 0.5, 0.5)),
+    ("\\u00B5m", 4.0, 1.0, (1.0, 0.25, 0.25)),      # how ImageJ escapes µm in the description
+    ("pixel", 2.0, 1.0, None),                        # no physical calibration
+])
+def test_imagej_units_are_converted_to_micrometres(tmp_path, unit, resolution, spacing, expected):
+    p = tmp_path / "v.tif"
+    tifffile.imwrite(p, np.zeros((2, 4, 4), np.float32), imagej=True, resolution=(resolution, resolution),
+                     metadata={"axes": "ZYX", "unit": unit, "spacing": spacing})
+    info = tiff_info(p)
+    if expected is None:
+        assert info.spacing_um is None
+    else:
+        assert info.spacing_um == pytest.approx(expected) and info.unit == "um"
+
+
+def test_tiff_resolution_in_inches_is_converted(tmp_path):
+    p = tmp_path / "i.tif"
+    tifffile.imwrite(p, np.zeros((4, 4), np.uint16), resolution=(100.0, 50.0), resolutionunit="INCH")
+    assert tiff_info(p).spacing_um == pytest.approx((508.0, 254.0))  # (dy, dx): 25400 µm / pixels per inch

@@ -33,7 +33,8 @@ class TiffInfo:
     ----------
     shape, dtype : the first series' shape and sample type.
     axes : tifffile's axes letters for the series, for example ``"ZYX"``, ``"TYX"``, ``"YX"``.
-    spacing_um : (dy, dx) or (dz, dy, dx) in micrometres where the file records a calibration.
+    spacing_um : (dy, dx) or (dz, dy, dx) in micrometres where the file records a calibration in a
+        length unit (nm, mm, inch, ... are converted); None otherwise.
     depths_um : the depths of the planes of a volume written by lfdeconv, else None.
     metadata : lfdeconv's own metadata entry (a dict), empty when absent.
     imagej : whether the file is an ImageJ hyperstack.
@@ -44,7 +45,7 @@ class TiffInfo:
     axes: str
     spacing_um: tuple[float, ...] | None = None
     depths_um: tuple[float, ...] | None = None
-    unit: str | None = None
+    unit: str | None = None  # "um" when spacing_um is set (converted), else the file's own unit
     metadata: dict = field(default_factory=dict)
     imagej: bool = False
 
@@ -147,7 +148,14 @@ def _lfdeconv_meta(tif: tifffile.TiffFile) -> dict:
     return {}
 
 
+#: micrometres per unit, for the length units ImageJ and TIFF resolution tags use
+_MICROMETRES = {"um": 1.0, "\u00b5m": 1.0, "\u03bcm": 1.0, "\\u00b5m": 1.0, "micron": 1.0, "microns": 1.0,
+                "micrometer": 1.0, "micrometre": 1.0, "nm": 1e-3, "nanometer": 1e-3, "mm": 1e3, "cm": 1e4,
+                "m": 1e6, "inch": 25400.0}
+
+
 def _spacing(tif: tifffile.TiffFile, ndim_lateral_plus: int) -> tuple[tuple[float, ...] | None, str | None]:
+    """The calibration in micrometres and the file's unit; (None, unit) when it has none in a length unit."""
     page = tif.pages[0]
     ij = tif.imagej_metadata or {}
     unit = ij.get("unit")
@@ -155,13 +163,20 @@ def _spacing(tif: tifffile.TiffFile, ndim_lateral_plus: int) -> tuple[tuple[floa
         rx, ry = page.resolution
     except Exception:
         return None, unit
-    if not rx or not ry or (rx == 1 and ry == 1 and unit is None):
+    if not rx or not ry:
         return None, unit
-    dy, dx = 1.0 / ry, 1.0 / rx
+    if unit is not None:
+        scale = _MICROMETRES.get(str(unit).strip().lower())
+    else:  # no ImageJ unit: the TIFF resolution unit (pixels per inch or per centimetre), else uncalibrated
+        res_unit = int(getattr(page, "resolutionunit", 1) or 1)
+        scale = {2: 25400.0, 3: 1e4}.get(res_unit)
+    if scale is None:  # "pixel", an unknown unit, or no unit at all: no physical calibration
+        return None, unit
+    dy, dx = scale / ry, scale / rx
     if ndim_lateral_plus == 3:
-        dz = float(ij.get("spacing", 1.0))
-        return (dz, dy, dx), unit
-    return (dy, dx), unit
+        dz = float(ij.get("spacing", 1.0)) * scale
+        return (dz, dy, dx), "um"
+    return (dy, dx), "um"
 
 
 def tiff_info(path: PathLike) -> TiffInfo:
