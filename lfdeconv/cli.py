@@ -193,7 +193,9 @@ def _image_report(path: Path) -> tuple[str, Any]:
     with open_tiff(path) as tif:
         data = tif.series[0].asarray()
     kind = {"ZYX": "volume", "TYX": "time series of images", "YX": "image"}.get(info.axes, "stack")
-    if info.axes not in ("ZYX", "TYX", "YX") and data.ndim == 3:
+    if "S" in info.axes:
+        kind = "RGB / multi-sample image (not usable as light-field data: save a single channel)"
+    elif info.axes not in ("ZYX", "TYX", "YX") and data.ndim == 3:
         kind = "3-D stack (read as frames TYX when used as data)"
     lines = [f"file:    {path} (TIFF{', ImageJ' if info.imagej else ''})",
              f"holds:   {kind}",
@@ -215,6 +217,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     from .io import psf_format
 
     path = Path(args.file)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder; give a PSF, image or volume file")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()

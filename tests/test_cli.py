@@ -141,6 +141,15 @@ def test_transpose_refuses_a_bad_output_before_any_work(tmp_path, psf_file, caps
     assert not list(tmp_path.glob("ht*"))
 
 
+def test_info_on_a_folder_and_an_rgb_image(tmp_path, capsys):
+    assert main(["info", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    tifffile.imwrite(tmp_path / "rgb.tif", np.zeros((8, 8, 3), np.uint8))
+    assert main(["info", str(tmp_path / "rgb.tif")]) == 0
+    out = capsys.readouterr().out
+    assert "RGB" in out and "read as frames" not in out  # read_image refuses it, so info must not promise frames
+
+
 def test_bad_files_give_messages_and_debug_gives_tracebacks(tmp_path, capsys):
     noh = tmp_path / "noh.mat"
     scipy.io.savemat(noh, {"PSF": np.zeros((5, 5))})

@@ -438,7 +438,8 @@ def _open_tiff(path: Path, kind: str | None, mmap: bool) -> PsfFile:
     if not meta:
         if kind is None:
             raise FormatError(f"{path}: this TIFF does not record a PSF layout (no lfdeconv metadata), so it is unknown "
-                              "whether it holds H or Ht; write it with lfdeconv or state the kind")
+                              "whether it holds H or Ht; write it with lfdeconv.io.write_psf (or read it in Python with "
+                              "open_psf(path, kind='H'))")
         meta = {"kind": kind}
     elif kind is not None and meta.get("kind") != kind:
         raise FormatError(f"{path}: the file holds {meta.get('kind')}, not {kind}")
