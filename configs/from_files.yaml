@@ -9,7 +9,7 @@ psf:
   transpose: exact
 scene:
   depths_um: null                   # all depths the PSF file records
-  roi: null                         # e.g. [0, 63, 0, 63]; y0 and x0 multiples of the lenslet period
+  roi: null                         # e.g. [3, 60, 5, 50], [y0, y1, x0, x1]: any start, the classes are rolled
   background: 2.0
 reconstruction:
   method: rl_accelerated
