@@ -221,11 +221,10 @@ def transpose_psf_by_depth(H: ArrayLike, mode: TransposeMode = "exact") -> Itera
     a PSF larger than memory: peak memory is one input and one output depth. Each ``Ht[z]`` has
     shape ``(n_y, n_x, n_t | 1, n_s | 1)`` in exact mode.
     """
-    index = transpose_index(H.shape, mode)
+    index = transpose_index(H.shape, mode)  # errors now, not at the first next()
     _check_mode(mode, H)
     offsets = index.offsets()
-    for z in range(index.in_shape.n_z):
-        yield z, _transpose_depth(H[z], index, offsets, None)
+    return ((z, _transpose_depth(H[z], index, offsets, None)) for z in range(index.in_shape.n_z))
 
 
 def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | None = None) -> ArrayLike:

@@ -163,6 +163,11 @@ class LightFieldProjector(nn.Module):
                 f"{kind} has dtype {x.dtype} but the projector is {self.dtype}; "
                 f"call projector.to({x.dtype}) or convert the {kind}"
             )
+        if x.device != self.device:
+            raise ValueError(
+                f"{kind} is on {x.device} but the projector is on {self.device}; "
+                f"call projector.to({str(x.device)!r}) or move the {kind} with .to({str(self.device)!r})"
+            )
         if kind == "volume":
             if x.ndim not in (3, 4):
                 raise ValueError(f"volume must be (n_z, Y, X) or (B, n_z, Y, X); got {x.ndim}-D shape {tuple(x.shape)}")

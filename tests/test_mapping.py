@@ -236,3 +236,8 @@ def test_non_contiguous_inputs_and_outputs(rng):
     out = np.asfortranarray(np.zeros_like(H))
     transpose_psf(H, out=out)
     np.testing.assert_array_equal(out, expected)
+
+
+def test_by_depth_checks_its_arguments_at_once():
+    with pytest.raises(ValueError, match="mode must be one of"):
+        transpose_psf_by_depth(np.zeros((1, 3, 3, 5, 5)), mode="fast")  # no iteration needed

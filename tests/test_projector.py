@@ -192,6 +192,8 @@ def test_bad_input_errors(gen):
         P(torch.zeros((2, 6, 6), dtype=torch.float32))
     with pytest.raises(ValueError, match="must be 5-D"):
         LightFieldProjector(torch.zeros((3, 3, 5, 5)))
+    with pytest.raises(ValueError, match="is on meta but the projector is on cpu"):
+        P(torch.zeros((2, 6, 6), dtype=torch.float64, device="meta"))
     bad = H.clone()
     bad[0, 0, 0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):

@@ -235,3 +235,9 @@ def test_custom_start_volume(gen):
     P, truth, f = problem(gen)
     rl = RichardsonLucy(P, max_iter=0)
     assert torch.equal(rl(f, init=truth), truth)
+
+
+def test_psf_that_requires_grad_is_flagged(gen):
+    H = random_psf((1, 3, 3, 5, 5), gen).requires_grad_(True)
+    with pytest.warns(UserWarning, match="detached PSF"):
+        RichardsonLucy(LightFieldProjector(H), max_iter=1)

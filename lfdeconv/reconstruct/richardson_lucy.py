@@ -118,6 +118,13 @@ class RichardsonLucy(nn.Module):
             raise TypeError(f"projector must be a LightFieldProjector, got {type(projector).__name__}")
         if projector.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"the projector is {projector.dtype}; RL computes in float32 or float64: call projector.to(torch.float32)")
+        if projector.psf_requires_grad:
+            warnings.warn(
+                "the projector's PSF requires grad, so its transpose and weights are rebuilt on every "
+                "projection; for Richardson–Lucy build it from a detached PSF: LightFieldProjector(H.detach())",
+                UserWarning,
+                stacklevel=2,
+            )
         if max_iter < 0:
             raise ValueError(f"max_iter must be ≥ 0, got {max_iter}")
         if rel_tol is not None and rel_tol < 0:
