@@ -46,6 +46,8 @@ def test_no_nan_or_inf_after_1000_iterations(dtype, accelerate, gen):
     P, _, f = problem(gen, dtype=dtype, shape=(2, 3, 3, 7, 7), image=(9, 9), photons=20.0)
     vol = RichardsonLucy(P, max_iter=1000, accelerate=accelerate)(f)
     assert bool(torch.isfinite(vol).all()) and bool((vol >= 0).all())
+    # dark voxels decay geometrically; they must be set to 0 before they turn subnormal (slow)
+    assert not bool(((vol > 0) & (vol < torch.finfo(dtype).tiny)).any())
     assert vol.dtype == dtype
 
 
@@ -241,3 +243,15 @@ def test_psf_that_requires_grad_is_flagged(gen):
     H = random_psf((1, 3, 3, 5, 5), gen).requires_grad_(True)
     with pytest.warns(UserWarning, match="detached PSF"):
         RichardsonLucy(LightFieldProjector(H), max_iter=1)
+
+
+def test_decaying_voxels_are_set_to_zero_before_they_turn_subnormal(gen):
+    """Data below the background: every voxel halves each iteration and would pass through the
+    subnormal range (about iterations 115–140 in float32), where CPU arithmetic is ~20× slower."""
+    H = random_psf((1, 3, 3, 5, 5), gen, torch.float32)
+    P = LightFieldProjector(H, background=2.0)
+    f = torch.ones((9, 9))
+    tiny = torch.finfo(torch.float32).tiny
+    seen_subnormal = []
+    RichardsonLucy(P, max_iter=160)(f, callback=lambda k, v, s: seen_subnormal.append(bool(((v > 0) & (v < tiny)).any())))
+    assert not any(seen_subnormal)

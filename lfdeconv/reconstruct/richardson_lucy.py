@@ -194,9 +194,11 @@ class RichardsonLucy(nn.Module):
         # Exact power-of-two scaling of data and background to order 1.
         scale = torch.tensor([_power_of_two_scale(f[b]) for b in range(B)], dtype=P.dtype, device=P.device).view(B, 1, 1)
         f_n = f / scale
+        f_n.masked_fill_(f_n < torch.finfo(P.dtype).tiny, 0)  # below 1e-38 of the peak: no subnormal data
         background = P.background
         b_n = None if background is None else background / scale
         eps = torch.finfo(P.dtype).eps
+        tiny = torch.finfo(P.dtype).tiny
         guard = (eps * f_n.amax(dim=(-2, -1), keepdim=True)).clamp(min=torch.finfo(P.dtype).tiny)
 
         g = self._initial_volume(init, f_n, b_n, sens, seen, B, batched, scale)
@@ -232,7 +234,9 @@ class RichardsonLucy(nn.Module):
                 hist.nll.append(nll_of(mu))
                 ratio = f_n / torch.maximum(mu, guard)
                 g_new = y * P.backproject(ratio) * inv_sens
-                g_new.clamp_(min=0)
+                # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
+                # the subnormal range in long runs, where CPU arithmetic is ~20× slower.
+                g_new.masked_fill_(g_new < tiny, 0)
                 if self.accelerate:
                     step_prev2, step_prev = step_prev, g_new - y
                 diff = torch.linalg.vector_norm((g_new - g).double().flatten(1), dim=1)
