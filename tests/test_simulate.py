@@ -267,6 +267,54 @@ def test_symmetry_shortcut_equals_direct_computation(preset):
     assert torch.allclose(fast.H, direct.H, rtol=0, atol=1e-11 * scale)
 
 
+def test_shared_axis_fft_equals_plain_2d_fft(small, monkeypatch):
+    """The square-grid path that shares one FFT axis between classes gives the plain path's H."""
+    from lfdeconv.simulate import psf as psf_module
+
+    depths = [-5.0, 0.0, 4.0]
+    fast = simulate_psf(small, depths, support_threshold=1e-2)
+    monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", False)
+    plain = simulate_psf(small, depths, support_threshold=1e-2)
+    assert fast.supports == plain.supports
+    assert torch.allclose(fast.H, plain.H, rtol=0, atol=1e-13 * float(plain.H.max()))
+    # Both groupings (shared along rows and along columns), class order kept.
+    physics = psf_module._Physics(small, None, torch.float64, None)
+    for classes in ([(0, 0), (0, 3), (0, 5), (2, 3)], [(0, 1), (3, 1), (5, 1), (4, 6)]):
+        args = (physics, small, 2.0, classes, (9, 11), 3, torch.float64, None)
+        monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", True)
+        a = psf_module._class_patterns(*args, {}, 1 << 22)
+        monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", False)
+        b = psf_module._class_patterns(*args, {}, 1 << 22)
+        assert a.shape == b.shape == (4, 19, 23)
+        assert torch.allclose(a, b, rtol=0, atol=1e-13 * float(b.max()))
+
+
+@pytest.mark.parametrize("q", [1, 2, 3, 4])
+def test_pixel_integration_matches_explicit_euler_maclaurin(q):
+    """pixel_intensity against a loop over pixels: midpoint sum + δ²/24·[f'] at each edge."""
+    from lfdeconv.simulate.propagate import pixel_intensity
+
+    gen = torch.Generator().manual_seed(q)
+    p_y, p_x = 3, 4
+    field = torch.complex(torch.randn(2, p_y * q, p_x * q, generator=gen, dtype=torch.float64),
+                          torch.randn(2, p_y * q, p_x * q, generator=gen, dtype=torch.float64))
+    intensity = (field.abs() ** 2).numpy()
+    padded = np.pad(intensity, ((0, 0), (1, 1), (1, 1)))        # zero beyond the array
+    expected = np.zeros((2, p_y, p_x))
+    for b in range(2):
+        for i in range(p_y):
+            for j in range(p_x):
+                r0, r1, c0, c1 = i * q + 1, (i + 1) * q + 1, j * q + 1, (j + 1) * q + 1   # in padded
+                block = padded[b, r0:r1, c0:c1]
+                dy = (padded[b, r1, c0:c1] - padded[b, r1 - 1, c0:c1]) - (padded[b, r0, c0:c1] - padded[b, r0 - 1, c0:c1])
+                dx = (padded[b, r0:r1, c1] - padded[b, r0:r1, c1 - 1]) - (padded[b, r0:r1, c0] - padded[b, r0:r1, c0 - 1])
+                expected[b, i, j] = block.sum() + dy.sum() / 24 + dx.sum() / 24
+    got = pixel_intensity(field, q, 0.7)
+    assert np.allclose(got.numpy(), 0.7 * expected, rtol=1e-13, atol=0)
+    plain = pixel_intensity(field, q, 0.7, corrected=False)
+    assert np.allclose(plain.numpy(), 0.7 * intensity.reshape(2, p_y, q, p_x, q).sum(axis=(2, 4)), rtol=1e-13)
+
+
 def test_supports_are_per_depth_centred_and_zero_padded(small):
     depths = [8.0, 0.0, -3.0]
     psf = simulate_psf(small, depths, support_threshold=1e-2)
@@ -318,7 +366,8 @@ def test_gradients_flow_to_optical_parameters(small):
     def loss(**overrides):
         return (simulate_psf(small, depths, kernel_shape=(21, 21), overrides=overrides).H * weights).sum()
 
-    for name, value, step in (("defocus_offset_um", 0.3, 1e-4), ("na", 0.48, 1e-5), ("pitch_um", 45.6, 1e-4)):
+    for name, value, step in (("defocus_offset_um", 0.3, 1e-4), ("na", 0.48, 1e-5), ("pitch_um", 45.6, 1e-4),
+                              ("microlens_distance_um", 905.0, 1e-2)):
         x = torch.tensor(value, dtype=torch.float64, requires_grad=True)
         (grad,) = torch.autograd.grad(loss(**{name: x}), x)
         numeric = (loss(**{name: torch.tensor(value + step, dtype=torch.float64)})

@@ -70,18 +70,23 @@ def pixel_intensity(field: torch.Tensor, oversampling: int, sample_area_um2: Sca
     """
     q = int(oversampling)
     *lead, n_y, n_x = field.shape
-    intensity = field.real.square() + field.imag.square()
-    pixels = intensity.reshape(*lead, n_y // q, q, n_x // q, q).sum(dim=(-3, -1))
+    p_y, p_x = n_y // q, n_x // q
+    intensity = field.real.square().addcmul_(field.imag, field.imag)
+    by_rows = intensity.reshape(*lead, p_y, q, n_x)
+    rows = by_rows.sum(dim=-2)                             # (..., P_y, N_x): over each pixel's sample rows
+    cells = rows.reshape(*lead, p_y, p_x, q)
+    pixels = cells.sum(dim=-1)
     if corrected:
-        # Along y: first differences across each pixel's lower and upper edge, summed over its columns.
-        cols = intensity.reshape(*lead, n_y, n_x // q, q).sum(dim=-1)            # (..., N_y, P_x)
-        padded = F.pad(cols, (0, 0, 1, 1))
-        diff = padded[..., 1:, :] - padded[..., :-1, :]                          # (..., N_y + 1, P_x)
-        upper = diff[..., q::q, :]                                               # I[Pq+q] − I[Pq+q−1]
-        lower = diff[..., 0:-1:q, :]                                             # I[Pq] − I[Pq−1]
+        # Along y: first differences across each pixel's upper and lower edge, from the pixel's first
+        # and last sample rows (summed over its columns) and its neighbours' (zero beyond the array).
+        first = by_rows[..., 0, :].reshape(*lead, p_y, p_x, q).sum(dim=-1)
+        last = by_rows[..., q - 1, :].reshape(*lead, p_y, p_x, q).sum(dim=-1)
+        upper = F.pad(first[..., 1:, :], (0, 0, 0, 1)) - last                     # I[Pq+q] − I[Pq+q−1]
+        lower = first - F.pad(last[..., :-1, :], (0, 0, 1, 0))                   # I[Pq] − I[Pq−1]
         pixels = pixels + (upper - lower) / 24.0
-        rows = intensity.reshape(*lead, n_y // q, q, n_x).sum(dim=-2)             # (..., P_y, N_x)
-        padded = F.pad(rows, (1, 1))
-        diff = padded[..., 1:] - padded[..., :-1]
-        pixels = pixels + (diff[..., q::q] - diff[..., 0:-1:q]) / 24.0
+        # Along x: the same with the first and last sample columns (summed over the pixel's rows).
+        first, last = cells[..., 0], cells[..., q - 1]
+        upper = F.pad(first[..., 1:], (0, 1)) - last
+        lower = first - F.pad(last[..., :-1], (1, 0))
+        pixels = pixels + (upper - lower) / 24.0
     return pixels * sample_area_um2

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 
 from .debye import collected_fraction, native_image_field
 from .microlens import (
+    _nearest_offset,
     lenslet_circumradius_um,
     lenslet_half_extent_um,
     microlens_transmittance,
@@ -264,6 +265,10 @@ def _class_patterns(
     c_y, c_x = optics.lenslet_axis_px
     origin = (c_y * dy, c_x * dx)
     chunk = max(1, max_chunk_elements // (n_y_s * n_x_s))
+    area = (dy / q) * (dx / q)
+    if optics.grid == "square" and _FACTORIZE_SQUARE:
+        return _square_class_patterns(physics, nip, classes, y_rel, x_rel, dy, dx, origin, transfer,
+                                      q, area, chunk)
     out = []
     for start in range(0, len(classes), chunk):
         batch = classes[start:start + chunk]
@@ -282,8 +287,68 @@ def _class_patterns(
                 wavelength_um=physics.wavelength_um, grid=optics.grid, origin_um=origin)
         sensor = propagate(behind, transfer)
         del behind
-        out.append(pixel_intensity(sensor, q, (dy / q) * (dx / q)))
+        out.append(pixel_intensity(sensor, q, area))
     return torch.cat(out, dim=0)
+
+
+#: Square grids: share the FFT along one axis between the classes that have the same lenslet
+#: factor along it (tests switch this off to compare with the plain 2-D FFT of the product).
+_FACTORIZE_SQUARE = True
+
+
+def _square_class_patterns(physics: _Physics, nip: torch.Tensor, classes: Sequence[tuple[int, int]],
+                           y_rel: torch.Tensor, x_rel: torch.Tensor, dy: float, dx: float,
+                           origin: tuple[float, float], transfer: torch.Tensor, q: int, area: float,
+                           chunk: int) -> torch.Tensor:
+    """:func:`_class_patterns` for a square grid, whose transmittance is ``t_a(y)·t_b(x)``.
+
+    ``fft2(U·t_a⊗t_b) = fft_y(t_a · fft_x(U·t_b))``: the FFT along x depends on the class column
+    ``b`` only, so it is done once per distinct ``b`` (or along y once per ``a``, whichever has fewer
+    distinct values) and shared by that column's classes. The shared half-transform is stored
+    transposed so that every per-class FFT runs along contiguous memory. Same result as the 2-D FFT
+    of the product to rounding (tested).
+    """
+    rows_first = len({c[0] for c in classes}) < len({c[1] for c in classes})
+    # "shared": the axis transformed once per group; "own": the axis transformed per class.
+    if rows_first:        # share along y (groups of equal a), per-class factor along x
+        field, shared_rel, own_rel, shared_step, own_step = nip.transpose(0, 1), y_rel, x_rel, dy, dx
+        shared_origin, own_origin, tf = origin[0], origin[1], transfer.transpose(0, 1)
+    else:                 # share along x (groups of equal b), per-class factor along y
+        field, shared_rel, own_rel, shared_step, own_step = nip, x_rel, y_rel, dx, dy
+        shared_origin, own_origin, tf = origin[1], origin[0], transfer
+    shared_key, own_key = (0, 1) if rows_first else (1, 0)
+    tf_t = tf.transpose(0, 1).contiguous()          # (N_shared, N_own), matches the transposed spectra
+    groups: dict[int, list[int]] = {}
+    for index, cls in enumerate(classes):
+        groups.setdefault(cls[shared_key], []).append(index)
+    scale = (-math.pi) / (physics.wavelength_um * physics.f_microlens_um)
+
+    def factor(index: Sequence[int], rel: torch.Tensor, step: float, centre: float) -> torch.Tensor:
+        pos = torch.as_tensor(list(index), dtype=rel.dtype, device=rel.device)[:, None] * step + rel[None, :]
+        d = _nearest_offset(pos, centre, physics.pitch_um)
+        phase = scale * d * d
+        return torch.polar(torch.ones_like(phase), phase)
+
+    results: list[torch.Tensor | None] = [None] * len(classes)
+    for value, members in groups.items():
+        t_shared = factor([value], shared_rel, shared_step, shared_origin)[0]
+        # (N_own, N_shared) -> transposed, contiguous (N_shared, N_own)
+        half_t = torch.fft.fft(field * t_shared, dim=-1).transpose(0, 1).contiguous()
+        for start in range(0, len(members), chunk):
+            batch = members[start:start + chunk]
+            t_own = factor([classes[i][own_key] for i in batch], own_rel, own_step, own_origin)
+            spectrum_t = torch.fft.fft(half_t[None] * t_own[:, None, :], dim=-1)
+            spectrum_t = spectrum_t * tf_t if tf_t.requires_grad else spectrum_t.mul_(tf_t)
+            sensor_t = torch.fft.ifft2(spectrum_t)             # (B, N_shared, N_own)
+            del spectrum_t
+            if rows_first:     # sensor_t is (B, N_y, N_x)
+                pixels = pixel_intensity(sensor_t, q, area)
+            else:              # sensor_t is (B, N_x, N_y)
+                pixels = pixel_intensity(sensor_t, q, area).transpose(-2, -1)
+            del sensor_t
+            for i, index in enumerate(batch):
+                results[index] = pixels[i]
+    return torch.stack(results, dim=0)  # type: ignore[arg-type]
 
 
 def _support(patterns: torch.Tensor, threshold: float) -> tuple[int, int]:
