@@ -15,7 +15,14 @@ from typing import Any, Mapping, Sequence, Union
 
 import torch
 
-from .simulate import DIFFERENTIABLE_PARAMETERS, OpticsParams, SimulatedPSF, load_optics, simulate_psf
+from .simulate import (
+    DIFFERENTIABLE_PARAMETERS,
+    OpticsParams,
+    SimulatedPSF,
+    load_optics,
+    required_oversampling,
+    simulate_psf,
+)
 
 __all__ = ["FitResult", "fit_psf"]
 
@@ -78,7 +85,9 @@ def fit_psf(
     max_evaluations : bound on simulations per outer iteration.
     fit_scale : also fit one intensity scale in closed form (for PSFs in arbitrary units).
     tolerance : stop when the loss changes by less than this between outer iterations.
-    oversampling : passed to :func:`simulate_psf`.
+    oversampling : passed to :func:`simulate_psf`; ``None`` fixes the default sampling of ``params0``
+        for the whole fit (re-choosing it per evaluation as NA, M, λ or f move would make the loss
+        jump where the sample count changes).
     dtype : computation dtype.
 
     Returns
@@ -101,6 +110,8 @@ def fit_psf(
     unknown = [n for n in names if n not in DIFFERENTIABLE_PARAMETERS]
     if unknown or not names:
         raise ValueError(f"fit: {unknown or names} must be a non-empty subset of {list(DIFFERENTIABLE_PARAMETERS)}")
+    if oversampling is None:
+        oversampling = required_oversampling(optics)
     start = {n: float(optics.sensor_distance_um if n == "microlens_distance_um" else getattr(optics, n)) for n in names}
     scales = {n: _natural_scale(n, optics) for n in names}
     unit = torch.zeros(len(names), dtype=dtype, requires_grad=True)

@@ -30,3 +30,22 @@ def test_fit_rejects_unknown_parameter_and_wrong_period():
         fit_psf(measured, optics, [0.0], fit=("colour",))
     with pytest.raises(ValueError, match="period"):
         fit_psf(torch.zeros(1, 5, 5, 5, 5), optics, [0.0])
+
+
+def test_fit_keeps_one_sampling_for_every_evaluation(monkeypatch):
+    """With oversampling=None the fit pins the start's default sampling: the loss has no jumps."""
+    import lfdeconv.calibrate as calibrate
+    from lfdeconv.simulate import required_oversampling
+
+    optics = load_optics("small")
+    measured = simulate_psf(optics.replace(na=0.47), [2.0], kernel_shape=(11, 11))
+    seen = []
+    real = calibrate.simulate_psf
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("oversampling"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(calibrate, "simulate_psf", spy)
+    calibrate.fit_psf(measured, optics, fit=("na",), steps=1, max_evaluations=4)
+    assert len(seen) >= 2 and set(seen) == {required_oversampling(optics)}
