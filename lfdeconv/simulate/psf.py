@@ -267,8 +267,10 @@ def _class_patterns(
     chunk = max(1, max_chunk_elements // (n_y_s * n_x_s))
     area = (dy / q) * (dx / q)
     if optics.grid == "square" and _FACTORIZE_SQUARE:
+        if (key, "T") not in transfer_cache:
+            transfer_cache[key, "T"] = transfer.transpose(0, 1).contiguous()
         return _square_class_patterns(physics, nip, classes, y_rel, x_rel, dy, dx, origin, transfer,
-                                      q, area, chunk)
+                                      transfer_cache[key, "T"], q, area, chunk)
     out = []
     for start in range(0, len(classes), chunk):
         batch = classes[start:start + chunk]
@@ -298,8 +300,8 @@ _FACTORIZE_SQUARE = True
 
 def _square_class_patterns(physics: _Physics, nip: torch.Tensor, classes: Sequence[tuple[int, int]],
                            y_rel: torch.Tensor, x_rel: torch.Tensor, dy: float, dx: float,
-                           origin: tuple[float, float], transfer: torch.Tensor, q: int, area: float,
-                           chunk: int) -> torch.Tensor:
+                           origin: tuple[float, float], transfer: torch.Tensor, transfer_t: torch.Tensor,
+                           q: int, area: float, chunk: int) -> torch.Tensor:
     """:func:`_class_patterns` for a square grid, whose transmittance is ``t_a(y)·t_b(x)``.
 
     ``fft2(U·t_a⊗t_b) = fft_y(t_a · fft_x(U·t_b))``: the FFT along x depends on the class column
@@ -312,12 +314,12 @@ def _square_class_patterns(physics: _Physics, nip: torch.Tensor, classes: Sequen
     # "shared": the axis transformed once per group; "own": the axis transformed per class.
     if rows_first:        # share along y (groups of equal a), per-class factor along x
         field, shared_rel, own_rel, shared_step, own_step = nip.transpose(0, 1), y_rel, x_rel, dy, dx
-        shared_origin, own_origin, tf = origin[0], origin[1], transfer.transpose(0, 1)
+        shared_origin, own_origin, tf_t = origin[0], origin[1], transfer
     else:                 # share along x (groups of equal b), per-class factor along y
         field, shared_rel, own_rel, shared_step, own_step = nip, x_rel, y_rel, dx, dy
-        shared_origin, own_origin, tf = origin[1], origin[0], transfer
+        shared_origin, own_origin, tf_t = origin[1], origin[0], transfer_t
+    # tf_t is (N_shared, N_own), matching the transposed spectra.
     shared_key, own_key = (0, 1) if rows_first else (1, 0)
-    tf_t = tf.transpose(0, 1).contiguous()          # (N_shared, N_own), matches the transposed spectra
     groups: dict[int, list[int]] = {}
     for index, cls in enumerate(classes):
         groups.setdefault(cls[shared_key], []).append(index)
