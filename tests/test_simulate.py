@@ -289,6 +289,21 @@ def test_shared_axis_fft_equals_plain_2d_fft(small, monkeypatch):
         assert torch.allclose(a, b, rtol=0, atol=1e-13 * float(b.max()))
 
 
+@pytest.mark.parametrize("preset", ["small", "small_hex"])
+def test_window_size_choice_changes_only_the_faint_tails(preset, monkeypatch):
+    """FFT sizes with factors 11 and 13 give smaller windows, never smaller than kernel + guard:
+    same supports, and H within the window-truncation level of the 7-smooth windows."""
+    from lfdeconv.simulate import psf as psf_module
+
+    depths = [-5.0, 0.0, 6.0]
+    dense = simulate_psf(preset, depths, support_threshold=1e-2)
+    monkeypatch.setattr(psf_module, "FFT_PRIMES", (2, 3, 5, 7))
+    sparse = simulate_psf(preset, depths, support_threshold=1e-2)
+    assert dense.supports == sparse.supports
+    assert torch.allclose(dense.H, sparse.H, rtol=0, atol=1e-4 * float(sparse.H.max()))
+    assert torch.allclose(dense.collected_fraction, sparse.collected_fraction, rtol=1e-4)
+
+
 @pytest.mark.parametrize("q", [1, 2, 3, 4])
 def test_pixel_integration_matches_explicit_euler_maclaurin(q):
     """pixel_intensity against a loop over pixels: midpoint sum + δ²/24·[f'] at each edge."""

@@ -177,15 +177,21 @@ def _guard_um(optics: OpticsParams) -> float:
     return optics.sensor_distance_um * optics.na / optics.magnification + 0.5 * optics.pitch_um
 
 
+#: Prime factors allowed in an FFT size. pocketfft runs sizes with factors 11 and 13 at the same
+#: cost per sample as 7-smooth ones; with them the odd window sizes ``2W + 1`` are much denser
+#: (7-smooth odd sizes jump from 245 to 315), so windows are up to ~1.3× smaller per axis.
+FFT_PRIMES = (2, 3, 5, 7, 11, 13)
+
+
 def _smooth(n: int) -> bool:
-    for p in (2, 3, 5, 7):
+    for p in FFT_PRIMES:
         while n % p == 0:
             n //= p
     return n == 1
 
 
 def _window_half(radius_px: int, q: int) -> int:
-    """Smallest ``W ≥ radius_px`` with ``(2W + 1)·q`` a 7-smooth FFT size."""
+    """Smallest ``W ≥ radius_px`` with ``(2W + 1)·q`` an FFT size with prime factors in :data:`FFT_PRIMES`."""
     w = radius_px
     while not _smooth((2 * w + 1) * q):
         w += 1
