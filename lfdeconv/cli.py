@@ -45,12 +45,13 @@ def _transpose_depths(psf: Any, mode: str) -> tuple[Callable[[int], np.ndarray],
 
     def depth(z: int) -> np.ndarray:
         d = psf.depth(z)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", lfdeconv.CompatibilityWarning)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", lfdeconv.CompatibilityWarning)
             out = lfdeconv.transpose_psf(d[None], mode=mode)[0]
-        if mode == "prevedel":
+        if mode == "prevedel":  # the warning carries the fraction this depth dropped
             total = float(d.sum(dtype=np.float64))
-            dropped[0] += lfdeconv.prevedel_dropped_mass(d[None]) * total
+            fraction = next(w.message.dropped_fraction for w in caught if issubclass(w.category, lfdeconv.CompatibilityWarning))
+            dropped[0] += fraction * total
             dropped[1] += total
         return out
 

@@ -37,7 +37,14 @@ _MODES = ("exact", "prevedel")
 
 
 class CompatibilityWarning(UserWarning):
-    """Emitted by ``mode="prevedel"``: the result is not the exact adjoint; it says how much mass is lost."""
+    """Emitted by ``mode="prevedel"``: the result is not the exact adjoint; it says how much mass is lost.
+
+    ``dropped_fraction`` holds that fraction of ``sum(H)`` as a number.
+    """
+
+    def __init__(self, message: str, dropped_fraction: float = float("nan")) -> None:
+        super().__init__(message)
+        self.dropped_fraction = dropped_fraction
 
 
 class TransposeIndex(NamedTuple):
@@ -205,13 +212,12 @@ def _check_mode(mode: str, H: ArrayLike) -> None:
         raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
     if mode == "prevedel":
         dropped = prevedel_dropped_mass(H)
-        warnings.warn(
+        message = (
             f"mode='prevedel' reproduces calcHt.m's unpadded loops; it is not the exact adjoint and "
             f"drops {100 * dropped:.3g}% of the PSF's mass. Use mode='exact' (the default) for the "
-            "true transpose.",
-            CompatibilityWarning,
-            stacklevel=3,
+            "true transpose."
         )
+        warnings.warn(CompatibilityWarning(message, dropped), stacklevel=3)
 
 
 def transpose_psf_by_depth(H: ArrayLike, mode: TransposeMode = "exact") -> Iterator[tuple[int, ArrayLike]]:

@@ -165,6 +165,7 @@ def test_prevedel_mode_differs_and_reports_dropped_mass(rng):
     dropped = lfdeconv.prevedel_dropped_mass(H)
     assert dropped == pytest.approx(1 - compat.sum() / H.sum(), rel=1e-12)
     assert f"{100 * dropped:.3g}%" in str(record[0].message)
+    assert record[0].message.dropped_fraction == dropped
     assert lfdeconv.prevedel_dropped_mass(np.zeros((1, 3, 3, 3, 3))) == 0.0
 
 
