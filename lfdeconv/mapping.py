@@ -171,40 +171,43 @@ def prevedel_dropped_mass(H: ArrayLike) -> float:
     return max(0.0, 1.0 - kept / total)
 
 
+def _numba_depth(src: np.ndarray, out_z: np.ndarray | None, offsets, depth_shape) -> np.ndarray:
+    """The compiled gather of one depth into ``out_z`` (or a new array); a non-contiguous ``out_z`` gets a copy."""
+    target = out_z if out_z is not None and out_z.flags.c_contiguous else np.empty(depth_shape, src.dtype)
+    _gather.gather_depth_numba(src, target, *offsets)
+    if out_z is not None and target is not out_z:
+        out_z[...] = target
+        return out_z
+    return target
+
+
 def _transpose_depth(src: ArrayLike, index: TransposeIndex, offsets, out_z: ArrayLike | None) -> ArrayLike:
     """``Ht[z]`` from ``H[z]`` (4-D), writing into ``out_z`` when given."""
     o = index.out_shape
     depth_shape = (o.n_y, o.n_x, o.n_t, o.n_s)
     if isinstance(src, np.ndarray) and _gather.numba_supports(src):
-        target = out_z if out_z is not None and out_z.flags.c_contiguous else np.empty(depth_shape, src.dtype)
-        _gather.gather_depth_numba(src, target, *offsets)
-        if out_z is not None and target is not out_z:
-            out_z[...] = target
-        return out_z if out_z is not None else target
+        return _numba_depth(src, out_z, offsets, depth_shape)
     if isinstance(src, torch.Tensor) and src.device.type == "cpu" and not src.requires_grad:
         try:
             src_np = src.numpy()
         except TypeError:  # dtypes numpy lacks (bfloat16)
             src_np = None
         if src_np is not None and _gather.numba_supports(src_np):
-            target = out_z if out_z is not None and out_z.is_contiguous() else torch.empty(depth_shape, dtype=src.dtype)
-            _gather.gather_depth_numba(src_np, target.numpy(), *offsets)
-            if out_z is not None and target is not out_z:
-                out_z.copy_(target)
-            return out_z if out_z is not None else target
-    as_tensor = torch.as_tensor(src)
+            if out_z is None:
+                return torch.from_numpy(_numba_depth(src_np, None, offsets, depth_shape))
+            _numba_depth(src_np, out_z.detach().numpy(), offsets, depth_shape)
+            return out_z
     tables = [torch.as_tensor(t) for t in (index.class_y, index.kernel_y, index.class_x, index.kernel_x)]
-    result = _gather.gather_depth_torch(as_tensor, *tables)
+    result = _gather.gather_depth_torch(torch.as_tensor(src), *tables)
     if isinstance(src, np.ndarray):
         result = result.numpy()
-        if out_z is not None:
-            out_z[...] = result
-            return out_z
+    if out_z is None:
         return result
-    if out_z is not None:
+    if isinstance(out_z, np.ndarray):
+        out_z[...] = result
+    else:
         out_z.copy_(result)
-        return out_z
-    return result
+    return out_z
 
 
 def _check_mode(mode: str, H: ArrayLike) -> None:
