@@ -171,6 +171,74 @@ def back_project(image: torch.Tensor, weight: torch.Tensor, period: tuple[int, i
     return _polyphase_apply(image[:, None], weight, period, kernel)
 
 
+class PolyphasePair(NamedTuple):
+    """The cached weights of one forward/back projector pair and the sizes they were built for.
+
+    ``weight_forward`` is ``polyphase_weight(H, depth_in_input=True)`` with ``kernel = (n_t, n_s)``
+    of ``H``; ``weight_back`` is ``polyphase_weight(Ht, depth_in_input=False)`` with ``kernel_t``
+    of the exact ``Ht`` (so that :func:`back_project` with it is the adjoint of
+    :func:`forward_project`).
+    """
+
+    weight_forward: torch.Tensor
+    weight_back: torch.Tensor
+    period: tuple[int, int]
+    kernel: tuple[int, int]
+    kernel_t: tuple[int, int]
+
+
+class _Project(torch.autograd.Function):
+    """``H g`` whose vector–Jacobian product is ``Hᵀ`` by the exact ``Ht`` (and vice versa).
+
+    Both operators are linear, so nothing is saved for the backward pass but the weights, which
+    are the projector's own cached tensors (no copy, no shifted inputs).
+    """
+
+    @staticmethod
+    def forward(volume: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:  # type: ignore[override]
+        return forward_project(volume, pair.weight_forward, pair.period, pair.kernel)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+        ctx.pair = inputs[1]
+
+    @staticmethod
+    def backward(ctx, grad_image: torch.Tensor):  # type: ignore[override]
+        return _BackProject.apply(grad_image, ctx.pair), None
+
+
+class _BackProject(torch.autograd.Function):
+    """``Hᵀ f`` by the exact ``Ht`` whose vector–Jacobian product is ``H``."""
+
+    @staticmethod
+    def forward(image: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:  # type: ignore[override]
+        return back_project(image, pair.weight_back, pair.period, pair.kernel_t)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+        ctx.pair = inputs[1]
+
+    @staticmethod
+    def backward(ctx, grad_volume: torch.Tensor):  # type: ignore[override]
+        return _Project.apply(grad_volume, ctx.pair), None
+
+
+def project_adjoint_pair(volume: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:
+    """:func:`forward_project` whose gradient is :func:`back_project` with ``pair.weight_back``.
+
+    ``volume`` ``(B, n_z, Y, X)`` → image ``(B, Y, X)``. The backward pass runs the exact back
+    projector (the same kernels as Richardson–Lucy) instead of differentiating the tap loop, and
+    keeps no activations. Twice differentiable (each direction's VJP is the other). The weights
+    must not require grad: for gradients with respect to the PSF use :func:`forward_project`.
+    """
+    return _Project.apply(volume, pair)
+
+
+def backproject_adjoint_pair(image: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:
+    """:func:`back_project` whose gradient is :func:`forward_project`: image ``(B, Y, X)`` → volume ``(B, n_z, Y, X)``."""
+    return _BackProject.apply(image, pair)
+
+
 def forward_project_direct(volume: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
     """The definition of SPEC §2 as an explicit sum over voxels (slow; a reference for tests).
 

@@ -12,6 +12,7 @@ from .mapping import TransposeMode, transpose_psf
 from .psf import PSFShape, validate_psf
 
 Background = Union[None, float, torch.Tensor, np.ndarray]
+Gain = Union[None, float, torch.Tensor, np.ndarray]
 
 
 class LightFieldProjector(nn.Module):
@@ -27,12 +28,30 @@ class LightFieldProjector(nn.Module):
         ``H``, so gradients reach it and whatever it was computed from). The polyphase weights
         are then rebuilt on every call.
     background : None, float, or tensor ``(Y, X)``
-        The background ``b`` of the model ``f = H g + b``, in image units. It stays inside the
-        model: :meth:`forward` adds it, :meth:`project` and :meth:`backproject` (the linear part
-        and its adjoint) do not.
+        The background ``b`` of the model ``f = gain · (H g) + b``, in image units. It stays
+        inside the model: :meth:`forward` adds it; the linear operators do not.
+    gain : None, float, or tensor broadcastable to the image ``(Y, X)``
+        Per-pixel sensitivity (dimensionless, finite, ≥ 0; ``None`` means 1): a flat-field image
+        of a real camera. It is part of the linear operator ``A = diag(gain) · H``.
     transpose_mode : {"exact", "prevedel"}
         How the back projector's ``Ht`` is built (:func:`lfdeconv.transpose_psf`). Only ``"exact"``
         gives the true adjoint.
+
+    Operators
+    ---------
+    ========================  =========================================================
+    :meth:`project`           ``H g`` (the PSF alone)
+    :meth:`backproject`       ``Hᵀ f`` with the exact ``Ht`` (SPEC §3)
+    :meth:`A`                 ``gain · (H g)``, the linear part of the model
+    :meth:`A_adjoint`         ``Hᵀ (gain · f)``, its adjoint
+    :meth:`forward`           ``A g + b``, the expected image
+    :meth:`sensitivity`       ``A_adjoint(1)``
+    :meth:`adjoint` / ``.T``  a view with ``A`` and ``A_adjoint`` exchanged
+    ========================  =========================================================
+
+    With ``transpose_mode="exact"`` and a PSF that does not require grad, ``project`` and
+    ``backproject`` are one autograd pair: the gradient of each is the other, computed by the
+    same cached kernels (no activations are kept).
 
     Shapes
     ------
@@ -47,7 +66,14 @@ class LightFieldProjector(nn.Module):
     :attr:`nbytes`.
     """
 
-    def __init__(self, H: torch.Tensor | np.ndarray, background: Background = None, *, transpose_mode: TransposeMode = "exact") -> None:
+    def __init__(
+        self,
+        H: torch.Tensor | np.ndarray,
+        background: Background = None,
+        gain: Gain = None,
+        *,
+        transpose_mode: TransposeMode = "exact",
+    ) -> None:
         super().__init__()
         self.shape: PSFShape = validate_psf(H)
         H_t = torch.as_tensor(H)
@@ -68,6 +94,7 @@ class LightFieldProjector(nn.Module):
         del Ht
         self.flushed_subnormals = self._flush_subnormal_weights()
         self.set_background(background)
+        self.set_gain(gain)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
         """Load ``H`` (and the background) and rebuild the cached weights from the loaded ``H``.
@@ -104,13 +131,40 @@ class LightFieldProjector(nn.Module):
                 if n:
                     tap.masked_fill_(mask, 0)
                     count += n
+        if count and not bool(self.weight_forward.any()):
+            raise ValueError(
+                f"every value of the PSF is below the smallest normal {self.weight_forward.dtype} number "
+                f"({torch.finfo(self.weight_forward.dtype).tiny:.3g}); a PSF this dim sees nothing. "
+                "Normalize it first, e.g. H / H.max()"
+            )
         return count
 
     def _apply(self, fn, *args, **kwargs):  # type: ignore[override]
-        out = super()._apply(fn, *args, **kwargs)
-        if hasattr(self, "weight_forward"):
-            self.flushed_subnormals = self._flush_subnormal_weights()
-        return out
+        """Convert every tensor (``.to()``, ``.double()``, ...) all or nothing.
+
+        If any conversion or the check after it fails, every tensor is put back as it was and
+        the error is raised: the projector stays usable where it was.
+        """
+        buffers = dict(self._buffers)
+        params = {k: (p, None if p is None else p.data, None if p is None else p.grad) for k, p in self._parameters.items()}
+        flushed = getattr(self, "flushed_subnormals", 0)
+        try:
+            out = super()._apply(fn, *args, **kwargs)
+            if not self.H.is_floating_point() or self.H.dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+                raise TypeError(f"a projector's PSF must be a real floating-point tensor, not {self.H.dtype}; "
+                                "use .to(torch.float32) or .to(torch.float64)")
+            if hasattr(self, "weight_forward") and self.H.device.type != "meta":  # meta tensors hold no values
+                self.flushed_subnormals = self._flush_subnormal_weights()
+            return out
+        except BaseException:
+            self._buffers.update(buffers)
+            for k, (p, data, grad) in params.items():
+                self._parameters[k] = p
+                if p is not None:
+                    p.data = data
+                    p.grad = grad
+            self.flushed_subnormals = flushed
+            raise
 
     # -- configuration -------------------------------------------------------------------------
     @property
@@ -147,6 +201,60 @@ class LightFieldProjector(nn.Module):
         if not bool(torch.isfinite(b).all()) or bool((b < 0).any()):
             raise ValueError("background must be finite and nonnegative (it is an expected photon level, not a correction)")
         self.register_buffer("background", b)
+
+    def set_gain(self, gain: Gain) -> None:
+        """Set the per-pixel gain: None (1 everywhere), a scalar, or an image broadcastable to ``(Y, X)``.
+
+        Finite and ≥ 0 (0 marks a dead pixel); dimensionless, stored in the projector's dtype.
+        """
+        if gain is None:
+            self.register_buffer("gain", None)
+            return
+        dtype = gain.dtype if isinstance(gain, (torch.Tensor, np.ndarray)) else None
+        if (isinstance(gain, torch.Tensor) and (gain.is_complex() or gain.dtype == torch.bool)) or (
+            isinstance(gain, np.ndarray) and not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer))
+        ):
+            raise TypeError(f"gain has dtype {dtype}; give a real image of per-pixel sensitivities")
+        if not isinstance(gain, (torch.Tensor, np.ndarray, int, float)) or isinstance(gain, bool):
+            raise TypeError(f"gain must be None, a number or an image (tensor or ndarray), got {type(gain).__name__}")
+        g = torch.as_tensor(gain).detach().to(dtype=self.H.dtype, device=self.H.device)
+        if g.ndim > 2:
+            raise ValueError(
+                f"gain must be a scalar or an image (Y, X) (or broadcastable to one, e.g. (1, X)); got shape {tuple(g.shape)}"
+            )
+        finite = torch.isfinite(g)
+        if not bool(finite.all()):
+            raise ValueError(f"gain holds {int((~finite).sum())} non-finite value(s) (NaN or Inf); a gain must be finite")
+        if bool((g < 0).any()):
+            raise ValueError(
+                f"gain holds negative values (minimum {float(g.min()):.3g}); a gain is a pixel's sensitivity and "
+                "must be ≥ 0 (0 for a dead pixel)"
+            )
+        self.register_buffer("gain", g)
+
+    def check_image_shape(self, image_shape: tuple[int, ...] | torch.Size) -> None:
+        """Check that the background and the gain fit an image of ``image_shape`` ``(..., Y, X)``.
+
+        The one home of this check: :meth:`forward` and the reconstructions call it.
+        """
+        shape = tuple(int(s) for s in image_shape[-2:])
+        b = self.background
+        if b is not None and b.ndim == 2 and tuple(b.shape) != shape:
+            raise ValueError(
+                f"the projector's background image has shape {tuple(b.shape)} but the image is {shape}; "
+                "give a background of the image's size (or crop both with the same Scene.roi)"
+            )
+        g = self.gain
+        if g is not None and g.ndim > 0:
+            try:
+                fits = torch.broadcast_shapes(tuple(g.shape), shape) == shape
+            except RuntimeError:
+                fits = False
+            if not fits:
+                raise ValueError(
+                    f"the projector's gain has shape {tuple(g.shape)} but the image is {shape}; "
+                    "give a gain of the image's size (or crop both with the same Scene.roi)"
+                )
 
     def transposed_psf(self) -> torch.Tensor:
         """``Ht`` of this projector's PSF (computed on demand; see :func:`lfdeconv.transpose_psf`)."""
@@ -191,36 +299,109 @@ class LightFieldProjector(nn.Module):
         Ht = transpose_psf(self.H, mode=self.transpose_mode)  # torch path: differentiable
         return fn.polyphase_weight(Ht, depth_in_input=False)
 
+    def _adjoint_pair(self) -> fn.PolyphasePair | None:
+        """The cached weights as one autograd pair, or None where autograd must differentiate the kernels.
+
+        Not with a PSF that requires grad (its gradient needs the plain graph), and not in
+        ``"prevedel"`` mode (that ``Ht`` is not the adjoint, so it cannot be the gradient).
+        """
+        if self.psf_requires_grad or self.transpose_mode != "exact":
+            return None
+        return fn.PolyphasePair(self.weight_forward, self.weight_back, self.period, self.shape.kernel, self.kernel_t)
+
     # -- operators -----------------------------------------------------------------------------
     def project(self, volume: torch.Tensor) -> torch.Tensor:
-        """The linear part ``H g``: volume ``([B,] n_z, Y, X)`` → image ``([B,] Y, X)``."""
+        """``H g`` (the PSF alone, no gain): volume ``([B,] n_z, Y, X)`` → image ``([B,] Y, X)``."""
         v, batched = self._check(volume, "volume")
-        out = fn.forward_project(v, self._forward_weight(), self.period, self.shape.kernel)
+        pair = self._adjoint_pair()
+        if pair is not None:
+            out = fn.project_adjoint_pair(v, pair)
+        else:
+            out = fn.forward_project(v, self._forward_weight(), self.period, self.shape.kernel)
         return out if batched else out[0]
 
-    def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        """The model ``H g + b``: volume ``([B,] n_z, Y, X)`` → expected image ``([B,] Y, X)``."""
+    def backproject(self, image: torch.Tensor) -> torch.Tensor:
+        """``Hᵀ f`` with ``Ht`` (SPEC §3), no gain: image ``([B,] Y, X)`` → volume ``([B,] n_z, Y, X)``."""
+        f, batched = self._check(image, "image")
+        pair = self._adjoint_pair()
+        if pair is not None:
+            out = fn.backproject_adjoint_pair(f, pair)
+        else:
+            out = fn.back_project(f, self._back_weight(), self.period, self.kernel_t)
+        return out if batched else out[0]
+
+    def A(self, volume: torch.Tensor) -> torch.Tensor:
+        """The linear part of the model, ``gain · (H g)``: volume ``([B,] n_z, Y, X)`` → image ``([B,] Y, X)``."""
         out = self.project(volume)
+        if self.gain is not None:
+            self.check_image_shape(out.shape)
+            out = out * self.gain
+        return out
+
+    def A_adjoint(self, image: torch.Tensor) -> torch.Tensor:
+        """The adjoint of :meth:`A`, ``Hᵀ (gain · f)``: image ``([B,] Y, X)`` → volume ``([B,] n_z, Y, X)``."""
+        if self.gain is not None:
+            self._check(image, "image")
+            self.check_image_shape(image.shape)
+            image = image * self.gain
+        return self.backproject(image)
+
+    def forward(self, volume: torch.Tensor) -> torch.Tensor:
+        """The model ``gain · (H g) + b``: volume ``([B,] n_z, Y, X)`` → expected image ``([B,] Y, X)``."""
+        out = self.A(volume)
+        self.check_image_shape(out.shape)
         if self.background is not None:
-            if self.background.ndim == 2 and tuple(self.background.shape) != tuple(out.shape[-2:]):
-                raise ValueError(f"background image has shape {tuple(self.background.shape)} but the image is {tuple(out.shape[-2:])}")
             out = out + self.background
         return out
 
-    def backproject(self, image: torch.Tensor) -> torch.Tensor:
-        """``Hᵀ f`` with ``Ht`` (SPEC §3): image ``([B,] Y, X)`` → volume ``([B,] n_z, Y, X)``."""
-        f, batched = self._check(image, "image")
-        out = fn.back_project(f, self._back_weight(), self.period, self.kernel_t)
-        return out if batched else out[0]
-
     def sensitivity(self, shape: tuple[int, int]) -> torch.Tensor:
-        """``Hᵀ 1`` for an image of ``shape`` ``(Y, X)``: how much each voxel is seen, ``(n_z, Y, X)``."""
-        ones = torch.ones(shape, dtype=self.dtype, device=self.device)
-        return self.backproject(ones)
+        """``A_adjoint(1) = Hᵀ gain`` for an image of ``shape`` ``(Y, X)``: how much each voxel is seen, ``(n_z, Y, X)``."""
+        ones = torch.ones(tuple(shape), dtype=self.dtype, device=self.device)
+        return self.A_adjoint(ones)
+
+    def adjoint(self) -> "AdjointView":
+        """A view of this projector's adjoint: its ``A`` is :meth:`A_adjoint` and vice versa (no copy)."""
+        return AdjointView(self)
+
+    @property
+    def T(self) -> "AdjointView":
+        """Same as :meth:`adjoint`."""
+        return AdjointView(self)
 
     def extra_repr(self) -> str:
         s = self.shape
         return (
             f"n_z={s.n_z}, period=({s.n_y}, {s.n_x}), kernel=({s.n_t}, {s.n_s}), "
-            f"background={'none' if self.background is None else tuple(self.background.shape) or 'scalar'}"
+            f"background={'none' if self.background is None else tuple(self.background.shape) or 'scalar'}, "
+            f"gain={'none' if self.gain is None else tuple(self.gain.shape) or 'scalar'}"
         )
+
+
+class AdjointView:
+    """The adjoint ``Aᵀ`` of a :class:`LightFieldProjector`, as a view that shares its tensors.
+
+    ``view(image)`` and ``view.A(image)`` are ``P.A_adjoint(image)`` (image ``([B,] Y, X)`` → volume);
+    ``view.A_adjoint(volume)`` is ``P.A(volume)``; ``view.T`` and ``view.adjoint()`` give ``P`` back.
+    The background is not part of a linear operator and has no adjoint.
+    """
+
+    def __init__(self, projector: LightFieldProjector) -> None:
+        self.projector = projector
+
+    def A(self, image: torch.Tensor) -> torch.Tensor:
+        return self.projector.A_adjoint(image)
+
+    def A_adjoint(self, volume: torch.Tensor) -> torch.Tensor:
+        return self.projector.A(volume)
+
+    __call__ = A
+
+    def adjoint(self) -> LightFieldProjector:
+        return self.projector
+
+    @property
+    def T(self) -> LightFieldProjector:
+        return self.projector
+
+    def __repr__(self) -> str:
+        return f"AdjointView({self.projector!r})"

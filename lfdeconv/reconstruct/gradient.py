@@ -189,12 +189,11 @@ def mean_flux(projector: LightFieldProjector, image: torch.Tensor) -> torch.Tens
     sensitivity_total = projector.sensitivity(tuple(f.shape[-2:])).to(torch.float64).sum()
     if float(sensitivity_total) <= 0:
         raise ValueError("the PSF sees no voxel of this image (Σ Hᵀ1 = 0); check the PSF and the image size")
+    projector.check_image_shape(f.shape)
     counts = f.to(torch.float64).flatten(1).sum(1)
     above = counts.clone()
     if projector.background is not None:
         b = projector.background.to(torch.float64)
-        if b.ndim == 2 and tuple(b.shape) != tuple(f.shape[-2:]):
-            raise ValueError(f"the projector's background image has shape {tuple(b.shape)} but the image is {tuple(f.shape[-2:])}")
         b_total = b * f.shape[-2] * f.shape[-1] if b.ndim == 0 else b.sum()
         above = counts - b_total
     above = torch.maximum(above, 0.01 * counts)

@@ -149,7 +149,7 @@ class RichardsonLucy(nn.Module):
         P = self.projector
         # what the back projection reads: by identity (weak references, so no stale id can match
         # and nothing is kept alive) and by in-place version
-        sources = [t for t in (P.H, getattr(P, "weight_back", None)) if t is not None]
+        sources = [t for t in (P.H, getattr(P, "weight_back", None), getattr(P, "gain", None)) if t is not None]
         entry = self._sensitivity.get(key)
         current = entry is not None and len(entry[0]) == len(sources) and all(
             ref() is t and version == t._version for (ref, version), t in zip(entry[0], sources)
@@ -175,8 +175,7 @@ class RichardsonLucy(nn.Module):
         if not batched:
             f = f[None]
         B, Y, X = f.shape
-        if P.background is not None and P.background.ndim == 2 and tuple(P.background.shape) != (Y, X):
-            raise ValueError(f"the projector's background image has shape {tuple(P.background.shape)} but the image is {(Y, X)}")
+        P.check_image_shape((Y, X))
         hist = RLHistory(input_dtype=prepared.input_dtype, compute_dtype=str(P.dtype).replace("torch.", ""), clamped_pixels=prepared.clamped_pixels)
 
         sens = self.sensitivity((Y, X))
@@ -204,7 +203,7 @@ class RichardsonLucy(nn.Module):
         g = self._initial_volume(init, f_n, b_n, sens, seen, B, batched, scale)
 
         def expected(vol: torch.Tensor) -> torch.Tensor:
-            mu = P.project(vol)
+            mu = P.A(vol)
             return mu if b_n is None else mu + b_n
 
         def nll_of(mu: torch.Tensor) -> float:
@@ -233,7 +232,7 @@ class RichardsonLucy(nn.Module):
                 mu = expected(y)
                 hist.nll.append(nll_of(mu))
                 ratio = f_n / torch.maximum(mu, guard)
-                g_new = y * P.backproject(ratio) * inv_sens
+                g_new = y * P.A_adjoint(ratio) * inv_sens
                 # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
                 # the subnormal range in long runs, where CPU arithmetic is ~20× slower.
                 g_new.masked_fill_(g_new < tiny, 0)
