@@ -102,28 +102,16 @@ def _select_depths(file_depths: tuple[float, ...] | None, wanted: list[float] | 
 
 def _frames(cfg: Any) -> list[tuple[str, str, int | None]]:
     """(label, file, frame or None) for every image to reconstruct, from the headers only."""
-    from .io import tiff_info
+    from .io import image_frames
+    from .schema import ConfigError
 
     out = []
     many_files = len(cfg.data.images) > 1
     for path in cfg.data.images:
-        info = tiff_info(path)
-        if len(info.shape) == 2:
-            frames: list[int | None] = [None]
-        elif len(info.shape) == 3 and "S" not in info.axes:
-            frames = list(range(info.shape[0]))
-            if cfg.data.frames is not None:
-                bad = [f for f in cfg.data.frames if f >= info.shape[0]]
-                if bad:
-                    from .schema import ConfigError
-
-                    raise ConfigError(f"data.frames: {path} has {info.shape[0]} frames; frames {bad} do not exist")
-                frames = list(cfg.data.frames)
-        else:
-            from .io import FormatError
-
-            raise FormatError(f"{path}: expected an image (y, x) or a time series (t, y, x); the file holds shape "
-                              f"{info.shape} (axes {info.axes})")
+        try:
+            frames = image_frames(path, cfg.data.frames)
+        except IndexError as exc:
+            raise ConfigError(f"data.frames: {exc}") from exc
         for f in frames:
             parts = [Path(path).stem] if many_files else []
             if f is not None and len(frames) > 1 or (f is not None and cfg.data.frames is not None):
@@ -197,7 +185,8 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
     from .config import command_line, dump_yaml, provenance
     from .metrics import volume_metrics
     from .phantom import make_phantom
-    from .io import check_output, open_psf, read_image, write_image, write_psf, write_text, write_volume
+    from .io import (check_output, open_psf, read_frame, read_image, write_image, write_psf, write_text,
+                     write_volume)
     from .schema import ConfigError, to_mapping
 
     timer = Timer()
@@ -327,8 +316,7 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
         images.append(image.numpy().astype(np.float32))
     else:
         for label, path, frame in frames:
-            arr, _ = read_image(path)
-            img = arr if frame is None else arr[frame]
+            img = read_frame(path, frame)
             try:
                 images.append(np.asarray(scene.crop_image(img)))
             except ValueError as exc:

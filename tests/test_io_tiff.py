@@ -1,11 +1,14 @@
 """ImageJ TIFF volumes and images: round trips keep values and metadata; bad files are refused."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import tifffile
 
-from lfdeconv.io import FormatError, OutputExistsError, read_image, read_volume, tiff_info, write_image, write_volume
+from lfdeconv.io import (FormatError, OutputExistsError, image_frames, read_frame, read_image, read_volume, tiff_info,
+                         write_image, write_volume)
 
 
 def test_volume_round_trip_keeps_values_spacing_and_depths(tmp_path, rng):
@@ -126,3 +129,71 @@ def test_tiff_resolution_in_inches_is_converted(tmp_path):
     p = tmp_path / "i.tif"
     tifffile.imwrite(p, np.zeros((4, 4), np.uint16), resolution=(100.0, 50.0), resolutionunit="INCH")
     assert tiff_info(p).spacing_um == pytest.approx((508.0, 254.0))  # (dy, dx): 25400 µm / pixels per inch
+
+
+@pytest.mark.parametrize("shape", [(3, 1, 1), (1, 1, 1), (3, 4, 1), (2, 1, 5), (1, 4, 1)])
+def test_volume_with_a_side_of_one_pixel_round_trips(tmp_path, rng, shape):
+    # a 1 x 1 region (scene.roi=[0,1,0,1]) gives volumes (n_z, 1, 1); x = 1 was stored as a single page
+    vol = rng.random(shape).astype(np.float32)
+    back, info = read_volume(write_volume(tmp_path / "v.tif", vol, depths_um=np.arange(shape[0]) * 2.0))
+    np.testing.assert_array_equal(back, vol)
+    assert info.depths_um == tuple(np.arange(shape[0]) * 2.0)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 1, 1), (2, 3, 1)])
+def test_image_with_a_side_of_one_pixel_round_trips(tmp_path, rng, shape):
+    img = rng.integers(0, 1000, size=shape).astype(np.uint16)
+    back, info = read_image(write_image(tmp_path / "i.tif", img))
+    np.testing.assert_array_equal(back, img)
+    assert info.axes == ("YX" if len(shape) == 2 else "TYX")
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_plain_stack_of_any_length_is_read_as_frames(tmp_path, rng, n, dtype):
+    # tifffile stores a plain (3|4, Y, X) array as separate-plane "RGB" samples; they are frames
+    stack = rng.integers(0, 1000, size=(n, 6, 7)).astype(dtype)
+    p = tmp_path / "s.tif"
+    with warnings.catch_warnings():  # tifffile announces that it will stop writing these as RGB
+        warnings.simplefilter("ignore", DeprecationWarning)
+        tifffile.imwrite(p, stack)
+    back, info = read_image(p)
+    np.testing.assert_array_equal(back, stack)
+    assert "S" not in info.axes
+    assert image_frames(p) == list(range(n))
+    for k in range(n):
+        np.testing.assert_array_equal(read_frame(p, k), stack[k])
+    np.testing.assert_array_equal(read_volume(p)[0], stack)
+
+
+def test_read_frame_reads_one_frame_of_an_imagej_series(tmp_path, rng):
+    series = rng.random((5, 6, 7)).astype(np.float32)
+    p = write_image(tmp_path / "t.tif", series)
+    assert [np.array_equal(read_frame(p, k), series[k]) for k in range(5)] == [True] * 5
+    q = write_image(tmp_path / "i.tif", series[0])
+    np.testing.assert_array_equal(read_frame(q, None), series[0])
+    with pytest.raises(IndexError, match="time series of 5 frames"):
+        read_frame(p, None)
+
+
+def test_lfdeconv_volume_is_refused_as_light_field_data(tmp_path, rng):
+    vol = rng.random((5, 6, 7)).astype(np.float32)
+    p = write_volume(tmp_path / "volume.tif", vol, depths_um=[-2.0, -1.0, 0.0, 1.0, 2.0])
+    for read in (image_frames, read_image):
+        with pytest.raises(FormatError, match=r"volume\.tif: a volume \(z, y, x\) written by lfdeconv, not a light"):
+            read(p)
+    # a z-stack labelled by ImageJ (Fiji's default for an image sequence) is still a series of frames
+    q = tmp_path / "fiji.tif"
+    tifffile.imwrite(q, vol, imagej=True, metadata={"axes": "ZYX"})
+    assert image_frames(q) == [0, 1, 2, 3, 4]
+
+
+def test_frame_selection_is_checked(tmp_path, rng):
+    series = write_image(tmp_path / "t.tif", rng.random((4, 5, 5)).astype(np.float32))
+    assert image_frames(series, [3, 1]) == [3, 1]
+    with pytest.raises(IndexError, match=r"t\.tif has 4 frames \(0 to 3\); frames \[4, 9\] do not exist"):
+        image_frames(series, [0, 4, 9])
+    single = write_image(tmp_path / "i.tif", rng.random((5, 5)).astype(np.float32))
+    assert image_frames(single) == [None]
+    with pytest.raises(IndexError, match=r"i\.tif is a single image \(y, x\) with no frames to select"):
+        image_frames(single, [0])

@@ -20,9 +20,15 @@ import tifffile
 from .atomic import PathLike, atomic_path
 from .errors import FormatError
 
-__all__ = ["TiffInfo", "write_volume", "read_volume", "write_image", "read_image", "open_tiff", "tiff_info"]
+__all__ = ["TiffInfo", "write_volume", "read_volume", "write_image", "read_image", "open_tiff", "tiff_info",
+           "image_frames", "read_frame"]
 
 _IMAGEJ_DTYPES = (np.uint8, np.uint16, np.float32)
+
+#: where each of our layouts goes in ImageJ's canonical hyperstack shape (T, Z, C, Y, X, S)
+_HYPERSTACK = {"ZYX": (None, slice(None), None, slice(None), slice(None), None),
+               "TYX": (slice(None), None, None, slice(None), slice(None), None),
+               "YX": (None, None, None, slice(None), slice(None), None)}
 
 
 @dataclass(frozen=True)
@@ -62,6 +68,16 @@ def _imagej_dtype(array: np.ndarray) -> np.ndarray:
     if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool) or np.iscomplexobj(array):
         raise TypeError(f"cannot store {array.dtype} samples in an ImageJ TIFF; give real numbers")
     return array.astype(np.float32)
+
+
+def _write_imagej(path: PathLike, array: np.ndarray, axes: str, metadata: dict, **kwargs: Any) -> None:
+    """Write ``array`` (axes ``"ZYX"``, ``"TYX"`` or ``"YX"``) as an ImageJ hyperstack.
+
+    The array is handed to tifffile in ImageJ's full (T, Z, C, Y, X, S) shape, so that no axis of
+    length 1 is guessed away: given (n, Y, 1) directly, tifffile takes the trailing 1 for a sample
+    axis and stores one (n, Y) page while declaring n planes.
+    """
+    tifffile.imwrite(path, array[_HYPERSTACK[axes]], imagej=True, metadata={**metadata, "axes": "TZCYXS"}, **kwargs)
 
 
 def _check_complete(tif: tifffile.TiffFile, path: PathLike) -> None:
@@ -185,6 +201,10 @@ def tiff_info(path: PathLike) -> TiffInfo:
         series = tif.series[0]
         meta = _lfdeconv_meta(tif)
         axes = meta.get("axes", series.axes) if meta.get("axes") and len(meta["axes"]) == len(series.shape) else series.axes
+        if axes == "SYX" and int(tif.pages[0].planarconfig) == 2:
+            # samples stored as separate planes: how tifffile writes a plain 3- or 4-plane array
+            # (as "RGB"); lfdeconv's data are single-channel, so these are planes ("I"), not colours
+            axes = "IYX"
         spacing, unit = _spacing(tif, 3 if "Z" in axes else 2)
         depths = meta.get("depths_um")
         return TiffInfo(
@@ -235,11 +255,11 @@ def write_volume(
         spacing = tuple(float(v) for v in voxel_um)
         if len(spacing) != 3 or min(spacing) <= 0:
             raise ValueError(f"voxel_um must be three positive sizes (dz, dy, dx) in um; got {voxel_um}")
-    ij: dict[str, Any] = {"axes": "ZYX", "spacing": spacing[0], "unit": "um", "lfdeconv": json.dumps(meta)}
+    ij: dict[str, Any] = {"spacing": spacing[0], "unit": "um", "lfdeconv": json.dumps(meta)}
     if depths is not None:
         ij["Labels"] = [f"z={d:g} um" for d in depths]
     with atomic_path(path, overwrite) as tmp:
-        tifffile.imwrite(tmp, vol, imagej=True, resolution=(1.0 / spacing[2], 1.0 / spacing[1]), metadata=ij)
+        _write_imagej(tmp, vol, "ZYX", ij, resolution=(1.0 / spacing[2], 1.0 / spacing[1]))
     return Path(path)
 
 
@@ -284,7 +304,7 @@ def write_image(
     axes = "YX" if img.ndim == 2 else "TYX"
     meta = dict(metadata or {})
     meta["axes"] = axes
-    ij: dict[str, Any] = {"axes": axes, "lfdeconv": json.dumps(meta)}
+    ij: dict[str, Any] = {"lfdeconv": json.dumps(meta)}
     kwargs: dict[str, Any] = {}
     if pixel_um is not None:
         dy, dx = (float(pixel_um),) * 2 if np.isscalar(pixel_um) else tuple(float(p) for p in pixel_um)
@@ -293,22 +313,71 @@ def write_image(
     if frame_interval_s is not None:
         ij["finterval"] = float(frame_interval_s)
     with atomic_path(path, overwrite) as tmp:
-        tifffile.imwrite(tmp, img, imagej=True, metadata=ij, **kwargs)
+        _write_imagej(tmp, img, axes, ij, **kwargs)
     return Path(path)
 
 
 def read_image(path: PathLike) -> tuple[np.ndarray, TiffInfo]:
     """Read a light-field image: shape (Y, X), or (T, Y, X) for a time series.
 
-    A 3-D file is read as frames whatever ImageJ calls its third axis. RGB and files with more
-    than three dimensions are refused.
+    A 3-D file is read as frames whatever ImageJ calls its third axis. RGB, files with more than
+    three dimensions and volumes written by lfdeconv are refused (FormatError).
     """
+    info = _data_info(path)
+    with open_tiff(path) as tif:
+        data = tif.series[0].asarray()
+    return data, info
+
+
+def _data_info(path: PathLike) -> TiffInfo:
+    """The :class:`TiffInfo` of a light-field data file; FormatError for any other kind of file."""
     info = tiff_info(path)
     if "S" in info.axes:
         raise FormatError(f"{path}: an RGB/multi-sample image (axes {info.axes}); save a single-channel image")
-    with open_tiff(path) as tif:
-        data = tif.series[0].asarray()
-    if data.ndim not in (2, 3):
+    if info.metadata.get("axes") == "ZYX" or info.metadata.get("depths_um") is not None:
+        raise FormatError(f"{path}: a volume (z, y, x) written by lfdeconv, not a light-field image; give the "
+                          "camera image or time series that was reconstructed")
+    if len(info.shape) not in (2, 3):
         raise FormatError(f"{path}: expected an image (y, x) or a time series (t, y, x); the file holds shape "
-                          f"{data.shape} (axes {info.axes})")
-    return data, info
+                          f"{info.shape} (axes {info.axes})")
+    return info
+
+
+def image_frames(path: PathLike, frames: Sequence[int] | None = None) -> list[int | None]:
+    """Which frames of a light-field data file to reconstruct, from its header alone.
+
+    Returns ``[None]`` for a single image (Y, X); for a time series (T, Y, X), the 0-based frame
+    numbers: all of them, or ``frames`` once checked. Any 3-D stack counts as a time series,
+    whatever ImageJ calls its third axis, except a volume written by lfdeconv (recognised by its
+    metadata), which is refused like RGB and files of more than three dimensions (FormatError).
+    Frame numbers the file does not hold, or any ``frames`` for a single image, raise IndexError.
+    """
+    info = _data_info(path)
+    if len(info.shape) == 2:
+        if frames is not None:
+            raise IndexError(f"{path} is a single image (y, x) with no frames to select; select frames only "
+                             "for time series (t, y, x)")
+        return [None]
+    n_t = info.shape[0]
+    if frames is None:
+        return list(range(n_t))
+    bad = [int(f) for f in frames if not 0 <= int(f) < n_t]
+    if bad:
+        raise IndexError(f"{path} has {n_t} frames (0 to {n_t - 1}); frames {bad} do not exist")
+    return [int(f) for f in frames]
+
+
+def read_frame(path: PathLike, frame: int | None) -> np.ndarray:
+    """One image (Y, X) of a light-field data file: the file's only image when ``frame`` is None,
+    else frame ``frame`` of its time series (reading that frame alone where its pages allow)."""
+    info = _data_info(path)
+    if frame is None:
+        if len(info.shape) != 2:
+            raise IndexError(f"{path} is a time series of {info.shape[0]} frames; say which frame to read")
+        return read_image(path)[0]
+    (index,) = image_frames(path, [frame])
+    with open_tiff(path) as tif:
+        series = tif.series[0]
+        if len(series.pages) == info.shape[0]:
+            return tif.asarray(key=index, series=0)
+        return series.asarray()[index]
