@@ -18,6 +18,7 @@ The update is the paper's eq. (2) with the background inside the model::
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import warnings
@@ -75,6 +76,79 @@ def _power_of_two_scale(x: torch.Tensor) -> float:
     """A power of two near ``max(x)`` (1 for an all-zero ``x``): dividing by it is exact."""
     peak = float(x.max()) if x.numel() else 0.0
     return 1.0 if peak <= 0.0 else 2.0 ** math.floor(math.log2(peak))
+
+
+def relative_change(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """``‖new − old‖ / ‖old‖`` per batch item of two ``(B, ...)`` tensors, shape ``(B,)``, in float64."""
+    diff = torch.linalg.vector_norm((new - old).double().flatten(1), dim=1)
+    norm = torch.linalg.vector_norm(old.double().flatten(1), dim=1)
+    return torch.where(norm > 0, diff / norm.clamp(min=1e-300), (diff > 0).double() * math.inf)
+
+
+def biggs_andrews_alpha(step: torch.Tensor, step_before: torch.Tensor) -> torch.Tensor:
+    """The Biggs–Andrews extrapolation weight per batch item, ``(B, 1, …)`` float64.
+
+    ``α = Σ step · step_before / Σ step_before²`` over each item of two ``(B, ...)`` tensors (the
+    last two RL steps ``ψ(y) − y``), clamped to ``[0, 1]``; 0 where ``step_before`` is all zero.
+    Dot products in float64 (Biggs & Andrews, Appl. Opt. 36:1766, 1997).
+    """
+    dims = tuple(range(1, step.ndim))
+    num = (step.double() * step_before.double()).sum(dim=dims, keepdim=True)
+    den = (step_before.double() ** 2).sum(dim=dims, keepdim=True)
+    return torch.where(den > 0, num / den.clamp(min=1e-300), torch.zeros_like(den)).clamp(0.0, 1.0)
+
+
+def _largest(values: torch.Tensor) -> float:
+    """The largest entry as a float (0 for an empty batch)."""
+    return float(values.max()) if values.numel() else 0.0
+
+
+class _Extrapolation:
+    """Biggs–Andrews vector extrapolation: predict ``y_k = g_k + α_k (g_k − g_{k−1})``, clamped at 0.
+
+    ``α_k`` comes from the last two steps ``ψ(y) − y`` (:func:`biggs_andrews_alpha`); it is 0 until
+    two steps are known, and there is no prediction before the second iterate.
+    """
+
+    def __init__(self) -> None:
+        self.g_prev: torch.Tensor | None = None
+        self.step: torch.Tensor | None = None
+        self.step_before: torch.Tensor | None = None
+
+    def predict(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        alpha = torch.zeros((g.shape[0],) + (1,) * (g.ndim - 1), dtype=torch.float64, device=g.device)
+        if self.step is not None and self.step_before is not None:
+            alpha = biggs_andrews_alpha(self.step, self.step_before)
+        if self.g_prev is None:
+            return g, alpha
+        return (g + alpha.to(g.dtype) * (g - self.g_prev)).clamp_(min=0), alpha
+
+    def observe(self, g: torch.Tensor, y: torch.Tensor, g_new: torch.Tensor) -> None:
+        """Record an iteration: ``g`` was predicted as ``y`` and updated to ``g_new``."""
+        self.g_prev = g
+        self.step_before, self.step = self.step, g_new - y
+
+
+class _ScaledData(NamedTuple):
+    """The data of one run, scaled to order 1 by an exact power of two per image."""
+
+    f: torch.Tensor  # (B, Y, X), as prepared, in the data's units
+    f_n: torch.Tensor  # (B, Y, X), f / scale, values below the smallest normal number set to 0
+    b_n: torch.Tensor | None  # background / scale, (B, 1, 1) or (B, Y, X)
+    scale: torch.Tensor  # (B, 1, 1), powers of two
+    guard: torch.Tensor  # (B, 1, 1), the smallest denominator H g + b used: eps(dtype) · max(f_n)
+    batched: bool  # whether the caller gave a batch
+
+    def volume(self, g: torch.Tensor) -> torch.Tensor:
+        """A scaled volume ``(B, n_z, Y, X)`` in the data's units, ``([B,] n_z, Y, X)`` as the caller gave the data."""
+        volume = g * self.scale.view(-1, 1, 1, 1)
+        return volume if self.batched else volume[0]
+
+
+class _Sensitivity(NamedTuple):
+    values: torch.Tensor  # Hᵀ1, (n_z, Y, X)
+    seen: torch.Tensor  # bool, Hᵀ1 > 16 · tiny
+    inverse: torch.Tensor  # 1 / Hᵀ1 where seen, else 0
 
 
 class RichardsonLucy(nn.Module):
@@ -168,6 +242,34 @@ class RichardsonLucy(nn.Module):
     @torch.no_grad()
     def reconstruct(self, image: torch.Tensor | np.ndarray, init: torch.Tensor | None = None, callback: Callback | None = None) -> RLResult:
         """Run RL on ``image``; see the class docstring. ``callback(k, volume, stats)`` may return True to stop."""
+        data, hist = self._prepare(image)
+        sens = self._sensitivity_of(data, hist)
+        g = self._initial_volume(init, data, sens)
+        extrapolation = _Extrapolation() if self.accelerate else None
+        hist.stop_reason = "max_iter"
+        t_start = time.perf_counter()
+        with self._progress_bar() as bar:
+            for k in range(self.max_iter):
+                y, alpha = (g, 0.0) if extrapolation is None else extrapolation.predict(g)
+                mu = self._expected(y, data)
+                hist.nll.append(self._nll(mu, data))
+                g_new = self._update(y, mu, data, sens)
+                if extrapolation is not None:
+                    extrapolation.observe(g, y, g_new)
+                rel_change = _largest(relative_change(g_new, g))
+                g = g_new
+                stats = self._record(hist, k, rel_change, alpha, time.perf_counter() - t_start, bar)
+                reason = self._stop_reason(k, g, data, stats, callback)
+                if reason:
+                    hist.stop_reason = reason
+                    break
+            hist.final_nll = self._nll(self._expected(g, data), data)
+        self.history = hist
+        return RLResult(data.volume(g), hist)
+
+    # -- the steps of reconstruct ----------------------------------------------------------------
+    def _prepare(self, image: torch.Tensor | np.ndarray) -> tuple[_ScaledData, RLHistory]:
+        """Check the image, start the history, and scale data and background to order 1 (exactly)."""
         P = self.projector
         prepared = prepare_image(image, dtype=P.dtype, device=P.device, clamp_negative=self.clamp_negative)
         f = prepared.image
@@ -177,8 +279,17 @@ class RichardsonLucy(nn.Module):
         B, Y, X = f.shape
         P.check_image_shape((Y, X))
         hist = RLHistory(input_dtype=prepared.input_dtype, compute_dtype=str(P.dtype).replace("torch.", ""), clamped_pixels=prepared.clamped_pixels)
+        tiny = torch.finfo(P.dtype).tiny
+        scale = torch.tensor([_power_of_two_scale(f[b]) for b in range(B)], dtype=P.dtype, device=P.device).view(B, 1, 1)
+        f_n = f / scale
+        f_n.masked_fill_(f_n < tiny, 0)  # below 1e-38 of the peak: no subnormal data
+        b_n = None if P.background is None else P.background / scale
+        guard = (torch.finfo(P.dtype).eps * f_n.amax(dim=(-2, -1), keepdim=True)).clamp(min=tiny)
+        return _ScaledData(f, f_n, b_n, scale, guard, batched), hist
 
-        sens = self.sensitivity((Y, X))
+    def _sensitivity_of(self, data: _ScaledData, hist: RLHistory) -> _Sensitivity:
+        """``Hᵀ1`` for the data's image shape, which voxels it sees, and ``1 / Hᵀ1`` there (0 elsewhere, with a warning)."""
+        sens = self.sensitivity(tuple(data.f.shape[-2:]))
         seen = sens > 16 * torch.finfo(sens.dtype).tiny  # 1 / sens stays finite
         hist.zero_sensitivity_voxels = int((~seen).sum())
         if hist.zero_sensitivity_voxels:
@@ -186,96 +297,67 @@ class RichardsonLucy(nn.Module):
                 f"{hist.zero_sensitivity_voxels} voxel(s) are seen by no pixel (zero sensitivity Hᵀ1); "
                 "they are reconstructed as 0. Model only the depths and region the data constrain.",
                 ZeroSensitivityWarning,
-                stacklevel=3,
+                stacklevel=4,  # the caller of reconstruct (past this method and the no_grad wrapper)
             )
-        inv_sens = torch.where(seen, 1.0 / torch.where(seen, sens, torch.ones_like(sens)), torch.zeros_like(sens))
+        inverse = torch.where(seen, 1.0 / torch.where(seen, sens, torch.ones_like(sens)), torch.zeros_like(sens))
+        return _Sensitivity(sens, seen, inverse)
 
-        # Exact power-of-two scaling of data and background to order 1.
-        scale = torch.tensor([_power_of_two_scale(f[b]) for b in range(B)], dtype=P.dtype, device=P.device).view(B, 1, 1)
-        f_n = f / scale
-        f_n.masked_fill_(f_n < torch.finfo(P.dtype).tiny, 0)  # below 1e-38 of the peak: no subnormal data
-        background = P.background
-        b_n = None if background is None else background / scale
-        eps = torch.finfo(P.dtype).eps
-        tiny = torch.finfo(P.dtype).tiny
-        guard = (eps * f_n.amax(dim=(-2, -1), keepdim=True)).clamp(min=torch.finfo(P.dtype).tiny)
+    def _expected(self, volume: torch.Tensor, data: _ScaledData) -> torch.Tensor:
+        """``H g + b`` in the scaled units, ``(B, Y, X)``."""
+        mu = self.projector.A(volume)
+        return mu if data.b_n is None else mu + data.b_n
 
-        g = self._initial_volume(init, f_n, b_n, sens, seen, B, batched, scale)
+    def _nll(self, mu: torch.Tensor, data: _ScaledData) -> float:
+        """The Poisson NLL of the scaled expected image ``mu`` in the data's own units (float64, summed over the batch)."""
+        return float(poisson_nll(mu.to(torch.float64) * data.scale.double(), data.f.to(torch.float64)))
 
-        def expected(vol: torch.Tensor) -> torch.Tensor:
-            mu = P.A(vol)
-            return mu if b_n is None else mu + b_n
+    def _update(self, y: torch.Tensor, mu: torch.Tensor, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
+        """One multiplicative RL step from ``y`` with expected image ``mu``: ``y · Hᵀ(f / max(mu, guard)) / Hᵀ1``."""
+        ratio = data.f_n / torch.maximum(mu, data.guard)
+        g_new = y * self.projector.A_adjoint(ratio) * sens.inverse
+        # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
+        # the subnormal range in long runs, where CPU arithmetic is ~20× slower.
+        g_new.masked_fill_(g_new < torch.finfo(g_new.dtype).tiny, 0)
+        return g_new
 
-        def nll_of(mu: torch.Tensor) -> float:
-            return float(poisson_nll(mu.to(torch.float64) * scale.double(), f.to(torch.float64)))
+    def _progress_bar(self) -> contextlib.AbstractContextManager:
+        """A tqdm bar over the iterations when ``progress`` is on, else a context that yields None."""
+        if not self.progress:
+            return contextlib.nullcontext(None)
+        from tqdm.auto import tqdm
 
-        progress_bar = None
-        if self.progress:
-            from tqdm.auto import tqdm
+        return tqdm(total=self.max_iter, desc="Richardson–Lucy", unit="it")
 
-            progress_bar = tqdm(total=self.max_iter, desc="Richardson–Lucy", unit="it")
-        t_start = time.perf_counter()
-        g_prev = None
-        step_prev = step_prev2 = None
-        hist.stop_reason = "max_iter"
-        try:
-            for k in range(self.max_iter):
-                alpha = torch.zeros((B, 1, 1, 1), dtype=torch.float64, device=P.device)
-                if self.accelerate and step_prev is not None and step_prev2 is not None:
-                    num = (step_prev.double() * step_prev2.double()).sum(dim=(1, 2, 3), keepdim=True)
-                    den = (step_prev2.double() ** 2).sum(dim=(1, 2, 3), keepdim=True)
-                    alpha = torch.where(den > 0, num / den.clamp(min=1e-300), torch.zeros_like(den)).clamp(0.0, 1.0)
-                if self.accelerate and g_prev is not None:
-                    y = (g + alpha.to(P.dtype) * (g - g_prev)).clamp_(min=0)
-                else:
-                    y = g
-                mu = expected(y)
-                hist.nll.append(nll_of(mu))
-                ratio = f_n / torch.maximum(mu, guard)
-                g_new = y * P.A_adjoint(ratio) * inv_sens
-                # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
-                # the subnormal range in long runs, where CPU arithmetic is ~20× slower.
-                g_new.masked_fill_(g_new < tiny, 0)
-                if self.accelerate:
-                    step_prev2, step_prev = step_prev, g_new - y
-                diff = torch.linalg.vector_norm((g_new - g).double().flatten(1), dim=1)
-                norm = torch.linalg.vector_norm(g.double().flatten(1), dim=1)
-                rel = torch.where(norm > 0, diff / norm.clamp(min=1e-300), (diff > 0).double() * math.inf)
-                rel_change = float(rel.max()) if rel.numel() else 0.0
-                g_prev, g = g, g_new
-                hist.rel_change.append(rel_change)
-                hist.alpha.append(float(alpha.max()))
-                elapsed = time.perf_counter() - t_start
-                hist.seconds.append(elapsed)
-                hist.iterations = k + 1
-                if progress_bar is not None:
-                    progress_bar.update(1)
-                    progress_bar.set_postfix(nll=f"{hist.nll[-1]:.6g}", change=f"{rel_change:.2e}")
-                if callback is not None:
-                    stats = {"nll": hist.nll[-1], "rel_change": rel_change, "alpha": hist.alpha[-1], "seconds": elapsed}
-                    volume_view = g * scale.view(B, 1, 1, 1)
-                    if callback(k, volume_view if batched else volume_view[0], stats):
-                        hist.stop_reason = "callback"
-                        break
-                if not bool(torch.isfinite(g).all()):
-                    raise FloatingPointError(f"non-finite values appeared at iteration {k}; this is a bug, please report it")
-                if self.rel_tol is not None and rel_change < self.rel_tol:
-                    hist.stop_reason = "rel_tol"
-                    break
-                if self.time_limit_s is not None and elapsed >= self.time_limit_s:
-                    hist.stop_reason = "time_limit"
-                    break
-            hist.final_nll = nll_of(expected(g))
-        finally:
-            if progress_bar is not None:
-                progress_bar.close()
-        volume = g * scale.view(B, 1, 1, 1)
-        self.history = hist
-        return RLResult(volume if batched else volume[0], hist)
+    @staticmethod
+    def _record(hist: RLHistory, k: int, rel_change: float, alpha: torch.Tensor | float, elapsed: float, bar) -> dict:
+        """Append iteration ``k`` to the history and the progress bar; returns the callback's stats."""
+        hist.rel_change.append(rel_change)
+        hist.alpha.append(float(alpha.max()) if isinstance(alpha, torch.Tensor) else float(alpha))
+        hist.seconds.append(elapsed)
+        hist.iterations = k + 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(nll=f"{hist.nll[-1]:.6g}", change=f"{rel_change:.2e}")
+        return {"nll": hist.nll[-1], "rel_change": rel_change, "alpha": hist.alpha[-1], "seconds": elapsed}
 
-    def _initial_volume(self, init, f_n, b_n, sens, seen, B, batched, scale) -> torch.Tensor:
+    def _stop_reason(self, k: int, g: torch.Tensor, data: _ScaledData, stats: dict, callback: Callback | None) -> str:
+        """Why to stop after iteration ``k`` (``""`` to go on); the callback runs first and sees ``g`` in data units."""
+        if callback is not None and callback(k, data.volume(g), stats):
+            return "callback"
+        if not bool(torch.isfinite(g).all()):
+            raise FloatingPointError(f"non-finite values appeared at iteration {k}; this is a bug, please report it")
+        if self.rel_tol is not None and stats["rel_change"] < self.rel_tol:
+            return "rel_tol"
+        if self.time_limit_s is not None and stats["seconds"] >= self.time_limit_s:
+            return "time_limit"
+        return ""
+
+    def _initial_volume(self, init: torch.Tensor | None, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
+        """The start ``(B, n_z, Y, X)`` in scaled units: ``init`` if given, else the mean flux; 0 where unseen."""
         P = self.projector
-        n_z, (Y, X) = P.n_z, f_n.shape[-2:]
+        f_n, b_n, scale, batched = data.f_n, data.b_n, data.scale, data.batched
+        B, Y, X = f_n.shape
+        n_z, seen = P.n_z, sens.seen
         if init is not None:
             init = torch.as_tensor(init, dtype=P.dtype, device=P.device)
             expected_shape = (B, n_z, Y, X) if batched else (n_z, Y, X)
@@ -286,7 +368,7 @@ class RichardsonLucy(nn.Module):
             g = (init if batched else init[None]) / scale.view(B, 1, 1, 1)
             return torch.where(seen, g, torch.zeros_like(g)).clone()
         # Mean flux: the constant c with Σ(H c + b) = Σ f.
-        total_h = float(sens.sum(dtype=torch.float64))
+        total_h = float(sens.values.sum(dtype=torch.float64))
         g = torch.zeros((B, n_z, Y, X), dtype=P.dtype, device=P.device)
         for b in range(B):
             total_f = float(f_n[b].sum(dtype=torch.float64))
@@ -294,5 +376,5 @@ class RichardsonLucy(nn.Module):
             c = (total_f - total_b) / total_h if total_h > 0 else 0.0
             if c <= 0.0 and total_f > 0.0:
                 c = 1e-3 * total_f / total_h  # background explains the data: start low, not at zero
-            g[b] = torch.where(seen, torch.full_like(sens, max(c, 0.0)), torch.zeros_like(sens))
+            g[b] = torch.where(seen, torch.full_like(sens.values, max(c, 0.0)), torch.zeros_like(sens.values))
         return g
