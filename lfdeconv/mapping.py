@@ -189,7 +189,8 @@ def _transpose_depth(src: ArrayLike, index: TransposeIndex, offsets, out_z: Arra
         return _numba_depth(src, out_z, offsets, depth_shape)
     if isinstance(src, torch.Tensor) and src.device.type == "cpu" and not src.requires_grad:
         try:
-            src_np = src.numpy()
+            # a conjugate or negative view has no numpy form; resolving copies this depth only
+            src_np = src.resolve_conj().resolve_neg().numpy()
         except TypeError:  # dtypes numpy lacks (bfloat16)
             src_np = None
         if src_np is not None and _gather.numba_supports(src_np):
@@ -250,7 +251,8 @@ def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | 
         (same shape as ``H``; not the exact adjoint; a :class:`CompatibilityWarning` gives the
         fraction of mass it drops).
     out : same kind as ``H``, optional
-        Preallocated result (for example a ``np.memmap`` on disk), written depth by depth.
+        Preallocated result (for example a ``np.memmap`` on disk), written depth by depth. It must
+        have ``H``'s dtype (and, for tensors, device): the transpose never converts values.
 
     Returns
     -------
@@ -284,6 +286,16 @@ def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | 
         same_kind = isinstance(out, torch.Tensor) if isinstance(H, torch.Tensor) else isinstance(out, np.ndarray)
         if not same_kind:
             raise TypeError(f"out must be the same kind as H ({type(H).__name__}), got {type(out).__name__}")
+        if out.dtype != H.dtype:
+            raise TypeError(
+                f"out has dtype {out.dtype} but H is {H.dtype}; the transpose copies values and never converts "
+                f"them: allocate out with H's dtype, or convert H first"
+            )
+        if isinstance(out, torch.Tensor):
+            if out.device != H.device:
+                raise ValueError(f"out is on {out.device} but H is on {H.device}; allocate out on {H.device}")
+            if out.is_conj() or out.is_neg():
+                raise ValueError("out is a conjugate or negative view; pass a plain tensor (e.g. torch.empty_like)")
     offsets = index.offsets()
     for z in range(o.n_z):
         _transpose_depth(H[z], index, offsets, out[z])

@@ -242,3 +242,32 @@ def test_non_contiguous_inputs_and_outputs(rng):
 def test_by_depth_checks_its_arguments_at_once():
     with pytest.raises(ValueError, match="mode must be one of"):
         transpose_psf_by_depth(np.zeros((1, 3, 3, 5, 5)), mode="fast")  # no iteration needed
+
+
+@pytest.mark.parametrize("shape", [(1, 3, 3, 5, 5), (2, 3, 4, 6, 7)])
+def test_conjugate_and_negative_views_are_transposed(shape, gen):
+    """A conjugate view (``H.conj()``) and a negative view have no numpy form; they are read like any tensor."""
+    H = torch.complex(torch.rand(shape, generator=gen), torch.rand(shape, generator=gen))
+    expected = transpose_psf(H)
+    view = H.conj()
+    assert view.is_conj()
+    assert torch.equal(transpose_psf(view), expected.conj())
+    neg = torch._neg_view(torch.rand(shape, generator=gen, dtype=torch.float64))
+    assert neg.is_neg()
+    assert torch.equal(transpose_psf(neg), transpose_psf(neg.resolve_neg()))
+    out = torch.empty_like(expected)
+    assert transpose_psf(view, out=out) is out and torch.equal(out, expected.conj())
+
+
+def test_out_must_match_dtype_and_device(rng):
+    """``out`` of another dtype would silently convert (float32 H into float64 out); it is refused."""
+    H = rng.random((1, 3, 3, 5, 5)).astype(np.float32)
+    with pytest.raises(TypeError, match="out has dtype float64 but H is float32"):
+        transpose_psf(H, out=np.zeros((1, 3, 3, 5, 5)))
+    with pytest.raises(TypeError, match="out has dtype torch.float64 but H is torch.float32"):
+        transpose_psf(torch.from_numpy(H), out=torch.zeros((1, 3, 3, 5, 5), dtype=torch.float64))
+    with pytest.raises(ValueError, match="out is on meta but H is on cpu"):
+        transpose_psf(torch.from_numpy(H), out=torch.empty((1, 3, 3, 5, 5), device="meta"))
+    with pytest.raises(ValueError, match="conjugate or negative view"):
+        Hc = torch.from_numpy(H).to(torch.complex64)
+        transpose_psf(Hc, out=torch.empty_like(Hc).conj())
