@@ -1,12 +1,15 @@
 """Richardson–Lucy: monotone likelihood, and numerics at the extremes."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from lfdeconv import LightFieldProjector
 from lfdeconv.reconstruct import RichardsonLucy, ZeroSensitivityWarning, poisson_nll
+from lfdeconv.reconstruct.richardson_lucy import relative_change
 
 from .conftest import random_psf
 
@@ -255,3 +258,27 @@ def test_decaying_voxels_are_set_to_zero_before_they_turn_subnormal(gen):
     seen_subnormal = []
     RichardsonLucy(P, max_iter=160)(f, callback=lambda k, v, s: seen_subnormal.append(bool(((v > 0) & (v < tiny)).any())))
     assert not any(seen_subnormal)
+
+
+def test_an_all_zero_image_in_a_batch_keeps_rel_tol_working(gen):
+    """An all-zero estimate does not change: its relative change is 0, not 0 · inf = NaN."""
+    P, _, f = problem(gen)
+    alone = RichardsonLucy(P, max_iter=1000, rel_tol=1e-3)
+    vol_alone = alone(f)
+    assert alone.history.stop_reason == "rel_tol"
+    rl = RichardsonLucy(P, max_iter=1000, rel_tol=1e-3)
+    vols = rl(torch.stack([f, torch.zeros_like(f)]))
+    assert np.isfinite(rl.history.rel_change).all()
+    assert rl.history.stop_reason == "rel_tol" and rl.history.iterations == alone.history.iterations
+    assert bool((vols[1] == 0).all())
+    assert torch.allclose(vols[0], vol_alone, rtol=1e-10, atol=0)
+    zero = RichardsonLucy(P, max_iter=50, rel_tol=1e-3)
+    zero(torch.zeros_like(f))
+    assert zero.history.rel_change == [0.0] and zero.history.stop_reason == "rel_tol"
+
+
+def test_relative_change_from_zero():
+    zero, one = torch.zeros((1, 2, 3)), torch.ones((1, 2, 3))
+    assert relative_change(zero, zero).tolist() == [0.0]
+    assert relative_change(one, zero).tolist() == [math.inf]
+    assert relative_change(2 * one, one).tolist() == [1.0]

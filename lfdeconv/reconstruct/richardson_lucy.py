@@ -79,10 +79,15 @@ def _power_of_two_scale(x: torch.Tensor) -> float:
 
 
 def relative_change(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
-    """``‖new − old‖ / ‖old‖`` per batch item of two ``(B, ...)`` tensors, shape ``(B,)``, in float64."""
+    """``‖new − old‖ / ‖old‖`` per batch item of two ``(B, ...)`` tensors, shape ``(B,)``, in float64.
+
+    From an all-zero ``old`` it is 0 if nothing changed and ``inf`` otherwise (never NaN, so one
+    all-zero image cannot hide the convergence of the others in a batch).
+    """
     diff = torch.linalg.vector_norm((new - old).double().flatten(1), dim=1)
     norm = torch.linalg.vector_norm(old.double().flatten(1), dim=1)
-    return torch.where(norm > 0, diff / norm.clamp(min=1e-300), (diff > 0).double() * math.inf)
+    from_zero = torch.where(diff > 0, math.inf, 0.0).to(diff)
+    return torch.where(norm > 0, diff / norm.clamp(min=1e-300), from_zero)
 
 
 def biggs_andrews_alpha(step: torch.Tensor, step_before: torch.Tensor) -> torch.Tensor:
