@@ -356,7 +356,7 @@ def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer,
     roi = tuple(cfg.scene.roi) if cfg.scene.roi is not None else None
     scene = Scene(depths=psf.index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold)
     with timer("build projector"):
-        projector, crop_report = scene.projector(psf.H, dtype=dtype)
+        projector, crop_report = scene.projector(psf.H, dtype=dtype, transpose_mode=cfg.psf.transpose)
         projector = projector.to(device)
     n_z, n_y, n_x, n_t, n_s = projector.H.shape
     _say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {n_y} x {n_x} px, kernel {n_t} x {n_s} px"

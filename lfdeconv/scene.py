@@ -1,4 +1,4 @@
-"""Model only what a scene needs: its depths, its lateral region, its background, and kernels cropped to their support.
+"""Model only what a scene needs: its depths, its lateral region, its background and gain, and kernels cropped to their support.
 
 Memory and time of a projector grow with ``n_z · n_t · n_s`` (weights and MACs) and with the
 image area, so a reconstruction restricted to the scene costs what the scene needs, not a
@@ -13,8 +13,9 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from .projector import Background, LightFieldProjector
-from .psf import ArrayLike, validate_psf
+from .mapping import TransposeMode
+from .projector import Background, Gain, LightFieldProjector
+from .psf import ArrayLike, pad_kernel_to_odd, validate_psf
 
 
 @dataclass(frozen=True)
@@ -23,7 +24,8 @@ class KernelSupport:
 
     ``half_size[z] = (r_t, r_s)``: the smallest half-widths around the kernel centre that hold
     every value ``≥ threshold · max(H[z])``. ``dropped_energy[z]`` is the fraction of ``sum(H[z])``
-    outside the common cropped size.
+    outside the common cropped size. ``kernel_before`` is the kernel size of the PSF as given
+    (before any padding of even sizes), ``kernel_after`` the size of the cropped kernels.
     """
 
     threshold: float
@@ -67,8 +69,7 @@ def crop_kernels(H: torch.Tensor, threshold: float) -> tuple[torch.Tensor, Kerne
     of the kept taps is unchanged. Returns the cropped PSF ``(n_z, n_y, n_x, 2r_t+1, 2r_s+1)``
     (even sizes are first made odd by padding at the high end) and the report.
     """
-    from .psf import pad_kernel_to_odd
-
+    kernel_given = tuple(int(k) for k in H.shape[-2:])
     H = pad_kernel_to_odd(torch.as_tensor(H))
     n_t, n_s = H.shape[-2:]
     half = kernel_support(H, threshold)
@@ -82,7 +83,7 @@ def crop_kernels(H: torch.Tensor, threshold: float) -> tuple[torch.Tensor, Kerne
     report = KernelSupport(
         threshold=threshold,
         half_size=half,
-        kernel_before=(int(n_t), int(n_s)),
+        kernel_before=kernel_given,
         kernel_after=(2 * r_t + 1, 2 * r_s + 1),
         dropped_energy=tuple(float(d) for d in dropped.clamp(min=0)),
     )
@@ -111,7 +112,12 @@ class Scene:
         Lateral region of interest in image pixels, half-open. Image and volume are cropped to
         it; light from voxels outside the region is not modelled.
     background : None, float or image
-        ``b`` of the model (``None``: no background), in image units, for the region.
+        ``b`` of the model (``None``: no background), in image units: an image of the region's
+        size, or of the whole image (then cropped to the region).
+    gain : None, float or image
+        Per-pixel gain of the model ``gain · (H g) + b`` (``None``: 1), dimensionless; an image of
+        the region's size or of the whole image (then cropped to the region), or broadcastable
+        to one (a size-1 axis is kept).
     kernel_threshold : float, optional
         Crop kernels to their support above this fraction of each depth's peak.
     """
@@ -120,23 +126,49 @@ class Scene:
     roi: Optional[tuple[int, int, int, int]] = None
     background: Background = None
     kernel_threshold: Optional[float] = None
+    gain: Gain = None
 
     def restrict_psf(self, H: ArrayLike) -> tuple[torch.Tensor, Optional[KernelSupport]]:
         """The PSF restricted to this scene, and the kernel-crop report (``None`` without cropping)."""
         return restrict_psf(H, self)
 
-    def projector(self, H: ArrayLike, dtype: torch.dtype | None = None) -> tuple[LightFieldProjector, Optional[KernelSupport]]:
-        """A :class:`LightFieldProjector` for this scene, and the kernel-crop report."""
+    def projector(
+        self, H: ArrayLike, dtype: torch.dtype | None = None, *, transpose_mode: TransposeMode = "exact"
+    ) -> tuple[LightFieldProjector, Optional[KernelSupport]]:
+        """A :class:`LightFieldProjector` for this scene, and the kernel-crop report.
+
+        ``transpose_mode`` is the projector's (:class:`LightFieldProjector`): how its ``Ht`` is built.
+        """
         H_s, report = self.restrict_psf(H)
         if dtype is not None:
             H_s = H_s.to(dtype)
-        background = self.background
-        if isinstance(background, (torch.Tensor, np.ndarray)) and self.roi is not None and np.ndim(background) == 2:
-            y0, y1, x0, x1 = self.roi
-            bg = torch.as_tensor(background)
-            if tuple(bg.shape) != (y1 - y0, x1 - x0):
-                background = bg[y0:y1, x0:x1]
-        return LightFieldProjector(H_s, background=background), report
+        background = self._crop_pixels(self.background, "background")
+        gain = self._crop_pixels(self.gain, "gain")
+        return LightFieldProjector(H_s, background=background, gain=gain, transpose_mode=transpose_mode), report
+
+    def _crop_pixels(self, value, name: str):
+        """A per-pixel image of the model (background, gain) cut to the region; scalars and None as they are.
+
+        An image already of the region's size is kept; a larger one is cropped (each axis of size
+        1 is kept, so broadcastable images stay broadcastable).
+        """
+        if self.roi is None or not isinstance(value, (torch.Tensor, np.ndarray)) or np.ndim(value) != 2:
+            return value
+        y0, y1, x0, x1 = self.roi
+        t = torch.as_tensor(value)
+        region = (y1 - y0, x1 - x0)
+        picks = []
+        for size, lo, hi, want in zip(t.shape, (y0, x0), (y1, x1), region):
+            if size == 1 or size == want:
+                picks.append(slice(None))
+            elif size >= hi:
+                picks.append(slice(lo, hi))
+            else:
+                raise ValueError(
+                    f"scene.{name} has shape {tuple(t.shape)}: neither the region's size {region} nor an image "
+                    f"that holds the region {self.roi}"
+                )
+        return t[tuple(picks)]
 
     def crop_image(self, image: torch.Tensor) -> torch.Tensor:
         """``image[..., y0:y1, x0:x1]`` (the image itself without a region)."""

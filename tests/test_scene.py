@@ -4,6 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+import lfdeconv
 from lfdeconv import LightFieldProjector
 from lfdeconv.scene import Scene, crop_kernels, kernel_support, restrict_psf
 
@@ -109,3 +110,52 @@ def test_volume_metrics_on_planes_too_small_for_an_ssim_window():
     assert np.isnan(m["ssim"]) and np.isfinite(m["psnr_db"]) and m["nrmse"] > 0
     big = rng.random((2, 8, 9))
     assert 0 < volume_metrics(big, big + 0.01 * rng.random((2, 8, 9)))["ssim"] <= 1
+
+
+def test_crop_report_gives_the_kernel_size_as_given(gen):
+    """An even kernel is padded to odd before cropping; the report still names the size the user gave."""
+    H = random_psf((1, 3, 3, 10, 8), gen)
+    cropped, report = crop_kernels(H, 0.0)
+    assert report.kernel_before == (10, 8)
+    assert report.kernel_after == tuple(cropped.shape[-2:]) == (11, 9)  # nothing cropped, padding kept
+
+
+def test_scene_projector_uses_the_transpose_mode(gen):
+    """The mode reaches the projector: its back projection is the prevedel Ht, not the exact one."""
+    H = random_psf((2, 3, 3, 9, 9), gen)
+    f = torch.rand((12, 12), generator=gen, dtype=torch.float64)
+    exact, _ = Scene().projector(H)
+    with pytest.warns(lfdeconv.CompatibilityWarning):
+        compat, _ = Scene(roi=(0, 12, 0, 12)).projector(H, transpose_mode="prevedel")
+    assert exact.transpose_mode == "exact" and compat.transpose_mode == "prevedel"
+    assert not torch.allclose(compat.backproject(f), exact.backproject(f))
+    with pytest.warns(lfdeconv.CompatibilityWarning):
+        reference = LightFieldProjector(H, transpose_mode="prevedel")
+    assert torch.equal(compat.backproject(f), reference.backproject(f))
+
+
+@pytest.mark.parametrize("which", ["background", "gain"])
+def test_per_pixel_images_are_cropped_with_the_region(which, gen):
+    """A whole-image background or gain is cut to the region, as the image is; a region-sized one is kept."""
+    H = random_psf((2, 3, 4, 7, 9), gen)
+    roi = (5, 19, 7, 22)
+    full_image = 0.5 + torch.rand((24, 30), generator=gen, dtype=torch.float64)
+    vol = torch.zeros((2, 24, 30), dtype=torch.float64)
+    vol[:, roi[0] : roi[1], roi[2] : roi[3]] = torch.rand((2, 14, 15), generator=gen, dtype=torch.float64)
+    full = LightFieldProjector(H, **{which: full_image})
+    scene = Scene(roi=roi, **{which: full_image})
+    P, _ = scene.projector(H)
+    expected = full(vol)[roi[0] : roi[1], roi[2] : roi[3]]
+    assert torch.allclose(P(scene.crop_image(vol)), expected, rtol=1e-13, atol=1e-13)
+    region_sized = full_image[roi[0] : roi[1], roi[2] : roi[3]]
+    P2, _ = Scene(roi=roi, **{which: region_sized}).projector(H)
+    assert torch.equal(getattr(P2, which), region_sized)
+    with pytest.raises(ValueError, match=f"scene.{which} has shape \\(10, 10\\)"):
+        Scene(roi=roi, **{which: full_image[:10, :10]}).projector(H)
+
+
+def test_a_broadcastable_gain_keeps_its_size_one_axis(gen):
+    H = random_psf((1, 3, 3, 5, 5), gen)
+    column_gain = 0.5 + torch.rand((1, 30), generator=gen, dtype=torch.float64)
+    P, _ = Scene(roi=(2, 12, 4, 20), gain=column_gain).projector(H)
+    assert torch.equal(P.gain, column_gain[:, 4:20])
