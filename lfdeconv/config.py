@@ -31,11 +31,13 @@ from .schema import ConfigError, from_mapping, to_mapping
 
 __all__ = [
     "ConfigError", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig",
-    "ReconstructionConfig", "SyntheticDataConfig", "DataConfig", "OutputConfig", "RunConfig",
+    "ReconstructionConfig", "SyntheticDataConfig", "RawDataConfig", "DataConfig", "OutputConfig", "RunConfig",
     "load_config", "config_from_mapping", "apply_overrides", "parse_override", "provenance", "METHODS",
 ]
 
 CONFIG_VERSION = 1
+#: ``scene.background: auto``: estimate a constant camera offset from the data (raw frames only).
+BACKGROUND_AUTO = "auto"
 METHODS = ("rl", "rl_accelerated", "gradient")
 
 
@@ -90,7 +92,9 @@ class SceneConfig:
         labels the depths (if the file records none) or selects a subset of the recorded ones.
     roi : ``[y0, y1, x0, x1]``, a half-open pixel crop of the images; the PSF's classes are rolled
         so that the crop may start anywhere (light from outside the region is not modelled).
-    background : the background ``b`` in image units: a number, or an image file (.tif).
+    background : the background ``b`` in image units: a number, an image file (.tif), or ``auto``
+        (raw frames only): the camera offset estimated from the frame
+        (:func:`lfdeconv.rawdata.estimate_background`), or the dark frame when ``data.raw.dark`` is given.
     voxel_um : lateral voxel size ``[dy, dx]`` in µm, for the TIFF calibration (default: from the
         simulation's optics or the PSF file's metadata; else 1).
     kernel_threshold : crop each depth's kernels to their support above this fraction of the
@@ -200,25 +204,72 @@ class SyntheticDataConfig:
 
 
 @dataclass(frozen=True)
+class RawDataConfig:
+    """A raw light-field camera frame: calibrated, rectified and reconstructed in one run.
+
+    image : the raw frame(s): a TIFF (y, x) or a time series (t, y, x), in camera units.
+    white : a white (radiometry) image of the same camera and lenslet array: the lattice is
+        measured from it (:func:`lfdeconv.lenslets.find_lattice`) and, with ``flat``, the pixel
+        gain. Give ``white``, ``lattice`` or both.
+    lattice : a lattice YAML written by ``lfdeconv calibrate`` (used instead of measuring one).
+    dark : the camera bias with no light: a TIFF or a number (ADU). It is *modelled*, as the
+        background ``b`` (with ``scene.background: auto`` or 0), never subtracted from the frame.
+    grid : ``square`` or ``hex`` lenslets.
+    pixels_per_lenslet : ``N``, pixels per lenslet pitch after rectification; the PSF is simulated
+        for the rectified pixel ``pitch_um / N``.
+    flat : how the white image's pixel sensitivity enters: ``gain`` (in the model,
+        ``f = gain · H g + b``; the default), ``divide`` (the frame is divided by it) or ``none``.
+    order : spline order of the resampling (0–5; see :func:`lfdeconv.lenslets.rectify`).
+    """
+
+    image: str
+    white: str | None = None
+    lattice: str | None = None
+    dark: float | str | None = None
+    grid: Literal["square", "hex"] = "square"
+    pixels_per_lenslet: int = 15
+    flat: Literal["gain", "divide", "none"] = "gain"
+    order: int = 1
+
+    def __post_init__(self) -> None:
+        if self.white is None and self.lattice is None:
+            raise ConfigError("data.raw: give data.raw.white (a white image to calibrate from) or data.raw.lattice "
+                              "(a lattice.yaml from `lfdeconv calibrate`)")
+        if self.flat != "none" and self.white is None:
+            raise ConfigError(f"data.raw.flat: {self.flat!r} needs data.raw.white (the white image); set "
+                              "data.raw.flat: none to reconstruct without a flat field")
+        if self.pixels_per_lenslet < 2:
+            raise ConfigError(f"data.raw.pixels_per_lenslet: a whole number >= 2, got {self.pixels_per_lenslet}")
+        if not 0 <= self.order <= 5:
+            raise ConfigError(f"data.raw.order: a spline order 0..5, got {self.order}")
+        if isinstance(self.dark, float):
+            _positive(self.dark, "data.raw.dark", allow_zero=True)
+
+
+@dataclass(frozen=True)
 class DataConfig:
     """The measured images: exactly one of ``images`` and ``synthetic``.
 
     images : TIFF files, each an image (Y, X) or a time series (T, Y, X); every frame is
-        reconstructed on its own.
+        reconstructed on its own. The lattice must start at pixel 0 with a whole number of
+        pixels per lenslet (use ``raw`` for a camera frame).
     frames : which frames (0-based) of each time series to reconstruct (None: all).
     clamp_negative : set negative pixels to 0 instead of refusing the data.
     synthetic : a phantom to image (see :class:`SyntheticDataConfig`).
+    raw : a raw camera frame with its white image or lattice (see :class:`RawDataConfig`).
     """
 
     images: list[str] = field(default_factory=list)
     frames: list[int] | None = None
     clamp_negative: bool = False
     synthetic: SyntheticDataConfig | None = None
+    raw: RawDataConfig | None = None
 
     def __post_init__(self) -> None:
-        if bool(self.images) == (self.synthetic is not None):
-            raise ConfigError("data: give exactly one of data.images (a list of TIFF files) and data.synthetic "
-                              "(a phantom)")
+        given = [bool(self.images), self.synthetic is not None, self.raw is not None]
+        if sum(given) != 1:
+            raise ConfigError("data: give exactly one of data.images (rectified TIFF images), data.raw (a raw camera "
+                              "frame with its white image) and data.synthetic (a phantom)")
         if self.frames is not None and any(f < 0 for f in self.frames):
             raise ConfigError(f"data.frames: frame numbers are 0-based and >= 0, got {self.frames}")
 
@@ -271,6 +322,9 @@ class RunConfig:
         dev = self.device
         if not (dev in ("cpu", "cuda", "mps", "auto") or (dev.startswith("cuda:") and dev[5:].isdigit())):
             raise ConfigError(f"device: {dev!r} is not allowed; choose one of ['cpu', 'cuda', 'cuda:N', 'mps', 'auto']")
+        if self.scene.background == BACKGROUND_AUTO and self.data.raw is None:
+            raise ConfigError("scene.background: 'auto' estimates the camera offset of a raw frame (data.raw); give "
+                              "a number or a background image for data.images or data.synthetic")
         if self.psf.simulate is not None and self.scene.depths_um is None:
             raise ConfigError("scene.depths_um: a simulated PSF needs the depths to model (µm), e.g. [-6, 0, 6]")
 
@@ -353,15 +407,21 @@ def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
         if sim.optics.endswith((".yaml", ".yml")) or from_base.is_file():
             sim = dataclasses.replace(sim, optics=_absolute(sim.optics, base))
     psf = dataclasses.replace(psf, file=_absolute(psf.file, base), simulate=sim)
-    data = dataclasses.replace(cfg.data, images=[_absolute(p, base) for p in cfg.data.images])
+    raw = cfg.data.raw
+    if raw is not None:
+        raw = dataclasses.replace(raw, image=_absolute(raw.image, base), white=_absolute(raw.white, base),
+                                  lattice=_absolute(raw.lattice, base),
+                                  dark=_absolute(raw.dark, base) if isinstance(raw.dark, str) else raw.dark)
+    data = dataclasses.replace(cfg.data, images=[_absolute(p, base) for p in cfg.data.images], raw=raw)
     scene = cfg.scene
-    if isinstance(scene.background, str):
+    if isinstance(scene.background, str) and scene.background != BACKGROUND_AUTO:
         scene = dataclasses.replace(scene, background=_absolute(scene.background, base))
     output = dataclasses.replace(cfg.output, dir=str(Path(os.path.expanduser(cfg.output.dir)).resolve()))
     return dataclasses.replace(cfg, psf=psf, data=data, scene=scene, output=output)
 
 
-_OPTIONAL_SECTIONS = {("psf", "simulate"): SimulatedPsfConfig, ("data", "synthetic"): SyntheticDataConfig}
+_OPTIONAL_SECTIONS = {("psf", "simulate"): SimulatedPsfConfig, ("data", "synthetic"): SyntheticDataConfig,
+                      ("data", "raw"): RawDataConfig}
 
 
 def config_from_mapping(mapping: Mapping[str, Any] | None, overrides: Sequence[str] = (),
