@@ -76,6 +76,33 @@ def _kernel_extent(n_t: int, n_s: int) -> list[float]:
     return [-c_s - 0.5, n_s - 1 - c_s + 0.5, n_t - 1 - c_t + 0.5, -c_t - 0.5]
 
 
+def _lateral_extent(n_rows: int, n_cols: int, dy: float, dx: float) -> list[float]:
+    """imshow extent with pixel (y, x) centred at (y·dy, x·dx): the grid of every lateral panel."""
+    return [-0.5 * dx, (n_cols - 0.5) * dx, (n_rows - 0.5) * dy, -0.5 * dy]
+
+
+def _nice_length(span: float) -> float:
+    """A round length (1, 2 or 5 × 10^k) close to a fifth of ``span``, for a scale bar."""
+    target = span / 5
+    if not target > 0:
+        return 1.0
+    power = 10.0 ** np.floor(np.log10(target))
+    return float(min((1.0, 2.0, 5.0, 10.0), key=lambda m: abs(m * power - target)) * power)
+
+
+def _scale_bar(ax: Any, span: float, unit: str) -> Any:
+    """Draw a labelled scale bar of a round length in the lower right of an image panel."""
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    length = _nice_length(span)
+    bar = AnchoredSizeBar(ax.transData, length, f"{length:g} {unit}", "lower right", pad=0.3, borderpad=0.4,
+                          sep=3, color="white", frameon=False, size_vertical=span / 150,
+                          fontproperties={"size": 8})
+    bar.set_label("scale bar")
+    ax.add_artist(bar)
+    return bar
+
+
 def demo_figure(
     path: PathLike,
     truth: Any,
@@ -91,14 +118,17 @@ def demo_figure(
     convergence: Sequence[float] | None = None,
     convergence_label: str = "relative change",
     title: str = "lfdeconv",
+    count_unit: str = "photons",
+    psf_unit: str = "fraction of a voxel's light",
     overwrite: bool = False,
 ) -> Path:
     """The demo's summary picture.
 
     Top: maximum-intensity projections (xy above xz) of the ground truth and the reconstruction,
-    and the noisy light-field image. Bottom: two slices of Hᵀ at one depth, for the central and an
-    off-centre pixel class (as the paper's Fig. 10), and H summed over all classes at that depth
-    (as its Fig. 3).
+    and the noisy light-field image, all on the same lateral grid in µm (pixel (y, x) lies under
+    voxel (y, x)), with colour bars and scale bars. Bottom: two slices of Hᵀ at one depth (one
+    pixel of the central and of the corner pixel class back-projected into that depth, as the
+    paper's Fig. 10), and H summed over all voxel classes at that depth (as its Fig. 3).
 
     Parameters
     ----------
@@ -110,6 +140,8 @@ def demo_figure(
     metrics : numbers to print in the title (e.g. PSNR, SSIM).
     convergence : a number per iteration (the relative change of the estimate, or the objective),
         plotted against the iteration (optional); ``convergence_label`` names it.
+    count_unit : the unit of the image's values (the volumes are in ``count_unit`` per voxel).
+    psf_unit : the unit of the PSF's values (a simulated PSF holds fractions of a voxel's light).
     """
     recon = _np(reconstruction)
     truth = None if truth is None else _np(truth)
@@ -118,58 +150,67 @@ def demo_figure(
     dy, dx = voxel_um
     depths = [float(d) for d in depths_um]
     z = _widest_depth(H) if depth_index is None else depth_index
-    fig = _figure(13, 7.6)
+    fig = _figure(14, 8.2)
     grid = fig.add_gridspec(3, 4, height_ratios=[3, 1.4, 3])
     vmax = float(max(recon.max(), truth.max() if truth is not None else 0.0)) or 1.0
-    extent_xy = [-0.5 * dx, (X - 0.5) * dx, (Y - 0.5) * dy, -0.5 * dy]
+    extent_xy = _lateral_extent(Y, X, dy, dx)
     order, z_edges = _depth_edges(depths)
     x_edges = (np.arange(X + 1) - 0.5) * dx
     panels = [("ground truth", truth), ("reconstruction", recon)] if truth is not None else [("reconstruction", recon)]
+    mip_axes = []
     for col, (name, vol) in enumerate(panels):
         xy, xz, _ = mips(vol)
         ax = fig.add_subplot(grid[0, col])
-        ax.imshow(xy, cmap="magma", vmin=0, vmax=vmax, extent=extent_xy)
+        im = ax.imshow(xy, cmap="magma", vmin=0, vmax=vmax, extent=extent_xy)
         ax.set_title(f"{name}: MIP along z")
         ax.set_xlabel("x (µm)")
         ax.set_ylabel("y (µm)")
+        _scale_bar(ax, X * dx, "µm")
+        mip_axes.append(ax)
         ax = fig.add_subplot(grid[1, col])
         ax.pcolormesh(x_edges, z_edges, xz[order], cmap="magma", vmin=0, vmax=vmax, rasterized=True)
         ax.set_ylim(z_edges[-1], z_edges[0])
         ax.set_title(f"{name}: MIP along y", fontsize=9)
         ax.set_xlabel("x (µm)")
         ax.set_ylabel("z (µm)")
+        mip_axes.append(ax)
+    fig.colorbar(im, ax=mip_axes, label=f"{count_unit} per voxel (MIP)", shrink=0.8)
     if image is not None:
         img = _np(image)
         ax = fig.add_subplot(grid[0:2, 2])
-        im = ax.imshow(img, cmap="gray", extent=[-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5])
-        ax.set_title("light-field image (Poisson noise)")
-        ax.set_xlabel("x (pixels)")
-        ax.set_ylabel("y (pixels)")
-        fig.colorbar(im, ax=ax, label="photons", shrink=0.7)
+        im = ax.imshow(img, cmap="gray", extent=_lateral_extent(img.shape[0], img.shape[1], dy, dx))
+        ax.set_title("light-field image (noisy)")
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("y (µm)")
+        _scale_bar(ax, img.shape[1] * dx, "µm")
+        fig.colorbar(im, ax=ax, label=f"{count_unit} per pixel", shrink=0.7)
     n_y, n_x, n_t, n_s = Ht.shape[1:]
     ext_t = _kernel_extent(n_t, n_s)
     centre_cls = (n_y // 2, n_x // 2)
     off_cls = (0, 0) if centre_cls != (0, 0) else (n_y - 1, n_x - 1)
-    for col, (cls, label) in enumerate(((centre_cls, "central"), (off_cls, "off-centre"))):
+    for col, (cls, label) in enumerate(((centre_cls, "central"), (off_cls, "corner"))):
         ax = fig.add_subplot(grid[2, col])
-        ax.imshow(Ht[z, cls[0], cls[1]], cmap="inferno", extent=ext_t)
-        ax.set_title(f"Hᵀ slice, {label} pixel class {cls}\nz = {depths[z]:+.1f} µm", fontsize=9)
+        im = ax.imshow(Ht[z, cls[0], cls[1]], cmap="inferno", extent=ext_t)
+        ax.set_title(f"Hᵀ, {label} pixel class {cls}:\none pixel back-projected to z = {depths[z]:+.1f} µm",
+                     fontsize=9)
         ax.set_xlabel("x offset (pixels)")
         ax.set_ylabel("y offset (pixels)")
+        fig.colorbar(im, ax=ax, label=f"Hᵀ ({psf_unit})", shrink=0.8)
     summed = class_sum(H, z)
     ax = fig.add_subplot(grid[2, 2])
     im = ax.imshow(summed, cmap="viridis", extent=_kernel_extent(*summed.shape))
-    ax.set_title(f"H summed over classes (power)\nz = {depths[z]:+.1f} µm", fontsize=9)
+    ax.set_title(f"H summed over its {n_y} × {n_x} voxel classes:\nthe light of one lenslet period, "
+                 f"z = {depths[z]:+.1f} µm", fontsize=9)
     ax.set_xlabel("x offset (pixels)")
     ax.set_ylabel("y offset (pixels)")
-    fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.colorbar(im, ax=ax, label=f"sum of H ({psf_unit})", shrink=0.8)
     ax = fig.add_subplot(grid[0:2, 3])
     order = np.argsort(depths)
     if truth is not None:
         ax.plot(np.asarray(depths)[order], truth.sum(axis=(1, 2))[order], "o-", label="ground truth")
     ax.plot(np.asarray(depths)[order], recon.sum(axis=(1, 2))[order], "s--", label="reconstruction")
     ax.set_xlabel("z (µm)")
-    ax.set_ylabel("intensity per plane (photons)")
+    ax.set_ylabel(f"intensity per plane ({count_unit})")
     ax.set_title("axial intensity", fontsize=9)
     ax.legend(fontsize=8)
     if convergence:
@@ -183,6 +224,9 @@ def demo_figure(
         ax.set_title("convergence", fontsize=9)
         ax.grid(alpha=0.3)
     fig.suptitle(title + (": " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()) if metrics else ""))
+    fig.supxlabel(f"A pixel class (row, column) is a pixel's position modulo the {n_y} × {n_x}-pixel lenslet period "
+                  f"(a voxel class likewise); {centre_cls} is the class nearest the lenslet's axis, {off_cls} a corner. "
+                  "Kernel offsets are in camera pixels from the voxel or pixel.", fontsize=8)
     return _save(fig, path, overwrite)
 
 
@@ -199,6 +243,7 @@ def psf_info_figure(
     """``lfdeconv info --plot`` for a PSF: each depth's kernel summed over classes (Fig. 3 style).
 
     ``class_sums`` is ``(n_z, n_t, n_s)``; at most ``max_panels`` depths are drawn, evenly chosen.
+    The colour bars are in the file's PSF units (a simulated PSF holds fractions of a voxel's light).
     """
     sums = _np(class_sums)
     n_z, n_t, n_s = sums.shape
@@ -206,6 +251,7 @@ def psf_info_figure(
     rows = int(np.ceil(len(picks) / 5))  # at most 5 a row, rows filled evenly (no needless empty slots)
     cols = int(np.ceil(len(picks) / rows))
     fig = _figure(3.2 * cols, 3.0 * rows + 0.4)
+    classes = "pixel classes" if kind == "Ht" else "voxel classes"
     for i, z in enumerate(picks):
         ax = fig.add_subplot(rows, cols, i + 1)
         im = ax.imshow(sums[z], cmap="viridis", extent=_kernel_extent(n_t, n_s))
@@ -213,21 +259,27 @@ def psf_info_figure(
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("x offset (pixels)")
         ax.set_ylabel("y offset (pixels)")
-        fig.colorbar(im, ax=ax, shrink=0.8)
-    fig.suptitle(f"{title}: {kind} summed over {'pixel ' if kind == 'Ht' else ''}classes")
+        fig.colorbar(im, ax=ax, label=f"sum of {kind} (PSF units)", shrink=0.8)
+    fig.suptitle(f"{title}: {kind} summed over all {classes} (the light of one lenslet period)")
     return _save(fig, path, overwrite)
 
 
 def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: str = "",
                       overwrite: bool = False) -> Path:
-    """``lfdeconv info --plot`` for an image (shown), time series (first frame) or volume (MIPs)."""
+    """``lfdeconv info --plot`` for an image (shown), time series (first frame) or volume (MIPs).
+
+    Lateral axes are in µm where the file is calibrated, else in pixels, on the same grid as
+    :func:`demo_figure` (pixel (y, x) centred at (y·dy, x·dx)); each panel has a scale bar and the
+    colour bar gives the values as the file stores them.
+    """
     a = _np(array).astype(np.float64)
     axes = getattr(info, "axes", "YX" if a.ndim == 2 else "ZYX")
     spacing = getattr(info, "spacing_um", None)
     unit = "µm" if spacing else "pixels"
     dy, dx = (spacing[-2], spacing[-1]) if spacing else (1.0, 1.0)
+    value_label = "value (as stored in the file)"
     if a.ndim == 3 and axes == "ZYX":
-        fig = _figure(10, 4.2)
+        fig = _figure(10, 4.4)
         xy, xz, yz = mips(a)
         dz = spacing[0] if spacing and len(spacing) == 3 else 1.0
         depths = getattr(info, "depths_um", None)
@@ -235,35 +287,44 @@ def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: st
             order, z_edges = _depth_edges(depths)  # the recorded depths, in depth order
             z_unit = "µm"
         else:
-            order, z_edges = np.arange(a.shape[0]), np.arange(a.shape[0] + 1) * dz
+            order, z_edges = np.arange(a.shape[0]), (np.arange(a.shape[0] + 1) - 0.5) * dz
             z_unit = unit if spacing else "planes"
         vmax = float(a.max()) if a.size else 1.0
         for i, (img, lab) in enumerate(((xy, ("x", "y")), (xz, ("x", "z")), (yz, ("y", "z")))):
             ax = fig.add_subplot(1, 3, i + 1)
+            step = dx if lab[0] == "x" else dy
             if i == 0:
                 im = ax.imshow(img, cmap="magma", vmin=0 if a.min() >= 0 else None, vmax=vmax,
-                               extent=[0, a.shape[2] * dx, a.shape[1] * dy, 0])
+                               extent=_lateral_extent(a.shape[1], a.shape[2], dy, dx))
+                _scale_bar(ax, a.shape[2] * dx, unit if spacing else "px")
             else:
-                lateral = np.arange(img.shape[1] + 1) * (dx if lab[0] == "x" else dy)
+                lateral = (np.arange(img.shape[1] + 1) - 0.5) * step
                 ax.pcolormesh(lateral, z_edges, img[order], cmap="magma", vmin=im.norm.vmin, vmax=vmax,
                               rasterized=True)
                 ax.set_ylim(z_edges[-1], z_edges[0])
             ax.set_title(f"MIP along {'zyx'[i]}", fontsize=9)
             ax.set_xlabel(f"{lab[0]} ({unit})")
             ax.set_ylabel(f"{lab[1]} ({z_unit if lab[1] == 'z' else unit})")
-        fig.colorbar(im, ax=fig.axes, label="value", shrink=0.8)
+        fig.colorbar(im, ax=fig.axes, label=f"{value_label}, MIP", shrink=0.8)
     else:
         img = a if a.ndim == 2 else a[0]
         fig = _figure(6, 5)
         ax = fig.add_subplot(1, 1, 1)
-        im = ax.imshow(img, cmap="gray", extent=[0, img.shape[1] * dx, img.shape[0] * dy, 0])
+        im = ax.imshow(img, cmap="gray", extent=_lateral_extent(img.shape[0], img.shape[1], dy, dx))
         ax.set_xlabel(f"x ({unit})")
         ax.set_ylabel(f"y ({unit})")
-        fig.colorbar(im, ax=ax, label="value")
+        _scale_bar(ax, img.shape[1] * dx, unit if spacing else "px")
+        fig.colorbar(im, ax=ax, label=value_label)
         if a.ndim == 3:
             ax.set_title(f"frame 0 of {a.shape[0]}", fontsize=9)
     fig.suptitle(title)
     return _save(fig, path, overwrite)
+
+
+#: (colour, line style, marker) per curve: colour-blind-safe colours (Okabe–Ito), and styles and
+#: markers that differ too, so that curves lying on top of each other stay distinguishable
+_CURVE_STYLES = [("#0072B2", "-", "o"), ("#E69F00", "--", "s"), ("#009E73", "-.", "^"), ("#D55E00", ":", "D"),
+                 ("#CC79A7", "-", "v"), ("#56B4E9", "--", "P"), ("#000000", "-.", "X"), ("#F0E442", ":", "*")]
 
 
 def tradeoff_figure(
@@ -276,20 +337,27 @@ def tradeoff_figure(
     """Quality against time and iteration for several reconstruction methods (``scripts/tradeoff.py``).
 
     ``curves[method]`` are rows ``(iteration, seconds, psnr_db, ssim)``. Three panels: PSNR and
-    SSIM against seconds (log axis), and PSNR against iteration.
+    SSIM against seconds (log axis), and PSNR against iteration. Each method has its own colour,
+    line style and marker (hollow, drawn smaller for each later method, so that identical curves
+    show as nested markers), and one legend below the panels names them all.
     """
-    fig = _figure(16, 4.8)
+    fig = _figure(16, 5.6)
     axes = [fig.add_subplot(1, 3, k + 1) for k in range(3)]
-    for name, rows in curves.items():
+    for i, (name, rows) in enumerate(curves.items()):
         r = np.asarray(rows, dtype=float)
-        axes[0].plot(r[:, 1], r[:, 2], marker=".", label=name)
-        axes[1].plot(r[:, 1], r[:, 3], marker=".", label=name)
-        axes[2].plot(r[:, 0], r[:, 2], marker=".", label=name)
+        colour, style, marker = _CURVE_STYLES[i % len(_CURVE_STYLES)]
+        kw = dict(color=colour, linestyle=style, marker=marker, markersize=max(3.0, 8.0 - 0.7 * i),
+                  markerfacecolor="none", markevery=max(1, len(r) // 12), linewidth=1.4, label=name)
+        axes[0].plot(r[:, 1], r[:, 2], **kw)
+        axes[1].plot(r[:, 1], r[:, 3], **kw)
+        axes[2].plot(r[:, 0], r[:, 2], **kw)
     axes[0].set(xlabel="time (s, metrics excluded)", ylabel="PSNR (dB)", title="PSNR against time", xscale="log")
-    axes[1].set(xlabel="time (s, metrics excluded)", ylabel="SSIM (mean over depth planes)", title="SSIM against time", xscale="log")
+    axes[1].set(xlabel="time (s, metrics excluded)", ylabel="SSIM (mean over depth planes)",
+                title="SSIM against time", xscale="log")
     axes[2].set(xlabel="iteration (optimizer step)", ylabel="PSNR (dB)", title="PSNR against iteration")
     for ax in axes:
         ax.grid(alpha=0.3)
-    axes[2].legend(fontsize=7, loc="lower right")
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=min(4, max(1, len(curves))),
+               fontsize=8, frameon=False)
     fig.suptitle(title)
     return _save(fig, path, overwrite)
