@@ -229,10 +229,13 @@ def cmd_info(args: argparse.Namespace) -> int:
         psf_format(path)  # raises for unknown types
         is_psf = True
     plot = None
-    if args.plot is not None:
+    if args.plot is not None or args.output is not None:
         from .io import check_output
 
-        plot = Path(args.plot) if args.plot != "auto" else Path(f"{path.stem}_info.png")
+        if args.output is not None and args.plot not in (None, "auto"):
+            raise ValueError("info: name the picture once, with --plot PNG or with -o PNG")
+        named = args.output if args.output is not None else args.plot
+        plot = Path(named) if named != "auto" else path.with_name(f"{path.stem}_info.png")
         check_output(plot, args.overwrite, inputs=[path])
     text, data = _psf_report(path) if is_psf else _image_report(path)
     print(text)
@@ -346,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "or the shape, calibration and values of an image or volume.")
     p.add_argument("file", metavar="FILE")
     p.add_argument("--plot", nargs="?", const="auto", default=None, metavar="PNG",
-                   help="also write a picture (default name: FILE's stem + _info.png, in the working folder)")
+                   help="also write a picture (default: FILE's stem + _info.png, beside FILE)")
+    p.add_argument("-o", "--output", default=None, metavar="PNG", help="write the picture to PNG (implies --plot)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing picture")
     p.set_defaults(func=cmd_info)
     return parser

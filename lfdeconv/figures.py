@@ -224,9 +224,9 @@ def demo_figure(
         ax.set_title("convergence", fontsize=9)
         ax.grid(alpha=0.3)
     fig.suptitle(title + (": " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()) if metrics else ""))
-    fig.supxlabel(f"A pixel class (row, column) is a pixel's position modulo the {n_y} × {n_x}-pixel lenslet period "
-                  f"(a voxel class likewise); {centre_cls} is the class nearest the lenslet's axis, {off_cls} a corner. "
-                  "Kernel offsets are in camera pixels from the voxel or pixel.", fontsize=8)
+    fig.supxlabel(f"A pixel class (row, column) is a pixel's position modulo the {n_y} × {n_x}-pixel lenslet "
+                  f"period (a voxel class likewise); {centre_cls} is the class nearest the lenslet's axis, {off_cls} "
+                  "a corner. Kernel offsets are in camera pixels from the voxel or pixel.", fontsize=8)
     return _save(fig, path, overwrite)
 
 

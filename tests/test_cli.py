@@ -362,3 +362,18 @@ def test_info_matlab_with_ca_index(tmp_path, rng, capsys):
     out = capsys.readouterr().out
     assert "(mat5)" in out and "CAindex: [1, 5], [2, 4] (1-based, honoured)" in out
     assert "z[1]: rows 1..3, cols 1..3 (3 x 3 of 5 x 5)" in out
+
+
+def test_info_plot_goes_beside_its_input_or_to_o(tmp_path, monkeypatch):
+    data = tmp_path / "data"
+    data.mkdir()
+    write_image(data / "img.tif", np.arange(12 * 14, dtype=np.uint16).reshape(12, 14), pixel_um=6.5)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert main(["info", str(data / "img.tif"), "--plot"]) == 0
+    assert (data / "img_info.png").exists() and not list(elsewhere.iterdir())
+    assert main(["info", str(data / "img.tif"), "-o", str(tmp_path / "pic.png")]) == 0
+    assert (tmp_path / "pic.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["info", str(data / "img.tif"), "--plot", "a.png", "-o", "b.png"]) == 2
+    assert not list(elsewhere.iterdir())
