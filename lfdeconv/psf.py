@@ -98,7 +98,8 @@ def validate_psf(H: ArrayLike, name: str = "H", *, check_values: bool = True) ->
         If ``H`` is not a tensor/ndarray or has an integer, boolean or complex dtype.
     ValueError
         If ``H`` is not 5-D, has an empty axis, or (with ``check_values``) holds non-finite
-        or negative values.
+        or negative values, or no value at least the dtype's smallest normal number (an all-zero
+        PSF, or one so dim that its values are subnormal).
     """
     if not isinstance(H, (torch.Tensor, np.ndarray)):
         raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(H).__name__}")
@@ -119,5 +120,13 @@ def validate_psf(H: ArrayLike, name: str = "H", *, check_values: bool = True) ->
             raise ValueError(
                 f"{name} holds negative values (minimum {float(t.min()):.3g}); a PSF is an intensity "
                 "and must be nonnegative. Clamp measured noise first, e.g. H.clamp(min=0)."
+            )
+        peak = float(t.max())
+        tiny = float(torch.finfo(t.dtype).tiny)
+        if peak < tiny:
+            what = "is all zeros" if peak == 0.0 else f"has its largest value {peak:.3g} below the smallest normal {t.dtype} number {tiny:.3g}"
+            raise ValueError(
+                f"{name} {what}: such a PSF sees nothing and cannot be reconstructed with. "
+                "Check that the right file or array was given; a PSF scaled far down can be normalized, e.g. H / H.max()"
             )
     return shape

@@ -51,15 +51,76 @@ def test_backproject_matches_direct_definition_with_Ht(shape, image, gen):
     assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
 
 
+def _conv2d_forward(P: LightFieldProjector, volume: torch.Tensor) -> torch.Tensor:
+    """The plain polyphase forward of SPEC §6 as one ``F.conv2d``, differentiated by autograd itself."""
+    n_y, n_x = P.period
+    ty, tx = lfdeconv.functional.axis_taps(n_y, P.shape.n_t), lfdeconv.functional.axis_taps(n_x, P.shape.n_s)
+    Y, X = volume.shape[-2:]
+    Ay, Ax = -(-Y // n_y), -(-X // n_x)
+    x = torch.nn.functional.pad(volume[None], (0, Ax * n_x - X, 0, Ay * n_y - Y))
+    x = lfdeconv.functional.space_to_depth(x, P.period)
+    x = torch.nn.functional.pad(x, (tx.d_max, -tx.d_min, ty.d_max, -ty.d_min))
+    y = torch.nn.functional.conv2d(x, P.weight_forward.permute(2, 3, 0, 1))
+    return lfdeconv.functional.depth_to_space(y, P.period)[0, 0, :Y, :X]
+
+
 @pytest.mark.parametrize("shape,image", CASES)
 def test_backproject_equals_autograd_vjp(shape, image, gen):
+    """Autograd's own VJP of the plain polyphase forward (the conv2d form, and the tap loop) is ``backproject``."""
     H = random_psf(shape, gen)
     P = LightFieldProjector(H)
     g = torch.rand((shape[0], *image), generator=gen, dtype=torch.float64)
     f = torch.randn(image, generator=gen, dtype=torch.float64)
-    vjp = autograd_adjoint(P.project, g, f)
     ours = P.backproject(f)
-    assert float((ours - vjp).abs().max()) < 1e-12 * float(vjp.abs().max())
+    plain_loop = lambda v: lfdeconv.forward_project(v[None], P.weight_forward, P.period, P.shape.kernel)[0]
+    for plain in (_conv2d_forward, lambda _, v: plain_loop(v)):
+        assert torch.allclose(plain(P, g), P.project(g), rtol=1e-13, atol=1e-13 * float(P.project(g).abs().max()))
+        vjp = autograd_adjoint(lambda v: plain(P, v), g, f)
+        assert float((ours - vjp).abs().max()) < 1e-12 * float(vjp.abs().max())
+
+
+@pytest.mark.parametrize("shape,image", CASES)
+def test_project_and_backproject_are_one_autograd_pair(shape, image, gen):
+    """The VJP of ``project`` is ``backproject`` (the exact Ht) and vice versa, bit for bit."""
+    P = LightFieldProjector(random_psf(shape, gen))
+    g = torch.rand((shape[0], *image), generator=gen, dtype=torch.float64)
+    f = torch.randn(image, generator=gen, dtype=torch.float64)
+    assert torch.equal(autograd_adjoint(P.project, g, f), P.backproject(f))
+    assert torch.equal(autograd_adjoint(P.backproject, f, g), P.project(g))
+
+
+def test_autograd_pair_passes_gradcheck_twice(gen):
+    P = LightFieldProjector(random_psf((2, 3, 2, 5, 3), gen))
+    gr = torch.rand((2, 4, 5), generator=gen, dtype=torch.float64, requires_grad=True)
+    fr = torch.rand((4, 5), generator=gen, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(P.project, (gr,))
+    assert torch.autograd.gradcheck(P.backproject, (fr,))
+    assert torch.autograd.gradgradcheck(lambda v: P.project(v) ** 2, (gr,))
+
+
+def test_autograd_pair_saves_no_activations(gen):
+    """A gradient step through the pair keeps no tensor for the backward pass (plain autograd keeps shifted copies)."""
+    P = LightFieldProjector(random_psf((2, 3, 3, 9, 9), gen))
+    g = torch.rand((2, 12, 12), generator=gen, dtype=torch.float64, requires_grad=True)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
+        loss = P.project(g).sum() + P.backproject(P.project(g)).sum()
+    assert saved == []
+    loss.backward()
+    expected = P.backproject(torch.ones((12, 12), dtype=torch.float64)) + P.backproject(P.project(torch.ones_like(g)))
+    assert torch.allclose(g.grad, expected, rtol=1e-13)
+
+
+def test_prevedel_mode_still_differentiates_to_the_true_adjoint(gen):
+    """The prevedel Ht is not the adjoint, so it must not be the gradient: autograd's VJP stays exact."""
+    H = random_psf((1, 5, 5, 15, 15), gen)
+    with pytest.warns(lfdeconv.CompatibilityWarning):
+        P = LightFieldProjector(H, transpose_mode="prevedel")
+    g = torch.rand((1, 20, 20), generator=gen, dtype=torch.float64)
+    f = torch.randn((20, 20), generator=gen, dtype=torch.float64)
+    exact = LightFieldProjector(H).backproject(f)
+    assert torch.allclose(autograd_adjoint(P.project, g, f), exact, rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(P.backproject(f), exact)
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-14), (torch.float32, 1e-6)])
@@ -251,3 +312,150 @@ def test_gradient_reaches_a_psf_that_requires_grad_without_being_a_parameter(gen
     assert P.psf_requires_grad and P.H is leaf
     loss(P).backward()
     assert leaf.grad is not None and torch.allclose(leaf.grad, reference.grad, rtol=1e-12, atol=0)
+
+
+# -- the gain, the conventional names, moves, degenerate PSFs -----------------------------------
+
+
+def _gain(shape, gen):
+    return 0.2 + 1.6 * torch.rand(shape, generator=gen, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("gain_shape", [(11, 9), (1, 9), (11, 1), ()])
+def test_gain_is_part_of_the_linear_operator(gain_shape, gen):
+    H = random_psf((2, 5, 4, 3, 2), gen)
+    gain = _gain(gain_shape, gen)
+    P = LightFieldProjector(H, background=0.7, gain=gain)
+    plain = LightFieldProjector(H)
+    g = torch.rand((2, 11, 9), generator=gen, dtype=torch.float64)
+    f = torch.randn((11, 9), generator=gen, dtype=torch.float64)
+    assert torch.equal(P.project(g), plain.project(g)) and torch.equal(P.backproject(f), plain.backproject(f))
+    assert torch.allclose(P.A(g), gain * plain.project(g), rtol=1e-15, atol=0)
+    assert torch.allclose(P(g), gain * plain.project(g) + 0.7, rtol=1e-15, atol=0)
+    assert torch.allclose(P.A_adjoint(f), plain.backproject(gain * f), rtol=1e-15, atol=0)
+    ones = torch.ones((11, 9), dtype=torch.float64)
+    assert torch.allclose(P.sensitivity((11, 9)), plain.backproject(gain * ones), rtol=1e-15, atol=0)
+    assert dot_test(P.A, P.A_adjoint, g, f) < 1e-14
+    assert torch.allclose(autograd_adjoint(P.A, g, f), P.A_adjoint(f), rtol=1e-14, atol=0)
+    assert torch.allclose(autograd_adjoint(P.A_adjoint, f, g), P.A(g), rtol=1e-14, atol=0)
+    batch = torch.stack([g, 2 * g])
+    assert torch.allclose(P.A(batch)[1], P.A(2 * g), rtol=1e-14, atol=0)
+
+
+def test_gain_dot_test_catches_a_missing_gain(gen):
+    P = LightFieldProjector(random_psf((2, 3, 3, 7, 7), gen), gain=_gain((12, 12), gen))
+    g = torch.randn((2, 12, 12), generator=gen, dtype=torch.float64)
+    f = torch.randn((12, 12), generator=gen, dtype=torch.float64)
+    assert dot_test(P.A, P.backproject, g, f) > 1e-4  # Hᵀ alone is not the adjoint of gain·H (1e10 × the exact error)
+    assert dot_test(P.A, P.A_adjoint, g, f) < 1e-14
+
+
+def test_gain_errors_and_moves(gen):
+    H = random_psf((1, 3, 3, 5, 5), gen)
+    with pytest.raises(ValueError, match="non-finite"):
+        LightFieldProjector(H, gain=torch.tensor([[1.0, float("nan")]]))
+    with pytest.raises(ValueError, match="negative values"):
+        LightFieldProjector(H, gain=-torch.ones((4, 4)))
+    with pytest.raises(ValueError, match=r"scalar or an image \(Y, X\)"):
+        LightFieldProjector(H, gain=torch.ones((2, 4, 4)))
+    with pytest.raises(TypeError, match="real image"):
+        LightFieldProjector(H, gain=torch.ones((4, 4), dtype=torch.complex64))
+    with pytest.raises(TypeError, match="gain must be None, a number or an image"):
+        LightFieldProjector(H, gain="flat.tif")
+    P = LightFieldProjector(H, gain=np.full((6, 6), 2, dtype=np.uint16))  # integer images are accepted
+    assert P.gain.dtype == torch.float64
+    with pytest.raises(ValueError, match=r"gain has shape \(6, 6\) but the image is \(7, 6\)"):
+        P(torch.rand((1, 7, 6), dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"gain has shape \(6, 6\) but the image is \(6, 5\)"):
+        P.A_adjoint(torch.rand((6, 5), dtype=torch.float64))
+    P32 = P.to(torch.float32)
+    assert P32.gain.dtype == torch.float32
+    assert "gain=(6, 6)" in repr(P)
+    # dead pixels (gain 0) are allowed: they record nothing and are never seen
+    dead = torch.ones((6, 6), dtype=torch.float64)
+    dead[2, 3] = 0
+    Q = LightFieldProjector(H, gain=dead)
+    assert float(Q(torch.rand((1, 6, 6), generator=gen, dtype=torch.float64))[2, 3]) == 0.0
+
+
+def test_adjoint_view_and_conventional_names(gen):
+    P = LightFieldProjector(random_psf((2, 3, 3, 5, 5), gen), gain=_gain((7, 8), gen))
+    g = torch.rand((2, 7, 8), generator=gen, dtype=torch.float64)
+    f = torch.rand((7, 8), generator=gen, dtype=torch.float64)
+    for view in (P.T, P.adjoint()):
+        assert torch.equal(view(f), P.A_adjoint(f)) and torch.equal(view.A(f), P.A_adjoint(f))
+        assert torch.equal(view.A_adjoint(g), P.A(g))
+        assert view.T is P and view.adjoint() is P
+    assert dot_test(P.T.A_adjoint, P.T.A, g, f) < 1e-14
+
+
+@pytest.mark.filterwarnings("ignore:Complex modules")
+def test_a_failed_move_changes_nothing(gen, monkeypatch):
+    """``.to()`` is all or nothing: a conversion that fails part-way leaves every tensor where it was."""
+    H = random_psf((1, 3, 3, 5, 5), gen)
+    P = LightFieldProjector(H, background=torch.rand((6, 6), generator=gen, dtype=torch.float64), gain=_gain((6, 6), gen))
+    g = torch.rand((1, 6, 6), generator=gen, dtype=torch.float64)
+    before = P(g)
+    with pytest.raises(TypeError, match="real floating-point"):
+        P.to(torch.complex128)
+    assert all(t.dtype == torch.float64 for t in P.buffers())
+    assert torch.equal(P(g), before)
+    # a failure after the tensors were converted (here: the check of the converted weights)
+    monkeypatch.setattr(P, "_flush_subnormal_weights", lambda: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        P.to(torch.float32)
+    monkeypatch.undo()
+    assert all(t.dtype == torch.float64 for t in P.buffers())
+    assert torch.equal(P(g), before)
+    # a parameter PSF is restored too
+    Q = LightFieldProjector(torch.nn.Parameter(H.clone()))
+    with pytest.raises(TypeError):
+        Q.to(torch.complex128)
+    assert Q.H.dtype == torch.float64 and isinstance(Q.H, torch.nn.Parameter)
+
+
+def test_move_to_meta_is_complete(gen):
+    """A meta projector (shapes only) is made whole; it used to fail half-way and leave a broken projector."""
+    P = LightFieldProjector(random_psf((2, 3, 3, 5, 5), gen), background=0.5).to("meta")
+    assert all(t.device.type == "meta" for t in P.buffers())
+    out = P(torch.empty((2, 7, 8), dtype=torch.float64, device="meta"))
+    assert out.shape == (7, 8) and out.device.type == "meta"
+
+
+@pytest.mark.parametrize("dtype,scale", [(torch.float64, 0.0), (torch.float32, 0.0), (torch.float32, 1e-40)])
+def test_a_psf_that_sees_nothing_is_refused(dtype, scale, gen):
+    H = random_psf((2, 3, 3, 5, 5), gen, dtype) * scale
+    with pytest.raises(ValueError, match="all zeros" if scale == 0 else "below the smallest normal"):
+        LightFieldProjector(H)
+    with pytest.raises(ValueError, match="sees nothing"):
+        lfdeconv.validate_psf(H)
+
+
+def test_a_psf_that_becomes_subnormal_in_float32_is_refused_and_kept(gen):
+    """A float64 PSF at 1e-40 converted to float32 would be all zeros after the flush; the move is refused."""
+    P = LightFieldProjector(random_psf((1, 3, 3, 5, 5), gen) * 1e-40)
+    with pytest.raises(ValueError, match="smallest normal torch.float32"):
+        P.to(torch.float32)
+    assert P.dtype == torch.float64 and bool(P.weight_forward.any())
+    with pytest.raises(ValueError, match="sees nothing|smallest normal"):
+        lfdeconv.scene.Scene().projector(random_psf((1, 3, 3, 5, 5), gen) * 1e-40, dtype=torch.float32)
+
+
+def test_richardson_lucy_with_the_gain_recovers_the_truth(gen):
+    """Data taken through pixels of known, uneven gain: RL with the gain in the model beats RL that ignores it."""
+    from lfdeconv import RichardsonLucy
+
+    H = random_psf((2, 3, 3, 7, 7), gen) ** 4  # peaked kernels
+    truth = torch.zeros((2, 18, 18), dtype=torch.float64)
+    truth[:, 4:14, 5:13] = 1 + torch.rand((2, 10, 8), generator=gen, dtype=torch.float64)
+    gain = 0.3 + 1.4 * torch.rand((18, 18), generator=gen, dtype=torch.float64)  # a flat field of ±70 %
+    image = LightFieldProjector(H, background=0.1, gain=gain)(truth)  # noiseless
+    err = {}
+    for name, g in (("with", gain), ("without", None)):
+        P = LightFieldProjector(H, background=0.1, gain=g)
+        vol = RichardsonLucy(P, max_iter=200).reconstruct(image).volume
+        err[name] = float((P(vol) - image).norm() / image.norm()), float((vol - truth).norm() / truth.norm())
+    # the model with the gain fits the data it made and finds the volume; the one without cannot
+    # (measured: data residual 2.0e-3 vs 0.24, volume error 0.056 vs 1.2)
+    assert err["with"][0] < 0.1 * err["without"][0]
+    assert err["with"][1] < 0.2 * err["without"][1]
