@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from lfdeconv import LightFieldProjector
-from lfdeconv.reconstruct import RichardsonLucy, ZeroSensitivityWarning, poisson_nll
+from lfdeconv.reconstruct import (
+    MEAN_FLUX_FLOOR,
+    GradientReconstruction,
+    RichardsonLucy,
+    ZeroSensitivityWarning,
+    mean_flux,
+    poisson_nll,
+)
 from lfdeconv.reconstruct.richardson_lucy import relative_change
 
 from .conftest import random_psf
@@ -282,3 +289,19 @@ def test_relative_change_from_zero():
     assert relative_change(zero, zero).tolist() == [0.0]
     assert relative_change(one, zero).tolist() == [math.inf]
     assert relative_change(2 * one, one).tolist() == [1.0]
+
+
+@pytest.mark.parametrize("fraction", [0.5, 1.5])
+def test_rl_and_the_gradient_method_start_from_the_same_mean_flux(fraction, gen):
+    """One mean-flux start, also where the background explains more than the data (fraction 1.5)."""
+    _, _, f = problem(gen)
+    background = fraction * float(f.mean())
+    P = LightFieldProjector(random_psf((2, 3, 3, 9, 9), gen), background=background)
+    start = RichardsonLucy(P, max_iter=0)(f)
+    s = mean_flux(P, f)
+    assert torch.allclose(start, torch.full_like(start, float(s)), rtol=1e-14, atol=0)
+    assert torch.allclose(GradientReconstruction(P, f).volume().detach(), start, rtol=1e-14, atol=0)
+    above = float(f.sum()) - background * f.numel()
+    expected = max(above, MEAN_FLUX_FLOOR * float(f.sum())) / float(P.sensitivity(tuple(f.shape)).sum())
+    assert float(s) == pytest.approx(expected, rel=1e-12)
+    assert (above < 0) == (fraction > 1)  # the second case is floored

@@ -6,14 +6,15 @@ from .gradient import (
     NonFiniteError,
     Objective,
     make_optimizer,
-    mean_flux,
     reconstruct_gradient,
 )
 from .losses import least_squares, poisson_nll
 from .regularizers import RegularizerConfig, l1_norm, regularization_terms, total_variation
 from .richardson_lucy import RichardsonLucy, RLHistory, RLResult, ZeroSensitivityWarning
+from .start import MEAN_FLUX_FLOOR, mean_flux
 
 __all__ = [
+    "MEAN_FLUX_FLOOR",
     "FitHistory",
     "GradientReconstruction",
     "NonFiniteError",

@@ -15,7 +15,7 @@ The objective for one image ``f`` with expected image ``μ = H g + b`` (the proj
 
 * ``s`` is the reference scale of the volume: the constant *mean flux*
   ``s = Σ (f − b) / Σ Hᵀ1`` (the constant volume whose projection has as many counts as the data
-  above the background). The optimizer works on a dimensionless latent ``θ`` with
+  above the background; :func:`lfdeconv.reconstruct.start.mean_flux`, as Richardson–Lucy's start). The optimizer works on a dimensionless latent ``θ`` with
   ``g = s · φ(θ)``, so one learning rate suits data of any brightness: scaling the data by ``α``
   scales ``s`` by ``α`` and leaves the optimisation path of ``θ`` unchanged.
 * ``R_k`` are the regularizers of :class:`RegularizerConfig` (TV, L1), evaluated on the
@@ -60,6 +60,7 @@ from ..projector import LightFieldProjector
 from .data import prepare_image
 from .losses import least_squares, poisson_nll
 from .regularizers import RegularizerConfig, regularization_terms
+from .start import mean_flux
 
 Nonnegativity = Literal["softplus", "exp", "square", "clamp"]
 DataLoss = Literal["poisson", "least_squares"]
@@ -171,33 +172,6 @@ def latent_from_volume(relative: torch.Tensor, nonnegativity: Nonnegativity) -> 
     if nonnegativity == "square":
         return torch.sqrt(u)
     raise ValueError(f"unknown nonnegativity {nonnegativity!r}; choose one of {list(NONNEGATIVITY)}")
-
-
-def mean_flux(projector: LightFieldProjector, image: torch.Tensor) -> torch.Tensor:
-    """The constant volume level ``s = Σ (f − b) / Σ Hᵀ1`` per image, shape ``(B,)`` (``B = 1`` unbatched).
-
-    A constant volume at ``s`` projects to as many counts as the data hold above the background.
-    Where the background accounts for (nearly) all counts, ``s`` is floored at 1 % of
-    ``Σ f / Σ Hᵀ1`` so that the start volume stays positive.
-
-    Parameters
-    ----------
-    projector : the model ``f = H g + b``.
-    image : ``(Y, X)`` or ``(B, Y, X)``, in counts, the projector's dtype.
-    """
-    f = image if image.ndim == 3 else image[None]
-    sensitivity_total = projector.sensitivity(tuple(f.shape[-2:])).to(torch.float64).sum()
-    if float(sensitivity_total) <= 0:
-        raise ValueError("the PSF sees no voxel of this image (Σ Hᵀ1 = 0); check the PSF and the image size")
-    projector.check_image_shape(f.shape)
-    counts = f.to(torch.float64).flatten(1).sum(1)
-    above = counts.clone()
-    if projector.background is not None:
-        b = projector.background.to(torch.float64)
-        b_total = b * f.shape[-2] * f.shape[-1] if b.ndim == 0 else b.sum()
-        above = counts - b_total
-    above = torch.maximum(above, 0.01 * counts)
-    return above / sensitivity_total
 
 
 def make_optimizer(

@@ -33,6 +33,7 @@ from torch import nn
 from ..projector import LightFieldProjector
 from .data import prepare_image
 from .losses import poisson_nll
+from .start import mean_flux_level
 
 Callback = Callable[[int, torch.Tensor, dict], Optional[bool]]
 
@@ -358,7 +359,7 @@ class RichardsonLucy(nn.Module):
         return ""
 
     def _initial_volume(self, init: torch.Tensor | None, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
-        """The start ``(B, n_z, Y, X)`` in scaled units: ``init`` if given, else the mean flux; 0 where unseen."""
+        """The start ``(B, n_z, Y, X)`` in scaled units: ``init`` if given, else the mean flux (:mod:`.start`); 0 where unseen."""
         P = self.projector
         f_n, b_n, scale, batched = data.f_n, data.b_n, data.scale, data.batched
         B, Y, X = f_n.shape
@@ -372,14 +373,5 @@ class RichardsonLucy(nn.Module):
                 raise ValueError("init must be finite and nonnegative")
             g = (init if batched else init[None]) / scale.view(B, 1, 1, 1)
             return torch.where(seen, g, torch.zeros_like(g)).clone()
-        # Mean flux: the constant c with Σ(H c + b) = Σ f.
-        total_h = float(sens.values.sum(dtype=torch.float64))
-        g = torch.zeros((B, n_z, Y, X), dtype=P.dtype, device=P.device)
-        for b in range(B):
-            total_f = float(f_n[b].sum(dtype=torch.float64))
-            total_b = 0.0 if b_n is None else float(torch.broadcast_to(b_n[b], (Y, X)).sum(dtype=torch.float64))
-            c = (total_f - total_b) / total_h if total_h > 0 else 0.0
-            if c <= 0.0 and total_f > 0.0:
-                c = 1e-3 * total_f / total_h  # background explains the data: start low, not at zero
-            g[b] = torch.where(seen, torch.full_like(sens.values, max(c, 0.0)), torch.zeros_like(sens.values))
-        return g
+        level = mean_flux_level(f_n, float(sens.values.sum(dtype=torch.float64)), b_n)  # Σ(H c + b) = Σ f
+        return torch.where(seen, level.to(P.dtype).view(B, 1, 1, 1), torch.zeros((), dtype=P.dtype, device=P.device))
