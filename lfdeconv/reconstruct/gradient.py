@@ -15,9 +15,10 @@ The objective for one image ``f`` with expected image ``μ = H g + b`` (the proj
 
 * ``s`` is the reference scale of the volume: the constant *mean flux*
   ``s = Σ (f − b) / Σ Hᵀ1`` (the constant volume whose projection has as many counts as the data
-  above the background; :func:`lfdeconv.reconstruct.start.mean_flux`, as Richardson–Lucy's start). The optimizer works on a dimensionless latent ``θ`` with
-  ``g = s · φ(θ)``, so one learning rate suits data of any brightness: scaling the data by ``α``
-  scales ``s`` by ``α`` and leaves the optimisation path of ``θ`` unchanged.
+  above the background; :func:`lfdeconv.reconstruct.start.mean_flux`, Richardson–Lucy's start
+  too). The optimizer works on a dimensionless latent ``θ`` with ``g = s · φ(θ)``, so one
+  learning rate suits data of any brightness: scaling the data by ``α`` scales ``s`` by ``α``
+  and leaves the optimisation path of ``θ`` unchanged.
 * ``R_k`` are the regularizers of :class:`RegularizerConfig` (TV, L1), evaluated on the
   dimensionless volume ``g / s`` and averaged over the ``N_vox`` voxels. In the units of the
   plain MAP problem ``NLL(μ, f) + β R(g)`` this is ``β = λ Σf / (s N_vox)``.
