@@ -57,9 +57,9 @@ def test_poisson_gradient_equals_analytic_backprojection(problem, gen, nonnegati
     dphi = {"clamp": torch.ones_like(theta), "softplus": torch.sigmoid(theta),
             "exp": torch.exp(theta), "square": 2 * theta}[nonnegativity]
     g = model.volume().detach()
-    assert torch.allclose(g, g0, rtol=1e-12)  # the start volume is represented exactly
+    assert torch.allclose(g, g0, rtol=1e-14, atol=0)  # the start volume is represented exactly
     analytic = P.backproject(1 - f / (P.project(g) + 0.5)) / f.sum() * s * dphi
-    assert torch.allclose(model.latent.grad, analytic, rtol=1e-10, atol=1e-14 * float(analytic.abs().max()))
+    assert torch.allclose(model.latent.grad, analytic, rtol=1e-13, atol=1e-14 * float(analytic.abs().max()))
 
 
 def test_least_squares_gradient_equals_analytic_backprojection(problem, gen):
@@ -69,7 +69,7 @@ def test_least_squares_gradient_equals_analytic_backprojection(problem, gen):
     model.objective().total.backward()
     s = float(mean_flux(P, f))
     analytic = P.backproject(P(g0) - f) / (0.5 * (f**2).sum()) * s
-    assert torch.allclose(model.latent.grad, analytic, rtol=1e-10, atol=1e-14 * float(analytic.abs().max()))
+    assert torch.allclose(model.latent.grad, analytic, rtol=1e-13, atol=1e-14 * float(analytic.abs().max()))
 
 
 def test_poisson_data_term_is_zero_for_the_true_model_and_positive_otherwise(gen):
@@ -86,7 +86,7 @@ def test_poisson_data_term_is_zero_for_the_true_model_and_positive_otherwise(gen
 def test_parametrizations_invert(gen):
     u = torch.rand((3, 4, 5), generator=gen, dtype=F64) * 10 + 1e-3
     for kind in NONNEGATIVITY:
-        assert torch.allclose(volume_from_latent(latent_from_volume(u, kind), kind), u, rtol=1e-12)
+        assert torch.allclose(volume_from_latent(latent_from_volume(u, kind), kind), u, rtol=1e-14, atol=0)
     with pytest.raises(ValueError, match="nonnegativity"):
         volume_from_latent(u, "relu")
 
@@ -95,7 +95,7 @@ def test_mean_flux_start_reproduces_the_counts_above_background(problem):
     P, truth, f = problem
     model = GradientReconstruction(P, f)
     expected = model.expected_image().detach()
-    assert torch.allclose(expected.sum(), f.sum(), rtol=1e-10)
+    assert torch.allclose(expected.sum(), f.sum(), rtol=1e-13, atol=0)
     assert float(model.volume().detach().std()) < 1e-12  # constant
 
 
@@ -165,8 +165,8 @@ def test_learning_rate_transfers_across_data_scales(noiseless):
     h_small = small.fit(30, "adam", lr=0.05)
     large = GradientReconstruction(P, 1000.0 * f)
     h_large = large.fit(30, "adam", lr=0.05)
-    assert np.allclose(h_small.loss, h_large.loss, rtol=1e-9)
-    assert torch.allclose(1000.0 * small.volume(), large.volume(), rtol=1e-8)
+    assert np.allclose(h_small.loss, h_large.loss, rtol=1e-10, atol=0)
+    assert torch.allclose(1000.0 * small.volume(), large.volume(), rtol=1e-13, atol=0)
 
 
 # -- nonnegativity -------------------------------------------------------------------------------
@@ -327,8 +327,8 @@ def test_batched_and_unbatched_agree(gen):
         assert m.latent.shape == (2, 9, 10)
         total += np.array(m.fit(15, "adam", lr=0.1).loss)
         singles.append(m.volume().detach())
-    assert torch.allclose(batched.volume().detach(), torch.stack(singles), rtol=1e-9)
-    assert np.allclose(h_batched.loss, total, rtol=1e-10)
+    assert torch.allclose(batched.volume().detach(), torch.stack(singles), rtol=1e-13, atol=0)
+    assert np.allclose(h_batched.loss, total, rtol=1e-13, atol=0)
     assert batched.expected_image().shape == images.shape
 
 
@@ -371,9 +371,9 @@ def test_bad_data_are_refused(problem):
 def test_user_start_volume_and_set_data(problem):
     P, truth, f = problem
     model = GradientReconstruction(P, f, init=truth, nonnegativity="softplus")
-    assert torch.allclose(model.volume().detach(), truth, rtol=1e-10)
+    assert torch.allclose(model.volume().detach(), truth, rtol=1e-14, atol=0)
     model.set_data(f + 1.0)
-    assert torch.allclose(model.data[0], f + 1.0)
+    assert torch.equal(model.data[0], f + 1.0)
     with pytest.raises(ValueError, match="shape"):
         model.set_data(f[:5])
 
