@@ -12,7 +12,7 @@ import numpy as np
 
 from .io.atomic import PathLike, atomic_path
 
-__all__ = ["demo_figure", "psf_info_figure", "image_info_figure", "tradeoff_figure", "class_sum", "mips"]
+__all__ = ["demo_figure", "psf_info_figure", "image_info_figure", "tradeoff_figure", "class_sum", "mips", "lattice_figure", "comparison_figure"]
 
 
 def _figure(width: float, height: float) -> Any:
@@ -360,4 +360,106 @@ def tradeoff_figure(
     fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=min(4, max(1, len(curves))),
                fontsize=8, frameon=False)
     fig.suptitle(title)
+    return _save(fig, path, overwrite)
+
+
+def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float | None = None,
+                   zoom_lenslets: int = 3, title: str = "", overwrite: bool = False) -> Path:
+    """The white image with the fitted lenslet centres over it, and a zoomed inset.
+
+    Parameters
+    ----------
+    white : ``(Y, X)`` white (radiometry) image the lattice was measured on.
+    lattice : a :class:`lfdeconv.lenslets.LensletLattice`.
+    pixel_um : camera pixel size in µm (axes in sensor µm); None: axes in pixels.
+    zoom_lenslets : the inset shows this many lenslets across, around the lenslet nearest the
+        image centre, with the fitted lattice lines, so a misfit of a tenth of a pixel shows.
+    """
+    w = _np(white).astype(np.float64)
+    Y, X = w.shape
+    unit, s = ("µm (sensor)", float(pixel_um)) if pixel_um else ("px", 1.0)
+    centres = np.asarray(lattice.centers((Y, X)), dtype=np.float64)
+    fig = _figure(11.0, 5.4)
+    ax_full, ax_zoom = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.0]})
+    extent = [-0.5 * s, (X - 0.5) * s, (Y - 0.5) * s, -0.5 * s]
+    im = ax_full.imshow(w, cmap="gray", extent=extent, interpolation="nearest")
+    ax_full.plot(centres[:, 1] * s, centres[:, 0] * s, "+", color="tab:red", ms=4, mew=0.8)
+    ax_full.set_title(f"{len(centres)} lenslet centres")
+    fig.colorbar(im, ax=ax_full, shrink=0.8, label="white image (camera units)")
+    # zoom around the centre nearest the middle of the image
+    mid = centres[np.argmin(((centres - [(Y - 1) / 2, (X - 1) / 2]) ** 2).sum(axis=1))]
+    half = 0.5 * zoom_lenslets * max(lattice.pitch_px)
+    y0, y1 = int(max(0, np.floor(mid[0] - half))), int(min(Y, np.ceil(mid[0] + half) + 1))
+    x0, x1 = int(max(0, np.floor(mid[1] - half))), int(min(X, np.ceil(mid[1] + half) + 1))
+    ax_zoom.imshow(w[y0:y1, x0:x1], cmap="gray", interpolation="nearest",
+                   extent=[(x0 - 0.5) * s, (x1 - 0.5) * s, (y1 - 0.5) * s, (y0 - 0.5) * s])
+    inside = (centres[:, 0] >= y0) & (centres[:, 0] < y1) & (centres[:, 1] >= x0) & (centres[:, 1] < x1)
+    ax_zoom.plot(centres[inside, 1] * s, centres[inside, 0] * s, "+", color="tab:red", ms=12, mew=1.5,
+                 label="fitted centre")
+    # lattice lines half-way between lenslets along both basis vectors
+    (a_y, a_x), (b_y, b_x) = lattice.vectors_px
+    for c in centres[inside]:
+        for (dy, dx), (ey, ex) in (((a_y, a_x), (b_y, b_x)), ((b_y, b_x), (a_y, a_x))):
+            p0 = c + 0.5 * np.array([ey, ex]) - 0.5 * np.array([dy, dx])
+            p1 = c + 0.5 * np.array([ey, ex]) + 0.5 * np.array([dy, dx])
+            ax_zoom.plot([p0[1] * s, p1[1] * s], [p0[0] * s, p1[0] * s], "-", color="tab:cyan", lw=0.8)
+    ax_zoom.set_xlim((x0 - 0.5) * s, (x1 - 0.5) * s)
+    ax_zoom.set_ylim((y1 - 0.5) * s, (y0 - 0.5) * s)
+    ax_zoom.set_title(f"zoom: {zoom_lenslets} × {zoom_lenslets} lenslets (cell edges in cyan)")
+    ax_zoom.legend(loc="lower right", fontsize=8)
+    ax_full.indicate_inset_zoom(ax_zoom, edgecolor="tab:orange") if hasattr(ax_full, "indicate_inset_zoom") else None
+    for ax in (ax_full, ax_zoom):
+        ax.set_xlabel(f"x ({unit})")
+        ax.set_ylabel(f"y ({unit})")
+    py, px = lattice.pitch_px
+    fig.suptitle(title or f"lenslet lattice ({lattice.grid}): pitch {py:.3f} × {px:.3f} px, angle "
+                 f"{lattice.angle_deg:+.3f}°, residual {lattice.residual_px:.3f} px RMS")
+    return _save(fig, path, overwrite)
+
+
+def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um: Sequence[float], voxel_um: float,
+                      names: tuple[str, str] = ("lfdeconv", "reference"), correlations: Sequence[float] | None = None,
+                      n_planes: int = 4, overwrite: bool = False) -> Path:
+    """Two reconstructions of one sample side by side: z-MIPs, x-MIPs and a few planes, each with a colour bar.
+
+    Parameters
+    ----------
+    volume, reference : ``(n_z, Y, X)`` volumes on the same grid (see :func:`lfdeconv.metrics.match_grid`).
+    depths_um : depth of each plane (µm). voxel_um : lateral voxel size (µm) of the grid.
+    correlations : per-plane correlations to print over the planes.
+    n_planes : how many planes to show, evenly spread over the depths.
+    """
+    vols = [_np(volume).astype(np.float64), _np(reference).astype(np.float64)]
+    d = np.asarray(depths_um, dtype=np.float64)
+    n_z, Y, X = vols[0].shape
+    picks = np.unique(np.linspace(0, n_z - 1, min(n_planes, n_z)).round().astype(int))
+    order, edges = _depth_edges(d)
+    cols = 2 + len(picks)
+    fig = _figure(2.6 * cols + 0.6, 5.6)
+    axes = fig.subplots(2, cols, squeeze=False)
+    ext = [0, X * voxel_um, Y * voxel_um, 0]
+    for row, (vol, name) in enumerate(zip(vols, names)):
+        top = float(np.percentile(vol, 99.9)) or 1.0
+        ax = axes[row, 0]
+        im = ax.imshow(vol.max(axis=0), extent=ext, cmap="magma", vmin=0, vmax=top * 1.05)
+        ax.set_title(f"{name}: MIP along z", fontsize=9)
+        ax = axes[row, 1]
+        xz = vol.max(axis=1)[order]
+        ax.pcolormesh(np.arange(X + 1) * voxel_um, edges, xz, cmap="magma", vmin=0, vmax=top * 1.05)
+        ax.invert_yaxis()
+        ax.set_title(f"{name}: MIP along y", fontsize=9)
+        ax.set_ylabel("z (µm)")
+        ax.set_xlabel("x (µm)")
+        for k, z in enumerate(picks):
+            ax = axes[row, 2 + k]
+            ax.imshow(vol[z], extent=ext, cmap="magma", vmin=0, vmax=top * 1.05)
+            label = f"{name}: z = {d[z]:+.1f} µm"
+            if correlations is not None and row == 0:
+                label += f"\ncorrelation {correlations[z]:.3f}"
+            ax.set_title(label, fontsize=9)
+        for ax in (axes[row, 0], *axes[row, 2:]):
+            ax.set_xlabel("x (µm)")
+            ax.set_ylabel("y (µm)")
+        fig.colorbar(im, ax=axes[row, -1], shrink=0.85, label=f"{name} (own units)")
+    fig.suptitle(f"{names[0]} against {names[1]} on the same {voxel_um:.3g} µm grid (each row scaled to its 99.9th percentile)")
     return _save(fig, path, overwrite)

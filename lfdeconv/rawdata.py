@@ -18,30 +18,52 @@ Images are ``(y, x)`` numpy arrays, stacks ``(t, y, x)``; intensities are in cam
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["rectified_optics", "periodic_white_model", "sensor_gain", "estimate_background"]
+__all__ = ["rectified_optics", "periodic_white_model", "sensor_gain", "estimate_background", "RawCalibration",
+           "calibrate_raw", "rectify_frame", "expected_period"]
 
 
-def rectified_optics(optics: Any, pixels_per_lenslet: int) -> Any:
+def rectified_optics(camera_optics: Any, pixels_per_lenslet: int) -> Any:
     """Optics of the rectified sensor: ``pixels_per_lenslet`` effective pixels per lenslet pitch.
 
     Parameters
     ----------
-    optics : :class:`lfdeconv.simulate.OpticsParams` of the camera (its ``pixel_um`` and relay may
-        give a non-whole number of pixels per lenslet; that is what rectification removes).
+    camera_optics : the camera's optics: a preset name, a YAML file, a mapping or an
+        :class:`lfdeconv.simulate.OpticsParams`. Its ``pixel_um`` and relay may give a non-whole
+        number of pixels per lenslet (that is what rectification removes), so it is read before
+        validation.
     pixels_per_lenslet : ``N``, pixels per pitch after rectification (along x for a hex grid).
 
     Returns
     -------
-    OpticsParams with ``pixel_um = pitch_um / N`` and ``relay_magnification = 1``.
+    Validated ``OpticsParams`` with ``pixel_um = pitch_um / N`` and ``relay_magnification = 1``.
     """
+    import dataclasses
+
+    from .schema import from_mapping
+    from .simulate.params import OpticsParams, optics_mapping
+
     n = int(pixels_per_lenslet)
     if n != pixels_per_lenslet or n < 2:
         raise ValueError(f"pixels_per_lenslet: a whole number >= 2, got {pixels_per_lenslet!r}")
-    return optics.replace(pixel_um=optics.pitch_um / n, relay_magnification=1.0)
+    if isinstance(camera_optics, OpticsParams):
+        mapping = {f.name: getattr(camera_optics, f.name) for f in dataclasses.fields(camera_optics)}
+    else:
+        mapping = optics_mapping(camera_optics)
+    if "pitch_um" not in mapping:
+        raise ValueError("optics: pitch_um (the lenslet pitch in µm) is needed to rectify a raw frame")
+    mapping.update(pixel_um=float(mapping["pitch_um"]) / n, relay_magnification=1.0)
+    return from_mapping(OpticsParams, mapping, where="optics")
+
+
+def expected_period(grid: str, pixels_per_lenslet: int) -> tuple[int, int]:
+    """The PSF period ``(n_y, n_x)`` of a rectified grid: ``(N, N)``, or ``(round(√3·N), N)`` for hex."""
+    n = int(pixels_per_lenslet)
+    return (n, n) if grid == "square" else (round(3 ** 0.5 * n), n)
 
 
 def _fold(values: np.ndarray, start: int, period: int, axis: int) -> np.ndarray:
@@ -145,3 +167,83 @@ def estimate_background(frames: np.ndarray, percentile: float = 0.5) -> float:
     if finite.size == 0:
         raise ValueError("estimate_background: the data hold no finite value")
     return float(np.percentile(finite, percentile))
+
+
+# ---------------------------------------------------------------------------------------------
+# the raw-frame steps of a run (``data.raw`` in a run config)
+
+
+@dataclass
+class RawCalibration:
+    """The lattice of a raw recording and everything rectified with it.
+
+    lattice : the lenslet lattice in raw pixels. source : where it came from (for the log).
+    plan : the rectification (output shape, first lenslet). white : rectified white image (ADU) or None.
+    dark : the camera bias, rectified (a number or a ``(Y, X)`` image), or None.
+    """
+
+    lattice: Any
+    source: str
+    plan: Any
+    white: np.ndarray | None
+    dark: float | np.ndarray | None
+
+    def provenance(self) -> dict[str, Any]:
+        """Plain data for metrics and the resolved config: the lattice and the rectified block."""
+        return {"lattice": self.lattice.to_dict(), "lattice_source": self.source,
+                "pitch_px": [float(p) for p in self.lattice.pitch_px], "angle_deg": float(self.lattice.angle_deg),
+                "residual_px": float(self.lattice.residual_px), "rectified_shape": list(self.plan.output_shape),
+                "first_lenslet": list(self.plan.first_lenslet)}
+
+
+def _read_2d(path: str, key: str) -> np.ndarray:
+    from .io import read_image
+
+    arr, _ = read_image(path)
+    if arr.ndim != 2:
+        raise ValueError(f"{key}: {path} must be one image (y, x), got shape {arr.shape}")
+    return np.asarray(arr, dtype=np.float64)
+
+
+def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
+    """Measure (or read) the lattice of ``data.raw`` and rectify its white and dark images.
+
+    Parameters
+    ----------
+    raw : :class:`lfdeconv.config.RawDataConfig` with absolute paths.
+    frame_shape : ``(Y, X)`` of the raw frames; the white and dark images must match it.
+    """
+    from . import lenslets
+
+    order = lenslets.DEFAULT_ORDER if raw.order is None else raw.order
+    white = _read_2d(raw.white, "data.raw.white") if raw.white else None
+    dark: float | np.ndarray | None = raw.dark if not isinstance(raw.dark, str) else _read_2d(raw.dark, "data.raw.dark")
+    for key, img in (("data.raw.white", white), ("data.raw.dark", dark)):
+        if isinstance(img, np.ndarray) and img.shape != tuple(frame_shape):
+            raise ValueError(f"{key}: the image is {img.shape} but the raw frames are {tuple(frame_shape)}; "
+                             "use the white and dark images of the same camera crop")
+    if raw.lattice:
+        lattice = lenslets.LensletLattice.from_yaml(raw.lattice)
+        source = f"read from {raw.lattice}"
+        if lattice.grid != raw.grid:
+            raise ValueError(f"data.raw.lattice: {raw.lattice} is a {lattice.grid} lattice but data.raw.grid is "
+                             f"{raw.grid!r}")
+    else:
+        try:
+            lattice = lenslets.find_lattice(white, grid=raw.grid, dark=dark)
+        except ValueError as exc:
+            raise ValueError(f"data.raw.white: {raw.white}: {exc}") from exc
+        source = f"measured on {raw.white}"
+    n = raw.pixels_per_lenslet
+    plan = lenslets.plan_rectification(frame_shape, lattice, n)
+    white_r = lenslets.rectify(white, lattice, n, order=order) if white is not None else None
+    dark_r = lenslets.rectify(dark, lattice, n, order=order) if isinstance(dark, np.ndarray) else dark
+    return RawCalibration(lattice, source, plan, white_r, dark_r)
+
+
+def rectify_frame(raw: Any, calibration: RawCalibration, frame: np.ndarray) -> np.ndarray:
+    """One raw frame ``(Y, X)`` resampled onto the rectified grid (nothing subtracted, nothing divided)."""
+    from . import lenslets
+
+    order = lenslets.DEFAULT_ORDER if raw.order is None else raw.order
+    return lenslets.rectify(np.asarray(frame), calibration.lattice, raw.pixels_per_lenslet, order=order)

@@ -200,6 +200,27 @@ class OpticsParams:
         return dataclasses.replace(self, **changes)
 
 
+def optics_mapping(source: Union[str, Path, Mapping[str, Any]]) -> dict[str, Any]:
+    """The raw, unvalidated mapping of optical parameters in a preset, a YAML file or a mapping.
+
+    A YAML file or mapping may hold the keys at the top level or under an ``optics:`` section.
+    """
+    if isinstance(source, Mapping):
+        mapping = source.get("optics", source) if set(source) == {"optics"} else source
+        return dict(mapping)
+    text = str(source)
+    path = CONFIG_DIR / PRESETS[text] if text in PRESETS else Path(text)
+    if not path.is_file():
+        raise ConfigError(f"optics: no preset or file named {text!r}; presets are {sorted(PRESETS)}")
+    with open(path, encoding="utf-8") as handle:
+        mapping = yaml.safe_load(handle) or {}
+    if not isinstance(mapping, Mapping):
+        raise ConfigError(f"optics: {path} must hold a mapping, got {type(mapping).__name__}")
+    if set(mapping) == {"optics"}:
+        mapping = mapping["optics"]
+    return dict(mapping)
+
+
 def load_optics(source: Union[str, Path, Mapping[str, Any], OpticsParams]) -> OpticsParams:
     """Load and validate optical parameters.
 
@@ -215,17 +236,4 @@ def load_optics(source: Union[str, Path, Mapping[str, Any], OpticsParams]) -> Op
     """
     if isinstance(source, OpticsParams):
         return source
-    if isinstance(source, Mapping):
-        mapping = source.get("optics", source) if set(source) == {"optics"} else source
-        return from_mapping(OpticsParams, mapping, where="optics")
-    text = str(source)
-    path = CONFIG_DIR / PRESETS[text] if text in PRESETS else Path(text)
-    if not path.is_file():
-        raise ConfigError(f"optics: no preset or file named {text!r}; presets are {sorted(PRESETS)}")
-    with open(path, encoding="utf-8") as handle:
-        mapping = yaml.safe_load(handle) or {}
-    if not isinstance(mapping, Mapping):
-        raise ConfigError(f"optics: {path} must hold a mapping, got {type(mapping).__name__}")
-    if set(mapping) == {"optics"}:
-        mapping = mapping["optics"]
-    return from_mapping(OpticsParams, mapping, where="optics")
+    return from_mapping(OpticsParams, optics_mapping(source), where="optics")

@@ -1,0 +1,71 @@
+"""Compare an lfdeconv reconstruction of the vesicle data with napari-LF's own (examples/guv).
+
+napari-LF reconstructs on 4 voxels per lenslet; lfdeconv on the rectified pixel grid
+(``data.raw.pixels_per_lenslet`` voxels per lenslet). This script bins lfdeconv's volume to napari-LF's
+lateral grid, reverses napari-LF's slice order (it runs opposite to lfdeconv's z), registers the two
+laterally by the integer shift that maximizes the correlation of their z-MIPs, and prints the
+Pearson correlation of every plane pair. With ``--figure`` it draws MIPs and planes side by side.
+
+    lfdeconv run configs/guv_experimental.yaml
+    python scripts/compare_guv.py runs/guv_experimental/volume.tif --figure docs/guv_vs_napari.png
+
+Run time: a second or two; memory: a few MB.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lfdeconv.io import read_volume  # noqa: E402
+from lfdeconv.metrics import match_grid, plane_correlations  # noqa: E402
+
+NAPARI_VOXELS_PER_LENSLET = 4
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("volume", help="lfdeconv volume.tif of configs/guv_experimental.yaml")
+    ap.add_argument("--reference", default=str(ROOT / "examples/guv/output_stack-10.tif"),
+                    help="napari-LF's reconstruction (default: examples/guv/output_stack-10.tif)")
+    ap.add_argument("--pixels-per-lenslet", type=int, default=None,
+                    help="lfdeconv voxels per lenslet (default: from the volume's voxel size and the 100 µm pitch, 60x)")
+    ap.add_argument("--figure", default=None, help="write a PNG comparing MIPs and planes")
+    args = ap.parse_args(argv)
+
+    ours, info = read_volume(args.volume)
+    import tifffile
+
+    ref = tifffile.imread(args.reference).astype(np.float64)[::-1]  # napari-LF's slices run opposite to our z
+    depths = np.asarray(info.depths_um if getattr(info, "depths_um", None) is not None else np.arange(len(ours)))
+    n = args.pixels_per_lenslet or int(round(100.0 / 60.0 / info.spacing_um[-1]))
+    if n % NAPARI_VOXELS_PER_LENSLET:
+        raise SystemExit(f"lfdeconv's {n} voxels per lenslet do not bin to napari-LF's {NAPARI_VOXELS_PER_LENSLET}; "
+                         "rectify to a multiple of 4 pixels per lenslet")
+    if len(ours) != len(ref):
+        raise SystemExit(f"the volumes have {len(ours)} and {len(ref)} planes; reconstruct napari-LF's 10 planes")
+    a, b, shift = match_grid(ours.astype(np.float64), ref, n // NAPARI_VOXELS_PER_LENSLET)
+    corr = plane_correlations(a, b)
+    mip = plane_correlations(a.max(axis=0)[None], b.max(axis=0)[None])[0]
+    print(f"registered with a lateral shift of {shift} napari-LF voxels; overlap {a.shape[1]} x {a.shape[2]}")
+    print("| z (µm) | " + " | ".join(f"{d:+.1f}" for d in depths) + " | z-MIP |")
+    print("|---" * (len(depths) + 2) + "|")
+    print("| correlation | " + " | ".join(f"{c:.3f}" for c in corr) + f" | {mip:.3f} |")
+    print(f"mean plane correlation {np.mean(corr):.3f}")
+    if args.figure:
+        from lfdeconv.figures import comparison_figure
+
+        vox = info.spacing_um[-1] * (n // NAPARI_VOXELS_PER_LENSLET)
+        comparison_figure(args.figure, a, b, depths_um=depths, voxel_um=vox, names=("lfdeconv", "napari-LF"),
+                          correlations=corr, overwrite=True)
+        print(f"wrote {args.figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
