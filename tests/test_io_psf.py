@@ -147,6 +147,17 @@ def test_ca_index_written_from_support(tmp_path):
     np.testing.assert_array_equal(read_psf(p)[0], H)
 
 
+@pytest.mark.parametrize("suffix", [".npz", ".tif", ".mat"])
+@pytest.mark.parametrize("shape", [(2, 3, 3, 5, 1), (2, 1, 1, 1, 1), (2, 3, 1, 1, 1), (1, 2, 2, 1, 3)])
+def test_round_trip_with_sides_of_one(tmp_path, suffix, shape):
+    # a TIFF stores (..., n_t, 1) kernels as pages of (n_y·..., n_t); the reader once counted them as missing pages
+    H = encoded(shape).astype(np.float32)
+    p = write_psf(tmp_path / f"psf{suffix}", H, "H", ca_index=None)
+    np.testing.assert_array_equal(read_psf(p)[0], H)
+    with open_psf(p) as psf:
+        np.testing.assert_array_equal(psf.depth(shape[0] - 1), H[-1])
+
+
 @pytest.mark.parametrize("suffix", [".npz", ".tif"])
 def test_memory_mapped_reading(tmp_path, suffix):
     H = encoded().astype(np.float32)

@@ -108,7 +108,8 @@ def _check_complete(tif: tifffile.TiffFile, path: PathLike) -> None:
         if declared is not None:
             expected = int(declared)
         elif shaped and "S" not in series.axes:
-            expected = int(np.prod(series.shape[:-2]))
+            # pages of the first page's size (tifffile stores (..., n, 1) as pages of (..., n), not (n, 1))
+            expected = -(-int(np.prod(series.shape)) // max(1, int(np.prod(tif.pages[0].shape))))
         if expected is not None and len(tif.pages) < expected:
             raise FormatError(f"{path}: the TIFF is truncated: {len(tif.pages)} of {expected} pages can be read; "
                               "write or copy it again")
