@@ -58,7 +58,7 @@ MIN_PITCH_PX = 4.0
 #: A visible lattice's strongest Fourier peak stands this far above the median of the spectrum.
 MIN_PEAK_CONTRAST = 300.0
 
-#: Rectified flat values below this fraction of its lit mean are unlit; ``flat=`` sets them to 0.
+#: Rectified white-image values below this fraction of its 99th percentile are unlit (gain 0).
 FLAT_FLOOR = 0.05
 
 _SQRT3 = math.sqrt(3.0)
@@ -670,8 +670,7 @@ def rectify(raw: np.ndarray, lattice: LensletLattice, pixels_per_lenslet: int, d
         grid, ``(round(√3·N), N)`` on a hex grid.
     dark : subtracted first (scalar or (Y, X) image).
     flat : the raw (Y, X) white image; if given, the result is divided by
-        :func:`rectified_flat` of it (with the same ``dark``). Pixels where that gain is below
-        :data:`FLAT_FLOOR` are set to 0.
+        :func:`rectified_flat` of it (with the same ``dark``); unlit pixels (gain 0) are set to 0.
     order : spline order of :func:`scipy.ndimage.affine_transform` (default :data:`DEFAULT_ORDER`).
 
     Returns
@@ -701,7 +700,7 @@ def rectify(raw: np.ndarray, lattice: LensletLattice, pixels_per_lenslet: int, d
         res = ndimage.affine_transform(f, np.array(plan.matrix), offset=np.array(plan.offset),
                                        output_shape=plan.output_shape, order=order, mode="nearest")
         if gain is not None:
-            lit = gain >= FLAT_FLOOR
+            lit = gain > 0
             res = np.where(lit, res / np.where(lit, gain, 1.0), 0.0)
         out[t] = res
     return out[0] if arr.ndim == 2 else out
@@ -711,8 +710,9 @@ def rectified_flat(white: np.ndarray, lattice: LensletLattice, pixels_per_lensle
                    dark: ArrayLike = None, order: int = DEFAULT_ORDER) -> np.ndarray:
     """Per-pixel gain of the rectified grid: the rectified white image with mean 1 over its lit pixels.
 
-    Lit pixels are those above :data:`FLAT_FLOOR` × the 99th percentile; negative values (after
-    the dark subtraction) are set to 0, as a gain cannot be negative. Shape as :func:`rectify`.
+    Lit pixels are those above :data:`FLAT_FLOOR` × the 99th percentile of the rectified
+    (dark-subtracted) white image; every other pixel gets gain 0 (unlit: no signal to model or to
+    divide by). Shape as :func:`rectify`.
     """
     img = _as_image(white, "white image")
     rect = rectify(img, lattice, pixels_per_lenslet, dark=dark, order=order)
@@ -721,7 +721,7 @@ def rectified_flat(white: np.ndarray, lattice: LensletLattice, pixels_per_lensle
     if not top > 0:
         raise ValueError("white image is dark after the dark subtraction; cannot form a flat field")
     lit = rect > FLAT_FLOOR * top
-    return rect / float(rect[lit].mean())
+    return np.where(lit, rect / float(rect[lit].mean()), 0.0)
 
 
 # ----------------------------------------------------------------------------- synthetic white images
