@@ -16,7 +16,7 @@ from lfdeconv.reconstruct import (
     mean_flux,
     poisson_nll,
 )
-from lfdeconv.reconstruct.richardson_lucy import relative_change
+from lfdeconv.reconstruct.richardson_lucy import biggs_andrews_alpha, relative_change
 
 from .conftest import random_psf
 
@@ -78,31 +78,47 @@ def test_single_hot_pixel(gen):
     assert bool(torch.isfinite(vol).all()) and bool((vol >= 0).all()) and float(vol.sum()) > 0
     model = P(vol)
     assert float(model[5, 7]) > float(model.mean())  # the light is put back near the hot pixel
-    assert float(model.sum()) == pytest.approx(1000.0, rel=1e-9)  # RL conserves the flux
+    assert float(model.sum()) == pytest.approx(1000.0, rel=1e-12)  # RL conserves the flux
     assert np.all(np.diff(rl.history.nll) <= 1e-12 * abs(rl.history.nll[0]))
 
 
-@pytest.mark.parametrize("scale", [1e-30, 1e30])
+@pytest.mark.parametrize("scale", [1e-30, 1e30, 2.0**-100, 2.0**100])
 def test_extreme_intensity_scales_give_the_same_reconstruction(scale, gen):
     P, _, f = problem(gen, dtype=torch.float32)
     rl = RichardsonLucy(P, max_iter=50)
     ref = rl(f)
     scaled = rl(f * scale)
     assert bool(torch.isfinite(scaled).all())
-    assert torch.allclose(scaled.double() / scale, ref.double(), rtol=1e-4, atol=1e-6 * float(ref.max()))
+    if np.log2(scale) % 1 == 0:  # exact scaling of the data: the same volume bit for bit
+        assert torch.equal(scaled / scale, ref)
+    else:  # f · 1e±30 is rounded in float32 (6e-8), which 50 iterations amplify to 1.8e-6
+        assert torch.allclose(scaled.double() / scale, ref.double(), rtol=1e-5, atol=0)
 
 
-def test_saturated_uint16_counts(gen):
+def test_saturated_uint16_counts_are_fitted_as_recorded(gen):
+    """Counts above 65535 clip in a uint16 frame. RL does not know: it fits the clipped values,
+    conserves the recorded flux, and the clipped light is lost, not restored."""
     P, truth, _ = problem(gen, dtype=torch.float32)
-    counts = (P(truth / truth.max()) * 65535 / P(truth / truth.max()).max()).round().clamp(max=65535)
-    data = counts.numpy().astype(np.uint16)
-    assert data.max() == 65535
+    truth = truth.clone()
+    truth[1, 5:7, 5:7] *= 30  # a bright object
+    clean = P(truth).double()
+    counts = torch.poisson(clean * (1.5 * 65535 / float(clean.max())), generator=gen)
+    saturated = counts > 65535
+    data = counts.clamp(max=65535).numpy().astype(np.uint16)
+    assert 0 < int(saturated.sum()) < saturated.numel() // 2  # some pixels really clip
     rl = RichardsonLucy(P, max_iter=100)
     vol = rl(data)
-    assert bool(torch.isfinite(vol).all())
+    assert bool(torch.isfinite(vol).all()) and bool((vol >= 0).all())
     assert rl.history.input_dtype == "uint16" and rl.history.compute_dtype == "float32"
-    # flux is conserved where everything is seen: Σ H g ≈ Σ f
-    assert float(P(vol).sum()) == pytest.approx(float(data.astype(np.float64).sum()), rel=1e-3)
+    recorded = torch.from_numpy(data.astype(np.float64))
+    model = P(vol).double()
+    # the flux of the recorded data is conserved (float32 arithmetic), so the clipped counts are missing
+    assert float(model.sum()) == pytest.approx(float(recorded.sum()), rel=1e-7)
+    clipped = float((counts - recorded)[saturated].sum())
+    assert float(counts.sum() - model.sum()) == pytest.approx(clipped, rel=1e-6)
+    # at the saturated pixels the model stays near the clipped level: about 10 % of the clipped light
+    # comes back (measured 0.0997), the rest is lost
+    assert 0 < float((model - recorded)[saturated].sum()) < 0.25 * clipped
 
 
 def test_denormal_psf_values_neither_nan_nor_change_the_result(gen):
@@ -181,7 +197,7 @@ def test_batched_equals_unbatched(gen):
     vols = RichardsonLucy(P, max_iter=40)(batch)
     assert vols.shape == (2, 2, 12, 12)
     for b, img in enumerate((f, f2)):
-        assert torch.allclose(vols[b], RichardsonLucy(P, max_iter=40)(img), rtol=1e-10, atol=0)
+        assert torch.allclose(vols[b], RichardsonLucy(P, max_iter=40)(img), rtol=1e-13, atol=0)
 
 
 @pytest.mark.parametrize("low", [torch.float16, torch.bfloat16])
@@ -278,7 +294,7 @@ def test_an_all_zero_image_in_a_batch_keeps_rel_tol_working(gen):
     assert np.isfinite(rl.history.rel_change).all()
     assert rl.history.stop_reason == "rel_tol" and rl.history.iterations == alone.history.iterations
     assert bool((vols[1] == 0).all())
-    assert torch.allclose(vols[0], vol_alone, rtol=1e-10, atol=0)
+    assert torch.allclose(vols[0], vol_alone, rtol=1e-13, atol=0)
     zero = RichardsonLucy(P, max_iter=50, rel_tol=1e-3)
     zero(torch.zeros_like(f))
     assert zero.history.rel_change == [0.0] and zero.history.stop_reason == "rel_tol"
@@ -305,3 +321,100 @@ def test_rl_and_the_gradient_method_start_from_the_same_mean_flux(fraction, gen)
     expected = max(above, MEAN_FLUX_FLOOR * float(f.sum())) / float(P.sensitivity(tuple(f.shape)).sum())
     assert float(s) == pytest.approx(expected, rel=1e-12)
     assert (above < 0) == (fraction > 1)  # the second case is floored
+
+
+def test_denominator_guard_where_the_model_is_zero_but_counts_were_recorded(gen):
+    """Pixels no voxel reaches (μ = H g = 0) that hold counts: f / μ is inf there and the plain
+    update gives 0 · inf = NaN; the guard max(μ, eps · max f) keeps the update finite, and such
+    pixels, which the model cannot explain, leave the reconstruction unchanged."""
+    n_z, n, k = 2, 3, 5
+    H = random_psf((n_z, n, n, k, k), gen)
+    for a in range(n):
+        for t in range(k):
+            for b in range(n):
+                for s in range(k):
+                    if (a + t - k // 2) % n == 0 and (b + s - k // 2) % n == 0:
+                        H[:, a, b, t, s] = 0.0  # no light reaches the pixels (0 mod 3, 0 mod 3)
+    P = LightFieldProjector(H)
+    unseen = torch.zeros((12, 12), dtype=torch.bool)
+    unseen[::3, ::3] = True
+    g0 = torch.rand((n_z, 12, 12), generator=gen, dtype=torch.float64) + 0.5
+    assert bool((P(g0)[unseen] == 0).all()) and bool((P(g0)[~unseen] > 0).all())
+    f = torch.poisson(P(g0) * 100, generator=gen)
+    f[unseen] = 7.0  # counts where the model is 0 (hot or stray-light pixels)
+    assert bool(torch.isnan(P.backproject(f / P(g0))).any())  # the unguarded ratio
+    rl = RichardsonLucy(P, max_iter=20)
+    vol = rl(f, init=g0)
+    assert bool(torch.isfinite(vol).all()) and bool((vol >= 0).all())
+    without = f.clone()
+    without[unseen] = 0.0
+    assert torch.equal(vol, RichardsonLucy(P, max_iter=20)(without, init=g0))
+    assert math.isinf(rl.history.final_nll)  # no volume explains counts where μ = 0
+
+
+def _biggs_andrews_reference(A, b, f, x0, iterations):
+    """Accelerated RL as Biggs & Andrews (Appl. Opt. 36:1766, 1997) write it, on a dense matrix A
+    (pixels × voxels), in float64 numpy:
+
+        y_k = x_k + α_k h_k,  h_k = x_k − x_{k−1}           (prediction, kept ≥ 0 for RL)
+        x_{k+1} = y_k + g_k,  g_k = ψ(y_k) − y_k            (ψ: one RL iteration)
+        α_k = Σ g_{k−1} g_{k−2} / Σ g_{k−2} g_{k−2},  0 ≤ α_k ≤ 1  (0 until two g are known)
+    """
+    sens = A.T @ np.ones(A.shape[0])
+
+    def psi(y):
+        return y * (A.T @ (f / (A @ y + b))) / sens
+
+    x, x_prev, g, iterates, alphas = x0, None, [], [], []
+    for _ in range(iterations):
+        alpha = 0.0
+        if len(g) >= 2:
+            alpha = float(np.clip(g[-1] @ g[-2] / (g[-2] @ g[-2]), 0.0, 1.0))
+        y = x if x_prev is None else np.maximum(x + alpha * (x - x_prev), 0.0)
+        x_new = y + (psi(y) - y)
+        g.append(psi(y) - y)
+        x_prev, x = x, x_new
+        iterates.append(x)
+        alphas.append(alpha)
+    return iterates, alphas
+
+
+def test_biggs_andrews_acceleration_matches_the_paper(gen):
+    P, _, f = problem(gen, shape=(2, 3, 3, 5, 5), image=(9, 9), photons=200.0, background=0.5)
+    n_z, (Y, X) = P.n_z, f.shape
+    columns = P.project(torch.eye(n_z * Y * X, dtype=torch.float64).view(-1, n_z, Y, X))  # H e_j
+    A = columns.reshape(n_z * Y * X, Y * X).T.numpy()
+    f_np = f.flatten().numpy()
+    x0 = np.full(n_z * Y * X, (f_np.sum() - 0.5 * f_np.size) / A.sum())  # the mean-flux start
+    reference, ref_alpha = _biggs_andrews_reference(A, 0.5, f_np, x0, 40)
+    iterates = []
+    rl = RichardsonLucy(P, max_iter=40, accelerate=True)
+    rl(f, callback=lambda k, v, s: iterates.append(v.flatten().numpy().copy()))
+    assert max(ref_alpha) > 0.5  # the extrapolation is really used
+    assert len(iterates) == 40
+    assert np.allclose(rl.history.alpha, ref_alpha, rtol=1e-11, atol=0)  # measured 6e-14
+    for ours, theirs in zip(iterates, reference):
+        assert np.allclose(ours, theirs, rtol=1e-11, atol=0)  # measured 1e-13
+
+
+def test_biggs_andrews_alpha_is_clamped_to_0_1():
+    step_before = torch.tensor([[1.0, 2.0, 0.0]]).view(1, 3, 1, 1)
+    for step, expected in (([0.5, 1.0, 7.0], 0.5), ([-1.0, 0.0, 0.0], 0.0), ([3.0, 6.0, 0.0], 1.0)):
+        alpha = biggs_andrews_alpha(torch.tensor([step]).view(1, 3, 1, 1), step_before)
+        assert alpha.shape == (1, 1, 1, 1) and alpha.dtype == torch.float64 and float(alpha) == expected
+    assert float(biggs_andrews_alpha(step_before, torch.zeros_like(step_before))) == 0.0
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (5, 7), (2, 4, 6), (1, 1, 8)])
+@pytest.mark.parametrize("compute", [torch.float32, torch.float64])
+@pytest.mark.parametrize("given", [torch.float16, torch.bfloat16, torch.uint8, torch.int64, torch.float32, torch.float64])
+def test_dtypes_on_several_shapes(shape, compute, given, gen):
+    """Any real input dtype is computed in the projector's dtype; the result equals that of the converted data."""
+    P = LightFieldProjector(random_psf((2, 3, 3, 3, 3), gen, compute))
+    data = torch.randint(0, 50, shape, generator=gen).to(given)
+    rl = RichardsonLucy(P, max_iter=3)
+    vol = rl(data)
+    assert vol.dtype == compute and vol.shape == (*shape[:-2], 2, *shape[-2:])
+    assert rl.history.input_dtype == str(given).replace("torch.", "")
+    assert rl.history.compute_dtype == str(compute).replace("torch.", "")
+    assert torch.equal(vol, RichardsonLucy(P, max_iter=3)(data.to(compute)))
