@@ -66,6 +66,7 @@ _CHUNK_ROWS = 256
 _WINDOW = 0.95      # centroid window radius / inradius of the lattice cell
 _WINDOW_FLAT = 0.5  # the window is 1 out to this fraction of its radius, then falls as cos²
 _PROBE_PX = 0.25    # window step that measures the centroid's pull
+_PULL_REGION_LENSLETS = 30  # the pull is measured on the central 30 × 30 lenslets
 ArrayLike = Union[np.ndarray, float, None]
 
 
@@ -400,13 +401,23 @@ def _measure(img: np.ndarray, origin: np.ndarray, basis: np.ndarray, radius: flo
     return idx, cm, sums
 
 
-def _envelope_image(coef: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """The fitted vignetting envelope at every pixel, floored at 5 % of its maximum."""
+def _envelope_image(coef: np.ndarray, shape: tuple[int, int], degree: int = 4) -> np.ndarray:
+    """The fitted vignetting envelope at every pixel, floored at 5 % of its maximum.
+
+    The polynomial of :func:`_poly_terms` is separable term by term: ``U · C · Vᵀ``.
+    """
     h, w = shape
-    env = np.empty(shape)
-    for r0 in range(0, h, _CHUNK_ROWS):
-        yy, xx = np.meshgrid(np.arange(r0, min(h, r0 + _CHUNK_ROWS)), np.arange(w), indexing="ij")
-        env[r0:r0 + _CHUNK_ROWS] = _poly_terms(np.stack([yy, xx], axis=-1).astype(np.float64), shape) @ coef
+    u = 2.0 * np.arange(h) / max(h - 1, 1) - 1.0
+    v = 2.0 * np.arange(w) / max(w - 1, 1) - 1.0
+    powers_u = u[:, None] ** np.arange(degree + 1)
+    powers_v = v[:, None] ** np.arange(degree + 1)
+    c = np.zeros((degree + 1, degree + 1))
+    k = 0
+    for d in range(degree + 1):
+        for p in range(d + 1):
+            c[p, d - p] = coef[k]
+            k += 1
+    env = powers_u @ c @ powers_v.T
     return np.maximum(env, 0.05 * env.max())
 
 
@@ -491,23 +502,23 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
     # Two passes on the image as it is bring the windows onto the lenslets; their intensities then
     # give the vignetting envelope, which is divided out so that an intensity gradient across a
     # lenslet does not pull its centroid.
-    flat = img
-    for _ in range(2):
-        idx, cm, sums = _measure(flat, origin, basis, _WINDOW * _inradius(basis))
+    for k in range(2):
+        idx, cm, sums = _measure(img, origin, basis, _WINDOW * _inradius(basis))
         if len(idx) < 6:
             raise ValueError(f"only {len(idx)} whole lenslets fit inside the white image; need ≥ 6")
+        if k == 1:  # windows now on the lenslets: their sums give the envelope
+            coef, _ = _fit_envelope(cm, sums, (h, w))
         origin, basis, keep, res = _fit_lattice(idx, cm, sums > 0.2 * np.percentile(sums, 90))
-    idx, cm, sums = _measure(img, origin, basis, _WINDOW * _inradius(basis))
-    coef, _ = _fit_envelope(cm, sums, (h, w))
     flat = img / _envelope_image(coef, (h, w))
     corners = np.array([[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]], dtype=np.float64)
 
     # A window pulls its centroid towards its own centre: a window at w measures
     # m ≈ c + B (w − c) for a lenslet centred at c, with B (2×2, entries < 1) set by the lenslet's
-    # profile. B is measured once by moving every window by a known step; then each pass solves
-    # c = w + (I − B)⁻¹ (m − w) for every lenslet and fits the lattice to those centres.
-    def centres(origin: np.ndarray, basis: np.ndarray, gain: Optional[np.ndarray]):
-        idx, cm, sums = _measure(flat, origin, basis, _WINDOW * _inradius(basis))
+    # profile. B is measured once by moving every window of a central region by a known step;
+    # then each pass solves c = w + (I − B)⁻¹ (m − w) for every lenslet and fits the lattice to
+    # those centres.
+    def centres(image: np.ndarray, origin: np.ndarray, basis: np.ndarray, gain: Optional[np.ndarray]):
+        idx, cm, sums = _measure(image, origin, basis, _WINDOW * _inradius(basis))
         if len(idx) < 6:
             raise ValueError(f"only {len(idx)} whole lenslets fit inside the white image; need ≥ 6")
         w_pred = origin + idx @ basis.T
@@ -515,19 +526,23 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
         usable = sums > 0.6 * float(np.median(sums))  # the envelope is divided out: lit ones are ≈ equal
         return idx, c, cm, usable
 
+    half = int(math.ceil(_PULL_REGION_LENSLETS / 2 * max(np.hypot(*basis[:, 0]), np.hypot(*basis[:, 1]))))
+    y0, x0 = max(0, h // 2 - half), max(0, w // 2 - half)
+    region = flat[y0:y0 + 2 * half, x0:x0 + 2 * half]
+    shifted = origin - np.array([y0, x0])
+    idx0, _, cm0, use0 = centres(region, shifted, basis, None)
     pull = np.empty((2, 2))
-    idx0, _, cm0, use0 = centres(origin, basis, None)
     for axis in range(2):
         step = np.zeros(2)
         step[axis] = _PROBE_PX
-        idx1, _, cm1, use1 = centres(origin + step, basis, None)
-        common, a, b = np.intersect1d(idx0[:, 0] * 1_000_003 + idx0[:, 1], idx1[:, 0] * 1_000_003 + idx1[:, 1],
-                                      return_indices=True)
+        idx1, _, cm1, use1 = centres(region, shifted + step, basis, None)
+        _, a, b = np.intersect1d(idx0[:, 0] * 1_000_003 + idx0[:, 1], idx1[:, 0] * 1_000_003 + idx1[:, 1],
+                                 return_indices=True)
         ok = use0[a] & use1[b]
         pull[:, axis] = np.median((cm1[b] - cm0[a])[ok], axis=0) / _PROBE_PX
     gain = np.linalg.inv(np.eye(2) - pull)
     for _ in range(max_iter):
-        idx, c, cm, usable = centres(origin, basis, gain)
+        idx, c, cm, usable = centres(flat, origin, basis, gain)
         new_origin, new_basis, keep, res = _fit_lattice(idx, c, usable)
         st = (corners - origin) @ np.linalg.inv(basis).T
         moved = float(np.abs(new_origin + st @ new_basis.T - corners).max())
