@@ -65,7 +65,15 @@ def gather_depth_numba(src: np.ndarray, out: np.ndarray, row_off: np.ndarray, co
     src_flat = np.ascontiguousarray(src).reshape(-1)
     if src_flat.size == 0:
         raise ValueError("empty PSF depth")
-    _gather_depth_kernel(src_flat, out, row_off, col_off)
+    # numba's OpenMP layer shares the OpenMP runtime with torch and would leave torch's thread
+    # count at numba's (all cores): use torch's count, and put it back afterwards.
+    threads = torch.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        _gather_depth_kernel(src_flat, out, row_off, col_off)
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
     return out
 
 

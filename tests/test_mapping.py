@@ -271,3 +271,16 @@ def test_out_must_match_dtype_and_device(rng):
     with pytest.raises(ValueError, match="conjugate or negative view"):
         Hc = torch.from_numpy(H).to(torch.complex64)
         transpose_psf(Hc, out=torch.empty_like(Hc).conj())
+
+
+def test_the_compiled_transpose_keeps_torchs_thread_count(rng):
+    """numba's OpenMP layer shares the runtime with torch; a transpose must not change torch's thread count."""
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            transpose_psf(rng.random((2, 3, 3, 5, 5)))
+            transpose_psf(torch.rand((1, 3, 3, 5, 5)))
+            assert torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
