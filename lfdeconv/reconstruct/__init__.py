@@ -10,13 +10,20 @@ from .gradient import (
 )
 from .losses import least_squares, poisson_nll
 from .regularizers import RegularizerConfig, l1_norm, regularization_terms, total_variation
-from .richardson_lucy import RichardsonLucy, RLHistory, RLResult, ZeroSensitivityWarning
+from .richardson_lucy import (
+    RichardsonLucy,
+    RLHistory,
+    RLResult,
+    ZeroSensitivityWarning,
+    biggs_andrews_alpha,
+    relative_change,
+)
 from .start import MEAN_FLUX_FLOOR, mean_flux
 
 __all__ = [
-    "MEAN_FLUX_FLOOR",
     "FitHistory",
     "GradientReconstruction",
+    "MEAN_FLUX_FLOOR",
     "NonFiniteError",
     "Objective",
     "PreparedImage",
@@ -25,6 +32,7 @@ __all__ = [
     "RegularizerConfig",
     "RichardsonLucy",
     "ZeroSensitivityWarning",
+    "biggs_andrews_alpha",
     "l1_norm",
     "least_squares",
     "make_optimizer",
@@ -33,5 +41,6 @@ __all__ = [
     "prepare_image",
     "reconstruct_gradient",
     "regularization_terms",
+    "relative_change",
     "total_variation",
 ]

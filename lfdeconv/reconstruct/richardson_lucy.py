@@ -14,7 +14,10 @@ The update is the paper's eq. (2) with the background inside the model::
   CPU arithmetic 15–20×; see ``scripts/bench_denormals.py``), and the data scaling keeps the
   iterates in the normal range.
 * Biggs–Andrews acceleration (``accelerate=True``): vector extrapolation with ``α ∈ [0, 1]``
-  computed from float64 dot products.
+  computed from float64 dot products (:func:`biggs_andrews_alpha`).
+* The start is the mean flux of :mod:`lfdeconv.reconstruct.start` (the gradient method's too),
+  unless ``init`` is given. The stop on ``rel_tol`` uses :func:`relative_change`, which is 0 for
+  an all-zero estimate that stays zero (never NaN, so an empty image in a batch stops nothing).
 """
 from __future__ import annotations
 
@@ -48,7 +51,9 @@ class RLHistory:
 
     ``nll[k]`` is the Poisson negative log-likelihood (without ``log f!``; summed over the batch)
     of the estimate that iteration ``k`` projected: ``g_k`` for plain RL, the extrapolated point
-    with acceleration. ``rel_change[k] = ‖g_{k+1} − g_k‖ / ‖g_k‖`` (largest over the batch).
+    with acceleration. ``rel_change[k] = ‖g_{k+1} − g_k‖ / ‖g_k‖`` (largest over the batch; 0 for
+    an estimate that stays all zero). ``nll`` is ``+inf`` where the data hold counts at pixels the
+    model cannot reach (``H g + b = 0``).
     ``final_nll`` is that of the returned volume.
     """
 
