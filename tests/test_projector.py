@@ -459,3 +459,16 @@ def test_richardson_lucy_with_the_gain_recovers_the_truth(gen):
     # (measured: data residual 2.0e-3 vs 0.24, volume error 0.056 vs 1.2)
     assert err["with"][0] < 0.1 * err["without"][0]
     assert err["with"][1] < 0.2 * err["without"][1]
+
+
+def test_richardson_lucy_sensitivity_follows_the_gain(gen):
+    """RL caches Hᵀ gain; a new gain (or one edited in place) must give the new sensitivity."""
+    from lfdeconv import RichardsonLucy
+
+    P = LightFieldProjector(random_psf((1, 3, 3, 5, 5), gen))
+    rl = RichardsonLucy(P, max_iter=1)
+    plain = rl.sensitivity((6, 6)).clone()
+    P.set_gain(torch.full((6, 6), 2.0, dtype=torch.float64))
+    assert torch.allclose(rl.sensitivity((6, 6)), 2 * plain, rtol=1e-14)
+    P.gain.mul_(2)
+    assert torch.allclose(rl.sensitivity((6, 6)), 4 * plain, rtol=1e-14)
