@@ -347,6 +347,24 @@ def test_float16_data_are_computed_in_float32_and_reported(gen):
     assert bf16.input_dtype == "bfloat16" and bf16.compute_dtype == torch.float32
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (6, 5), (2, 4, 7)])
+@pytest.mark.parametrize("compute", [torch.float32, torch.float64])
+@pytest.mark.parametrize("given", [torch.float16, torch.uint8, torch.int64, torch.float64])
+def test_dtypes_on_several_shapes(shape, compute, given, gen):
+    """Any real input dtype is computed in the projector's dtype, with the same objective and
+    gradient as the converted data; the notes say when the dtype changed."""
+    P = LightFieldProjector(random_psf((2, 3, 3, 3, 3), gen, compute), background=0.5)
+    data = torch.randint(1, 50, shape, generator=gen).to(given)
+    model = GradientReconstruction(P, data)
+    assert model.data.dtype == compute and model.volume().dtype == compute
+    assert model.volume().shape == (*shape[:-2], 2, *shape[-2:])
+    assert (model.notes != []) == (given != compute)
+    reference = GradientReconstruction(P, data.to(compute))
+    model().backward()
+    reference().backward()
+    assert torch.equal(model.latent.grad, reference.latent.grad)
+
+
 def test_bad_data_are_refused(problem):
     P, truth, f = problem
     bad = f.clone()
