@@ -25,7 +25,7 @@ from .reconstruct import (
     reconstruct_gradient,
 )
 from .scene import Scene
-from . import config, io, simulate  # noqa: E402  (subpackages: lfdeconv.io.read_psf, lfdeconv.config.load_config, ...)
+from . import config, io, lenslets, simulate  # noqa: E402  (subpackages: lfdeconv.io.read_psf, lfdeconv.config.load_config, ...)
 from .calibrate import FitResult, fit_psf
 from .simulate import PRESETS, OpticsParams, SimulatedPSF, load_optics, simulate_psf
 from .psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
@@ -33,6 +33,7 @@ from .psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
 __all__ = [
     "config",
     "io",
+    "lenslets",
     "simulate",
     "FitResult",
     "OpticsParams",

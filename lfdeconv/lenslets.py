@@ -115,6 +115,30 @@ class LensletLattice:
         object.__setattr__(self, "n_lenslets", int(self.n_lenslets))
         object.__setattr__(self, "n_rejected", int(self.n_rejected))
 
+    @classmethod
+    def regular(cls, grid: str, pitch_px: float, angle_deg: float, origin_px: tuple[float, float],
+                rows_along: str = "x") -> "LensletLattice":
+        """The ideal lattice of one pitch (px), rotated by ``angle_deg`` (as :attr:`angle_deg`)."""
+        th = math.radians(angle_deg)
+
+        def rot(dy: float, dx: float) -> tuple[float, float]:
+            return (dy * math.cos(th) + dx * math.sin(th), dx * math.cos(th) - dy * math.sin(th))
+
+        p = float(pitch_px)
+        if grid == "square":
+            vectors = (rot(0.0, p), rot(p, 0.0))
+        elif rows_along == "x":
+            vectors = (rot(0.0, p), rot(p * _SQRT3 / 2, p / 2))
+        else:
+            vectors = (rot(p, 0.0), rot(p / 2, p * _SQRT3 / 2))
+        return cls(grid, origin_px, vectors, rows_along=rows_along)
+
+    def distance_to(self, other: "LensletLattice", shape: Sequence[int]) -> np.ndarray:
+        """(K,) distance (px) from each of ``other``'s lenslet centres in ``shape`` to this lattice's nearest centre."""
+        theirs = other.centers(shape)
+        nearest = np.rint((theirs - np.asarray(self.origin_px)) @ np.linalg.inv(self.basis).T)
+        return np.hypot(*(self._positions(nearest) - theirs).T)
+
     # ------------------------------------------------------------------ derived geometry
     @property
     def basis(self) -> np.ndarray:
@@ -632,23 +656,26 @@ def plan_rectification(shape: Sequence[int], lattice: LensletLattice, pixels_per
     def raw_of(u: float, v: float, pp: int, qq: int) -> np.ndarray:
         return origin + basis @ (lin @ np.array([u, v]) + l0 + cell(pp, qq))
 
-    def bad_sides(pa: int, pb: int, qa: int, qb: int) -> list[str]:
+    inv_matrix = np.linalg.inv(matrix)
+
+    def worst_side(pa: int, pb: int, qa: int, qb: int) -> Optional[str]:
+        """The output side to drop a row/column of periods from, or None when all samples are inside."""
         hh, ww = (pb - pa + 1) * n_y - 1, (qb - qa + 1) * n_x - 1
-        sides = []
-        for (u, v, su, sv) in ((0, 0, "top", "left"), (0, ww, "top", "right"),
-                               (hh, 0, "bottom", "left"), (hh, ww, "bottom", "right")):
+        worst, side = 0.0, None
+        for u, v in ((0, 0), (0, ww), (hh, 0), (hh, ww)):
             y, x = raw_of(u, v, pa, qa)
-            if y < 0 or y > h - 1:
-                sides.append(su)
-            if x < 0 or x > w - 1:
-                sides.append(sv)
-        return sides
+            out = np.array([min(y, 0.0) + max(y - (h - 1), 0.0), min(x, 0.0) + max(x - (w - 1), 0.0)])
+            size = float(np.abs(out).max())
+            if size > worst:
+                du, dv = inv_matrix @ out  # the violation seen along the output's axes
+                worst = size
+                side = ("top" if u == 0 else "bottom") if abs(du) >= abs(dv) else ("left" if v == 0 else "right")
+        return side
 
     while p0 <= p1 and q0 <= q1:
-        sides = bad_sides(p0, p1, q0, q1)
-        if not sides:
+        side = worst_side(p0, p1, q0, q1)
+        if side is None:
             break
-        side = max(set(sides), key=sides.count)
         if side == "top":
             p0 += 1
         elif side == "bottom":

@@ -22,29 +22,6 @@ GUV_WHITE = Path(__file__).resolve().parents[1] / "examples" / "guv" / "Radiomet
 SQRT3 = math.sqrt(3.0)
 
 
-def make_lattice(grid: str, pitch: float, angle_deg: float, origin, rows_along: str = "x") -> LensletLattice:
-    """A lattice of the given pitch rotated by ``angle_deg`` (+x towards +y) from its nominal axes."""
-    th = math.radians(angle_deg)
-
-    def rot(dy: float, dx: float) -> tuple[float, float]:
-        return (dy * math.cos(th) + dx * math.sin(th), dx * math.cos(th) - dy * math.sin(th))
-
-    if grid == "square":
-        vectors = (rot(0.0, pitch), rot(pitch, 0.0))
-    elif rows_along == "x":
-        vectors = (rot(0.0, pitch), rot(pitch * SQRT3 / 2, pitch / 2))
-    else:
-        vectors = (rot(pitch, 0.0), rot(pitch / 2, pitch * SQRT3 / 2))
-    return LensletLattice(grid, origin, vectors, rows_along=rows_along)
-
-
-def centre_errors(fit: LensletLattice, truth: LensletLattice, shape) -> np.ndarray:
-    """Distance (px) from each true lenslet centre in ``shape`` to the fitted lattice's nearest site."""
-    true_c = truth.centers(shape)
-    st = np.rint((true_c - np.array(fit.origin_px)) @ np.linalg.inv(fit.basis).T)
-    return np.hypot(*(fit._positions(st) - true_c).T)
-
-
 # ----------------------------------------------------------------------------- find_lattice
 CASES = [
     # grid, pitch px, angle °, origin offset (px from the image centre), rows_along
@@ -61,11 +38,11 @@ CASES = [
 @pytest.mark.parametrize("grid,pitch,angle,offset,rows_along", CASES)
 def test_find_lattice_recovers_rendered_lattice(rng, grid, pitch, angle, offset, rows_along):
     shape = (420, 460)
-    truth = make_lattice(grid, pitch, angle, (shape[0] / 2 + offset[0], shape[1] / 2 + offset[1]), rows_along)
+    truth = LensletLattice.regular(grid, pitch, angle, (shape[0] / 2 + offset[0], shape[1] / 2 + offset[1]), rows_along)
     dead = [(1, 2), (-3, 1), (4, -2), (0, -5)]
     white = render_white_image(shape, truth, vignetting=0.5, photons=2000.0, dead=dead, rng=rng)
     fit = find_lattice(white, grid)
-    err = centre_errors(fit, truth, shape)
+    err = fit.distance_to(truth, shape)
     assert np.sqrt(np.mean(err ** 2)) <= 0.05
     assert abs(fit.angle_deg - truth.angle_deg) <= 0.01
     assert fit.rows_along == rows_along
@@ -80,7 +57,7 @@ def test_find_lattice_recovers_rendered_lattice(rng, grid, pitch, angle, offset,
 
 def test_find_lattice_subtracts_the_dark_frame(rng):
     shape = (300, 320)
-    truth = make_lattice("square", 16.2, 0.8, (151.0, 158.3))
+    truth = LensletLattice.regular("square", 16.2, 0.8, (151.0, 158.3))
     white = render_white_image(shape, truth, photons=3000.0, rng=rng)
     yy, xx = np.mgrid[: shape[0], : shape[1]]
     dark = 400.0 + 3.0 * xx + 800.0 * (np.sin(yy / 9.0) > 0)  # bias ramp and stripes
@@ -129,17 +106,17 @@ def test_find_lattice_bad_input(rng, case, match):
     elif case == "noise":
         white, grid = lattice_free(shape, rng), "square"
     elif case == "fine":
-        white, grid = render_white_image(shape, make_lattice("square", 3.1, 0.5, (128.2, 127.6)), profile="gaussian"), "square"
+        white, grid = render_white_image(shape, LensletLattice.regular("square", 3.1, 0.5, (128.2, 127.6)), profile="gaussian"), "square"
     elif case == "coarse":
-        white, grid = render_white_image(shape, make_lattice("square", 97.0, 0.5, (128.2, 127.6)), profile="gaussian"), "square"
+        white, grid = render_white_image(shape, LensletLattice.regular("square", 97.0, 0.5, (128.2, 127.6)), profile="gaussian"), "square"
     elif case == "3d":
         white, grid = np.ones((2,) + shape), "square"
     elif case == "hex_as_square":
-        white, grid = render_white_image(shape, make_lattice("hex", 14.0, 0.5, (128.2, 127.6))), "square"
+        white, grid = render_white_image(shape, LensletLattice.regular("hex", 14.0, 0.5, (128.2, 127.6))), "square"
     elif case == "square_as_hex":
-        white, grid = render_white_image(shape, make_lattice("square", 14.0, 0.5, (128.2, 127.6))), "hex"
+        white, grid = render_white_image(shape, LensletLattice.regular("square", 14.0, 0.5, (128.2, 127.6))), "hex"
     else:
-        white, grid = render_white_image(shape, make_lattice("square", 14.0, 0.5, (128.2, 127.6))), "square"
+        white, grid = render_white_image(shape, LensletLattice.regular("square", 14.0, 0.5, (128.2, 127.6))), "square"
         white[3, 4] = np.nan
     with pytest.raises(ValueError, match=match):
         find_lattice(white, grid)
@@ -147,7 +124,7 @@ def test_find_lattice_bad_input(rng, case, match):
 
 def test_pitch_limit_message_gives_the_measured_pitch():
     shape = (256, 256)
-    coarse = render_white_image(shape, make_lattice("square", 97.0, 0.5, (128.2, 127.6)), profile="gaussian")
+    coarse = render_white_image(shape, LensletLattice.regular("square", 97.0, 0.5, (128.2, 127.6)), profile="gaussian")
     with pytest.raises(ValueError, match=r"pitch \d+\.\d px is too coarse for a 256×256 image"):
         find_lattice(coarse)
 
@@ -171,11 +148,11 @@ def test_lattice_yaml_round_trip_is_exact(tmp_path):
 
 
 def test_lattice_centers_are_inside_and_complete():
-    lat = make_lattice("square", 10.0, 0.0, (4.6, 0.0))
+    lat = LensletLattice.regular("square", 10.0, 0.0, (4.6, 0.0))
     c = lat.centers((25, 31))
     assert c.shape == (2 * 4, 2)  # rows 4.6, 14.6 (24.6 ≥ 24.5 is outside), columns 0, 10, 20, 30
     assert c[:, 0].max() < 24.5 and c.min() >= -0.5
-    lat2 = make_lattice("square", 10.0, 0.0, (4.4, 0.0))
+    lat2 = LensletLattice.regular("square", 10.0, 0.0, (4.4, 0.0))
     assert len(lat2.centers((25, 31))) == 3 * 4
     assert {tuple(v) for v in np.round(lat2.centers((25, 31)), 6)} >= {(24.4, 30.0), (4.4, 0.0)}
 
@@ -207,16 +184,19 @@ def smooth_bump(d: np.ndarray) -> np.ndarray:
     return np.where(d < 0.45, np.cos(0.5 * math.pi * np.minimum(d, 0.45) / 0.45) ** 4, 0.0)
 
 
-@pytest.mark.parametrize("grid,pitch,angle,n", [("square", 15.38, 1.7, 15), ("hex", 16.3, -1.2, 15), ("hex", 14.1, 0.9, 8)])
-def test_rectify_rotated_rendering_gives_the_simulators_layout(grid, pitch, angle, n):
+@pytest.mark.parametrize("grid,pitch,angle,n,rows_along", [
+    ("square", 15.38, 1.7, 15, "x"), ("hex", 16.3, -1.2, 15, "x"), ("hex", 14.1, 0.9, 8, "x"), ("hex", 15.9, 0.8, 15, "y"),
+])
+def test_rectify_rotated_rendering_gives_the_simulators_layout(grid, pitch, angle, n, rows_along):
     """A rotated, non-integer-pitch rendering rectifies to the pattern on the simulator's grid.
 
     The expected rectified frame is built from lfdeconv.simulate's own lenslet geometry
     (squared_distance_to_lenslet at the pixel positions of OpticsParams: dx = pitch / N,
     dy = √3·pitch / n_y on hex, axis at (n − 1)/2), so the test pins rectify to the simulator.
+    A hex frame with rows along y rectifies to the same rows-along-x layout (axes swapped).
     """
     shape = (300, 330)
-    lat = make_lattice(grid, pitch, angle, (141.3, 170.8))
+    lat = LensletLattice.regular(grid, pitch, angle, (141.3, 170.8), rows_along)
     raw = render_white_image(shape, lat, profile=smooth_bump)
     out = rectify(raw, lat, n)
     plan = plan_rectification(shape, lat, n)
@@ -233,6 +213,17 @@ def test_rectify_rotated_rendering_gives_the_simulators_layout(grid, pitch, angl
     err = np.abs(out - expected)
     assert err.max() < 0.03, err.max()
     assert np.sqrt(np.mean(err ** 2)) < 0.005
+    # every sample is inside the raw frame, and no side can take one more row/column of periods
+    m, off = np.array(plan.matrix), np.array(plan.offset)
+
+    def inside(u0: float, u1: float, v0: float, v1: float) -> bool:
+        c = np.array([[u, v] for u in (u0, u1) for v in (v0, v1)]) @ m.T + off
+        return bool(np.all((c >= 0) & (c <= np.array(shape) - 1)))
+
+    hh, ww = out.shape[0] - 1, out.shape[1] - 1
+    assert inside(0, hh, 0, ww)
+    assert not inside(-n_y, hh, 0, ww) and not inside(0, hh + n_y, 0, ww)
+    assert not inside(0, hh, -n_x, ww) and not inside(0, hh, 0, ww + n_x)
     # the rectified lenslet (0, 0) is the raw lenslet plan.first_lenslet
     centre_raw = np.array(lat.origin_px) + lat.basis @ np.array(plan.first_lenslet, dtype=float)
     back = np.array(plan.matrix) @ np.array([(n_y - 1) / 2, (n_x - 1) / 2]) + np.array(plan.offset)
@@ -240,7 +231,7 @@ def test_rectify_rotated_rendering_gives_the_simulators_layout(grid, pitch, angl
 
 
 def test_rectify_stack_is_frame_by_frame(rng):
-    lat = make_lattice("square", 15.4, 0.3, (100.2, 96.9))
+    lat = LensletLattice.regular("square", 15.4, 0.3, (100.2, 96.9))
     stack = rng.random((3, 200, 190)).astype(np.float32)
     out = rectify(stack, lat, 15, dark=0.1)
     assert out.dtype == np.float32 and out.shape[0] == 3
@@ -250,7 +241,7 @@ def test_rectify_stack_is_frame_by_frame(rng):
 
 def test_rectify_with_flat_divides_by_the_normalized_rectified_flat(rng):
     shape = (240, 250)
-    lat = make_lattice("square", 15.4, 0.6, (120.3, 124.2))
+    lat = LensletLattice.regular("square", 15.4, 0.6, (120.3, 124.2))
     white = render_white_image(shape, lat, vignetting=0.6)
     gain = rectified_flat(white + 100.0, lat, 15, dark=100.0)
     lit = gain > 0
@@ -264,7 +255,7 @@ def test_rectify_with_flat_divides_by_the_normalized_rectified_flat(rng):
 
 
 def test_rectify_bad_input(rng):
-    lat = make_lattice("square", 15.4, 0.3, (100.2, 96.9))
+    lat = LensletLattice.regular("square", 15.4, 0.3, (100.2, 96.9))
     with pytest.raises(ValueError, match="pixels_per_lenslet"):
         rectify(np.zeros((200, 200)), lat, 7.5)
     with pytest.raises(ValueError, match="order"):

@@ -1,0 +1,172 @@
+"""Accuracy and speed of lenslet lattice calibration and rectification (lfdeconv.lenslets).
+
+1. Calibration: white images rendered with a known non-integer pitch (12.3–20.7 px), angle
+   (−2°…2°), offset, vignetting (corners at 50 %), Poisson noise and dead lenslets, square and
+   hex (both orientations). Prints the pitch and angle errors, the RMS and largest error of the
+   lenslet centres over the whole field, and the time of ``find_lattice`` as a multiple of a
+   float64 FFT of the same image timed in the same run. Targets: centres ≤ 0.05 px RMS, angle
+   ≤ 0.01°.
+2. Rectification: a rotated, non-integer-pitch rendering rectified with spline orders 0–5,
+   against the same pattern rendered directly on the rectified grid (error relative to the
+   pattern's maximum), for a white image and for sharp light-field spots.
+3. Memory: peak traced allocation of ``find_lattice`` and ``rectify`` on a 2048² frame, in units
+   of the frame's float64 size.
+4. The napari-LF vesicle white image (``examples/guv/``), if present.
+
+    python scripts/bench_lattice.py                 # 1024² images
+    python scripts/bench_lattice.py --size 512 --skip-memory
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import scipy.fft
+
+from lfdeconv.lenslets import (
+    DEFAULT_ORDER,
+    LensletLattice,
+    find_lattice,
+    plan_rectification,
+    rectify,
+    render_white_image,
+)
+
+GUV = Path(__file__).resolve().parents[1] / "examples" / "guv" / "Radiometry_GUVExperim1.tif"
+
+
+def best_of(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def calibration_table(size: int, repeats: int, rng: np.random.Generator) -> None:
+    shape = (size, size)
+    cases = [("square", p, a, "x") for p, a in ((12.3, -2.0), (15.38, 0.11), (17.9, 1.3), (20.7, 2.0))]
+    cases += [("hex", p, a, "x") for p, a in ((12.3, 2.0), (15.38, -0.7), (20.7, -2.0))]
+    cases += [("hex", 16.4, 1.1, "y")]
+    img0 = np.zeros(shape)
+    fft_s = best_of(lambda: scipy.fft.fft2(img0), 5)
+    print(f"## calibration, {size}×{size} white images: vignetting 0.5 at the corners, "
+          "2000 photons at a lenslet centre, 6 dead lenslets")
+    print(f"reference: float64 FFT of the image {fft_s * 1e3:.1f} ms\n")
+    print("| grid | pitch px | angle ° | rows | pitch err px (a₁, a₂) | angle err ° | centre RMS px | centre max px "
+          "| lenslets (rejected) | fit residual px | find_lattice s | × FFT |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    worst_rms = worst_angle = 0.0
+    for grid, pitch, angle, rows in cases:
+        origin = (size / 2 + rng.uniform(-pitch, pitch), size / 2 + rng.uniform(-pitch, pitch))
+        truth = LensletLattice.regular(grid, pitch, angle, origin, rows)
+        white = render_white_image(shape, truth, vignetting=0.5, photons=2000.0, dead=6, rng=rng)
+        fit = find_lattice(white, grid)
+        seconds = best_of(lambda: find_lattice(white, grid), repeats)
+        err = fit.distance_to(truth, shape)
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        d_pitch = np.array(fit.pitch_px) - np.array(truth.pitch_px)
+        d_angle = fit.angle_deg - truth.angle_deg
+        worst_rms, worst_angle = max(worst_rms, rms), max(worst_angle, abs(d_angle))
+        print(f"| {grid} | {pitch} | {angle} | {fit.rows_along} | {d_pitch[0]:+.1e}, {d_pitch[1]:+.1e} | {d_angle:+.1e} "
+              f"| {rms:.4f} | {err.max():.4f} | {fit.n_lenslets} ({fit.n_rejected}) | {fit.residual_px:.3f} "
+              f"| {seconds:.2f} | {seconds / fft_s:.0f} |")
+    ok = worst_rms <= 0.05 and worst_angle <= 0.01
+    print(f"\nworst centre RMS {worst_rms:.4f} px (target ≤ 0.05), worst angle error {worst_angle:.1e}° "
+          f"(target ≤ 0.01): {'met' if ok else 'NOT met'}\n")
+
+
+def sharp_spot(d: np.ndarray) -> np.ndarray:
+    """A light-field spot of a point source: Gaussian of σ = 0.08 pitch (≈ 1.2 px at 15 px)."""
+    return np.exp(-0.5 * (d / 0.08) ** 2)
+
+
+def order_table(rng: np.random.Generator, repeats: int) -> None:
+    print("## rectification: spline order vs error (rotated, non-integer-pitch rendering → rectified grid)\n")
+    print("error = |rectified − pattern rendered on the rectified grid| / pattern max; "
+          "time of one rectify of a 600² frame as a multiple of its FFT\n")
+    print("| pattern | grid | raw pitch → N | order | RMS error | max error | × FFT |")
+    print("|---|---|---|---|---|---|---|")
+    shape = (600, 600)
+    fft_s = best_of(lambda: scipy.fft.fft2(np.zeros(shape)), 5)
+    for name, profile in (("white (pupil)", "pupil"), ("sharp spots σ=0.08 pitch", sharp_spot)):
+        for grid, pitch, angle, n in (("square", 15.38, 0.9, 15), ("hex", 16.3, -1.4, 15)):
+            lat = LensletLattice.regular(grid, pitch, angle, (301.7, 298.2))
+            raw = render_white_image(shape, lat, profile=profile)
+            plan = plan_rectification(shape, lat, n)
+            n_y, n_x = plan.period
+            ideal = LensletLattice(grid, ((n_y - 1) / 2, (n_x - 1) / 2),
+                                   ((0.0, n_x), (n_y, 0.0)) if grid == "square" else ((0.0, n_x), (n_y / 2, n_x / 2)))
+            expected = render_white_image(plan.output_shape, ideal, profile=profile)
+            for order in range(6):
+                out = rectify(raw, lat, n, order=order)
+                err = np.abs(out - expected) / expected.max()
+                seconds = best_of(lambda: rectify(raw, lat, n, order=order), repeats)
+                mark = " (default)" if order == DEFAULT_ORDER else ""
+                print(f"| {name} | {grid} | {pitch} → {n} | {order}{mark} | {np.sqrt(np.mean(err ** 2)):.2e} "
+                      f"| {err.max():.2e} | {seconds / fft_s:.1f} |")
+    print()
+
+
+def memory_table(rng: np.random.Generator) -> None:
+    shape = (2048, 2048)
+    lat = LensletLattice.regular("square", 15.38, 0.4, (1024.3, 1023.1))
+    white = render_white_image(shape, lat, vignetting=0.5, photons=2000.0, dead=10, rng=rng).astype(np.uint16)
+    unit = 8 * white.size
+    print("## memory on a 2048² uint16 frame (peak traced allocation / one float64 frame of 33.6 MB)\n")
+    print("| call | seconds | × FFT | peak MB | peak / float64 frame |")
+    print("|---|---|---|---|---|")
+    fft_s = best_of(lambda: scipy.fft.fft2(white.astype(np.float64)), 3)
+    for name, fn in (("find_lattice", lambda: find_lattice(white)),
+                     (f"rectify (order {DEFAULT_ORDER})", lambda: rectify(white, lat, 15))):
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        fn()
+        seconds = time.perf_counter() - t0
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        print(f"| {name} | {seconds:.2f} | {seconds / fft_s:.0f} | {peak / 1e6:.0f} | {peak / unit:.1f} |")
+    print()
+
+
+def real_data(repeats: int) -> None:
+    if not GUV.exists():
+        print(f"(no {GUV}; real-data check skipped)")
+        return
+    import tifffile
+
+    white = tifffile.imread(GUV)
+    fit = find_lattice(white)
+    seconds = best_of(lambda: find_lattice(white), repeats)
+    fft_s = best_of(lambda: scipy.fft.fft2(white.astype(np.float64)), 5)
+    plan = plan_rectification(white.shape, fit, 15)
+    print(f"## napari-LF vesicle white image {white.shape}\n")
+    print(f"pitch (a₁ along x, a₂ along y) = ({fit.pitch_px[0]:.4f}, {fit.pitch_px[1]:.4f}) px, "
+          f"angle {fit.angle_deg:+.4f}°, residual {fit.residual_px:.4f} px, "
+          f"{fit.n_lenslets} lenslets used, {fit.n_rejected} rejected; "
+          f"{len(fit.centers(white.shape))} centres in the frame, rectified at N = 15: {plan.n_periods} lenslets, "
+          f"raw lenslet {plan.first_lenslet} → (0, 0); find_lattice {seconds:.2f} s = {seconds / fft_s:.0f} × FFT")
+    print("(hand analysis: 28 × 28 lenslets, 15.410 (y) × 15.388 (x) px, rotated 0.11–0.12°)\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=1024, help="side of the rendered white images (px)")
+    parser.add_argument("--repeats", type=int, default=2, help="best of this many timings")
+    parser.add_argument("--skip-memory", action="store_true", help="skip the 2048² memory check")
+    args = parser.parse_args()
+    rng = np.random.default_rng(2021)
+    calibration_table(args.size, args.repeats, rng)
+    order_table(rng, args.repeats)
+    if not args.skip_memory:
+        memory_table(rng)
+    real_data(args.repeats)
+
+
+if __name__ == "__main__":
+    main()
