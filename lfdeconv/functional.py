@@ -206,6 +206,10 @@ class _Project(torch.autograd.Function):
     def backward(ctx, grad_image: torch.Tensor):  # type: ignore[override]
         return _BackProject.apply(grad_image, ctx.pair), None
 
+    @staticmethod
+    def jvp(ctx, tangent_volume: torch.Tensor, _tangent_pair=None) -> torch.Tensor:  # type: ignore[override]
+        return _Project.apply(tangent_volume, ctx.pair)  # linear: the JVP is the operator itself
+
 
 class _BackProject(torch.autograd.Function):
     """``Hᵀ f`` by the exact ``Ht`` whose vector–Jacobian product is ``H``."""
@@ -222,13 +226,18 @@ class _BackProject(torch.autograd.Function):
     def backward(ctx, grad_volume: torch.Tensor):  # type: ignore[override]
         return _Project.apply(grad_volume, ctx.pair), None
 
+    @staticmethod
+    def jvp(ctx, tangent_image: torch.Tensor, _tangent_pair=None) -> torch.Tensor:  # type: ignore[override]
+        return _BackProject.apply(tangent_image, ctx.pair)
+
 
 def project_adjoint_pair(volume: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:
     """:func:`forward_project` whose gradient is :func:`back_project` with ``pair.weight_back``.
 
     ``volume`` ``(B, n_z, Y, X)`` → image ``(B, Y, X)``. The backward pass runs the exact back
     projector (the same kernels as Richardson–Lucy) instead of differentiating the tap loop, and
-    keeps no activations. Twice differentiable (each direction's VJP is the other). The weights
+    keeps no activations. Twice differentiable (each direction's VJP is the other), and forward-mode
+    (``torch.func.jvp``) gives the operator itself; ``vmap`` is not supported. The weights
     must not require grad: for gradients with respect to the PSF use :func:`forward_project`.
     """
     return _Project.apply(volume, pair)

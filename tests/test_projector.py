@@ -89,6 +89,7 @@ def test_project_and_backproject_are_one_autograd_pair(shape, image, gen):
     assert torch.equal(autograd_adjoint(P.backproject, f, g), P.project(g))
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # inside torch.func.jvp
 def test_autograd_pair_passes_gradcheck_twice(gen):
     P = LightFieldProjector(random_psf((2, 3, 2, 5, 3), gen))
     gr = torch.rand((2, 4, 5), generator=gen, dtype=torch.float64, requires_grad=True)
@@ -96,6 +97,10 @@ def test_autograd_pair_passes_gradcheck_twice(gen):
     assert torch.autograd.gradcheck(P.project, (gr,))
     assert torch.autograd.gradcheck(P.backproject, (fr,))
     assert torch.autograd.gradgradcheck(lambda v: P.project(v) ** 2, (gr,))
+    # forward mode: the JVP of a linear operator is the operator
+    g, f = gr.detach(), fr.detach()
+    assert torch.equal(torch.func.jvp(P.project, (g,), (2 * g,))[1], P.project(2 * g))
+    assert torch.equal(torch.func.jvp(P.backproject, (f,), (f,))[1], P.backproject(f))
 
 
 def test_autograd_pair_saves_no_activations(gen):
