@@ -1,4 +1,4 @@
-"""``LightFieldProjector``: the forward model ``f = H g + b`` and its exact adjoint as an ``nn.Module``."""
+"""``LightFieldProjector``: the forward model ``f = gain · (H g) + b``, its linear part ``A`` and the exact adjoint, as an ``nn.Module``."""
 from __future__ import annotations
 
 from typing import Union
@@ -58,7 +58,9 @@ class LightFieldProjector(nn.Module):
     volume ``(n_z, Y, X)`` or ``(B, n_z, Y, X)`` ↔ image ``(Y, X)`` or ``(B, Y, X)``, any ``Y``, ``X``.
     Voxel ``(y, x)`` sits over pixel ``(y, x)``; the lenslet lattice starts at index 0.
 
-    Device and dtype follow the module (``.to()``); inputs must match the module's dtype.
+    Device and dtype follow the module (``.to()``); inputs must match the module's dtype. A move
+    is all or nothing: if any tensor cannot be converted (a complex dtype, a float32 conversion
+    that leaves no normal PSF value), every tensor stays as it was and the error is raised.
 
     Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
     where ``T ≈ n_t / n_y + 1`` taps per axis (SPEC §6; 3.3 × |H| for 15 × 15 classes and 181²
