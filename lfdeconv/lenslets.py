@@ -55,7 +55,8 @@ DEFAULT_ORDER = 3
 #: Smallest lenslet pitch (px) whose centroids can be measured.
 MIN_PITCH_PX = 4.0
 
-#: A visible lattice's strongest Fourier peak stands this far above the median of the spectrum.
+#: A visible lattice's strongest Fourier peak stands this far above the median of the spectrum
+#: on the ring of its frequency.
 MIN_PEAK_CONTRAST = 300.0
 
 #: Rectified white-image values below this fraction of its 99th percentile are unlit (gain 0).
@@ -163,16 +164,7 @@ class LensletLattice:
 
     def indices(self, shape: Sequence[int]) -> np.ndarray:
         """(K, 2) integer lattice indices ``(i, j)`` of the lenslets centred inside ``shape``."""
-        h, w = int(shape[0]), int(shape[1])
-        inv = np.linalg.inv(self.basis)
-        corners = np.array([[-0.5, -0.5], [-0.5, w - 0.5], [h - 0.5, -0.5], [h - 0.5, w - 0.5]])
-        st = (corners - np.array(self.origin_px)) @ inv.T
-        lo, hi = np.floor(st.min(axis=0)) - 1, np.ceil(st.max(axis=0)) + 1
-        jj, ii = np.meshgrid(np.arange(lo[1], hi[1] + 1), np.arange(lo[0], hi[0] + 1), indexing="ij")
-        idx = np.stack([ii.ravel(), jj.ravel()], axis=1)
-        c = self._positions(idx)
-        inside = (c[:, 0] >= -0.5) & (c[:, 0] < h - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] < w - 0.5)
-        return idx[inside].astype(np.int64)
+        return _sites_inside(np.asarray(self.origin_px), self.basis, shape, margin=-0.5)
 
     def centers(self, shape: Sequence[int]) -> np.ndarray:
         """(K, 2) ``(y, x)`` centres (px) of every lenslet centred inside an image of ``shape``.
@@ -230,6 +222,25 @@ class LensletLattice:
         return cls.from_dict(d)
 
 
+def _sites_inside(origin: np.ndarray, basis: np.ndarray, shape: Sequence[int], margin: float) -> np.ndarray:
+    """(K, 2) indices of the lattice sites at least ``margin`` px inside the pixel centres' box of ``shape``.
+
+    ``margin = −0.5`` keeps every site over a pixel of the frame.
+    """
+    h, w = int(shape[0]), int(shape[1])
+    corners = np.array([[0.0, 0.0], [0.0, w - 1.0], [h - 1.0, 0.0], [h - 1.0, w - 1.0]])
+    st = (corners - origin) @ np.linalg.inv(basis).T
+    lo, hi = np.floor(st.min(axis=0)) - 1, np.ceil(st.max(axis=0)) + 1
+    jj, ii = np.meshgrid(np.arange(lo[1], hi[1] + 1), np.arange(lo[0], hi[0] + 1), indexing="ij")
+    idx = np.stack([ii.ravel(), jj.ravel()], axis=1).astype(np.int64)
+    c = origin + idx @ basis.T
+    if margin < 0:  # half-open pixel box: a centre on the far edge belongs to no pixel
+        inside = (c[:, 0] >= margin) & (c[:, 0] < h - 1 - margin) & (c[:, 1] >= margin) & (c[:, 1] < w - 1 - margin)
+    else:
+        inside = (c[:, 0] >= margin) & (c[:, 0] <= h - 1 - margin) & (c[:, 1] >= margin) & (c[:, 1] <= w - 1 - margin)
+    return idx[inside]
+
+
 # ----------------------------------------------------------------------------- input checks
 def _as_image(image: Any, name: str) -> np.ndarray:
     arr = np.asarray(image)
@@ -258,7 +269,7 @@ def _subtract_dark(image: np.ndarray, dark: ArrayLike, name: str) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- Fourier estimate
-def _fourier_estimate(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _fourier_estimate(img: np.ndarray) -> np.ndarray:
     """Reciprocal basis (2, 2) rows ``k₁, k₂`` (cycles/px, ``(ky, kx)``) of the strongest lattice."""
     h, w = img.shape
     win_y, win_x = windows.hann(h, sym=False), windows.hann(w, sym=False)
@@ -270,15 +281,18 @@ def _fourier_estimate(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sigma = min(h, w) / 12.0  # high-pass: suppress a vignetting envelope, keep periods < image/3
     spec *= ((1.0 - np.exp(-2.0 * math.pi ** 2 * sigma ** 2 * (ky ** 2 + kx ** 2))) ** 2).astype(np.float32)
     spec[np.ix_([-1, 0, 1], [-1, 0, 1])] = 0.0  # DC and its nearest bins
-    floor = float(np.median(spec))
     peak = float(spec.max())
-    if not peak > MIN_PEAK_CONTRAST * max(floor, np.finfo(float).tiny):
-        raise ValueError(
-            f"no lenslet lattice visible: the strongest Fourier peak of the white image is only "
-            f"{peak / max(floor, np.finfo(float).tiny):.3g}× the median of its spectrum (a lattice gives "
-            f"> {MIN_PEAK_CONTRAST:g}×); is this a white (radiometry) image of the lenslet array?")
     iy, ix = np.unravel_index(int(np.argmax(spec)), spec.shape)
     r_star = math.hypot(ky[iy, 0], kx[0, ix])
+    # A lattice concentrates its power in a few peaks; a random texture spreads it over the ring.
+    radius = np.sqrt(ky ** 2 + kx ** 2)
+    floor = float(np.median(spec[np.abs(radius - r_star) <= 0.1 * r_star + 1.0 / min(h, w)]))
+    if not peak > MIN_PEAK_CONTRAST * max(floor, np.finfo(float).tiny):
+        raise ValueError(
+            f"no lenslet lattice visible: the strongest Fourier peak of the white image (period "
+            f"{1.0 / max(r_star, 1e-12):.3g} px) is only {peak / max(floor, np.finfo(float).tiny):.3g}× the median "
+            f"of the spectrum at its frequency (a lattice gives > {MIN_PEAK_CONTRAST:g}×); "
+            "is this a white (radiometry) image of the lenslet array?")
     size = (max(3, int(r_star * h / 2) | 1), max(3, int(r_star * w / 2) | 1))
     local = ndimage.maximum_filter(spec, size=size, mode="wrap")
     cand = np.argwhere((spec == local) & (spec >= 0.05 * peak))
@@ -297,7 +311,7 @@ def _fourier_estimate(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError("no two-dimensional lenslet lattice visible: the white image's Fourier peaks "
                          "lie on one line (stripes?)")
     k = np.stack([_refine_peak(spec, cand[first], h, w), _refine_peak(spec, cand[second], h, w)])
-    return k, spec
+    return k
 
 
 def _refine_peak(spec: np.ndarray, at: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -397,12 +411,7 @@ def _measure(img: np.ndarray, origin: np.ndarray, basis: np.ndarray, radius: flo
     indices (K, 2), centroids (K, 2) px and windowed sums (K,).
     """
     h, w = img.shape
-    lat = LensletLattice("square", tuple(origin), tuple(map(tuple, basis.T)))
-    idx = lat.indices((h, w))
-    c = lat._positions(idx)
-    margin = radius + 1.0
-    keep = (c[:, 0] >= margin) & (c[:, 0] <= h - 1 - margin) & (c[:, 1] >= margin) & (c[:, 1] <= w - 1 - margin)
-    idx = idx[keep]
+    idx = _sites_inside(origin, basis, (h, w), margin=radius + 1.0)
     if len(idx) == 0:
         return idx, np.zeros((0, 2)), np.zeros(0)
     i0, j0 = idx.min(axis=0)
@@ -445,8 +454,11 @@ def _envelope_image(coef: np.ndarray, shape: tuple[int, int], degree: int = 4) -
     return np.maximum(env, 0.05 * env.max())
 
 
-def _fit_envelope(centres: np.ndarray, sums: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Robust degree-4 polynomial of the lenslet intensities; returns coefficients and the lit mask."""
+def _fit_envelope(centres: np.ndarray, sums: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Coefficients of a degree-4 polynomial (:func:`_poly_terms`) through the lit lenslets' intensities.
+
+    Lenslets under 60 % of the fitted surface (dead, clipped) are left out, iteratively.
+    """
     lit = sums > 0.2 * np.percentile(sums, 90)
     a = _poly_terms(centres, shape)
     coef = np.zeros(a.shape[1])
@@ -461,7 +473,7 @@ def _fit_envelope(centres: np.ndarray, sums: np.ndarray, shape: tuple[int, int])
         if np.array_equal(new, lit):
             break
         lit = new
-    return coef, sums > 0.6 * (a @ coef)
+    return coef
 
 
 def _fit_lattice(idx: np.ndarray, cm: np.ndarray, usable: np.ndarray):
@@ -512,7 +524,7 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
     h, w = img.shape
     if min(h, w) < 3 * MIN_PITCH_PX:
         raise ValueError(f"white image {img.shape} is too small to hold 3 lenslets of ≥ {MIN_PITCH_PX:g} px")
-    k, _ = _fourier_estimate(img)
+    k = _fourier_estimate(img)
     basis, rows_along = _choose_basis(np.linalg.inv(k), grid)
     pitch = float(min(np.hypot(*basis[:, 0]), np.hypot(*basis[:, 1])))
     if pitch < MIN_PITCH_PX:
@@ -531,7 +543,7 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
         if len(idx) < 6:
             raise ValueError(f"only {len(idx)} whole lenslets fit inside the white image; need ≥ 6")
         if k == 1:  # windows now on the lenslets: their sums give the envelope
-            coef, _ = _fit_envelope(cm, sums, (h, w))
+            coef = _fit_envelope(cm, sums, (h, w))
         origin, basis, keep, res = _fit_lattice(idx, cm, sums > 0.2 * np.percentile(sums, 90))
     flat = img / _envelope_image(coef, (h, w))
     corners = np.array([[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]], dtype=np.float64)

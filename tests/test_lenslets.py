@@ -92,6 +92,7 @@ def lattice_free(shape, rng):
 @pytest.mark.parametrize("case,match", [
     ("zeros", "constant"),
     ("noise", "no lenslet lattice visible"),
+    ("blobs", "no lenslet lattice visible"),
     ("fine", "too fine"),
     ("coarse", "too coarse"),
     ("3d", "2-D"),
@@ -105,6 +106,10 @@ def test_find_lattice_bad_input(rng, case, match):
         white, grid = np.zeros(shape, dtype=np.uint16), "square"
     elif case == "noise":
         white, grid = lattice_free(shape, rng), "square"
+    elif case == "blobs":  # a smooth random texture: power at every angle of a ring, no peaks
+        from scipy.ndimage import gaussian_filter
+
+        white, grid = 1000.0 + 100.0 * gaussian_filter(rng.normal(size=shape), 3.0), "square"
     elif case == "fine":
         white, grid = render_white_image(shape, LensletLattice.regular("square", 3.1, 0.5, (128.2, 127.6)), profile="gaussian"), "square"
     elif case == "coarse":
