@@ -1,12 +1,16 @@
-"""The ``lfdeconv`` command line: ``run``, ``demo``, ``transpose`` and ``info``.
+"""The ``lfdeconv`` command line: ``run``, ``demo``, ``calibrate``, ``transpose`` and ``info``.
 
-User errors (bad configs, bad files, existing outputs) print one message on stderr and exit with
-status 2, without a traceback; ``--debug`` shows the traceback.
+User errors (bad configs, bad files, existing outputs, a full disk, an unwritable folder, too
+little memory) print one line on stderr and exit with status 2, without a traceback; ``--debug``
+shows the traceback. A reader that stops reading (``lfdeconv info ... | head``) ends the command
+quietly with status 141, as with other command-line tools.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
+import os
 import sys
 import time
 import warnings
@@ -20,17 +24,58 @@ from ._version import __version__
 __all__ = ["main", "build_parser"]
 
 EXIT_USER_ERROR = 2
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what `cat` or `grep` return when the reader goes away
 
 
-from .runner import Timer, UserError, _format_bytes, _progress, _say, execute  # noqa: F401
+from .runner import Timer, UserError, _check_whole_read, _format_bytes, _progress, _say, execute  # noqa: F401
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from .io.errors import FormatError, OutputExistsError
     from .schema import ConfigError
 
-    return (UserError, ConfigError, FormatError, OutputExistsError, FileNotFoundError, PermissionError,
-            IsADirectoryError, NotADirectoryError, ValueError, TypeError, FloatingPointError)
+    return (UserError, ConfigError, FormatError, OutputExistsError, OSError, MemoryError, ValueError, TypeError,
+            FloatingPointError)
+
+
+_OS_ADVICE = {errno.ENOSPC: "free some space or choose another output folder",
+              errno.EDQUOT: "free some space or choose another output folder",
+              errno.EROFS: "choose a folder you can write to", errno.EACCES: "choose a folder you can write to",
+              errno.EPERM: "choose a folder you can write to"}
+
+
+def _is_out_of_memory(exc: BaseException) -> bool:
+    """MemoryError, or torch's allocation failures (CPU or GPU), which are RuntimeErrors."""
+    if isinstance(exc, MemoryError):
+        return True
+    text = str(exc)
+    return isinstance(exc, RuntimeError) and ("out of memory" in text.lower() or "can't allocate memory" in text
+                                              or "not enough memory" in text)
+
+
+def _error_message(exc: BaseException, command: str) -> str:
+    """One line saying what went wrong and, where it helps, what to do."""
+    if _is_out_of_memory(exc):
+        advice = ("model fewer depths (scene.depths_um) or a region (scene.roi), crop the kernels "
+                  "(scene.kernel_threshold) or use dtype float32" if command in ("run", "demo")
+                  else "add --by-depth" if command == "transpose" else "use a machine with more memory")
+        text = f"out of memory ({' '.join(str(exc).split()) or type(exc).__name__}); {advice}"
+    elif isinstance(exc, OSError) and exc.strerror and len(exc.args) >= 2:  # raised by the OS, not by lfdeconv
+        where = f"{exc.filename}: " if exc.filename else ""
+        advice = _OS_ADVICE.get(exc.errno or -1)
+        text = f"{where}{exc.strerror}" + (f"; {advice}" if advice else "")
+    else:
+        text = str(exc) or type(exc).__name__
+    return "; ".join(part.strip() for part in text.splitlines() if part.strip())
+
+
+def _silence_stdout() -> None:
+    """Point stdout at the null device, so that flushing it again (at exit) cannot fail."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
 
 
 # ---------------------------------------------------------------------------------------------
@@ -73,16 +118,37 @@ def _check_mat_output(dst: Path, psf: Any, mat_version: str) -> None:
                         "per variable); use --mat-version 7.3 (or auto)")
 
 
+def _check_transpose_resources(psf: Any, dst: Path, by_depth: bool, with_input: bool) -> None:
+    """Refuse a transpose whose result cannot fit on disk, or (in memory) whose PSF cannot fit in memory."""
+    import torch
+
+    from .io.atomic import check_free_space
+    from .runner import _check_memory
+
+    n_z, n_y, n_x, n_t, n_s = psf.shape
+    out_bytes = n_z * n_y * n_x * (n_t | 1) * (n_s | 1) * psf.dtype.itemsize + (psf.nbytes if with_input else 0)
+    check_free_space(dst.parent if str(dst.parent) else Path("."), out_bytes, f"{dst.name}")
+    if not by_depth:
+        _check_memory(psf.nbytes + out_bytes, f"transposing {psf.path} in memory (the PSF and its transpose)",
+                      torch.device("cpu"), "add --by-depth to transpose one depth at a time")
+
+
 def cmd_transpose(args: argparse.Namespace) -> int:
     """``lfdeconv transpose PSF_IN -o HT_OUT``."""
     import lfdeconv
     from .io import PsfWriter, check_output, open_psf, psf_format
+    from .io.atomic import OutputSet
+    from .io.errors import require_file
 
     src, dst = Path(args.input), Path(args.output)
+    require_file(src)
     check_output(dst, args.overwrite, inputs=[src])
     psf_format(dst)  # an unknown output type is refused before any work
+    _check_whole_read(src, "")
     t0 = time.perf_counter()
-    with open_psf(src, mmap=args.by_depth) as psf:
+    # the output is staged beside its final name and appears only when complete (a killed run's
+    # staging folder is removed by the next write into that folder)
+    with OutputSet([dst], args.overwrite, inputs=[src]) as outputs, open_psf(src, mmap=True) as psf:
         out_kind = "Ht" if psf.kind == "H" else "H"
         how = ""
         if args.by_depth:
@@ -97,6 +163,7 @@ def cmd_transpose(args: argparse.Namespace) -> int:
                  "PSFs larger than memory)", args.quiet)
         if dst.suffix.lower() == ".mat":
             _check_mat_output(dst, psf, args.mat_version)
+        _check_transpose_resources(psf, dst, args.by_depth, args.with_input)
         # keep the source's provenance (voxel size, optics, ...) so that H -> Ht -> H loses nothing
         meta = {**psf.metadata.get("extra", {}), "transpose_mode": args.mode, "source": str(src.resolve()),
                 "source_kind": psf.kind}
@@ -105,7 +172,7 @@ def cmd_transpose(args: argparse.Namespace) -> int:
             depth, dropped = _transpose_depths(psf, args.mode)
             first = depth(0)
             shape = (psf.n_z, *first.shape)
-            with PsfWriter(dst, shape, first.dtype, out_kind, depths_um=psf.depths_um, metadata=meta,
+            with PsfWriter(outputs.staged(dst), shape, first.dtype, out_kind, depths_um=psf.depths_um, metadata=meta,
                            overwrite=args.overwrite, inputs=[src], mat_version=args.mat_version) as writer:
                 writer.write_depth(0, first)
                 del first
@@ -122,15 +189,16 @@ def cmd_transpose(args: argparse.Namespace) -> int:
             if args.with_input:
                 from .io import write_matlab
 
-                write_matlab(dst, **{psf.kind: H, out_kind: Ht}, depths_um=psf.depths_um, version=args.mat_version,
+                write_matlab(outputs.staged(dst), **{psf.kind: H, out_kind: Ht}, depths_um=psf.depths_um, version=args.mat_version,
                              overwrite=args.overwrite)
                 Ht = None
             del H
         if not args.by_depth and Ht is not None:
-            with PsfWriter(dst, Ht.shape, Ht.dtype, out_kind, depths_um=psf.depths_um, metadata=meta,
+            with PsfWriter(outputs.staged(dst), Ht.shape, Ht.dtype, out_kind, depths_um=psf.depths_um, metadata=meta,
                            overwrite=args.overwrite, inputs=[src], mat_version=args.mat_version) as writer:
                 for z in range(Ht.shape[0]):
                     writer.write_depth(z, Ht[z])
+        outputs.publish()
     if dropped is not None and dropped[1] > 0:
         _say(f"warning: mode 'prevedel' reproduces calcHt.m; it is not the exact adjoint and drops "
              f"{100 * dropped[0] / dropped[1]:.3g}% of the PSF's mass", args.quiet)
@@ -289,6 +357,45 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``lfdeconv calibrate WHITE [--dark DARK] [--grid square|hex] -o lattice.yaml``."""
+    from . import figures
+    from .io import check_output, read_image
+    from .lenslets import find_lattice
+
+    out = Path(args.output)
+    if out.suffix.lower() not in (".yaml", ".yml"):
+        raise UserError(f"-o {out}: the lattice is written as YAML; give a .yaml file name")
+    figure = Path(args.figure) if args.figure else out.with_name(out.stem + ".png")
+    inputs = [p for p in (args.white, args.dark) if p]
+    for p in (out, figure):
+        check_output(p, args.overwrite, inputs)
+    white, _ = read_image(args.white)
+    if white.ndim != 2:
+        raise UserError(f"{args.white}: a white image is one frame (y, x); the file holds shape {white.shape}")
+    dark: Any = None
+    if args.dark:
+        try:
+            dark = float(args.dark)
+        except ValueError:
+            dark, _ = read_image(args.dark)
+            if dark.shape != white.shape:
+                raise UserError(f"--dark {args.dark}: shape {dark.shape} differs from the white image's {white.shape}")
+    t0 = time.perf_counter()
+    try:
+        lattice = find_lattice(white, grid=args.grid, dark=dark)
+    except ValueError as exc:
+        raise UserError(f"{args.white}: {exc}") from None
+    seconds = time.perf_counter() - t0
+    lattice.to_yaml(out, overwrite=args.overwrite)
+    figures.lattice_figure(figure, white, lattice, pixel_um=args.pixel_um, overwrite=args.overwrite)
+    _say(f"{lattice.grid} lattice of {lattice.n_lenslets} lenslets ({lattice.n_rejected} rejected): "
+         f"{figures.pitch_text(lattice)}, angle {lattice.angle_deg:+.4f} deg, residual {lattice.residual_px:.4f} px RMS "
+         f"({seconds:.2f} s)", args.quiet)
+    _say(f"wrote {out} and {figure}", args.quiet)
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------
 # parser and entry point
 
@@ -344,6 +451,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_transpose)
 
+    p = sub.add_parser("calibrate", parents=[common], help="measure the lenslet lattice on a white image",
+                       description="Measure the lenslet lattice (pitch, angle, offset) on a white (radiometry) image "
+                                   "and write it as YAML for data.raw.lattice, with a figure of the fitted centres.")
+    p.add_argument("white", metavar="WHITE", help="white image (TIFF, one frame)")
+    p.add_argument("--dark", default=None, metavar="DARK", help="dark frame (TIFF) or a number, subtracted first")
+    p.add_argument("--grid", choices=["square", "hex"], default="square", help="lenslet grid (default: square)")
+    p.add_argument("-o", "--output", required=True, metavar="LATTICE_YAML")
+    p.add_argument("--figure", default=None, metavar="PNG",
+                   help="the figure of the fitted centres (default: beside -o, with .png)")
+    p.add_argument("--pixel-um", type=float, default=None, help="camera pixel size in µm, for the figure's axes")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.set_defaults(func=cmd_calibrate)
+
     p = sub.add_parser("info", parents=[common], help="describe a PSF, image or volume file",
                        description="Print shape, dtype, layout, depths, support per depth and memory of a PSF file, "
                                    "or the shape, calibration and values of an image or volume.")
@@ -366,19 +486,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.debug:
         logging.getLogger("tifffile").setLevel(logging.CRITICAL)
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe (`lfdeconv info ... | head`) shows here, not at exit
+        return status
     except KeyboardInterrupt:
         print("lfdeconv: interrupted", file=sys.stderr)
         return 130
-    except _user_errors() as exc:
+    except BrokenPipeError:  # the reader stopped reading: stop quietly, as other command-line tools do
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
+    except Exception as exc:
         if args.debug:
             raise
-        print(f"lfdeconv {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    except Exception as exc:  # a bug: say so, briefly
-        if args.debug:
-            raise
-        print(f"lfdeconv {args.command}: internal error: {type(exc).__name__}: {exc} "
+        if isinstance(exc, _user_errors()) or _is_out_of_memory(exc):
+            print(f"lfdeconv {args.command}: error: {_error_message(exc, args.command)}", file=sys.stderr)
+            return EXIT_USER_ERROR
+        # a bug: say so, briefly
+        print(f"lfdeconv {args.command}: internal error: {type(exc).__name__}: {_error_message(exc, args.command)} "
               "(run again with --debug for the traceback)", file=sys.stderr)
         return 1
 

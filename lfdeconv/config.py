@@ -319,6 +319,8 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.version != CONFIG_VERSION:
             raise ConfigError(f"version: this lfdeconv reads config version {CONFIG_VERSION}, got {self.version}")
+        if not 0 <= self.seed < 2**64:
+            raise ConfigError(f"seed: a whole number from 0 to 2**64 - 1, got {self.seed}")
         dev = self.device
         if not (dev in ("cpu", "cuda", "mps", "auto") or (dev.startswith("cuda:") and dev[5:].isdigit())):
             raise ConfigError(f"device: {dev!r} is not allowed; choose one of ['cpu', 'cuda', 'cuda:N', 'mps', 'auto']")
@@ -349,6 +351,22 @@ def load_yaml(text: str) -> Any:
     return yaml.load(text, Loader=_Loader)
 
 
+def yaml_error_message(exc: yaml.YAMLError, source: str, position: bool = True) -> str:
+    """One line for a YAML syntax error: ``SOURCE:LINE:COLUMN: not valid YAML: problem (context)``.
+
+    PyYAML's own message runs over several lines, quotes the text and calls the source
+    ``<unicode string>``; this names ``source`` (a file, or ``--set KEY=VALUE`` with
+    ``position=False``) instead.
+    """
+    mark = getattr(exc, "problem_mark", None) if position else None
+    problem = getattr(exc, "problem", None) or " ".join(str(exc).split())
+    where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark is not None else source
+    context, context_mark = getattr(exc, "context", None), getattr(exc, "context_mark", None)
+    if context and context_mark is not None and position and (mark is None or context_mark.line != mark.line):
+        context = f"{context} from line {context_mark.line + 1}"
+    return f"{where}: not valid YAML: {problem}" + (f" ({context})" if context else "")
+
+
 # ---------------------------------------------------------------------------------------------
 # overrides
 
@@ -364,7 +382,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = load_yaml(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {text!r}: the value is not valid YAML ({exc})") from exc
+        raise ConfigError(yaml_error_message(exc, f"--set {text!r}", position=False)) from exc
     return parts, value
 
 
@@ -452,13 +470,15 @@ def config_from_mapping(mapping: Mapping[str, Any] | None, overrides: Sequence[s
 def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> RunConfig:
     """Read and validate a YAML run config (see the module docstring); overrides are ``KEY=VALUE``."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{path} is a folder; give a config file (YAML), e.g. configs/demo.yaml")
     if not path.is_file():
         raise ConfigError(f"{path}: no such config file")
     try:
         with open(path, encoding="utf-8") as fh:
             mapping = load_yaml(fh.read())
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+        raise ConfigError(yaml_error_message(exc, str(path))) from exc
     try:
         return config_from_mapping(mapping, overrides, base_dir=path.resolve().parent)
     except ConfigError as exc:

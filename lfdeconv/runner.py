@@ -5,14 +5,16 @@ command line (:mod:`lfdeconv.cli`) only parses arguments and reports errors.
 """
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
+from .io.atomic import format_bytes as _format_bytes
 
 __all__ = ["execute", "Timer", "UserError"]
 
@@ -24,14 +26,6 @@ class UserError(Exception):
 def _say(message: str, quiet: bool = False) -> None:
     if not quiet:
         print(message, flush=True)
-
-
-def _format_bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if n < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
-        n /= 1024
-    return f"{n:.2f} TiB"
 
 
 class Timer:
@@ -142,15 +136,21 @@ def _run_rl(projector: Any, image: Any, rc: Any, clamp_negative: bool, progress:
 
 
 def _gradient_stop(stop: Any, start: Any) -> tuple[Any, dict]:
-    """A ``fit`` callback applying ``reconstruction.stop`` to the gradient method, and its state."""
+    """A ``fit`` callback applying ``reconstruction.stop`` to the gradient method, and its state.
+
+    The relative change is Richardson–Lucy's (:func:`~lfdeconv.reconstruct.richardson_lucy.relative_change`),
+    so ``reconstruction.stop.rel_change`` means the same for every method.
+    """
     import torch
+
+    from .reconstruct.richardson_lucy import relative_change
 
     state = {"prev": start.detach().clone(), "t0": time.perf_counter(), "rel": None, "why": "iterations"}
 
     def callback(step: int, loss: float, m: Any) -> bool:
         with torch.no_grad():
             v = m.volume().detach()
-            rel = float(torch.linalg.vector_norm(v - state["prev"]) / torch.linalg.vector_norm(state["prev"]).clamp_min(1e-30))
+            rel = float(relative_change(v[None], state["prev"][None])[0])
             state["prev"] = v.clone()
         state["rel"] = rel
         if stop.rel_change is not None and rel < stop.rel_change:
@@ -244,14 +244,14 @@ def _input_paths(cfg: Any) -> list[str]:
 
 def _check_inputs(cfg: Any) -> None:
     """Refuse missing input files and inconsistent data settings before anything is read."""
+    from .io.errors import require_file
     from .schema import ConfigError
 
     named = [("psf.file", cfg.psf.file), *(("data.images", p) for p in cfg.data.images),
              ("scene.background", _background_path(cfg))]
     for key, p in named:
-        if p and not Path(p).is_file():
-            raise FileNotFoundError(f"{key}: {p}: no such file (a relative path in a config file is relative to "
-                                    "that file's folder)")
+        if p:
+            require_file(p, f"{key}: ", "a relative path in a config file is relative to that file's folder")
     if cfg.data.synthetic is not None and cfg.scene.roi is not None:
         raise ConfigError("scene.roi: a synthetic phantom is made at the region's size; set data.synthetic.size "
                           "instead of scene.roi")
@@ -280,14 +280,6 @@ def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _Outpu
     return plan
 
 
-def _check_outputs(plan: _OutputPlan, overwrite: bool, inputs: list[str]) -> None:
-    """Refuse outputs that exist (without ``overwrite``), are inputs, or are folders."""
-    from .io import check_output
-
-    for p in plan.paths():
-        check_output(p, overwrite, inputs)
-
-
 def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
     from .schema import ConfigError, to_mapping
     from .simulate import load_optics, simulate_psf
@@ -305,27 +297,152 @@ def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
                 {"voxel_um": list(voxel), "optics": to_mapping(optics)})
 
 
-def _psf_from_file(cfg: Any, dtype: Any, timer: Timer) -> _Psf:
+def _available_memory() -> int | None:
+    """Bytes of memory this process can still allocate, or None where it cannot be known.
+
+    Linux's ``MemAvailable``, capped by the memory limit of the process's control group (a
+    container), counting the group's file cache as available (the kernel reclaims it).
+    """
+    avail = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    for folder, limit_name, usage_name in (("/sys/fs/cgroup", "memory.max", "memory.current"),
+                                           ("/sys/fs/cgroup/memory", "memory.limit_in_bytes", "memory.usage_in_bytes")):
+        try:
+            limit = (Path(folder) / limit_name).read_text().strip()
+            usage = int((Path(folder) / usage_name).read_text())
+            stat = dict(line.split() for line in (Path(folder) / "memory.stat").read_text().splitlines())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 2**60:
+            cache = sum(int(stat.get(k, 0)) for k in ("active_file", "inactive_file", "total_active_file",
+                                                       "total_inactive_file") if k in stat)
+            room = max(int(limit) - usage, 0) + min(cache, usage)
+            avail = room if avail is None else min(avail, room)
+        break
+    return avail
+
+
+def _check_memory(nbytes: int, what: str, device: Any, advice: str) -> None:
+    """Refuse ``what`` (``nbytes``) when it cannot fit in the available memory (and on a GPU ``device``)."""
     import torch
 
+    avail = _available_memory()
+    if avail is not None and nbytes > avail:
+        raise UserError(f"{what} takes {_format_bytes(nbytes)}, but only {_format_bytes(avail)} of memory is "
+                        f"available; {advice}")
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        if nbytes > free:
+            raise UserError(f"{what} takes {_format_bytes(nbytes)}, but {device} has only {_format_bytes(free)} "
+                            f"free; {advice}")
+
+
+def _check_whole_read(path: str | Path, what: str) -> None:
+    """Refuse a PSF file that is read whole when opened (MATLAB v5) if it cannot fit in memory."""
+    import torch
+
+    from .io import psf_format
+
+    if psf_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
+        _check_memory(Path(path).stat().st_size, f"{what}{path} (a MATLAB v5 file, read whole when opened)",
+                      torch.device("cpu"), "save it as MATLAB v7.3, npz or TIFF, which are read depth by depth")
+
+
+@contextlib.contextmanager
+def _psf_source(cfg: Any) -> Iterator[Any]:
+    """The open ``psf.file`` (its header read, its data not yet), or None for a simulated PSF."""
     from .io import open_psf
 
+    path = cfg.psf.file
+    if path is None:
+        yield None
+        return
+    _check_whole_read(path, "psf.file: ")
+    with open_psf(path, mmap=True) as psf:
+        if psf.kind != "H":
+            raise UserError(f"psf.file: {path} holds {psf.kind}; a run needs H "
+                            f"(`lfdeconv transpose` turns Ht back into H)")
+        yield psf
+
+
+def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tuple[int, int]] | None:
+    """(Y, X) of every image to reconstruct, after ``scene.roi``, from the headers; None if not known yet."""
+    from .io import tiff_info
+
+    if cfg.data.synthetic is not None:
+        return [tuple(cfg.data.synthetic.size)]
+    if getattr(cfg.data, "raw", None) is not None:  # known once the frames are rectified
+        return None
+    if cfg.scene.roi is not None:
+        y0, y1, x0, x1 = cfg.scene.roi
+        return [(y1 - y0, x1 - x0)] * len(frames)
+    shapes = {path: tuple(tiff_info(path).shape[-2:]) for path in {p for _, p, _ in frames}}
+    return [shapes[p] for _, p, _ in frames]
+
+
+def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], source: Any,
+                     dtype: Any, device: Any) -> None:
+    """Refuse a PSF that cannot fit in memory and outputs that cannot fit on disk, before reading the PSF.
+
+    The PSF is counted in the run's dtype for the depths the scene models (a simulated PSF is
+    counted once it is simulated); the outputs as the volumes, the ground truth and image of a
+    synthetic run, the saved PSF and the figure, config and metrics.
+    """
+    import torch
+
+    from .io.atomic import check_free_space
+
+    itemsize = torch.empty((), dtype=dtype).element_size()
+    psf_bytes = 0
+    if source is not None:
+        index, _ = _select_depths(source.depths_um, cfg.scene.depths_um, source.n_z, cfg.psf.file)
+        n_z = len(index)
+        psf_bytes = n_z * int(np.prod(source.shape[1:])) * itemsize
+        advice = ("model fewer depths (scene.depths_um)" + (", use dtype float32" if itemsize > 4 else "")
+                  + " or use a machine with more memory")
+        _check_memory(psf_bytes, f"psf.file: {cfg.psf.file}: the PSF ({n_z} of {source.n_z} depths of "
+                      f"{tuple(source.shape[1:])} in {cfg.dtype})", device, advice)
+    else:
+        n_z = len(cfg.scene.depths_um)
+    sizes = _image_sizes(cfg, frames)
+    if sizes is None:
+        return
+    need = sum(n_z * Y * X * itemsize for Y, X in sizes) + (psf_bytes if cfg.psf.save else 0)
+    if cfg.data.synthetic is not None:
+        Y, X = sizes[0]
+        need += (n_z + 1) * Y * X * 4  # truth and image, float32
+    need += (2 << 20 if cfg.output.figure else 0) + (16 << 10) + 64 * cfg.reconstruction.iterations * len(sizes)
+    check_free_space(plan.dir, need, f"the {len(plan.paths())} outputs of this run")
+
+
+def _psf_from_file(cfg: Any, psf: Any, dtype: Any, timer: Timer) -> _Psf:
+    """Read the depths the scene models from the open PSF file ``psf``, one at a time, in the run's dtype."""
+    import torch
+
+    index, depths = _select_depths(psf.depths_um, cfg.scene.depths_um, psf.n_z, cfg.psf.file)
     with timer("read PSF"):
-        with open_psf(cfg.psf.file, mmap=False) as psf:
-            if psf.kind != "H":
-                raise UserError(f"psf.file: {cfg.psf.file} holds {psf.kind}; a run needs H "
-                                f"(`lfdeconv transpose` turns Ht back into H)")
-            index, depths = _select_depths(psf.depths_um, cfg.scene.depths_um, psf.n_z, cfg.psf.file)
-            H = torch.from_numpy(np.stack([psf.depth(i) for i in index])).to(dtype)  # only the wanted depths
-            voxel_meta = psf.metadata.get("extra", {}).get("voxel_um")
+        H = torch.empty((len(index), *psf.shape[1:]), dtype=dtype)
+        for j, i in enumerate(index):  # no second copy of the PSF in the file's dtype
+            H[j] = torch.from_numpy(psf.depth(i))
+    voxel_meta = psf.metadata.get("extra", {}).get("voxel_um")
     return _Psf(H, depths, tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0)), {})
 
 
-def _load_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
-    """Simulate or read the PSF (only the depths the scene models); checked with ``validate_psf``."""
+def _load_psf(cfg: Any, source: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
+    """Simulate the PSF or read it from the open file ``source`` (only the depths the scene models).
+
+    Checked with ``validate_psf``.
+    """
     import lfdeconv
 
-    psf = _simulated_psf(cfg, dtype, timer, quiet) if cfg.psf.simulate is not None else _psf_from_file(cfg, dtype, timer)
+    psf = _simulated_psf(cfg, dtype, timer, quiet) if source is None else _psf_from_file(cfg, source, dtype, timer)
     if cfg.scene.voxel_um:
         psf.voxel = tuple(cfg.scene.voxel_um)
     psf.meta["voxel_um"] = list(psf.voxel)
@@ -408,7 +525,29 @@ def _read_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any) 
             images.append(np.asarray(scene.crop_image(img)))
         except ValueError as exc:
             raise ConfigError(f"scene.roi: {exc}") from exc
+        _check_image(images[-1], path, frame, cfg)
     return _Results(images, None)
+
+
+def _check_image(image: np.ndarray, path: str, frame: int | None, cfg: Any) -> None:
+    """Refuse an image the reconstruction would refuse, before any frame is reconstructed.
+
+    The message names the file, the frame and the config key that changes the outcome.
+    """
+    import torch
+
+    from .reconstruct.data import NegativeImageError, prepare_image
+
+    where = f"data.images: {path}" + (f", frame {frame}" if frame is not None else "")
+    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
+    try:
+        prepare_image(image, dtype=dtype, clamp_negative=cfg.data.clamp_negative)
+    except NegativeImageError as exc:
+        raise UserError(f"{where} holds {exc.count} negative value(s) (minimum {exc.minimum:.3g}). Photon data are "
+                        "nonnegative: model the background with scene.background instead of subtracting it, or "
+                        "set data.clamp_negative: true to set negative pixels to 0") from None
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"{where}: {exc}") from None
 
 
 def _set_background(projector: Any, scene: Any, background: Any, image_shape: tuple[int, ...]) -> None:
@@ -485,18 +624,36 @@ def _draw_figure(cfg: Any, path: Path, psf: _Psf, projector: Any, results: _Resu
                             title=f"lfdeconv {cfg.reconstruction.method}")
 
 
-def _write_outputs(cfg: Any, plan: _OutputPlan, psf: _Psf, projector: Any, results: _Results,
-                   metrics: dict[str, Any], overwrite: bool, timer: Timer) -> None:
-    """Write the volumes, the extras, the metrics (with the timings) and the resolved config."""
+def _write_outputs(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projector: Any, results: _Results,
+                   metrics: dict[str, Any], timer: Timer) -> None:
+    """Write the volumes, the extras, the metrics (with the timings) and the resolved config.
+
+    Everything goes to the staging folder of ``outputs`` (an :class:`~lfdeconv.io.atomic.OutputSet`);
+    :func:`execute` publishes the set once every file is complete. An ``OSError`` (a full disk,
+    a folder made read-only meanwhile) is reported as such: nothing was published.
+    """
+    try:
+        _write_staged(cfg, plan, outputs, psf, projector, results, metrics, timer)
+    except OSError as exc:
+        from .io import OutputExistsError
+
+        if isinstance(exc, OutputExistsError):
+            raise
+        raise OSError(f"writing the outputs to {plan.dir} failed ({exc.strerror or exc}); none of them was written "
+                      "(the outputs appear together, once all are complete)") from exc
+
+
+def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projector: Any, results: _Results,
+                  metrics: dict[str, Any], timer: Timer) -> None:
     import json
 
     from .config import command_line, dump_yaml, provenance
     from .io import write_image, write_psf, write_text, write_volume
 
-    files = plan.files
+    files = {key: outputs.staged(p) for key, p in plan.files.items()}
+    overwrite = False  # staged files are new; the set is checked against existing outputs when published
     with timer("write outputs"):
-        plan.dir.mkdir(parents=True, exist_ok=True)
-        for p, vol_np, res in zip(plan.volumes, results.volumes, results.summaries):
+        for p, vol_np, res in zip(map(outputs.staged, plan.volumes), results.volumes, results.summaries):
             write_volume(p, vol_np, voxel_um=psf.voxel_um, depths_um=psf.depths, overwrite=overwrite,
                          metadata={"method": cfg.reconstruction.method, "image": res["image"], "frame": res["frame"]})
         if results.truth is not None:
@@ -518,22 +675,37 @@ def _write_outputs(cfg: Any, plan: _OutputPlan, psf: _Psf, projector: Any, resul
 def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[str, Any]:
     """Run a validated :class:`~lfdeconv.config.RunConfig`; returns the metrics written.
 
-    Every input and output is checked before any work starts, so a missing input or an existing
-    output (without ``overwrite``) stops the run at once.
+    Every input and output is checked before any work starts: a missing input, an existing output
+    (without ``overwrite``), an output folder that cannot be created or written, too little disk
+    space for the outputs or too little memory for the PSF stops the run at once. The outputs are
+    written to a hidden staging folder and published together at the end, so a run that fails
+    leaves none of them.
     """
-    import torch
+    from .io.atomic import OutputSet
 
-    timer = Timer()
     overwrite = overwrite or cfg.output.overwrite
-    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     device = _torch_device(cfg.device)
     _check_inputs(cfg)
     frames = [("", None, None)] if cfg.data.synthetic else _frames(cfg)
     plan = _plan_outputs(cfg, frames)
-    _check_outputs(plan, overwrite, _input_paths(cfg))
-    torch.manual_seed(cfg.seed)
+    with OutputSet(plan.paths(), overwrite, _input_paths(cfg)) as outputs:
+        metrics = _run(cfg, frames, plan, outputs, device, quiet)
+        outputs.publish()
+    _say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
+    return metrics
 
-    psf = _load_psf(cfg, dtype, timer, quiet)
+
+def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan, outputs: Any, device: Any,
+         quiet: bool) -> dict[str, Any]:
+    """The work of :func:`execute` once the inputs and outputs are checked; stages every output."""
+    import torch
+
+    timer = Timer()
+    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
+    with _psf_source(cfg) as source:
+        _check_resources(cfg, plan, frames, source, dtype, device)
+        torch.manual_seed(cfg.seed)
+        psf = _load_psf(cfg, source, dtype, timer, quiet)
     background = _read_background(cfg, dtype)
     scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet)
     if cfg.data.synthetic:
@@ -543,7 +715,6 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[s
     _set_background(projector, scene, background, results.images[0].shape)
     _reconstruct_frames(cfg, frames, projector, results, timer, quiet)
     metrics = _metrics(cfg, psf, projector, results, timer, quiet)
-    _write_outputs(cfg, plan, psf, projector, results, metrics, overwrite, timer)
+    _write_outputs(cfg, plan, outputs, psf, projector, results, metrics, timer)
     _say("times:\n" + timer.table(), quiet)
-    _say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
     return metrics

@@ -377,3 +377,310 @@ def test_info_plot_goes_beside_its_input_or_to_o(tmp_path, monkeypatch):
     assert (tmp_path / "pic.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["info", str(data / "img.tif"), "--plot", "a.png", "-o", "b.png"]) == 2
     assert not list(elsewhere.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------
+# failing before the work, never after: outputs, disk space, memory, staged outputs
+
+
+def _one_line_error(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err and "internal error" not in err
+    return lines[0]
+
+
+@pytest.fixture
+def no_psf_reading(monkeypatch):
+    """Fail the test if a PSF's data (not its header) is read or a PSF simulated."""
+    import lfdeconv.simulate
+    from lfdeconv.io.psf_files import PsfFile
+
+    def must_not_run(*a, **k):
+        raise AssertionError("work started before the run was checked")
+
+    monkeypatch.setattr(PsfFile, "depth", must_not_run)
+    monkeypatch.setattr(lfdeconv.simulate, "simulate_psf", must_not_run)
+
+
+def _hidden_or_any(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
+
+
+def test_run_refuses_an_output_folder_that_is_or_lies_under_a_file(tmp_path, rng, capsys, no_psf_reading):
+    cfg = _write_run(tmp_path, rng)
+    (tmp_path / "afile").write_text("not a folder")
+    for out, text in [(tmp_path / "afile", "afile is a file"), (tmp_path / "afile" / "out", "afile is a file")]:
+        assert main(["run", str(cfg), "--set", f"output.dir={out}"]) == 2
+        line = _one_line_error(capsys.readouterr().err)
+        assert text in line and "choose another folder" in line
+    assert (tmp_path / "afile").read_text() == "not a folder"
+
+
+def test_run_refuses_an_unwritable_output_folder_before_any_work(tmp_path, rng, capsys, monkeypatch, no_psf_reading):
+    # Running as root, chmod does not stop writes; the folder is made unwritable by failing
+    # os.mkdir (which Path.mkdir and tempfile.mkdtemp use) for anything inside it.
+    cfg = _write_run(tmp_path, rng)
+    ro = tmp_path / "readonly"
+    ro.mkdir()
+    real_mkdir = os.mkdir
+
+    def mkdir(path, *args, **kwargs):
+        if Path(path).parent == ro or ro in Path(path).parents:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_mkdir(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "mkdir", mkdir)
+    assert main(["run", str(cfg), "--set", f"output.dir={ro}"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert f"output folder {ro} is not writable (Permission denied)" in line
+    assert main(["run", str(cfg), "--set", f"output.dir={ro / 'new' / 'out'}"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert f"output folder {ro / 'new' / 'out'} cannot be created in {ro} (Permission denied)" in line
+    assert _hidden_or_any(ro) == []
+
+
+def test_run_refuses_outputs_larger_than_the_free_space(tmp_path, rng, capsys, monkeypatch, no_psf_reading):
+    import shutil
+
+    cfg = _write_run(tmp_path, rng)
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
+    assert main(["run", str(cfg)]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    # two volumes of 2 x 12 x 15 float32 (2.8 KiB) plus config and metrics
+    assert f"not enough space in {tmp_path / 'out'}: the 4 outputs of this run take about" in line
+    assert "but only 1000 B is free" in line
+    assert not (tmp_path / "out").exists()  # the folder made for the run is removed again
+
+
+def test_a_failed_write_leaves_no_partial_set_and_a_rerun_works(tmp_path, rng, capsys, monkeypatch):
+    import errno
+
+    import lfdeconv.io
+
+    cfg = _write_run(tmp_path, rng)
+    out = tmp_path / "out"
+    real = lfdeconv.io.write_text
+
+    def disk_full(path, text, overwrite=False):
+        if Path(path).name == "metrics.json":  # the volumes are written by then
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, text, overwrite)
+
+    monkeypatch.setattr(lfdeconv.io, "write_text", disk_full)
+    assert main(["run", str(cfg)]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert f"writing the outputs to {out} failed (No space left on device); none of them was written" in line
+    assert _hidden_or_any(out) == []  # no volume, no staging folder, no .part file
+    monkeypatch.setattr(lfdeconv.io, "write_text", real)
+    assert main(["-q", "run", str(cfg)]) == 0  # the rerun is not refused
+    before = {p.name: digest(p) for p in out.iterdir()}
+    assert sorted(before) == ["config.yaml", "metrics.json", "volume_t0000.tif", "volume_t0001.tif"]
+    # a failed --overwrite keeps the complete earlier set
+    monkeypatch.setattr(lfdeconv.io, "write_text", disk_full)
+    assert main(["run", str(cfg), "--overwrite", "--set", "reconstruction.iterations=2"]) == 2
+    assert {p.name: digest(p) for p in out.iterdir()} == before
+
+
+def test_output_set_publishes_all_or_nothing(tmp_path, monkeypatch):
+    from lfdeconv.io.atomic import OutputSet
+
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    a.write_text("old a")
+    real_replace = os.replace
+    calls = []
+
+    def fail_second_move(src, dst):
+        calls.append(dst)
+        if Path(dst) == b:
+            raise OSError(5, "Input/output error", str(dst))
+        return real_replace(src, dst)
+
+    with pytest.raises(OSError, match="Input/output error"):
+        with OutputSet([a, b], overwrite=True) as outputs:
+            outputs.staged(a).write_text("new a")
+            outputs.staged(b).write_text("new b")
+            monkeypatch.setattr(os, "replace", fail_second_move)
+            outputs.publish()
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert Path(calls[1]) == a  # "new a" had been published before b failed ...
+    assert a.read_text() == "old a" and not b.exists()  # ... and was taken back, the old a restored
+    assert _hidden_or_any(tmp_path) == ["a.txt"]
+
+
+def test_a_killed_transpose_leaves_nothing_that_the_next_write_does_not_remove(tmp_path, psf_file):
+    from lfdeconv.io.atomic import _tag
+
+    src, _ = psf_file
+    killer = (
+        "import os, signal, sys\n"
+        "from lfdeconv.cli import main\n"
+        "from lfdeconv.io import PsfWriter\n"
+        "real = PsfWriter.write_depth\n"
+        "def write_depth(self, z, a):\n"
+        "    real(self, z, a)\n"
+        "    if z == 1:\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "PsfWriter.write_depth = write_depth\n"
+        "sys.exit(main(['transpose', sys.argv[1], '-o', sys.argv[2], '--by-depth']))\n"
+    )
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", killer, str(src), str(tmp_path / "ht.tif")], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == -9, r.stderr
+    left = [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    assert left and not (tmp_path / "ht.tif").exists()  # the killed writer's staged, partial file
+    alive = tmp_path / f".other.npz.lfd{_tag()}-abc123.part.npz"  # a writer that still runs (this process)
+    alive.write_bytes(b"in progress")
+    assert main(["-q", "transpose", str(src), "-o", str(tmp_path / "ht.npz")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [alive.name]
+
+
+def test_a_psf_too_large_for_memory_is_refused_before_it_is_read(tmp_path, rng, capsys, monkeypatch, psf_file,
+                                                                 no_psf_reading):
+    from lfdeconv import runner
+
+    cfg = _write_run(tmp_path, rng)
+    monkeypatch.setattr(runner, "_available_memory", lambda: 1000)
+    assert main(["run", str(cfg), "--set", "dtype=float64"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    # 2 depths x 3 x 3 x 7 x 7 in float64
+    assert "the PSF (2 of 2 depths of (3, 3, 7, 7) in float64) takes 6.89 KiB, but only 1000 B of memory" in line
+    assert "scene.depths_um" in line and "float32" in line
+    assert not (tmp_path / "out").exists()
+    src, _ = psf_file
+    assert main(["transpose", str(src), "-o", str(tmp_path / "ht.npz")]) == 2
+    assert "add --by-depth" in _one_line_error(capsys.readouterr().err)
+    mat = tmp_path / "h.mat"
+    scipy.io.savemat(mat, {"H": np.ones((5, 5, 2, 2, 3))})
+    import lfdeconv.io.psf_files
+
+    monkeypatch.setattr(lfdeconv.io.psf_files, "_open_mat5", lambda *a: pytest.fail("opened the v5 file"))
+    assert main(["run", str(cfg), "--set", f"psf.file={mat}"]) == 2
+    assert "a MATLAB v5 file, read whole when opened" in _one_line_error(capsys.readouterr().err)
+
+
+def test_os_and_memory_errors_are_user_errors_in_one_line(tmp_path, rng, capsys, monkeypatch):
+    from lfdeconv import runner
+
+    cfg = _write_run(tmp_path, rng)
+    for exc, text in [(MemoryError("Unable to allocate 17.0 GiB for an array\nwith shape (9, 9)"),
+                       "out of memory (Unable to allocate 17.0 GiB for an array with shape (9, 9)); model fewer"),
+                      (RuntimeError("[enforce fail at alloc_cpu.cpp:114] DefaultCPUAllocator: can't allocate memory: "
+                                    "you tried to allocate 18253611008 bytes."), "out of memory ([enforce fail"),
+                      (OSError(30, "Read-only file system", "/x/y"), "/x/y: Read-only file system; choose a folder")]:
+        def fail(*a, exc=exc, **k):
+            raise exc
+
+        monkeypatch.setattr(runner, "_reconstruct", fail)
+        assert main(["run", str(cfg)]) == 2
+        assert text in _one_line_error(capsys.readouterr().err)
+
+
+# ---------------------------------------------------------------------------------------------
+# one-line messages
+
+
+def test_yaml_syntax_errors_name_the_file_and_line_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("psf: {file: h.npz}\ndata:\n  images: [a.tif\nseed: 1\n")
+    assert main(["run", str(bad)]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert f"{bad}:4:5: not valid YAML: expected ',' or ']'" in line and "from line 3" in line
+    assert "<unicode string>" not in line
+    assert main(["run", str(bad), "--set", "seed=[1,"]) == 2  # a --set value: the file's error comes second
+    assert main(["demo", "--set", "seed=[1,"]) == 2
+    line = _one_line_error(capsys.readouterr().err.splitlines()[-1])
+    assert "--set 'seed=[1,': not valid YAML" in line
+
+
+def test_bad_seed_names_the_key(tmp_path, rng, capsys):
+    cfg = _write_run(tmp_path, rng)
+    assert main(["run", str(cfg), "--set", "seed=-1"]) == 2
+    assert "seed: a whole number from 0 to 2**64 - 1, got -1" in _one_line_error(capsys.readouterr().err)
+
+
+def test_a_folder_given_for_a_file_is_called_a_folder(tmp_path, rng, capsys):
+    cfg = _write_run(tmp_path, rng)
+    folder = tmp_path / "afolder"
+    folder.mkdir()
+    for argv in (["run", str(cfg), "--set", f"psf.file={folder}"], ["run", str(cfg), "--set", f"data.images=[{folder}]"],
+                 ["run", str(folder)], ["transpose", str(folder), "-o", str(tmp_path / "ht.npz")]):
+        assert main(argv) == 2
+        line = _one_line_error(capsys.readouterr().err)
+        assert f"{folder} is a folder" in line and "no such file" not in line
+
+
+def test_info_into_a_closed_pipe_ends_quietly(tmp_path, psf_file):
+    src, _ = psf_file
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-m", "lfdeconv.cli", "info", str(src)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # as `| head` does once it has read enough (here: before anything is written)
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 141
+    assert err == ""  # no BrokenPipeError, no "Exception ignored"
+
+
+def test_image_errors_name_the_file_and_the_config_key(tmp_path, rng, capsys):
+    cfg = _write_run(tmp_path, rng)
+    img = rng.normal(5.0, 1.0, (12, 15)).astype(np.float32)
+    img[3, 4] = -2.5
+    write_image(tmp_path / "neg.tif", img)
+    assert main(["run", str(cfg), "--set", f"data.images=[{tmp_path / 'neg.tif'}]"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert f"data.images: {tmp_path / 'neg.tif'} holds 1 negative value(s) (minimum -2.5)" in line
+    assert "data.clamp_negative: true" in line and "clamp_negative=True" not in line
+    assert main(["-q", "run", str(cfg), "--set", f"data.images=[{tmp_path / 'neg.tif'}]", "--set",
+                 "data.clamp_negative=true"]) == 0
+    img[3, 4] = np.nan
+    write_image(tmp_path / "nan.tif", np.stack([np.ones_like(img), img]))
+    assert main(["run", str(cfg), "--set", f"data.images=[{tmp_path / 'nan.tif'}]", "--set", "output.dir=o2"]) == 2
+    assert f"data.images: {tmp_path / 'nan.tif'}, frame 1: image holds 1 NaN" in _one_line_error(capsys.readouterr().err)
+
+
+# ---------------------------------------------------------------------------------------------
+# one home: the relative-change stop and Ht
+
+
+def test_the_gradient_stop_is_the_relative_change_of_rl(monkeypatch):
+    import math
+
+    import torch
+
+    from lfdeconv import runner
+    from lfdeconv.config import StopConfig
+    from lfdeconv.reconstruct import richardson_lucy
+
+    calls = []
+    real = richardson_lucy.relative_change
+    monkeypatch.setattr(richardson_lucy, "relative_change", lambda new, old: calls.append(1) or real(new, old))
+
+    class Model:
+        def __init__(self, v):
+            self.v = v
+
+        def volume(self):
+            return self.v
+
+    zero = torch.zeros(2, 3, 3)
+    callback, state = runner._gradient_stop(StopConfig(rel_change=0.5), zero)
+    assert callback(0, 1.0, Model(torch.ones(2, 3, 3))) is False
+    assert state["rel"] == math.inf  # moved away from an all-zero volume: infinitely, as in RL
+    assert callback(1, 1.0, Model(torch.ones(2, 3, 3))) is True and state["rel"] == 0.0
+    assert state["why"] == "relative change 0 < 0.5" and len(calls) == 2
+
+
+def test_a_run_computes_ht_once(tmp_path, rng, monkeypatch):
+    import lfdeconv.projector
+
+    calls = []
+    for module in (lfdeconv, lfdeconv.projector):
+        real = module.transpose_psf
+        monkeypatch.setattr(module, "transpose_psf", lambda *a, real=real, **k: calls.append(1) or real(*a, **k))
+    cfg = _write_run(tmp_path, rng)
+    assert main(["-q", "run", str(cfg)]) == 0
+    assert len(calls) == 1  # the projector's, for its back projection

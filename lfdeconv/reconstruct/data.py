@@ -15,6 +15,14 @@ import torch
 from ..psf import ArrayLike
 
 
+class NegativeImageError(ValueError):
+    """An image holds negative values and clamping was not asked for; ``count`` and ``minimum`` say how many and how low."""
+
+    def __init__(self, message: str, count: int, minimum: float) -> None:
+        super().__init__(message)
+        self.count, self.minimum = count, minimum
+
+
 class PreparedImage(NamedTuple):
     """An image ready for reconstruction, with a note of what was done to it."""
 
@@ -82,10 +90,11 @@ def prepare_image(
     n_negative = int(negative.sum())
     if n_negative:
         if not clamp_negative:
-            raise ValueError(
+            raise NegativeImageError(
                 f"image holds {n_negative} negative value(s) (minimum {float(t.min()):.3g}). Photon data are "
                 "nonnegative: do not subtract the background from the data, model it with background=...; "
-                "or pass clamp_negative=True to set negative pixels to 0."
+                "or pass clamp_negative=True to set negative pixels to 0.",
+                n_negative, float(t.min()),
             )
         t = t.clamp(min=0)
     return PreparedImage(t, input_dtype, target, n_negative)
