@@ -219,7 +219,7 @@ class RawDataConfig:
         for the rectified pixel ``pitch_um / N``.
     flat : how the white image's pixel sensitivity enters: ``gain`` (in the model,
         ``f = gain · H g + b``; the default), ``divide`` (the frame is divided by it) or ``none``.
-    order : spline order of the resampling (0–5; see :func:`lfdeconv.lenslets.rectify`).
+    order : spline order of the resampling (0–5); None: :data:`lfdeconv.lenslets.DEFAULT_ORDER`.
     """
 
     image: str
@@ -229,7 +229,7 @@ class RawDataConfig:
     grid: Literal["square", "hex"] = "square"
     pixels_per_lenslet: int = 15
     flat: Literal["gain", "divide", "none"] = "gain"
-    order: int = 1
+    order: int | None = None
 
     def __post_init__(self) -> None:
         if self.white is None and self.lattice is None:
@@ -240,7 +240,7 @@ class RawDataConfig:
                               "data.raw.flat: none to reconstruct without a flat field")
         if self.pixels_per_lenslet < 2:
             raise ConfigError(f"data.raw.pixels_per_lenslet: a whole number >= 2, got {self.pixels_per_lenslet}")
-        if not 0 <= self.order <= 5:
+        if self.order is not None and not 0 <= self.order <= 5:
             raise ConfigError(f"data.raw.order: a spline order 0..5, got {self.order}")
         if isinstance(self.dark, float):
             _positive(self.dark, "data.raw.dark", allow_zero=True)

@@ -101,8 +101,9 @@ def _frames(cfg: Any) -> list[tuple[str, str, int | None]]:
     from .schema import ConfigError
 
     out = []
-    many_files = len(cfg.data.images) > 1
-    for path in cfg.data.images:
+    paths = [cfg.data.raw.image] if cfg.data.raw is not None else cfg.data.images
+    many_files = len(paths) > 1
+    for path in paths:
         try:
             frames = image_frames(path, cfg.data.frames)
         except IndexError as exc:
@@ -232,14 +233,28 @@ class _Results:
     truth: np.ndarray | None  # the synthetic ground truth (n_z, Y, X), else None
     volumes: list[np.ndarray] = field(default_factory=list)
     summaries: list[dict[str, Any]] = field(default_factory=list)
+    calibration: Any = None  # data.raw: the lattice and rectification (lfdeconv.rawdata.RawCalibration)
+    raw_model: dict[str, Any] = field(default_factory=dict)  # data.raw: background and flat field decided
+
+
+def _raw_paths(cfg: Any) -> list[tuple[str, str | None]]:
+    """(config key, path) of every file ``data.raw`` names."""
+    raw = cfg.data.raw
+    if raw is None:
+        return []
+    return [("data.raw.image", raw.image), ("data.raw.white", raw.white), ("data.raw.lattice", raw.lattice),
+            ("data.raw.dark", raw.dark if isinstance(raw.dark, str) else None)]
 
 
 def _background_path(cfg: Any) -> str | None:
-    return cfg.scene.background if isinstance(cfg.scene.background, str) else None
+    from .config import BACKGROUND_AUTO
+
+    bg = cfg.scene.background
+    return bg if isinstance(bg, str) and bg != BACKGROUND_AUTO else None
 
 
 def _input_paths(cfg: Any) -> list[str]:
-    return [p for p in [cfg.psf.file, *cfg.data.images, _background_path(cfg)] if p]
+    return [p for p in [cfg.psf.file, *cfg.data.images, _background_path(cfg), *(p for _, p in _raw_paths(cfg))] if p]
 
 
 def _check_inputs(cfg: Any) -> None:
@@ -248,7 +263,7 @@ def _check_inputs(cfg: Any) -> None:
     from .schema import ConfigError
 
     named = [("psf.file", cfg.psf.file), *(("data.images", p) for p in cfg.data.images),
-             ("scene.background", _background_path(cfg))]
+             ("scene.background", _background_path(cfg)), *_raw_paths(cfg)]
     for key, p in named:
         if p:
             require_file(p, f"{key}: ", "a relative path in a config file is relative to that file's folder")
@@ -271,6 +286,9 @@ def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _Outpu
         files["image"] = out_dir / "image.tif"
     if cfg.psf.save:
         files["psf"] = out_dir / cfg.psf.save
+    if cfg.data.raw is not None:
+        files["lattice"] = out_dir / "lattice.yaml"
+        files["rectified"] = out_dir / "rectified.tif"
     if cfg.output.figure:
         files["figure"] = out_dir / cfg.output.figure
     plan = _OutputPlan(out_dir, volumes, files)
@@ -284,8 +302,17 @@ def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
     from .schema import ConfigError, to_mapping
     from .simulate import load_optics, simulate_psf
 
-    optics = load_optics(cfg.psf.simulate.optics)
     source = cfg.psf.simulate.optics if isinstance(cfg.psf.simulate.optics, str) else "inline optics"
+    if cfg.data.raw is not None:  # the PSF follows the rectified pixel, pitch / N
+        from .rawdata import rectified_optics
+
+        optics = rectified_optics(cfg.psf.simulate.optics, cfg.data.raw.pixels_per_lenslet)
+        if optics.grid != cfg.data.raw.grid:
+            raise ConfigError(f"data.raw.grid: {cfg.data.raw.grid!r} but the optics ({source}) have a "
+                              f"{optics.grid!r} lenslet grid; make them agree")
+        source += f"; rectified pixel {optics.pixel_um:.4g} µm = pitch / {cfg.data.raw.pixels_per_lenslet}"
+    else:
+        optics = load_optics(cfg.psf.simulate.optics)
     _say(f"simulating the PSF ({source}, {len(cfg.scene.depths_um)} depths)...", quiet)
     with timer("simulate PSF"):
         try:
@@ -369,6 +396,7 @@ def _psf_source(cfg: Any) -> Iterator[Any]:
         if psf.kind != "H":
             raise UserError(f"psf.file: {path} holds {psf.kind}; a run needs H "
                             f"(`lfdeconv transpose` turns Ht back into H)")
+        _check_raw_period(cfg, tuple(psf.shape[1:3]), path)
         yield psf
 
 
@@ -435,6 +463,22 @@ def _psf_from_file(cfg: Any, psf: Any, dtype: Any, timer: Timer) -> _Psf:
     return _Psf(H, depths, tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0)), {})
 
 
+def _check_raw_period(cfg: Any, period: tuple[int, int], path: str) -> None:
+    """A PSF file for a raw frame must have the period that ``data.raw.pixels_per_lenslet`` rectifies to."""
+    from .rawdata import expected_period
+    from .schema import ConfigError
+
+    raw = cfg.data.raw
+    if raw is None:
+        return
+    want = expected_period(raw.grid, raw.pixels_per_lenslet)
+    if tuple(period) != want:
+        raise ConfigError(f"psf.file: {path} has a lenslet period of {period[0]} x {period[1]} px, but data.raw "
+                          f"rectifies to {want[0]} x {want[1]} px ({raw.grid} grid, pixels_per_lenslet "
+                          f"{raw.pixels_per_lenslet}); set data.raw.pixels_per_lenslet to match the PSF, or use a PSF "
+                          "simulated for the rectified pixel")
+
+
 def _load_psf(cfg: Any, source: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
     """Simulate the PSF or read it from the open file ``source`` (only the depths the scene models).
 
@@ -457,12 +501,16 @@ def _read_background(cfg: Any, dtype: Any) -> Any:
     from .io import read_image
     from .schema import ConfigError
 
+    from .config import BACKGROUND_AUTO
+
     path = _background_path(cfg)
     if path is not None:
         bg, _ = read_image(path)
         if bg.ndim != 2:
             raise ConfigError(f"scene.background: {path} must be one image (y, x), got {bg.shape}")
         return torch.from_numpy(np.ascontiguousarray(bg, dtype=np.float64)).to(dtype)
+    if cfg.scene.background == BACKGROUND_AUTO:
+        return None  # decided from the raw data (_raw_model)
     return float(cfg.scene.background) if cfg.scene.background else None
 
 
@@ -550,6 +598,79 @@ def _check_image(image: np.ndarray, path: str, frame: int | None, cfg: Any) -> N
         raise UserError(f"{where}: {exc}") from None
 
 
+def _raw_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any, timer: Timer,
+              quiet: bool) -> tuple[_Results, Any]:
+    """Calibrate (or read) the lattice of ``data.raw`` and rectify every frame, cropped to ``scene.roi``."""
+    from .io import read_frame
+    from .rawdata import calibrate_raw, rectify_frame
+    from .schema import ConfigError
+
+    raw = cfg.data.raw
+    first = read_frame(frames[0][1], frames[0][2])
+    with timer("calibrate lattice"):
+        calibration = calibrate_raw(raw, first.shape)
+    lat = calibration.lattice
+    from .figures import pitch_text
+
+    _say(f"lenslet lattice {calibration.source}: {pitch_text(lat)}, angle "
+         f"{lat.angle_deg:+.3f} deg, residual {lat.residual_px:.3f} px RMS over {lat.n_lenslets} lenslets; "
+         f"rectified to {calibration.plan.output_shape[0]} x {calibration.plan.output_shape[1]} px "
+         f"({raw.pixels_per_lenslet} px per lenslet)", quiet)
+    images = []
+    with timer("rectify"):
+        for k, (label, path, frame) in enumerate(frames):
+            img = rectify_frame(raw, calibration, first if k == 0 else read_frame(path, frame))
+            try:
+                images.append(np.asarray(scene.crop_image(img)))
+            except ValueError as exc:
+                raise ConfigError(f"scene.roi: {exc} (the region is in pixels of the rectified frame, "
+                                  f"{img.shape[0]} x {img.shape[1]})") from exc
+    return _Results(images, None), calibration
+
+
+def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: _Results, background: Any,
+               quiet: bool) -> tuple[Any, dict[str, Any]]:
+    """The background and gain of a raw recording; with ``flat: divide`` the frames are divided instead.
+
+    Returns the background to model (a number, an image tensor or None) and what was decided.
+    """
+    import torch
+
+    from .config import BACKGROUND_AUTO
+    from .rawdata import estimate_background, sensor_gain
+
+    raw = cfg.data.raw
+    crop = lambda a: np.asarray(scene.crop_image(a))  # noqa: E731
+    dark = calibration.dark
+    if cfg.scene.background == BACKGROUND_AUTO:
+        if dark is not None:
+            background = dark if np.isscalar(dark) else torch.from_numpy(crop(dark)).to(projector.dtype)
+            how = f"the dark frame {raw.dark}"
+        else:
+            background = estimate_background(np.stack(results.images))
+            how = f"{background:.4g} (0.5th percentile of the rectified frames)"
+    else:
+        how = "scene.background"
+    decided: dict[str, Any] = {"background": how if not np.isscalar(background) else float(background or 0.0),
+                               "background_from": how, "flat": raw.flat}
+    if raw.flat != "none":
+        white_offset = dark if dark is not None else (background if np.isscalar(background) else 0.0)
+        gain = sensor_gain(crop(calibration.white), projector.H, background=crop(white_offset)
+                           if isinstance(white_offset, np.ndarray) else float(white_offset or 0.0))
+        decided["gain_range"] = [float(gain[gain > 0].min()), float(gain.max())]
+        if raw.flat == "gain":
+            projector.set_gain(torch.from_numpy(gain).to(dtype=projector.dtype, device=projector.device))
+        else:  # divide: the frame over the gain; pixels the model leaves dark keep the background
+            b = background if np.isscalar(background) or background is None else background.cpu().numpy()
+            b = 0.0 if b is None else b
+            results.images = [np.where(gain > 0, b + (img - b) / np.where(gain > 0, gain, 1.0), b)
+                              .astype(img.dtype) for img in results.images]
+    _say(f"background: {how}; flat field: {raw.flat}"
+         + (f" (gain {decided['gain_range'][0]:.3g} to {decided['gain_range'][1]:.3g})" if "gain_range" in decided
+            else ""), quiet)
+    return background, decided
+
+
 def _set_background(projector: Any, scene: Any, background: Any, image_shape: tuple[int, ...]) -> None:
     """Put ``scene.background`` into the model, cropped to ``scene.roi`` and checked against the images."""
     import torch
@@ -591,16 +712,17 @@ def _reconstruct_frames(cfg: Any, frames: list[tuple[str, str, int | None]], pro
 def _metrics(cfg: Any, psf: _Psf, projector: Any, results: _Results, timer: Timer, quiet: bool) -> dict[str, Any]:
     """The metrics record: versions, shapes, per-frame summaries and, with a ground truth, PSNR/SSIM/NRMSE."""
     import lfdeconv
-    from .metrics import volume_metrics
+    from .metrics import metrics_summary, volume_metrics
 
     metrics: dict[str, Any] = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
                                "psf_shape": list(projector.H.shape), "depths_um": psf.depths,
                                "voxel_um": list(psf.voxel_um), "frames": results.summaries}
+    if results.calibration is not None:
+        metrics["raw"] = {**results.calibration.provenance(), **results.raw_model}
     if results.truth is not None:
         with timer("metrics"):
             metrics.update(volume_metrics(results.truth, results.volumes[0]))
-        _say(f"PSNR {metrics['psnr_db']:.2f} dB, SSIM {metrics['ssim']:.3f}, NRMSE {metrics['nrmse']:.3f} "
-             "(reconstruction vs ground truth)", quiet)
+        _say(f"reconstruction vs ground truth: {metrics_summary(metrics)}", quiet)
     return metrics
 
 
@@ -616,7 +738,8 @@ def _draw_figure(cfg: Any, path: Path, psf: _Psf, projector: Any, results: _Resu
     with timer("figure"):
         figures.demo_figure(path, results.truth, results.volumes[0], H.cpu().numpy(), Ht.cpu().numpy(),
                             depths_um=psf.depths, voxel_um=psf.voxel, image=results.images[0], overwrite=overwrite,
-                            metrics={"PSNR (dB)": metrics["psnr_db"], "SSIM": metrics["ssim"]}
+                            metrics={"PSNR (dB)": metrics["psnr_db"], "SSIM": metrics["ssim"],
+                                     "NRMSE": metrics["nrmse"]}
                             if results.truth is not None else None,
                             convergence=first.get("rel_change") or first.get("loss"),
                             convergence_label="relative change of the volume" if "rel_change" in first
@@ -661,6 +784,12 @@ def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projecto
                          depths_um=psf.depths, overwrite=overwrite, metadata={"what": "ground truth (photons per voxel)"})
             write_image(files["image"], results.images[0], pixel_um=psf.voxel, overwrite=overwrite,
                         metadata={"what": "simulated light-field image with Poisson noise (photons)"})
+        if results.calibration is not None:
+            results.calibration.lattice.to_yaml(files["lattice"], overwrite=overwrite)
+            write_image(files["rectified"], np.stack(results.images) if len(results.images) > 1 else results.images[0],
+                        pixel_um=psf.voxel, overwrite=overwrite,
+                        metadata={"what": "raw frame(s) rectified onto the lenslet grid (camera units)",
+                                  "first_lenslet": list(results.calibration.plan.first_lenslet)})
         if "psf" in files:
             write_psf(files["psf"], projector.H.detach().cpu().numpy(), "H", depths_um=psf.depths, metadata=psf.meta,
                       overwrite=overwrite)
@@ -668,7 +797,8 @@ def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projecto
         _draw_figure(cfg, files["figure"], psf, projector, results, metrics, overwrite, timer)
     metrics["timings_s"] = dict(timer.steps)
     write_text(files["metrics"], json.dumps(metrics, indent=2, default=float) + "\n", overwrite=overwrite)
-    prov = provenance(cfg, command=command_line(), outputs=[str(p) for p in plan.paths()])
+    extra = {"lattice": results.calibration.lattice.to_dict()} if results.calibration is not None else {}
+    prov = provenance(cfg, command=command_line(), outputs=[str(p) for p in plan.paths()], **extra)
     write_text(files["config"], dump_yaml(prov), overwrite=overwrite)
 
 
@@ -710,6 +840,10 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
     scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet)
     if cfg.data.synthetic:
         results = _synthetic_data(cfg, psf, projector, background, timer)
+    elif cfg.data.raw is not None:
+        results, calibration = _raw_data(cfg, frames, scene, timer, quiet)
+        background, decided = _raw_model(cfg, projector, scene, calibration, results, background, quiet)
+        results.calibration, results.raw_model = calibration, decided
     else:
         results = _read_data(cfg, frames, scene)
     _set_background(projector, scene, background, results.images[0].shape)
