@@ -12,6 +12,7 @@ depths and with the kernel-crop threshold (and that threshold's error).
 
     python scripts/tradeoff.py                      # writes out/tradeoff/{tradeoff.md,tradeoff.png,tradeoff.json}
     python scripts/tradeoff.py --iterations 60 --out /tmp/t
+    python scripts/tradeoff.py --replot out/tradeoff/tradeoff.json   # redraw tradeoff.png only, from saved numbers
 """
 from __future__ import annotations
 
@@ -87,7 +88,15 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=5, help="evaluate metrics every N iterations")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "tradeoff")
+    ap.add_argument("--replot", type=Path, default=None, metavar="JSON",
+                    help="measure nothing: redraw tradeoff.png into --out from a tradeoff.json this script wrote")
     args = ap.parse_args()
+    if args.replot is not None:
+        saved = json.loads(args.replot.read_text())
+        args.out.mkdir(parents=True, exist_ok=True)
+        tradeoff_figure(saved["curves"], args.out / "tradeoff.png", overwrite=True, title=saved.get("title", ""))
+        print(f"wrote {args.out / 'tradeoff.png'} from {args.replot}")
+        return
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
 
@@ -172,13 +181,14 @@ def main() -> None:
               "|---|---|---|---|---|---|---|"]
     lines += [f"| {thr:g} | {k[0]}×{k[1]} | {100 * d:.3f}% | {e:.2e} | {dt:.4f} | {p:.2f} | {mb:.1f} |" for thr, k, d, e, dt, p, mb in crops]
     report = "\n".join(lines)
+    title = f"Speed/accuracy on a simulated scene ({Y}×{X} image, {n_z} depths, {args.photons:g} photons)"
     print(report)
     (args.out / "tradeoff.md").write_text(report + "\n")
     (args.out / "tradeoff.json").write_text(json.dumps(
-        {"curves": {n: r.rows for n, r in results.items()}, "scaling": scaling, "crops": crops, "float32_vs_64": diff64}, indent=1))
+        {"curves": {n: r.rows for n, r in results.items()}, "scaling": scaling, "crops": crops, "float32_vs_64": diff64,
+         "title": title}, indent=1))
 
-    tradeoff_figure({n: r.rows for n, r in results.items()}, args.out / "tradeoff.png", overwrite=True,
-                    title=f"Speed/accuracy on a simulated scene ({Y}×{X} image, {n_z} depths, {args.photons:g} photons)")
+    tradeoff_figure({n: r.rows for n, r in results.items()}, args.out / "tradeoff.png", overwrite=True, title=title)
     print(f"wrote {args.out / 'tradeoff.md'}, {args.out / 'tradeoff.png'}, {args.out / 'tradeoff.json'}")
 
 
