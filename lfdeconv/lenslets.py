@@ -55,8 +55,8 @@ DEFAULT_ORDER = 3
 #: Smallest lenslet pitch (px) whose centroids can be measured.
 MIN_PITCH_PX = 4.0
 
-#: A visible lattice's strongest Fourier peak stands this far above the median of the spectrum
-#: on the ring of its frequency.
+#: A visible lattice's strongest Fourier peak stands this far above the lower quartile of the
+#: spectrum on the ring of its frequency.
 MIN_PEAK_CONTRAST = 300.0
 
 #: Rectified white-image values below this fraction of its 99th percentile are unlit (gain 0).
@@ -286,12 +286,13 @@ def _fourier_estimate(img: np.ndarray) -> np.ndarray:
     r_star = math.hypot(ky[iy, 0], kx[0, ix])
     # A lattice concentrates its power in a few peaks; a random texture spreads it over the ring.
     radius = np.sqrt(ky ** 2 + kx ** 2)
-    floor = float(np.median(spec[np.abs(radius - r_star) <= 0.1 * r_star + 1.0 / min(h, w)]))
+    ring = (np.abs(radius - r_star) <= max(0.1 * r_star, 3.0 / min(h, w))) & (spec > 0)
+    floor = float(np.percentile(spec[ring], 25))
     if not peak > MIN_PEAK_CONTRAST * max(floor, np.finfo(float).tiny):
         raise ValueError(
             f"no lenslet lattice visible: the strongest Fourier peak of the white image (period "
-            f"{1.0 / max(r_star, 1e-12):.3g} px) is only {peak / max(floor, np.finfo(float).tiny):.3g}× the median "
-            f"of the spectrum at its frequency (a lattice gives > {MIN_PEAK_CONTRAST:g}×); "
+            f"{1.0 / max(r_star, 1e-12):.3g} px) is only {peak / max(floor, np.finfo(float).tiny):.3g}× the lower "
+            f"quartile of the spectrum at its frequency (a lattice gives > {MIN_PEAK_CONTRAST:g}×); "
             "is this a white (radiometry) image of the lenslet array?")
     size = (max(3, int(r_star * h / 2) | 1), max(3, int(r_star * w / 2) | 1))
     local = ndimage.maximum_filter(spec, size=size, mode="wrap")

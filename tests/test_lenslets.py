@@ -94,7 +94,7 @@ def lattice_free(shape, rng):
     ("noise", "no lenslet lattice visible"),
     ("blobs", "no lenslet lattice visible"),
     ("fine", "too fine"),
-    ("coarse", "too coarse"),
+    ("coarse", r"pitch \d+(\.\d+)? px is too coarse for a 150×600 image"),
     ("3d", "2-D"),
     ("hex_as_square", "does not look square"),
     ("square_as_hex", "does not look hex"),
@@ -112,8 +112,9 @@ def test_find_lattice_bad_input(rng, case, match):
         white, grid = 1000.0 + 100.0 * gaussian_filter(rng.normal(size=shape), 3.0), "square"
     elif case == "fine":
         white, grid = render_white_image(shape, LensletLattice.regular("square", 3.1, 0.5, (128.2, 127.6)), profile="gaussian"), "square"
-    elif case == "coarse":
-        white, grid = render_white_image(shape, LensletLattice.regular("square", 97.0, 0.5, (128.2, 127.6)), profile="gaussian"), "square"
+    elif case == "coarse":  # a clear lattice along x, but under 3 lenslets along y
+        lat = LensletLattice.regular("square", 55.0, 0.5, (75.3, 299.6))
+        white, grid = render_white_image((150, 600), lat, profile="gaussian"), "square"
     elif case == "3d":
         white, grid = np.ones((2,) + shape), "square"
     elif case == "hex_as_square":
@@ -125,13 +126,6 @@ def test_find_lattice_bad_input(rng, case, match):
         white[3, 4] = np.nan
     with pytest.raises(ValueError, match=match):
         find_lattice(white, grid)
-
-
-def test_pitch_limit_message_gives_the_measured_pitch():
-    shape = (256, 256)
-    coarse = render_white_image(shape, LensletLattice.regular("square", 97.0, 0.5, (128.2, 127.6)), profile="gaussian")
-    with pytest.raises(ValueError, match=r"pitch \d+\.\d px is too coarse for a 256×256 image"):
-        find_lattice(coarse)
 
 
 # ----------------------------------------------------------------------------- the record
