@@ -446,7 +446,7 @@ def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, i
     if cfg.data.synthetic is not None:
         Y, X = sizes[0]
         need += (n_z + 1) * Y * X * 4  # truth and image, float32
-    need += (2 << 20 if cfg.output.figure else 0) + (16 << 10) + 64 * cfg.reconstruction.iterations * len(sizes)
+    need += (1 << 20 if cfg.output.figure else 0) + (16 << 10) + 64 * cfg.reconstruction.iterations * len(sizes)
     check_free_space(plan.dir, need, f"the {len(plan.paths())} outputs of this run")
 
 
@@ -830,12 +830,16 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
     """The work of :func:`execute` once the inputs and outputs are checked; stages every output."""
     import torch
 
+    from .io.atomic import check_free_space
+
     timer = Timer()
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     with _psf_source(cfg) as source:
         _check_resources(cfg, plan, frames, source, dtype, device)
         torch.manual_seed(cfg.seed)
         psf = _load_psf(cfg, source, dtype, timer, quiet)
+    if source is None and cfg.psf.save:  # a simulated PSF's size is known now, before the reconstruction
+        check_free_space(plan.dir, psf.H.numel() * psf.H.element_size(), f"psf.save ({cfg.psf.save})")
     background = _read_background(cfg, dtype)
     scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet)
     if cfg.data.synthetic:

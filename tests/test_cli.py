@@ -449,9 +449,26 @@ def test_run_refuses_outputs_larger_than_the_free_space(tmp_path, rng, capsys, m
     assert main(["run", str(cfg)]) == 2
     line = _one_line_error(capsys.readouterr().err)
     # two volumes of 2 x 12 x 15 float32 (2.8 KiB) plus config and metrics
-    assert f"not enough space in {tmp_path / 'out'}: the 4 outputs of this run take about" in line
-    assert "but only 1000 B is free" in line
+    assert f"not enough space in {tmp_path / 'out'} for the 4 outputs of this run: about" in line
+    assert "needed, only 1000 B free" in line
     assert not (tmp_path / "out").exists()  # the folder made for the run is removed again
+
+
+def test_a_simulated_psf_to_save_is_checked_against_the_free_space_before_reconstructing(tmp_path, capsys,
+                                                                                          monkeypatch):
+    import shutil
+
+    from lfdeconv import runner
+
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1100 << 10))
+    monkeypatch.setattr(runner, "_reconstruct", lambda *a, **k: pytest.fail("reconstructed before the check"))
+    argv = ["demo", "--out", str(tmp_path / "d"), "--set", "data.synthetic.size=[21, 21]", "--set",
+            "scene.depths_um=[-3, 3]", "--set", "data.synthetic.count=3"]
+    assert main(argv) == 2  # the volumes, truth, image and figure fit, the simulated PSF does not
+    line = _one_line_error(capsys.readouterr().err.splitlines()[-1])
+    assert f"not enough space in {tmp_path / 'd'} for psf.save (psf.npz)" in line
+    assert not (tmp_path / "d").exists()
 
 
 def test_a_failed_write_leaves_no_partial_set_and_a_rerun_works(tmp_path, rng, capsys, monkeypatch):

@@ -193,8 +193,8 @@ def check_free_space(folder: PathLike, nbytes: int, what: str = "the outputs") -
     except OSError:
         return  # unknown: the writes themselves will tell
     if free < nbytes:
-        raise OSError(f"not enough space in {folder}: {what} take about {format_bytes(nbytes)}, but only "
-                      f"{format_bytes(free)} is free; free some space or choose another folder")
+        raise OSError(f"not enough space in {folder} for {what}: about {format_bytes(nbytes)} needed, only "
+                      f"{format_bytes(free)} free; free some space or choose another folder")
 
 
 class OutputSet:
