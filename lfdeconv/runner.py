@@ -348,8 +348,8 @@ def _available_memory() -> int | None:
         except (OSError, ValueError):
             continue
         if limit.isdigit() and int(limit) < 2**60:
-            cache = sum(int(stat.get(k, 0)) for k in ("active_file", "inactive_file", "total_active_file",
-                                                       "total_inactive_file") if k in stat)
+            v1 = limit_name == "memory.limit_in_bytes"  # v1 counts the whole hierarchy under total_*
+            cache = sum(int(stat.get(("total_" if v1 else "") + k, 0)) for k in ("active_file", "inactive_file"))
             room = max(int(limit) - usage, 0) + min(cache, usage)
             avail = room if avail is None else min(avail, room)
         break
@@ -671,8 +671,12 @@ def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: 
     return background, decided
 
 
-def _set_background(projector: Any, scene: Any, background: Any, image_shape: tuple[int, ...]) -> None:
-    """Put ``scene.background`` into the model, cropped to ``scene.roi`` and checked against the images."""
+def _set_background(projector: Any, scene: Any, background: Any, image_shape: tuple[int, ...],
+                    path: str | None = None) -> None:
+    """Put ``scene.background`` into the model, cropped to ``scene.roi`` and checked against the images.
+
+    ``path`` is the background's file, named in the errors.
+    """
     import torch
 
     from .schema import ConfigError
@@ -685,7 +689,10 @@ def _set_background(projector: Any, scene: Any, background: Any, image_shape: tu
             raise ConfigError(f"scene.background: the background image is {tuple(background.shape)} but the images "
                               f"are {(Y, X)} (after scene.roi)")
         background = background.to(projector.device)
-    projector.set_background(background)
+    try:
+        projector.set_background(background)
+    except ValueError as exc:
+        raise ConfigError(f"scene.background: {path + ': ' if path else ''}{exc}") from None
 
 
 def _reconstruct_frames(cfg: Any, frames: list[tuple[str, str, int | None]], projector: Any, results: _Results,
@@ -850,7 +857,7 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
         results.calibration, results.raw_model = calibration, decided
     else:
         results = _read_data(cfg, frames, scene)
-    _set_background(projector, scene, background, results.images[0].shape)
+    _set_background(projector, scene, background, results.images[0].shape, _background_path(cfg))
     _reconstruct_frames(cfg, frames, projector, results, timer, quiet)
     metrics = _metrics(cfg, psf, projector, results, timer, quiet)
     _write_outputs(cfg, plan, outputs, psf, projector, results, metrics, timer)

@@ -701,3 +701,31 @@ def test_a_run_computes_ht_once(tmp_path, rng, monkeypatch):
     cfg = _write_run(tmp_path, rng)
     assert main(["-q", "run", str(cfg)]) == 0
     assert len(calls) == 1  # the projector's, for its back projection
+
+
+def test_a_negative_background_image_names_its_file(tmp_path, rng, capsys):
+    cfg = _write_run(tmp_path, rng)
+    write_image(tmp_path / "bg.tif", np.full((12, 15), -1.0, np.float32))
+    assert main(["run", str(cfg), "--set", "scene.background=bg.tif"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert f"scene.background: {tmp_path / 'bg.tif'}: background must be finite and nonnegative" in line
+
+
+def test_stale_temporary_files_are_those_of_ended_writers_on_this_machine(tmp_path):
+    from lfdeconv.io.atomic import _HOST, remove_stale_parts
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    dead, alive = ended.pid, os.getpid()
+    names = {f".v.tif.lfd{_HOST}-{dead}-k2x9.part.tif": False,  # its writer ended: stale
+             f".v.tif.lfd{_HOST}-{alive}-k2x9.part.tif": True,  # this process: still being written
+             f".v.tif.lfdotherhost-{dead}-k2x9.part.tif": True,  # another machine's writer: cannot tell
+             f".v.tif.k2x9abcd.part.tif": True}  # not named by this lfdeconv
+    for name in names:
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / f".lfdeconv-staging.{_HOST}-{dead}.ab12").mkdir()
+    (tmp_path / f".lfdeconv-staging.{_HOST}-{dead}.ab12" / "volume.tif").write_bytes(b"x")
+    removed = remove_stale_parts(tmp_path)
+    assert sorted(p.name for p in removed) == sorted([f".lfdeconv-staging.{_HOST}-{dead}.ab12",
+                                                      f".v.tif.lfd{_HOST}-{dead}-k2x9.part.tif"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(n for n, kept in names.items() if kept)
