@@ -729,3 +729,22 @@ def test_stale_temporary_files_are_those_of_ended_writers_on_this_machine(tmp_pa
     assert sorted(p.name for p in removed) == sorted([f".lfdeconv-staging.{_HOST}-{dead}.ab12",
                                                       f".v.tif.lfd{_HOST}-{dead}-k2x9.part.tif"])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(n for n, kept in names.items() if kept)
+
+
+def test_transpose_checks_its_output_folder_and_space_before_reading(tmp_path, psf_file, capsys, monkeypatch):
+    import shutil
+
+    from lfdeconv.io.psf_files import PsfFile
+
+    src, _ = psf_file
+    monkeypatch.setattr(PsfFile, "depth", lambda *a: pytest.fail("read before the output was checked"))
+    monkeypatch.setattr(PsfFile, "load", lambda *a: pytest.fail("read before the output was checked"))
+    (tmp_path / "afile").write_text("x")
+    assert main(["transpose", str(src), "-o", str(tmp_path / "afile" / "ht.npz")]) == 2
+    assert "afile is a file" in _one_line_error(capsys.readouterr().err)
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=100))
+    assert main(["transpose", str(src), "-o", str(tmp_path / "out" / "ht.npz"), "--by-depth"]) == 2
+    # Ht of (3, 3, 2, 7, 6) float32 has odd kernels (7, 7): 3 * 3 * 2 * 49 * 4 bytes
+    assert "for ht.npz: about 3.45 KiB needed, only 100 B free" in _one_line_error(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
