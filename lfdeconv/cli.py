@@ -34,8 +34,10 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from .io.errors import FormatError, OutputExistsError
     from .schema import ConfigError
 
+    import yaml
+
     return (UserError, ConfigError, FormatError, OutputExistsError, OSError, MemoryError, ValueError, TypeError,
-            FloatingPointError)
+            FloatingPointError, yaml.YAMLError)
 
 
 _OS_ADVICE = {errno.ENOSPC: "free some space or choose another output folder",
@@ -55,7 +57,15 @@ def _is_out_of_memory(exc: BaseException) -> bool:
 
 def _error_message(exc: BaseException, command: str) -> str:
     """One line saying what went wrong and, where it helps, what to do."""
-    if _is_out_of_memory(exc):
+    import yaml
+
+    if isinstance(exc, yaml.YAMLError):  # a YAML file read outside the config loader (optics, lattice)
+        from .config import yaml_error_message
+
+        mark = getattr(exc, "problem_mark", None)
+        source = getattr(mark, "name", None) or "YAML"
+        text = yaml_error_message(exc, source if source not in ("<unicode string>", "<file>") else "YAML")
+    elif _is_out_of_memory(exc):
         advice = ("model fewer depths (scene.depths_um) or a region (scene.roi), crop the kernels "
                   "(scene.kernel_threshold) or use dtype float32" if command in ("run", "demo")
                   else "add --by-depth" if command == "transpose" else "use a machine with more memory")

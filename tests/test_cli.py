@@ -748,3 +748,11 @@ def test_transpose_checks_its_output_folder_and_space_before_reading(tmp_path, p
     # Ht of (3, 3, 2, 7, 6) float32 has odd kernels (7, 7): 3 * 3 * 2 * 49 * 4 bytes
     assert "for ht.npz: about 3.45 KiB needed, only 100 B free" in _one_line_error(capsys.readouterr().err)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_yaml_error_in_an_optics_file_is_a_user_error_naming_the_file(tmp_path, capsys):
+    bad = tmp_path / "optics.yaml"
+    bad.write_text("NA: [0.5\nM: 20\n")
+    assert main(["demo", "--out", str(tmp_path / "d"), "--set", f"psf.simulate.optics={bad}"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert f"{bad}:2:2: not valid YAML: expected ',' or ']'" in line
