@@ -270,6 +270,35 @@ def _check_inputs(cfg: Any) -> None:
     if cfg.data.synthetic is not None and cfg.scene.roi is not None:
         raise ConfigError("scene.roi: a synthetic phantom is made at the region's size; set data.synthetic.size "
                           "instead of scene.roi")
+    _check_options(cfg.reconstruction)
+
+
+#: What the runner sets itself from the config, by method class: the config key to use instead.
+_SET_BY_THE_RUNNER = {"projector": "psf", "image": "data", "max_iter": "reconstruction.iterations",
+                      "rel_tol": "reconstruction.stop.rel_change", "time_limit_s": "reconstruction.stop.time_limit_s",
+                      "accelerate": "reconstruction.method: rl_accelerated", "progress": "--quiet",
+                      "clamp_negative": "data.clamp_negative", "loss": "reconstruction.loss",
+                      "regularizer": "reconstruction.regularizer"}
+
+
+def _check_options(rc: Any) -> None:
+    """Refuse unknown ``reconstruction.options`` keys before any work (the method's class is built late)."""
+    import inspect
+
+    from .reconstruct import GradientReconstruction, RichardsonLucy
+    from .schema import ConfigError
+
+    cls = GradientReconstruction if rc.method == "gradient" else RichardsonLucy
+    params = inspect.signature(cls.__init__).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    allowed = sorted(k for k in params if k != "self" and k not in _SET_BY_THE_RUNNER)
+    for key in rc.options:
+        if key in _SET_BY_THE_RUNNER:
+            raise ConfigError(f"reconstruction.options: {key!r} is set by {_SET_BY_THE_RUNNER[key]}, not here")
+        if key not in params:
+            raise ConfigError(f"reconstruction.options: {key!r} is not an option of {cls.__name__} (method "
+                              f"{rc.method!r}); allowed: {allowed}")
 
 
 def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _OutputPlan:

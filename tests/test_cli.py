@@ -756,3 +756,14 @@ def test_a_yaml_error_in_an_optics_file_is_a_user_error_naming_the_file(tmp_path
     assert main(["demo", "--out", str(tmp_path / "d"), "--set", f"psf.simulate.optics={bad}"]) == 2
     line = _one_line_error(capsys.readouterr().err)
     assert f"{bad}:2:2: not valid YAML: expected ',' or ']'" in line
+
+
+def test_unknown_reconstruction_options_are_refused_before_any_work(tmp_path, rng, capsys, no_psf_reading):
+    cfg = _write_run(tmp_path, rng)
+    assert main(["run", str(cfg), "--set", "reconstruction.options={bogus: 1}"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert "reconstruction.options: 'bogus' is not an option of RichardsonLucy (method 'rl'); allowed: []" in line
+    assert main(["run", str(cfg), "--set", "reconstruction.method=gradient", "--set",
+                 "reconstruction.options={max_iter: 3}"]) == 2
+    assert "'max_iter' is set by reconstruction.iterations" in _one_line_error(capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
