@@ -9,8 +9,9 @@ A run that writes several files stages them in a hidden folder beside them (:cla
 and publishes them together at the end, so that a failure leaves none of them, not a partial set.
 
 Temporary files and staging folders carry the host and process id of their writer
-(``.volume.tif.lfdHOST-PID-x8k2.part.tif``). One whose process is gone (killed, or its machine
-lost power) is stale and is removed the next time lfdeconv writes into that folder.
+(``.volume.tif.lfdHOST-PID-x8k2.part.tif``). One whose process has ended on this machine (it was
+killed, say) is stale and is removed the next time lfdeconv writes into that folder; entries of
+other machines sharing the folder are left alone.
 """
 from __future__ import annotations
 
