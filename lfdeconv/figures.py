@@ -363,6 +363,14 @@ def tradeoff_figure(
     return _save(fig, path, overwrite)
 
 
+def pitch_text(lattice: Any) -> str:
+    """``"pitch 15.387 px along x, 15.410 px along y"`` (square) or along the two lattice vectors (hex)."""
+    p1, p2 = lattice.pitch_px
+    if lattice.grid == "square":
+        return f"pitch {p1:.4f} px along x, {p2:.4f} px along y"
+    return f"pitch {p1:.4f} px along the rows, {p2:.4f} px to the next row"
+
+
 def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float | None = None,
                    zoom_lenslets: int = 3, title: str = "", overwrite: bool = False) -> Path:
     """The white image with the fitted lenslet centres over it, and a zoomed inset.
@@ -377,7 +385,7 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     """
     w = _np(white).astype(np.float64)
     Y, X = w.shape
-    unit, s = ("µm (sensor)", float(pixel_um)) if pixel_um else ("px", 1.0)
+    unit, s = ("sensor µm", float(pixel_um)) if pixel_um else ("camera pixels", 1.0)
     centres = np.asarray(lattice.centers((Y, X)), dtype=np.float64)
     fig = _figure(11.0, 5.4)
     ax_full, ax_zoom = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.0]})
@@ -411,8 +419,7 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     for ax in (ax_full, ax_zoom):
         ax.set_xlabel(f"x ({unit})")
         ax.set_ylabel(f"y ({unit})")
-    py, px = lattice.pitch_px
-    fig.suptitle(title or f"lenslet lattice ({lattice.grid}): pitch {py:.3f} × {px:.3f} px, angle "
+    fig.suptitle(title or f"lenslet lattice ({lattice.grid}): {pitch_text(lattice)}, angle "
                  f"{lattice.angle_deg:+.3f}°, residual {lattice.residual_px:.3f} px RMS")
     return _save(fig, path, overwrite)
 

@@ -192,8 +192,8 @@ class RawCalibration:
         """Plain data for metrics and the resolved config: the lattice and the rectified block."""
         return {"lattice": self.lattice.to_dict(), "lattice_source": self.source,
                 "pitch_px": [float(p) for p in self.lattice.pitch_px], "angle_deg": float(self.lattice.angle_deg),
-                "residual_px": float(self.lattice.residual_px), "rectified_shape": list(self.plan.output_shape),
-                "first_lenslet": list(self.plan.first_lenslet)}
+                "residual_px": float(self.lattice.residual_px), "rectified_shape": [int(v) for v in self.plan.output_shape],
+                "first_lenslet": [int(v) for v in self.plan.first_lenslet]}
 
 
 def _read_2d(path: str, key: str) -> np.ndarray:
