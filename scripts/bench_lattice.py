@@ -154,11 +154,101 @@ def real_data(repeats: int) -> None:
     print("(hand analysis: 28 × 28 lenslets, 15.410 (y) × 15.388 (x) px, rotated 0.11–0.12°)\n")
 
 
+def reconstruction_table(rng: np.random.Generator, photons: float, iterations: int) -> None:
+    """Effect of the spline order on a reconstruction, against the ideal rectified frame.
+
+    The ``small`` optics (7 px lenslets) is simulated twice: at N = 7 (the model) and at
+    N = 21 (the physics: each 7-px pixel is 3 × 3 of these). Point emitters on the N = 7 voxel
+    grid go through the N = 21 PSF; that fine frame, binned 3 × 3, is the ideal rectified frame.
+    A raw camera frame of pitch 7.7 px at 0.8° is the fine frame averaged over each raw pixel's
+    footprint (4 × 4 samples). Both get Poisson noise, the raw frame is rectified back to N = 7
+    with each spline order, and RL with the N = 7 PSF reconstructs every frame over the same
+    lenslets.
+    """
+    import torch
+
+    from lfdeconv import LightFieldProjector, RichardsonLucy
+    from lfdeconv.metrics import volume_metrics
+    from lfdeconv.phantom import make_phantom
+    from lfdeconv.simulate import load_optics, simulate_psf
+    from scipy import ndimage
+
+    optics = load_optics("small")
+    n, k = optics.period[1], 3
+    depths = [-6.0, -3.0, 0.0, 3.0, 6.0]
+    t0 = time.perf_counter()
+    coarse = simulate_psf(optics, depths, support_threshold=1e-2).H
+    fine = simulate_psf(optics.replace(pixel_um=optics.pixel_um / k), depths, support_threshold=1e-2).H
+    sim_s = time.perf_counter() - t0
+    lenslets = 16
+    shape_c = (len(depths), n * lenslets, n * lenslets)
+    truth = make_phantom("beads", shape_c, 40, rng, margin_px=8)
+    g_fine = np.zeros((len(depths), k * shape_c[1], k * shape_c[2]))
+    g_fine[:, k // 2::k, k // 2::k] = truth  # the same point emitters on the fine grid
+    with torch.no_grad():
+        f_fine = LightFieldProjector(fine)(torch.as_tensor(g_fine)).numpy()
+    ideal = f_fine.reshape(shape_c[1], k, shape_c[2], k).sum(axis=(1, 3))
+
+    # The raw frame: lenslet (i, j) of the raw lattice is fine lenslet (i + 1, j + 1).
+    raw_pitch, angle = 7.7, 0.8
+    lat = LensletLattice.regular("square", raw_pitch, angle, (5.3, 5.6))
+    raw_shape = (112, 112)
+    sub = (np.arange(4) + 0.5) / 4 - 0.5
+    acc = np.zeros(raw_shape)
+    ry, rx = np.mgrid[: raw_shape[0], : raw_shape[1]].astype(np.float64)
+    inv = np.linalg.inv(lat.basis)
+    for dy in sub:
+        for dx in sub:
+            st = np.stack([ry + dy - lat.origin_px[0], rx + dx - lat.origin_px[1]], axis=-1) @ inv.T
+            fy = (k * n) * (st[..., 1] + 1) + (k * n - 1) / 2  # fine pixel coordinates
+            fx = (k * n) * (st[..., 0] + 1) + (k * n - 1) / 2
+            acc += ndimage.map_coordinates(f_fine, [fy, fx], order=1, mode="nearest")
+    raw_mean = acc / sub.size ** 2  # fine-pixel intensity averaged over each raw pixel
+    raw_area = (k * n / raw_pitch) ** 2  # fine pixels per raw pixel
+    scale = photons / ideal.max()
+    plan = plan_rectification(raw_shape, lat, n)
+    (i0, j0), (ky, kx) = plan.first_lenslet, plan.n_periods
+    rows = slice(n * (j0 + 1), n * (j0 + 1 + ky))
+    cols = slice(n * (i0 + 1), n * (i0 + 1 + kx))
+    truth_block = truth[:, rows, cols]
+    projector = LightFieldProjector(coarse)
+
+    def recon(data: np.ndarray) -> dict[str, float]:
+        rl = RichardsonLucy(projector, max_iter=iterations)
+        est = rl(torch.as_tensor(np.maximum(data, 0.0) / scale)).numpy()
+        return volume_metrics(truth_block, est)
+
+    print(f"## spline order and reconstruction ('small' optics, {lenslets}² lenslets, {len(depths)} depths, beads; "
+          f"raw pitch {raw_pitch} px at {angle}°, rectified to N = {n}; {photons:g} photons at the brightest "
+          f"pixel; RL {iterations} iterations; PSFs simulated in {sim_s:.0f} s)\n")
+    print("| frame | noise | PSNR dB | SSIM | NRMSE | frame error vs ideal (RMS / max) |")
+    print("|---|---|---|---|---|---|")
+    ideal_block = ideal[rows, cols]
+    noisy_ideal = rng.poisson(ideal_block * scale).astype(np.float64)
+    noisy_raw = rng.poisson(raw_mean * raw_area * scale).astype(np.float64) / raw_area * k * k
+    for noise, ideal_data in (("none", ideal_block * scale), ("Poisson", noisy_ideal)):
+        m = recon(ideal_data)
+        print(f"| ideal rectified (3 × 3 binned) | {noise} | {m['psnr_db']:.2f} | {m['ssim']:.3f} | {m['nrmse']:.3f} | — |")
+        raw = raw_mean * k * k * scale if noise == "none" else noisy_raw
+        for order in (0, 1, 3, 5):
+            rect = rectify(raw, lat, n, order=order)
+            m = recon(rect)
+            d = (rect - ideal_block * scale) / (ideal_block.max() * scale)
+            mark = " (default)" if order == DEFAULT_ORDER else ""
+            print(f"| raw → rectify order {order}{mark} | {noise} | {m['psnr_db']:.2f} | {m['ssim']:.3f} "
+                  f"| {m['nrmse']:.3f} | {np.sqrt(np.mean(d ** 2)):.2e} / {np.abs(d).max():.2e} |")
+    print()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", type=int, default=1024, help="side of the rendered white images (px)")
     parser.add_argument("--repeats", type=int, default=2, help="best of this many timings")
     parser.add_argument("--skip-memory", action="store_true", help="skip the 2048² memory check")
+    parser.add_argument("--reconstruction", action="store_true",
+                        help="also measure the spline order's effect on a reconstruction (a few minutes)")
+    parser.add_argument("--photons", type=float, default=1000.0, help="photons at the brightest pixel (reconstruction)")
+    parser.add_argument("--iterations", type=int, default=30, help="RL iterations (reconstruction)")
     args = parser.parse_args()
     rng = np.random.default_rng(2021)
     calibration_table(args.size, args.repeats, rng)
@@ -166,6 +256,8 @@ def main() -> None:
     if not args.skip_memory:
         memory_table(rng)
     real_data(args.repeats)
+    if args.reconstruction:
+        reconstruction_table(rng, args.photons, args.iterations)
 
 
 if __name__ == "__main__":
