@@ -337,3 +337,26 @@ def test_guv_example_runs_and_finds_the_measured_lattice(tmp_path):
     assert raw["rectified_shape"] == [224, 224]
     vol, _ = lfdeconv.io.read_volume(tmp_path / "volume.tif")
     assert vol.shape == (3, 224, 224) and np.isfinite(vol).all() and vol.max() > 0
+
+
+def test_a_dark_frame_is_modelled_as_the_background_not_subtracted(tmp_path, rendered):
+    from lfdeconv.runner import execute
+
+    files = _raw_run_files(tmp_path, rendered)
+    m = execute(config_from_mapping(_raw_mapping(files, tmp_path / "a", dark=20.0)), quiet=True)
+    assert m["raw"]["background"] == 20.0 and "dark frame" in m["raw"]["background_from"]
+    dark = tmp_path / "dark.tif"
+    write_image(dark, np.full(rendered["raw"].shape, 20.0, dtype=np.float32))
+    m2 = execute(config_from_mapping(_raw_mapping(files, tmp_path / "b", dark=str(dark))), quiet=True)
+    assert "dark frame" in m2["raw"]["background_from"]
+    # a constant dark image is the same model as the number: the same volume
+    va, _ = lfdeconv.io.read_volume(tmp_path / "a" / "volume.tif")
+    vb, _ = lfdeconv.io.read_volume(tmp_path / "b" / "volume.tif")
+    np.testing.assert_allclose(va, vb, rtol=1e-4, atol=1e-4 * va.max())
+    # the rectified frame is written as recorded: nothing was subtracted
+    rect, _ = lfdeconv.io.read_image(tmp_path / "a" / "rectified.tif")
+    assert rect.min() >= 0 and np.percentile(rect, 1) > 5  # the 20-count offset is still there
+    bad = tmp_path / "dark_small.tif"
+    write_image(bad, np.zeros((10, 10), dtype=np.float32))
+    with pytest.raises(ValueError, match="data.raw.dark: the image is"):
+        execute(config_from_mapping(_raw_mapping(files, tmp_path / "c", dark=str(bad))), quiet=True)
