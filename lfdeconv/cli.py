@@ -31,10 +31,10 @@ from .runner import Timer, UserError, _check_whole_read, _format_bytes, _progres
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
+    import yaml
+
     from .io.errors import FormatError, OutputExistsError
     from .schema import ConfigError
-
-    import yaml
 
     return (UserError, ConfigError, FormatError, OutputExistsError, OSError, MemoryError, ValueError, TypeError,
             FloatingPointError, yaml.YAMLError)
@@ -137,7 +137,7 @@ def _check_transpose_resources(psf: Any, dst: Path, by_depth: bool, with_input: 
 
     n_z, n_y, n_x, n_t, n_s = psf.shape
     out_bytes = n_z * n_y * n_x * (n_t | 1) * (n_s | 1) * psf.dtype.itemsize + (psf.nbytes if with_input else 0)
-    check_free_space(dst.parent if str(dst.parent) else Path("."), out_bytes, f"{dst.name}")
+    check_free_space(dst.parent if str(dst.parent) else Path("."), out_bytes, dst.name)
     if not by_depth:
         _check_memory(psf.nbytes + out_bytes, f"transposing {psf.path} in memory (the PSF and its transpose)",
                       torch.device("cpu"), "add --by-depth to transpose one depth at a time")
