@@ -19,9 +19,15 @@ lenslet ``(i, j)`` is centred at ``origin + i·a₁ + j·a₂``.
 Calibration (:func:`find_lattice`): the Fourier peaks of the white image give the reciprocal
 lattice and, through their phases, the offset; the intensity-weighted centroid of every lenslet
 (a smooth window on each predicted centre, after dividing out a smooth vignetting envelope fitted
-to the lenslet intensities) then feeds a least-squares affine fit of the whole lattice. Dim
-(dead, vignetted) lenslets and outliers of the fit are rejected; windows move to the fitted
-centres until the lattice stops moving.
+to the lenslet intensities) then feeds a least-squares affine fit of the whole lattice. A window
+pulls its centroid towards its own centre; that pull is measured by moving the windows and taken
+out, so each pass lands on the centres of symmetry of the lenslet images. Dim (dead, vignetted)
+lenslets and outliers of the fit are rejected. It assumes each lenslet's image is symmetric and
+brightest towards its middle, as a white image of a light-field microscope is.
+
+Rectification (:func:`rectify`) is one affine resampling per frame
+(:func:`scipy.ndimage.affine_transform`, spline order :data:`DEFAULT_ORDER`); the values are
+intensities per raw pixel, resampled, not re-integrated over the rectified pixel.
 """
 from __future__ import annotations
 
@@ -513,7 +519,10 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
 
     Returns
     -------
-    LensletLattice, with the reference lenslet ``(0, 0)`` the one nearest the image centre.
+    LensletLattice, with the reference lenslet ``(0, 0)`` the one nearest the image centre. Its
+    ``residual_px`` is the RMS distance of the lenslet centres measured in the last pass from the
+    fitted lattice: per-lenslet noise and lenslet-to-lenslet irregularity, which the fit of all
+    lenslets averages down.
 
     Raises
     ------
@@ -543,11 +552,11 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
     # Two passes on the image as it is bring the windows onto the lenslets; their intensities then
     # give the vignetting envelope, which is divided out so that an intensity gradient across a
     # lenslet does not pull its centroid.
-    for k in range(2):
+    for pass_no in range(2):
         idx, cm, sums = _measure(img, origin, basis, _WINDOW * _inradius(basis))
         if len(idx) < 6:
             raise ValueError(f"only {len(idx)} whole lenslets fit inside the white image; need ≥ 6")
-        if k == 1:  # windows now on the lenslets: their sums give the envelope
+        if pass_no == 1:  # windows now on the lenslets: their sums give the envelope
             coef = _fit_envelope(cm, sums, (h, w))
         origin, basis, keep, res = _fit_lattice(idx, cm, sums > 0.2 * np.percentile(sums, 90))
     flat = img / _envelope_image(coef, (h, w))
@@ -756,12 +765,12 @@ def rectify(raw: np.ndarray, lattice: LensletLattice, pixels_per_lenslet: int, d
     out = np.empty((len(frames),) + plan.output_shape, dtype=out_dtype)
     for t, frame in enumerate(frames):
         f = _subtract_dark(frame.astype(np.float64), dark, "raw")
-        res = ndimage.affine_transform(f, np.array(plan.matrix), offset=np.array(plan.offset),
-                                       output_shape=plan.output_shape, order=order, mode="nearest")
+        ndimage.affine_transform(f, np.array(plan.matrix), offset=np.array(plan.offset), output=out[t],
+                                 order=order, mode="nearest")
+        del f
         if gain is not None:
             lit = gain > 0
-            res = np.where(lit, res / np.where(lit, gain, 1.0), 0.0)
-        out[t] = res
+            out[t] = np.where(lit, out[t] / np.where(lit, gain, 1.0), 0.0)
     return out[0] if arr.ndim == 2 else out
 
 
