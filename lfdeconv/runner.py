@@ -798,8 +798,14 @@ def _write_outputs(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, project
 
         if isinstance(exc, OutputExistsError):
             raise
-        raise OSError(f"writing the outputs to {plan.dir} failed ({exc.strerror or exc}); none of them was written "
-                      "(the outputs appear together, once all are complete)") from exc
+        import shutil
+
+        try:  # a short write says only "N requested and M written": the free space tells why
+            free = f"; {_format_bytes(shutil.disk_usage(plan.dir).free)} free there"
+        except OSError:
+            free = ""
+        raise OSError(f"writing the outputs to {plan.dir} failed ({exc.strerror or exc}{free}); none of them was "
+                      "written (the outputs appear together, once all are complete)") from exc
 
 
 def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projector: Any, results: _Results,

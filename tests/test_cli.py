@@ -488,7 +488,8 @@ def test_a_failed_write_leaves_no_partial_set_and_a_rerun_works(tmp_path, rng, c
     monkeypatch.setattr(lfdeconv.io, "write_text", disk_full)
     assert main(["run", str(cfg)]) == 2
     line = _one_line_error(capsys.readouterr().err)
-    assert f"writing the outputs to {out} failed (No space left on device); none of them was written" in line
+    assert f"writing the outputs to {out} failed (No space left on device; " in line
+    assert " free there); none of them was written" in line
     assert _hidden_or_any(out) == []  # no volume, no staging folder, no .part file
     monkeypatch.setattr(lfdeconv.io, "write_text", real)
     assert main(["-q", "run", str(cfg)]) == 0  # the rerun is not refused
