@@ -83,6 +83,14 @@ def test_find_lattice_real_white_image():
     assert len(fit.centers(white.shape)) == 28 * 28
     assert plan_rectification(white.shape, fit, 15).n_periods == (28, 28)
     assert fit.residual_px < 0.1
+    # Rectified, the mean lenslet image is centred in its 15 × 15 period. Its whole-cell centroid
+    # sits 0.13–0.14 px off the centre: these lenslet images are not symmetric (their edges
+    # differ by 20 % of the peak on opposite sides), so it is near, not at, (7, 7).
+    from scipy.ndimage import center_of_mass
+
+    rect = rectify(white, fit, 15)
+    cell = rect.reshape(28, 15, 28, 15).mean(axis=(0, 2))
+    assert np.allclose(center_of_mass(cell), (7.0, 7.0), atol=0.2)
 
 
 def lattice_free(shape, rng):
