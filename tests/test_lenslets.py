@@ -70,7 +70,6 @@ def test_find_lattice_subtracts_the_dark_frame(rng):
         find_lattice(white, dark=np.zeros((10, 10)))
 
 
-@pytest.mark.skipif(not GUV_WHITE.exists(), reason="examples/guv/ is not in this checkout")
 def test_find_lattice_real_white_image():
     import tifffile
 
