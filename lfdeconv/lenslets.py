@@ -114,7 +114,8 @@ class LensletLattice:
         origin = tuple(float(v) for v in self.origin_px)
         vectors = tuple(tuple(float(v) for v in vec) for vec in self.vectors_px)
         if len(origin) != 2 or len(vectors) != 2 or any(len(v) != 2 for v in vectors):
-            raise ValueError(f"origin_px must be (y, x) and vectors_px two (dy, dx) pairs; got {self.origin_px!r}, {self.vectors_px!r}")
+            raise ValueError(f"origin_px must be (y, x) and vectors_px two (dy, dx) pairs; "
+                             f"got {self.origin_px!r}, {self.vectors_px!r}")
         if not all(math.isfinite(v) for v in origin + vectors[0] + vectors[1]):
             raise ValueError(f"lattice values must be finite; got origin {origin}, vectors {vectors}")
         det = vectors[0][0] * vectors[1][1] - vectors[0][1] * vectors[1][0]
@@ -418,8 +419,8 @@ def _poly_terms(c: np.ndarray, shape: tuple[int, int], degree: int = 4) -> np.nd
 def _measure(img: np.ndarray, origin: np.ndarray, basis: np.ndarray, radius: float):
     """Windowed centroid and windowed sum of every lenslet whose window lies inside the frame.
 
-    The window around each predicted centre is 1 out to ``_WINDOW_FLAT·r``, then falls as cos² to 0 at ``r``. Returns lattice
-    indices (K, 2), centroids (K, 2) px and windowed sums (K,).
+    The window around each predicted centre is 1 out to ``_WINDOW_FLAT·r``, then falls as cos²
+    to 0 at ``r``. Returns lattice indices (K, 2), centroids (K, 2) px and windowed sums (K,).
     """
     h, w = img.shape
     idx = _sites_inside(origin, basis, (h, w), margin=radius + 1.0)
@@ -542,7 +543,8 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
     basis, rows_along = _choose_basis(np.linalg.inv(k), grid)
     pitch = float(min(np.hypot(*basis[:, 0]), np.hypot(*basis[:, 1])))
     if pitch < MIN_PITCH_PX:
-        raise ValueError(f"lenslet pitch {pitch:.3g} px is too fine: centroids need ≥ {MIN_PITCH_PX:g} px per lenslet")
+        raise ValueError(f"lenslet pitch {pitch:.3g} px is too fine: centroids need ≥ {MIN_PITCH_PX:g} px "
+                         "per lenslet")
     if pitch > min(h, w) / 3.0:
         raise ValueError(f"lenslet pitch {pitch:.3g} px is too coarse for a {h}×{w} image: "
                          f"fewer than 3 lenslets across (pitch must be ≤ {min(h, w) / 3.0:.3g} px)")
@@ -835,7 +837,8 @@ def render_white_image(shape: Sequence[int], lattice: LensletLattice, *,
         raise ValueError("rng: a numpy Generator is needed for photons= or a number of dead lenslets")
     if isinstance(dead, (int, np.integer)):
         idx = lattice.indices((h, w))
-        dead_set = {tuple(map(int, idx[k])) for k in rng.choice(len(idx), size=int(dead), replace=False)} if dead else set()
+        chosen = rng.choice(len(idx), size=int(dead), replace=False) if dead else []
+        dead_set = {(int(idx[k][0]), int(idx[k][1])) for k in chosen}
     else:
         dead_set = {(int(a), int(b)) for a, b in dead}
     if lattice.grid == "square":

@@ -19,7 +19,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import time
 import tracemalloc
 from pathlib import Path
