@@ -78,6 +78,7 @@ _WINDOW = 0.95      # centroid window radius / inradius of the lattice cell
 _WINDOW_FLAT = 0.5  # the window is 1 out to this fraction of its radius, then falls as cos²
 _PROBE_PX = 0.25    # window step that measures the centroid's pull
 _PULL_REGION_LENSLETS = 30  # the pull is measured on the central 30 × 30 lenslets
+_USABLE = 0.6 # lenslets dimmer than this (relative to the vignetting envelope) are rejected
 ArrayLike = Union[np.ndarray, float, None]
 
 
@@ -442,7 +443,8 @@ def _measure(img: np.ndarray, origin: np.ndarray, basis: np.ndarray, radius: flo
         weighted[rows] = img[rows] * np.cos(0.5 * math.pi * taper) ** 2
     ids = np.arange(1, len(idx) + 1)
     sums = np.asarray(ndimage.sum_labels(weighted, labels, ids), dtype=np.float64)
-    cm = np.array(ndimage.center_of_mass(weighted, labels, ids), dtype=np.float64).reshape(-1, 2)
+    with np.errstate(invalid="ignore", divide="ignore"):  # an unlit window has no centroid: NaN, rejected later
+        cm = np.array(ndimage.center_of_mass(weighted, labels, ids), dtype=np.float64).reshape(-1, 2)
     return idx, cm, sums
 
 
@@ -486,6 +488,16 @@ def _fit_envelope(centres: np.ndarray, sums: np.ndarray, shape: tuple[int, int])
             break
         lit = new
     return coef
+
+
+def _bright(sums: np.ndarray, fraction: float) -> np.ndarray:
+    """Lenslets whose windowed sum is above ``fraction`` of the typical lit lenslet's.
+
+    The typical lit lenslet is the median of those above a fifth of the 90th percentile, so that a
+    frame that is mostly dark (a small field stop) still has a lit reference.
+    """
+    lit = sums > 0.2 * np.percentile(sums, 90)
+    return sums > fraction * float(np.median(sums[lit]))
 
 
 def _fit_lattice(idx: np.ndarray, cm: np.ndarray, usable: np.ndarray):
@@ -560,7 +572,7 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
             raise ValueError(f"only {len(idx)} whole lenslets fit inside the white image; need ≥ 6")
         if pass_no == 1:  # windows now on the lenslets: their sums give the envelope
             coef = _fit_envelope(cm, sums, (h, w))
-        origin, basis, keep, res = _fit_lattice(idx, cm, sums > 0.2 * np.percentile(sums, 90))
+        origin, basis, keep, res = _fit_lattice(idx, cm, _bright(sums, 0.2) & np.isfinite(cm).all(axis=1))
     flat = img / _envelope_image(coef, (h, w))
     corners = np.array([[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]], dtype=np.float64)
 
@@ -575,7 +587,7 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
             raise ValueError(f"only {len(idx)} whole lenslets fit inside the white image; need ≥ 6")
         w_pred = origin + idx @ basis.T
         c = cm if gain is None else w_pred + (cm - w_pred) @ gain.T
-        usable = sums > 0.6 * float(np.median(sums))  # the envelope is divided out: lit ones are ≈ equal
+        usable = _bright(sums, _USABLE) & np.isfinite(c).all(axis=1)
         return idx, c, cm, usable
 
     half = int(math.ceil(_PULL_REGION_LENSLETS / 2 * max(np.hypot(*basis[:, 0]), np.hypot(*basis[:, 1]))))
