@@ -55,6 +55,23 @@ def test_find_lattice_recovers_rendered_lattice(rng, grid, pitch, angle, offset,
     assert np.hypot(*(np.array(fit.origin_px) - centre)) <= dists.min() + 1e-9
 
 
+@pytest.mark.parametrize("grid", ["square", "hex"])
+def test_find_lattice_inside_a_circular_field_stop(rng, grid):
+    """Most of the frame dark (a field stop of radius 0.35 × the frame): the lit lenslets set the fit."""
+    shape = (512, 512)
+    truth = LensletLattice.regular(grid, 15.38, 0.7, (250.2, 262.9))
+    white = render_white_image(shape, truth, vignetting=0.7, dead=4, rng=rng)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    radius = np.hypot(yy - 255.5, xx - 255.5)
+    white = rng.poisson(2000.0 * white / (1.0 + np.exp((radius - 0.35 * 512) / 3.0))).astype(float)
+    fit = find_lattice(white, grid)
+    centres = truth.centers(shape)
+    lit = np.hypot(*(centres - 255.5).T) < 0.35 * 512 - 8
+    assert np.sqrt(np.mean(fit.distance_to(truth, shape)[lit] ** 2)) <= 0.05
+    assert abs(fit.angle_deg - truth.angle_deg) <= 0.01
+    assert fit.n_rejected > (~lit).sum() * 0.8  # the dark lenslets are not fitted
+
+
 def test_find_lattice_subtracts_the_dark_frame(rng):
     shape = (300, 320)
     truth = LensletLattice.regular("square", 16.2, 0.8, (151.0, 158.3))
