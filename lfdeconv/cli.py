@@ -350,8 +350,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     """``lfdeconv run CONFIG [--set KEY=VALUE ...]``."""
     from .config import load_config
 
+    from .series import EngineOptions
+
     cfg = load_config(args.config, args.overrides)
-    execute(cfg, overwrite=args.overwrite, quiet=args.quiet)
+    engine = EngineOptions(workers=args.workers, processes=args.processes, scheduler=args.scheduler,
+                           batch=args.batch)
+    execute(cfg, overwrite=args.overwrite, quiet=args.quiet, resume=args.resume, engine=engine)
     return 0
 
 
@@ -433,6 +437,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set reconstruction.iterations=50 (repeatable)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    series = p.add_argument_group("time series (output.format: zarr)")
+    series.add_argument("--resume", action="store_true",
+                        help="finish the frames an interrupted run of the same config did not write")
+    series.add_argument("--workers", type=int, default=1, metavar="N",
+                        help="workers of the local Dask cluster (default 1; 0: in this process, without Dask)")
+    series.add_argument("--processes", action="store_true",
+                        help="local workers are processes (default: threads of this process)")
+    series.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="run the frames on an existing dask.distributed cluster, e.g. tcp://10.0.0.5:8786")
+    series.add_argument("--batch", type=int, default=1, metavar="B", help="frames per task (default 1)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("demo", parents=[common], help="simulate, reconstruct and plot a small example (no files needed)",

@@ -284,6 +284,10 @@ class OutputConfig:
     metrics : JSON metrics and timings. config : the resolved config with the lfdeconv version.
     figure : optional PNG summary picture.
     overwrite : replace existing outputs (otherwise an existing output stops the run first).
+    format : ``tiff`` (one ImageJ TIFF per frame, all published together at the end) or ``zarr``
+        (one OME-Zarr store ``(t, z, y, x)``, named after ``volume`` with the suffix ``.zarr``,
+        each frame written as soon as it is reconstructed, with a manifest; ``lfdeconv run
+        --resume`` finishes an interrupted series).
     """
 
     dir: str = "runs/run"
@@ -292,6 +296,7 @@ class OutputConfig:
     config: str = "config.yaml"
     figure: str | None = None
     overwrite: bool = False
+    format: Literal["tiff", "zarr"] = "tiff"
 
     def __post_init__(self) -> None:
         for key in ("volume", "metrics", "config", "figure"):
@@ -300,6 +305,9 @@ class OutputConfig:
                 raise ConfigError(f"output.{key}: a plain file name inside output.dir, got {name!r}")
         if self.figure is not None and not self.figure.endswith(".png"):
             raise ConfigError(f"output.figure: must end in .png, got {self.figure!r}")
+        if self.format == "zarr" and self.figure is not None:
+            raise ConfigError("output.figure: a figure is drawn for output.format tiff only; leave it out for zarr "
+                              "(open the store in napari or Fiji)")
 
 
 @dataclass(frozen=True)

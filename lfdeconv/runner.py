@@ -97,15 +97,15 @@ def _select_depths(file_depths: tuple[float, ...] | None, wanted: list[float] | 
 
 def _frames(cfg: Any) -> list[tuple[str, str, int | None]]:
     """(label, file, frame or None) for every image to reconstruct, from the headers only."""
-    from .io import image_frames
     from .schema import ConfigError
+    from .series import series_frames
 
     out = []
     paths = [cfg.data.raw.image] if cfg.data.raw is not None else cfg.data.images
     many_files = len(paths) > 1
     for path in paths:
         try:
-            frames = image_frames(path, cfg.data.frames)
+            frames = series_frames(path, cfg.data.frames)
         except IndexError as exc:
             raise ConfigError(f"data.frames: {exc}") from exc
         for f in frames:
@@ -199,6 +199,7 @@ class _OutputPlan:
     dir: Path
     volumes: list[Path]
     files: dict[str, Path]  # config, metrics and, when asked for, truth, image, psf, figure
+    store: Path | None = None  # output.format zarr: the OME-Zarr store (t, z, y, x), written frame by frame
 
     def paths(self) -> list[Path]:
         return [*self.volumes, *self.files.values()]
@@ -235,6 +236,19 @@ class _Results:
     summaries: list[dict[str, Any]] = field(default_factory=list)
     calibration: Any = None  # data.raw: the lattice and rectification (lfdeconv.rawdata.RawCalibration)
     raw_model: dict[str, Any] = field(default_factory=dict)  # data.raw: background and flat field decided
+    flat_divide: "_FlatDivide | None" = None  # data.raw.flat: divide, applied to every rectified frame
+
+
+@dataclass
+class _FlatDivide:
+    """``data.raw.flat: divide``: a rectified frame over the gain; pixels the model leaves dark keep the background."""
+
+    gain: np.ndarray  # (Y, X)
+    background: Any  # a number or an image (Y, X)
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        g, b = self.gain, self.background
+        return np.where(g > 0, b + (img - b) / np.where(g > 0, g, 1.0), b).astype(img.dtype)
 
 
 def _raw_paths(cfg: Any) -> list[tuple[str, str | None]]:
@@ -265,7 +279,7 @@ def _check_inputs(cfg: Any) -> None:
     named = [("psf.file", cfg.psf.file), *(("data.images", p) for p in cfg.data.images),
              ("scene.background", _background_path(cfg)), *_raw_paths(cfg)]
     for key, p in named:
-        if p:
+        if p and not (key in ("data.images", "data.raw.image") and Path(p).is_dir()):  # a folder of frames, Zarr
             require_file(p, f"{key}: ", "a relative path in a config file is relative to that file's folder")
     if cfg.data.synthetic is not None and cfg.scene.roi is not None:
         raise ConfigError("scene.roi: a synthetic phantom is made at the region's size; set data.synthetic.size "
@@ -307,8 +321,10 @@ def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _Outpu
 
     out_dir = Path(cfg.output.dir)
     vol_name = Path(cfg.output.volume)
-    volumes = [out_dir / (vol_name.name if not label else f"{vol_name.stem}_{label}{vol_name.suffix}")
-               for label, _, _ in frames]
+    store = out_dir / f"{vol_name.stem}.zarr" if cfg.output.format == "zarr" else None
+    volumes = [] if store is not None else [
+        out_dir / (vol_name.name if not label else f"{vol_name.stem}_{label}{vol_name.suffix}")
+        for label, _, _ in frames]
     files = {"config": out_dir / cfg.output.config, "metrics": out_dir / cfg.output.metrics}
     if cfg.data.synthetic:
         files["truth"] = out_dir / "truth.tif"
@@ -317,10 +333,14 @@ def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _Outpu
         files["psf"] = out_dir / cfg.psf.save
     if cfg.data.raw is not None:
         files["lattice"] = out_dir / "lattice.yaml"
-        files["rectified"] = out_dir / "rectified.tif"
+        if store is None:  # a series in a store is rectified frame by frame, never held whole
+            files["rectified"] = out_dir / "rectified.tif"
     if cfg.output.figure:
         files["figure"] = out_dir / cfg.output.figure
-    plan = _OutputPlan(out_dir, volumes, files)
+    if store is not None and (cfg.data.synthetic is not None or cfg.psf.save):
+        raise ConfigError("output.format: zarr writes a series of measured frames; use output.format tiff for "
+                          + ("data.synthetic" if cfg.data.synthetic is not None else "psf.save"))
+    plan = _OutputPlan(out_dir, volumes, files, store)
     paths = plan.paths()
     if len(set(paths)) != len(paths):
         raise ConfigError(f"output: two outputs share a name in {out_dir}: {sorted(str(p.name) for p in paths)}")
@@ -431,7 +451,7 @@ def _psf_source(cfg: Any) -> Iterator[Any]:
 
 def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tuple[int, int]] | None:
     """(Y, X) of every image to reconstruct, after ``scene.roi``, from the headers; None if not known yet."""
-    from .io import tiff_info
+    from .series import frame_shape
 
     if cfg.data.synthetic is not None:
         return [tuple(cfg.data.synthetic.size)]
@@ -440,8 +460,8 @@ def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tu
     if cfg.scene.roi is not None:
         y0, y1, x0, x1 = cfg.scene.roi
         return [(y1 - y0, x1 - x0)] * len(frames)
-    shapes = {path: tuple(tiff_info(path).shape[-2:]) for path in {p for _, p, _ in frames}}
-    return [shapes[p] for _, p, _ in frames]
+    shapes = {path: frame_shape(path, None) for path in {p for _, p, _ in frames} if not Path(path).is_dir()}
+    return [shapes[p] if p in shapes else frame_shape(p, f) for _, p, f in frames]
 
 
 def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], source: Any,
@@ -592,8 +612,8 @@ def _synthetic_data(cfg: Any, psf: _Psf, projector: Any, background: Any, timer:
 
 def _read_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any) -> _Results:
     """Read every frame to reconstruct, cropped to ``scene.roi``."""
-    from .io import read_frame
     from .schema import ConfigError
+    from .series import read_series_frame as read_frame
 
     images = []
     for label, path, frame in frames:
@@ -627,12 +647,27 @@ def _check_image(image: np.ndarray, path: str, frame: int | None, cfg: Any) -> N
         raise UserError(f"{where}: {exc}") from None
 
 
-def _raw_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any, timer: Timer,
-              quiet: bool) -> tuple[_Results, Any]:
-    """Calibrate (or read) the lattice of ``data.raw`` and rectify every frame, cropped to ``scene.roi``."""
-    from .io import read_frame
-    from .rawdata import calibrate_raw, rectify_frame
+def _rectify(cfg: Any, calibration: Any, scene: Any, img: np.ndarray) -> np.ndarray:
+    """A raw frame rectified with the run's one lattice and cropped to ``scene.roi``."""
+    from .rawdata import rectify_frame
     from .schema import ConfigError
+
+    img = rectify_frame(cfg.data.raw, calibration, img)
+    try:
+        return np.asarray(scene.crop_image(img))
+    except ValueError as exc:
+        raise ConfigError(f"scene.roi: {exc} (the region is in pixels of the rectified frame, "
+                          f"{img.shape[0]} x {img.shape[1]})") from exc
+
+
+def _raw_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any, timer: Timer,
+              quiet: bool, n_frames: int | None = None) -> tuple[_Results, Any]:
+    """Calibrate (or read) the lattice of ``data.raw`` and rectify the frames, cropped to ``scene.roi``.
+
+    ``n_frames``: rectify only the first ones (a series rectifies the others frame by frame).
+    """
+    from .rawdata import calibrate_raw
+    from .series import read_series_frame as read_frame
 
     raw = cfg.data.raw
     first = read_frame(frames[0][1], frames[0][2])
@@ -647,13 +682,8 @@ def _raw_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any, t
          f"({raw.pixels_per_lenslet} px per lenslet)", quiet)
     images = []
     with timer("rectify"):
-        for k, (label, path, frame) in enumerate(frames):
-            img = rectify_frame(raw, calibration, first if k == 0 else read_frame(path, frame))
-            try:
-                images.append(np.asarray(scene.crop_image(img)))
-            except ValueError as exc:
-                raise ConfigError(f"scene.roi: {exc} (the region is in pixels of the rectified frame, "
-                                  f"{img.shape[0]} x {img.shape[1]})") from exc
+        for k, (label, path, frame) in enumerate(frames[:n_frames]):
+            images.append(_rectify(cfg, calibration, scene, first if k == 0 else read_frame(path, frame)))
     return _Results(images, None), calibration
 
 
@@ -691,9 +721,8 @@ def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: 
             projector.set_gain(torch.from_numpy(gain).to(dtype=projector.dtype, device=projector.device))
         else:  # divide: the frame over the gain; pixels the model leaves dark keep the background
             b = background if np.isscalar(background) or background is None else background.cpu().numpy()
-            b = 0.0 if b is None else b
-            results.images = [np.where(gain > 0, b + (img - b) / np.where(gain > 0, gain, 1.0), b)
-                              .astype(img.dtype) for img in results.images]
+            results.flat_divide = _FlatDivide(gain, 0.0 if b is None else b)
+            results.images = [results.flat_divide(img) for img in results.images]
     _say(f"background: {how}; flat field: {raw.flat}"
          + (f" (gain {decided['gain_range'][0]:.3g} to {decided['gain_range'][1]:.3g})" if "gain_range" in decided
             else ""), quiet)
@@ -844,22 +873,32 @@ def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projecto
     write_text(files["config"], dump_yaml(prov), overwrite=overwrite)
 
 
-def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False) -> dict[str, Any]:
+def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False, resume: bool = False,
+            engine: Any = None) -> dict[str, Any]:
     """Run a validated :class:`~lfdeconv.config.RunConfig`; returns the metrics written.
 
     Every input and output is checked before any work starts: a missing input, an existing output
     (without ``overwrite``), an output folder that cannot be created or written, too little disk
-    space for the outputs or too little memory for the PSF stops the run at once. The outputs are
-    written to a hidden staging folder and published together at the end, so a run that fails
-    leaves none of them.
+    space for the outputs or too little memory for the PSF stops the run at once. With
+    ``output.format: tiff`` the outputs are written to a hidden staging folder and published
+    together at the end, so a run that fails leaves none of them. With ``output.format: zarr``
+    each volume is written into the store as soon as it is reconstructed (:func:`_execute_series`);
+    ``resume`` finishes the frames an earlier run of the same config did not, and ``engine``
+    (:class:`lfdeconv.series.EngineOptions`) says how the frames run.
     """
     from .io.atomic import OutputSet
+    from .schema import ConfigError
 
     overwrite = overwrite or cfg.output.overwrite
     device = _torch_device(cfg.device)
     _check_inputs(cfg)
     frames = [("", None, None)] if cfg.data.synthetic else _frames(cfg)
     plan = _plan_outputs(cfg, frames)
+    if plan.store is not None:
+        return _execute_series(cfg, frames, plan, device, overwrite, quiet, resume, engine)
+    if resume or (engine is not None and engine != _default_engine()):
+        raise ConfigError("--resume, --workers, --processes, --scheduler and --batch run a series frame by frame "
+                          "into a store: set output.format: zarr")
     with OutputSet(plan.paths(), overwrite, _input_paths(cfg)) as outputs:
         metrics = _run(cfg, frames, plan, outputs, device, quiet)
         outputs.publish()
@@ -898,3 +937,270 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
     _write_outputs(cfg, plan, outputs, psf, projector, results, metrics, timer)
     _say("times:\n" + timer.table(), quiet)
     return metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# a series written frame by frame into an OME-Zarr store (output.format: zarr)
+
+
+def _default_engine() -> Any:
+    from .series import EngineOptions
+
+    return EngineOptions()
+
+
+@dataclass
+class _FrameJob:
+    """What a worker needs to reconstruct the frames of a series; sent to each worker once."""
+
+    cfg: Any
+    projector: Any
+    scene: Any
+    calibration: Any = None  # data.raw: the one lattice every frame is rectified with
+    flat_divide: _FlatDivide | None = None
+
+
+def _series_image(job: _FrameJob, path: str, frame: int | None) -> np.ndarray:
+    """One frame of the series as the reconstruction takes it: read, rectified (raw), cropped, checked."""
+    from .schema import ConfigError
+    from .series import read_series_frame
+
+    img = read_series_frame(path, frame)
+    if job.calibration is not None:
+        img = _rectify(job.cfg, job.calibration, job.scene, img)
+        if job.flat_divide is not None:
+            img = job.flat_divide(img)
+    else:
+        try:
+            img = np.asarray(job.scene.crop_image(img))
+        except ValueError as exc:
+            raise ConfigError(f"scene.roi: {exc}") from exc
+    _check_image(img, path, frame, job.cfg)
+    return img
+
+
+def _series_task(job: _FrameJob, items: list[tuple[int, str, str, int | None]]) -> list[dict[str, Any]]:
+    """Reconstruct frames ``(t, label, file, frame)`` of a series; one record per frame.
+
+    A frame the data checks refuse (NaN, negative values, an unreadable page) is returned as
+    ``{"status": "failed", "reason": ...}`` so that the series goes on.
+    """
+    import torch
+
+    from .io.errors import FormatError
+
+    out = []
+    for t, label, path, frame in items:
+        t0 = time.perf_counter()
+        try:
+            image = _series_image(job, path, frame)
+        except (UserError, FormatError) as exc:
+            out.append({"t": t, "status": "failed", "reason": " ".join(str(exc).split())})
+            continue
+        with torch.no_grad():
+            vol, summary = _reconstruct(job.projector, torch.from_numpy(np.ascontiguousarray(image)).to(
+                job.projector.device), job.cfg.reconstruction, job.cfg.data.clamp_negative, False)
+        keep = ("iterations", "stop_reason", "final_nll", "final_loss", "last_rel_change", "clamped_pixels")
+        out.append({"t": t, "status": "done", "volume": vol.detach().cpu().numpy().astype(np.float32),
+                    "seconds": time.perf_counter() - t0, **{k: summary[k] for k in keep if k in summary}})
+    return out
+
+
+def _check_series_shapes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> None:
+    """Every frame of a series stored as one array must have one shape (read from the headers)."""
+    from .schema import ConfigError
+    from .series import frame_name, frame_shape
+
+    key = "data.raw.image" if cfg.data.raw is not None else "data.images"
+    first = None
+    cache: dict[str, tuple[int, int]] = {}
+    for label, path, frame in frames:
+        if Path(path).is_dir():
+            shape = frame_shape(path, frame)
+        else:
+            shape = cache.setdefault(path, frame_shape(path, frame))
+        if first is None:
+            first = (path, frame, shape)
+        elif shape != first[2]:
+            raise ConfigError(f"{key}: the frames of a series differ in shape: {frame_name(path, frame)} is "
+                              f"{shape[0]} x {shape[1]}, {frame_name(first[0], first[1])} is {first[2][0]} x "
+                              f"{first[2][1]}; reconstruct frames of each shape in a run of their own")
+
+
+def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: bool, digest: str) -> None:
+    """Before any work: the store may be created (or resumed), the other outputs written, the folder is writable."""
+    import tempfile
+
+    from .io import OutputExistsError, check_output
+    from .io.atomic import make_folder, remove_stale_parts
+    from .io.zarr_store import MANIFEST, StoreMismatchError, _read_journal
+
+    store = plan.store
+    if store.exists() and not store.is_dir():
+        raise OutputExistsError(f"output {store} is a file; choose another output.volume or output.dir")
+    if store.exists() and resume:
+        if not (store / MANIFEST).is_file():
+            raise StoreMismatchError(f"{store} is not an lfdeconv series store (no {MANIFEST}); choose another "
+                                     "output.dir")
+        theirs = _read_journal(store / MANIFEST).header.get("config_hash")
+        if theirs != digest:
+            raise StoreMismatchError(
+                f"{store} was written by another config (hash {str(theirs)[:12]}, this config {digest[:12]}); "
+                "resume with the config that wrote it, or pass --overwrite (without --resume) to start again")
+    elif store.exists() and not overwrite:
+        raise OutputExistsError(f"output {store} already exists; pass --resume to finish its frames or --overwrite "
+                                "to start again")
+    for p in plan.files.values():
+        check_output(p, overwrite or resume, _input_paths(cfg))
+    make_folder(plan.dir)
+    remove_stale_parts(plan.dir)
+    try:
+        with tempfile.TemporaryFile(dir=plan.dir):
+            pass
+    except OSError as exc:
+        cls = PermissionError if isinstance(exc, PermissionError) else OSError
+        raise cls(f"output folder {plan.dir} is not writable ({exc.strerror or exc}); choose a folder you can "
+                  "write to") from exc
+
+
+def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan, device: Any,
+                    overwrite: bool, quiet: bool, resume: bool, engine: Any) -> dict[str, Any]:
+    """``output.format: zarr``: each volume goes into the store as soon as it is made; see :func:`execute`.
+
+    The steps: check the frames and the outputs, load the PSF and build the projector once,
+    decide the data model (a raw series: the lattice and background from its first frame), open
+    or create the store, reconstruct the frames not yet done on the engine and write each as it
+    finishes, then write the metrics and the resolved config.
+    """
+    import torch
+
+    import lfdeconv
+
+    from .schema import to_mapping
+    from .series import config_hash
+
+    engine = engine or _default_engine()
+    digest = config_hash(to_mapping(cfg))
+    _check_series_shapes(cfg, frames)
+    _check_series_outputs(cfg, plan, overwrite, resume, digest)
+    timer = Timer()
+    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
+    with _psf_source(cfg) as source:
+        _check_resources(cfg, plan, frames, source, dtype, device)
+        torch.manual_seed(cfg.seed)
+        psf = _load_psf(cfg, source, dtype, timer, quiet)
+    background = _read_background(cfg, dtype)
+    scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet)
+    job = _FrameJob(cfg, projector, scene)
+    if cfg.data.raw is not None:
+        first, job.calibration = _raw_data(cfg, frames, scene, timer, quiet, n_frames=1)
+        background, decided = _raw_model(cfg, projector, scene, job.calibration, first, background, quiet)
+        job.flat_divide = first.flat_divide
+        image_shape = first.images[0].shape
+    else:
+        image_shape = _image_sizes(cfg, frames)[0]
+        decided = {}
+    _set_background(projector, scene, background, image_shape, _background_path(cfg))
+    shape = (projector.n_z, *image_shape)
+    with _open_store(cfg, plan, frames, psf, shape, digest, resume, quiet) as store:
+        records = _reconstruct_series(cfg, frames, job, store, engine, timer, quiet)
+    metrics = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
+               "psf_shape": list(projector.H.shape), "depths_um": psf.depths, "voxel_um": list(psf.voxel_um),
+               "store": str(plan.store), "config_hash": digest, "frames": records}
+    if job.calibration is not None:
+        metrics["raw"] = {**job.calibration.provenance(), **decided}
+    _write_series_files(cfg, plan, metrics, timer, job)
+    failed = [r for r in records if r["status"] == "failed"]
+    _say("times:\n" + timer.table(), quiet)
+    _say(f"wrote {len(records) - len(failed)} of {len(records)} frames to {plan.store}", quiet)
+    if failed:
+        raise UserError(f"{len(failed)} of {len(records)} frames failed and are marked failed in "
+                        f"{plan.store}/manifest.jsonl; the others are written. First: t={failed[0]['t']}: "
+                        f"{failed[0]['reason']}")
+    return metrics
+
+
+@contextlib.contextmanager
+def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], psf: _Psf,
+                shape: tuple[int, ...], digest: str, resume: bool, quiet: bool) -> Iterator[Any]:
+    """The store of the series: resumed (same config and shape), or new (replacing an old one with --overwrite)."""
+    import lfdeconv
+
+    from .io.zarr_store import VolumeSeriesStore
+
+    sources = [{"label": label, "file": path, "frame": frame} for label, path, frame in frames]
+    if resume and plan.store.exists():
+        store = VolumeSeriesStore.open_for_resume(plan.store, digest, len(frames), shape)
+    else:
+        store = VolumeSeriesStore.create(plan.store, len(frames), shape, psf.voxel_um, digest,
+                                         lfdeconv.__version__, sources, overwrite=True,
+                                         name=Path(cfg.output.volume).stem)
+    with store:
+        yield store
+
+
+def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job: _FrameJob, store: Any,
+                        engine: Any, timer: Timer, quiet: bool) -> list[dict[str, Any]]:
+    """Reconstruct the frames the store lacks on the engine; write each volume into the store as it comes.
+
+    Returns the manifest record of every frame. A write that fails (a full disk) stops the run
+    with an ``OSError`` naming the frame; the frames written before it stay in the store.
+    """
+    from .series import FrameEngine, batches_of
+
+    done = set(store.done_frames())
+    todo = [(t, *frames[t]) for t in range(len(frames)) if t not in done]
+    if done:
+        _say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to go", quiet)
+    if not todo:
+        return [store.records()[t] for t in range(len(frames))]
+    method = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy",
+              "gradient": "gradient"}[cfg.reconstruction.method]
+    with FrameEngine(engine, log=lambda m: _say(m, quiet)) as runner, \
+            _progress(None, quiet, "frames", total=len(todo), unit="frame") as bar, \
+            timer(f"reconstruct series ({method})"):
+        for _, results in runner.map(_series_task, job, batches_of(todo, engine.batch)):
+            for rec in results:
+                _store_frame(store, rec, frames)
+                bar.update(1)
+                if rec["status"] == "failed":
+                    _say(f"frame t={rec['t']} failed: {rec['reason']}", quiet)
+                elif bar.disable:  # no progress bar (not a terminal): a line per frame
+                    _say(f"frame t={rec['t']} ({frames[rec['t']][0] or 'image'}): {rec['iterations']} iterations "
+                         f"({rec['stop_reason']}) in {rec['seconds']:.2f} s", quiet)
+    return [store.records().get(t, {"t": t, "status": "missing"}) for t in range(len(frames))]
+
+
+def _store_frame(store: Any, rec: dict[str, Any], frames: list[tuple[str, str, int | None]]) -> None:
+    """Write one finished frame (or its failure) into the store; a failed write names the frame."""
+    t = rec["t"]
+    label, path, frame = frames[t]
+    info = {"file": path, "frame": frame}
+    try:
+        if rec["status"] == "failed":
+            store.mark_failed(t, rec["reason"], **info)
+        else:
+            summary = {k: v for k, v in rec.items() if k not in ("t", "status", "volume")}
+            store.write_frame(t, rec["volume"], **info, **summary)
+    except OSError as exc:
+        done = len(store.done_frames())
+        raise OSError(f"writing frame t={t} ({path}{'' if frame is None else f', frame {frame}'}) to {store.path} "
+                      f"failed ({exc.strerror or exc}); the {done} frames written before it are complete and kept; "
+                      "free some space and run again with --resume") from exc
+
+
+def _write_series_files(cfg: Any, plan: _OutputPlan, metrics: dict[str, Any], timer: Timer, job: _FrameJob) -> None:
+    """The metrics and the resolved config beside the store (each written atomically)."""
+    import json
+
+    from .config import command_line, dump_yaml, provenance
+    from .io import write_text
+
+    metrics["timings_s"] = dict(timer.steps)
+    if job.calibration is not None:
+        job.calibration.lattice.to_yaml(plan.files["lattice"], overwrite=True)
+    write_text(plan.files["metrics"], json.dumps(metrics, indent=2, default=float) + "\n", overwrite=True)
+    extra = {"lattice": job.calibration.lattice.to_dict()} if job.calibration is not None else {}
+    prov = provenance(cfg, command=command_line(), outputs=[str(plan.store), *map(str, plan.files.values())],
+                      **extra)
+    write_text(plan.files["config"], dump_yaml(prov), overwrite=True)

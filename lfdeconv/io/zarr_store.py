@@ -1,0 +1,256 @@
+"""OME-Zarr stores of volume series ``(t, z, y, x)``, written frame by frame, with a manifest.
+
+A store is a Zarr (format 2) group with OME-NGFF 0.4 ``multiscales`` metadata (axes t, z, y, x,
+the voxel size in µm), so napari (napari-ome-zarr) and Fiji (N5/OME-Zarr readers) open it
+directly. Its one array ``0`` holds ``float32`` volumes, one frame per chunk; a frame not yet
+written reads as NaN.
+
+``manifest.jsonl`` inside the store is an append-only journal: a header line (the lfdeconv
+version, the config hash, the shape) and one line per finished frame (``done`` with the SHA-256
+of the volume's bytes, or ``failed`` with the reason), each flushed to disk after the frame's
+chunk. A line cut short by a crash is ignored. A frame counts as done only when its line is in the
+journal *and* its chunk reads back with that checksum, so a chunk that a crash left incomplete is
+redone. Zarr writes each chunk to a ``.partial`` file first and renames it; partial files left by
+a killed writer are removed when the store is opened again.
+
+One process writes a store at a time: ``.lfdeconv-writer`` holds its host and process id, and
+opening a store whose writer still runs on this machine is refused.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .atomic import _HOST, _process_gone, make_folder
+
+PathLike = str | os.PathLike
+
+__all__ = ["VolumeSeriesStore", "StoreMismatchError", "volume_checksum", "MANIFEST"]
+
+MANIFEST = "manifest.jsonl"
+_LOCK = ".lfdeconv-writer"
+_ARRAY = "0"
+
+
+class StoreMismatchError(ValueError):
+    """An existing store was written by another config, or holds another shape."""
+
+
+def volume_checksum(volume: np.ndarray) -> str:
+    """SHA-256 (hex) of a volume's ``float32`` bytes in C order."""
+    return hashlib.sha256(np.ascontiguousarray(volume, dtype=np.float32).tobytes()).hexdigest()
+
+
+def _ngff_metadata(name: str, voxel_um: Sequence[float]) -> dict[str, Any]:
+    dz, dy, dx = (float(v) for v in voxel_um)
+    axes = [{"name": "t", "type": "time"}] + [{"name": a, "type": "space", "unit": "micrometer"} for a in "zyx"]
+    return {"multiscales": [{"version": "0.4", "name": name, "axes": axes,
+                             "datasets": [{"path": _ARRAY, "coordinateTransformations": [
+                                 {"type": "scale", "scale": [1.0, dz, dy, dx]}]}]}]}
+
+
+@dataclass
+class _Journal:
+    header: dict[str, Any]
+    records: dict[int, dict[str, Any]] = field(default_factory=dict)  # the last record of each frame
+
+
+def _read_journal(path: Path) -> _Journal:
+    lines = path.read_text(encoding="utf-8").splitlines()
+    try:
+        header = json.loads(lines[0])
+    except (IndexError, json.JSONDecodeError):
+        raise StoreMismatchError(f"{path} has no readable header; it is not an lfdeconv manifest") from None
+    if header.get("kind") != "lfdeconv series manifest":
+        raise StoreMismatchError(f"{path} is not an lfdeconv series manifest")
+    journal = _Journal(header)
+    for line in lines[1:]:
+        try:
+            rec = json.loads(line)
+            journal.records[int(rec["t"])] = rec
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            continue  # the last line of a writer killed mid-write
+    return journal
+
+
+class VolumeSeriesStore:
+    """An OME-Zarr series of ``n_frames`` volumes ``(z, y, x)`` with its manifest; see the module docstring.
+
+    Use :meth:`create` or :meth:`open_for_resume`, then :meth:`write_frame` / :meth:`mark_failed`
+    for each frame, and :meth:`close` (or a ``with`` block) to release the store.
+    """
+
+    def __init__(self, path: Path, journal: _Journal) -> None:
+        import zarr
+
+        self.path = path
+        self._journal = journal
+        self.array = zarr.open_array(str(path / _ARRAY), mode="r+")
+        self._lock_taken = False
+
+    # -- opening -----------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, path: PathLike, n_frames: int, volume_shape: Sequence[int], voxel_um: Sequence[float],
+               config_hash: str, version: str, frames: Sequence[Any] = (), overwrite: bool = False,
+               name: str = "lfdeconv") -> "VolumeSeriesStore":
+        """A new, empty store of ``n_frames`` float32 volumes of ``volume_shape`` (z, y, x).
+
+        ``voxel_um`` is (dz, dy, dx) in µm; ``frames`` describes each frame's source (recorded in
+        the manifest header). An existing store is refused unless ``overwrite`` (then removed).
+        """
+        import zarr
+
+        from .errors import OutputExistsError
+
+        path = Path(path)
+        if path.exists():
+            if not overwrite:
+                raise OutputExistsError(f"output {path} already exists; pass --resume to finish its frames or "
+                                        "--overwrite to start again")
+            if not (path / MANIFEST).is_file() and not (path / ".zgroup").is_file():
+                raise OutputExistsError(f"output {path} exists and is not an lfdeconv store; nothing was replaced")
+            cls._check_writer(path)
+            shutil.rmtree(path)
+        make_folder(path.parent)
+        shape = (int(n_frames), *(int(s) for s in volume_shape))
+        group = zarr.open_group(str(path), mode="w", zarr_format=2)
+        group.create_array(_ARRAY, shape=shape, chunks=(1, *shape[1:]), dtype="float32", fill_value=np.nan)
+        group.attrs.update(_ngff_metadata(name, voxel_um))
+        header = {"kind": "lfdeconv series manifest", "lfdeconv_version": version, "config_hash": config_hash,
+                  "shape": list(shape), "voxel_um": [float(v) for v in voxel_um], "frames": list(frames)}
+        with open(path / MANIFEST, "w", encoding="utf-8") as fh:
+            fh.write(json.dumps(header) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        store = cls(path, _Journal(header))
+        store._take_lock()
+        return store
+
+    @classmethod
+    def open_for_resume(cls, path: PathLike, config_hash: str, n_frames: int,
+                        volume_shape: Sequence[int]) -> "VolumeSeriesStore":
+        """Open an existing store to finish it; refuse one of another config or shape.
+
+        Partial chunk files of a killed writer are removed.
+        """
+        path = Path(path)
+        if not (path / MANIFEST).is_file():
+            raise StoreMismatchError(f"{path} is not an lfdeconv series store (no {MANIFEST}); choose another "
+                                     "output.dir or drop --resume")
+        journal = _read_journal(path / MANIFEST)
+        shape = [int(n_frames), *(int(s) for s in volume_shape)]
+        if journal.header.get("config_hash") != config_hash:
+            raise StoreMismatchError(
+                f"{path} was written by another config (hash {str(journal.header.get('config_hash'))[:12]}, this "
+                f"config {config_hash[:12]}); resume with the config that wrote it, or pass --overwrite "
+                "(without --resume) to start again")
+        if journal.header.get("shape") != shape:
+            raise StoreMismatchError(f"{path} holds volumes {journal.header.get('shape')}, this run makes {shape}; "
+                                     "choose another output.dir")
+        cls._check_writer(path)
+        store = cls(path, journal)
+        store._take_lock()
+        for p in (path / _ARRAY).glob("*.partial"):  # chunks a killed writer did not finish
+            p.unlink(missing_ok=True)
+        return store
+
+    @staticmethod
+    def _check_writer(path: Path) -> None:
+        lock = path / _LOCK
+        try:
+            host, pid = lock.read_text().split()
+        except (OSError, ValueError):
+            return
+        if host == _HOST and not _process_gone(host, int(pid)) and int(pid) != os.getpid():
+            raise StoreMismatchError(f"{path} is being written by process {pid} on this machine; wait for it to "
+                                     "end or choose another output.dir")
+
+    def _take_lock(self) -> None:
+        (self.path / _LOCK).write_text(f"{_HOST} {os.getpid()}\n")
+        self._lock_taken = True
+
+    def close(self) -> None:
+        """Release the store (its writer lock)."""
+        if self._lock_taken:
+            (self.path / _LOCK).unlink(missing_ok=True)
+            self._lock_taken = False
+
+    def __enter__(self) -> "VolumeSeriesStore":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- frames ------------------------------------------------------------------------------
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.array.shape[0])
+
+    @property
+    def header(self) -> dict[str, Any]:
+        """The manifest header (version, config hash, shape, voxel size, frame sources)."""
+        return dict(self._journal.header)
+
+    def records(self) -> dict[int, dict[str, Any]]:
+        """The last manifest record of each frame written: ``{"t", "status", ...}``."""
+        return dict(self._journal.records)
+
+    def done_frames(self) -> list[int]:
+        """Frames whose chunk is complete: recorded as done and read back with the recorded checksum."""
+        done = []
+        for t, rec in sorted(self._journal.records.items()):
+            if rec.get("status") != "done" or not 0 <= t < self.n_frames:
+                continue
+            try:
+                ok = volume_checksum(self.array[t]) == rec.get("sha256")
+            except Exception:  # a chunk that cannot be decoded is incomplete
+                ok = False
+            if ok:
+                done.append(t)
+        return done
+
+    def failed_frames(self) -> dict[int, str]:
+        """Frames recorded as failed, with the reason."""
+        return {t: rec.get("reason", "") for t, rec in sorted(self._journal.records.items())
+                if rec.get("status") == "failed"}
+
+    def write_frame(self, t: int, volume: np.ndarray, **info: Any) -> None:
+        """Write volume ``t`` (z, y, x) into its chunk, flush it to disk, then record it as done."""
+        volume = np.ascontiguousarray(volume, dtype=np.float32)
+        if volume.shape != tuple(self.array.shape[1:]):
+            raise ValueError(f"frame {t}: volume {volume.shape}, the store holds {tuple(self.array.shape[1:])}")
+        self.array[t] = volume
+        _fsync(self.path / _ARRAY / ".".join([str(int(t))] + ["0"] * (self.array.ndim - 1)))
+        self._append({"t": int(t), "status": "done", "sha256": volume_checksum(volume), **info})
+
+    def mark_failed(self, t: int, reason: str, **info: Any) -> None:
+        """Record frame ``t`` as failed (its chunk stays NaN); the reason is one line."""
+        self._append({"t": int(t), "status": "failed", "reason": reason, **info})
+
+    def _append(self, record: dict[str, Any]) -> None:
+        with open(self.path / MANIFEST, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(record, default=float) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        self._journal.records[int(record["t"])] = record
+
+    def read(self, t: int) -> np.ndarray:
+        """Volume ``t`` (z, y, x), float32 (NaN where not written)."""
+        return np.asarray(self.array[t])
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

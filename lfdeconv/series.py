@@ -1,0 +1,289 @@
+"""Time series: frame sources, the config hash, and the Dask engine that reconstructs frames.
+
+A series is read frame by frame from a multi-page TIFF ``(t, y, x)``, a folder of TIFF images
+(one frame each, in name order) or a Zarr array ``(t, y, x)``; no more than the frames in flight
+are held in memory. Frames are independent, so they are tasks on a ``dask.distributed`` cluster:
+a :class:`~distributed.LocalCluster` on this machine by default (threads or processes), or an
+existing cluster given by its scheduler address. The reconstruction context (the projector with
+its PSF) is sent to each worker once (scattered) and reused by every frame it runs.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+__all__ = ["EngineOptions", "FrameEngine", "config_hash", "series_frames", "read_series_frame", "frame_shape", "frame_name",
+           "torch_threads_per_worker", "TIFF_SUFFIXES"]
+
+log = logging.getLogger("lfdeconv.series")
+
+TIFF_SUFFIXES = (".tif", ".tiff")
+
+
+# ---------------------------------------------------------------------------------------------
+# frame sources: a TIFF file, a folder of TIFFs, a Zarr array
+
+
+def _is_zarr(path: Path) -> bool:
+    return path.is_dir() and any((path / m).is_file() for m in (".zarray", ".zgroup", "zarr.json"))
+
+
+def _zarr_array(path: Path) -> Any:
+    """The Zarr array at ``path`` (a group holding one array, or the array itself), opened read-only."""
+    import zarr
+
+    from .io.errors import FormatError
+
+    node = zarr.open(str(path), mode="r")
+    if isinstance(node, zarr.Group):
+        arrays = list(node.array_keys())
+        if len(arrays) != 1:
+            raise FormatError(f"{path}: a Zarr group with arrays {arrays}; give the path of the one array to read "
+                              "(e.g. {path}/0)")
+        node = node[arrays[0]]
+    if node.ndim not in (2, 3):
+        raise FormatError(f"{path}: expected a Zarr array (y, x) or (t, y, x), got shape {node.shape}")
+    return node
+
+
+def _folder_files(path: Path) -> list[Path]:
+    from .io.errors import FormatError
+
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith("."))
+    if not files:
+        raise FormatError(f"{path}: a folder without TIFF images (*.tif, *.tiff); give a folder of frames, a TIFF "
+                          "file or a Zarr array")
+    return files
+
+
+def _select(n_t: int, frames: Sequence[int] | None, path: Path) -> list[int]:
+    if frames is None:
+        return list(range(n_t))
+    bad = [int(f) for f in frames if not 0 <= int(f) < n_t]
+    if bad:
+        raise IndexError(f"{path} has {n_t} frames (0 to {n_t - 1}); frames {bad} do not exist")
+    return [int(f) for f in frames]
+
+
+def series_frames(path: str | os.PathLike, frames: Sequence[int] | None = None) -> list[int | None]:
+    """The frames of a data source to reconstruct, from headers alone.
+
+    ``[None]`` for a single image (a 2-D TIFF or Zarr array); else the 0-based frame numbers of a
+    time series (a 3-D TIFF or Zarr array, or a folder of TIFFs): all of them, or ``frames`` once
+    checked (IndexError for frames the source does not hold).
+    """
+    from .io import image_frames
+
+    p = Path(path)
+    if _is_zarr(p):
+        arr = _zarr_array(p)
+        if arr.ndim == 2:
+            if frames is not None:
+                raise IndexError(f"{p} is a single image (y, x) with no frames to select")
+            return [None]
+        return list(_select(int(arr.shape[0]), frames, p))
+    if p.is_dir():
+        return list(_select(len(_folder_files(p)), frames, p))
+    return image_frames(p, frames)
+
+
+def read_series_frame(path: str | os.PathLike, frame: int | None) -> np.ndarray:
+    """One image (Y, X) of a data source; ``frame`` as returned by :func:`series_frames`."""
+    from .io import read_frame, read_image
+    from .io.errors import FormatError
+
+    p = Path(path)
+    if _is_zarr(p):
+        arr = _zarr_array(p)
+        return np.asarray(arr[...] if frame is None else arr[int(frame)])
+    if p.is_dir():
+        f = _folder_files(p)[int(frame)]
+        image = read_image(f)[0]
+        if image.ndim != 2:
+            raise FormatError(f"{f}: a frame of the folder {p} must be one image (y, x), got {image.shape}")
+        return image
+    return read_frame(p, frame)
+
+
+def frame_shape(path: str | os.PathLike, frame: int | None) -> tuple[int, int]:
+    """(Y, X) of one frame, from the headers (a folder's frames may differ: each file is asked)."""
+    from .io import tiff_info
+
+    p = Path(path)
+    if _is_zarr(p):
+        return tuple(int(s) for s in _zarr_array(p).shape[-2:])  # type: ignore[return-value]
+    if p.is_dir():
+        return tuple(int(s) for s in tiff_info(_folder_files(p)[int(frame)]).shape[-2:])  # type: ignore[return-value]
+    return tuple(int(s) for s in tiff_info(p).shape[-2:])  # type: ignore[return-value]
+
+
+def frame_name(path: str | os.PathLike, frame: int | None) -> str:
+    """A frame as a person finds it: ``folder/f0003.tif``, ``series.tif, frame 3`` or ``image.tif``."""
+    p = Path(path)
+    if p.is_dir() and not _is_zarr(p):
+        return str(_folder_files(p)[int(frame)])
+    return str(p) if frame is None else f"{p}, frame {frame}"
+
+
+# ---------------------------------------------------------------------------------------------
+# the config hash
+
+
+def config_hash(mapping: dict[str, Any]) -> str:
+    """SHA-256 (hex) of what decides the volumes of a run: its config mapping without ``output``.
+
+    ``mapping`` is :func:`lfdeconv.schema.to_mapping` of a run config. Where the outputs go and
+    what else is written beside them do not change a single voxel, so they do not change the hash.
+    """
+    decisive = {k: v for k, v in mapping.items() if k != "output"}
+    return hashlib.sha256(json.dumps(decisive, sort_keys=True, default=str).encode("utf-8")).hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# the engine
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    """How the frames of a series run.
+
+    workers : workers of the local cluster (0: in this process, without Dask).
+    processes : worker processes instead of threads of this process (local cluster only).
+    scheduler : address of an existing ``dask.distributed`` scheduler (``tcp://host:8786``);
+        ``workers`` and ``processes`` are then the cluster's business.
+    batch : frames per task (reconstructed together as a batch ``(B, Y, X)``).
+    """
+
+    workers: int = 1
+    processes: bool = False
+    scheduler: str | None = None
+    batch: int = 1
+
+    def __post_init__(self) -> None:
+        from .schema import ConfigError
+
+        if self.workers < 0:
+            raise ConfigError(f"--workers: a whole number >= 0 (0: no Dask, in this process), got {self.workers}")
+        if self.batch < 1:
+            raise ConfigError(f"--batch: frames per task, a whole number >= 1, got {self.batch}")
+
+
+def torch_threads_per_worker(workers: int, cores: int | None = None) -> int:
+    """Torch threads for each of ``workers`` workers, so that workers × threads ≤ the cores (at least 1)."""
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, int(cores) // max(1, workers))
+
+
+_WORKER_THREADS: dict[int, int] = {}  # pid -> torch threads set in this process
+
+
+def _set_threads(n: int) -> None:
+    """Set torch's intra-op threads once per process (a worker), to ``n``."""
+    import torch
+
+    if _WORKER_THREADS.get(os.getpid()) != n:
+        torch.set_num_threads(n)
+        _WORKER_THREADS[os.getpid()] = n
+
+
+def _run_task(func: Callable[[Any, Any], Any], context: Any, threads: int, items: Any) -> Any:
+    _set_threads(threads)
+    return func(context, items)
+
+
+class FrameEngine:
+    """Runs ``func(context, items)`` for every batch of items, on Dask or in this process.
+
+    ::
+
+        with FrameEngine(options, log=print) as engine:
+            for items, result in engine.map(func, context, batches):
+                ...
+
+    The context is scattered to every worker once (``broadcast``); results come back in the
+    order they finish. Torch threads per worker are set so that workers × threads do not exceed
+    the cores of this machine (local cluster), and reported through ``log``.
+    """
+
+    def __init__(self, options: EngineOptions, log: Callable[[str], None] = log.info) -> None:
+        self.options = options
+        self._log = log
+        self._stack = contextlib.ExitStack()
+        self.client: Any = None
+        self.threads = 1
+
+    def __enter__(self) -> "FrameEngine":
+        opt = self.options
+        if opt.scheduler is None and opt.workers == 0:
+            import torch
+
+            self.threads = torch.get_num_threads()
+            self._log(f"engine: this process, {self.threads} torch threads")
+            return self
+        from distributed import Client, LocalCluster
+
+        logging.getLogger("distributed").setLevel(logging.ERROR)
+        try:
+            if opt.scheduler is not None:
+                self.client = self._stack.enter_context(Client(opt.scheduler, timeout="30s"))
+                info = self.client.scheduler_info(n_workers=-1) if _takes_n_workers(self.client) else \
+                    self.client.scheduler_info()
+                workers = info.get("workers", {})
+                cores = sum(int(w.get("nthreads", 1)) for w in workers.values()) or 1
+                self.threads = 1  # each worker thread runs one frame; cluster workers are sized by their launcher
+                self._log(f"engine: scheduler {opt.scheduler}, {len(workers)} workers, {cores} worker threads, "
+                          f"{self.threads} torch thread per task")
+            else:
+                self.threads = torch_threads_per_worker(opt.workers)
+                cluster = self._stack.enter_context(LocalCluster(
+                    n_workers=opt.workers, threads_per_worker=1, processes=opt.processes, dashboard_address=None,
+                    silence_logs=logging.ERROR))
+                self.client = self._stack.enter_context(Client(cluster))
+                kind = "worker processes" if opt.processes else "worker threads"
+                self._log(f"engine: local Dask cluster, {opt.workers} {kind} x {self.threads} torch threads each "
+                          "(workers x threads <= cores)")
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    def map(self, func: Callable[[Any, Any], Any], context: Any, batches: Sequence[Any]) -> Iterator[tuple[Any, Any]]:
+        """Yield ``(items, func(context, items))`` for each batch, as they finish."""
+        if self.client is None:
+            for items in batches:
+                yield items, func(context, items)
+            return
+        from distributed import as_completed
+
+        ctx = self.client.scatter(context, broadcast=True, hash=False)
+        futures = {self.client.submit(_run_task, func, ctx, self.threads, items, pure=False): items
+                   for items in batches}
+        try:
+            for fut in as_completed(futures):
+                yield futures[fut], fut.result()
+        finally:
+            for fut in futures:
+                fut.cancel()
+
+
+def _takes_n_workers(client: Any) -> bool:
+    import inspect
+
+    return "n_workers" in inspect.signature(client.scheduler_info).parameters
+
+
+def batches_of(items: Sequence[Any], size: int) -> list[list[Any]]:
+    """``items`` in consecutive lists of ``size`` (the last may be shorter)."""
+    return [list(items[i:i + size]) for i in range(0, len(items), size)]

@@ -1,0 +1,214 @@
+"""Time series written frame by frame into an OME-Zarr store: resume, faults, sources, the Dask engine."""
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lfdeconv.cli import main
+from lfdeconv.io import read_volume, write_image, write_psf
+from lfdeconv.io.zarr_store import MANIFEST, VolumeSeriesStore
+
+zarr = pytest.importorskip("zarr")
+
+
+def _series(tmp_path: Path, rng, n_frames: int = 5, size=(12, 15), iterations: int = 3, extra: str = "",
+            images: str = "series.tif", frames: np.ndarray | None = None) -> Path:
+    """A tiny PSF, a (T, Y, X) series and a zarr-format run config; returns the config path."""
+    H = np.zeros((2, 3, 3, 7, 7), np.float32)
+    H[:, :, :, 2:5, 2:5] = rng.random((2, 3, 3, 3, 3))
+    write_psf(tmp_path / "psf.npz", H, "H", depths_um=[-1.0, 1.0], metadata={"voxel_um": [0.5, 0.5]})
+    if frames is None:
+        frames = rng.poisson(20.0, size=(n_frames, *size)).astype(np.uint16)
+    write_image(tmp_path / "series.tif", frames)
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(f"""
+psf: {{file: psf.npz}}
+scene: {{background: 1.0}}
+reconstruction: {{method: rl, iterations: {iterations}}}
+data: {{images: [{images}]}}
+output: {{dir: {tmp_path / 'out'}, format: zarr}}
+{extra}
+""")
+    return cfg
+
+
+def _store(tmp_path: Path, out: str = "out") -> np.ndarray:
+    return np.asarray(zarr.open_array(str(tmp_path / out / "volume.zarr" / "0"), mode="r")[...])
+
+
+def _records(tmp_path: Path, out: str = "out") -> list[dict]:
+    return [json.loads(line) for line in (tmp_path / out / "volume.zarr" / MANIFEST).read_text().splitlines()[1:]]
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "lfdeconv", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_a_killed_series_resumes_to_the_uninterrupted_frames_bit_for_bit(tmp_path, rng):
+    n = 12
+    cfg = _series(tmp_path, rng, n_frames=n, size=(30, 30), iterations=60)
+    reference = _cli("run", str(cfg), "--set", f"output.dir={tmp_path / 'ref'}", cwd=tmp_path)
+    victim = _cli("run", str(cfg), cwd=tmp_path)
+    manifest = tmp_path / "out" / "volume.zarr" / MANIFEST
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # kill once two frames are in the manifest
+        if manifest.is_file() and manifest.read_text().count('"status": "done"') >= 2:
+            break
+        time.sleep(0.01)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    done_at_kill = [r["t"] for r in _records(tmp_path) if r["status"] == "done"]
+    assert 2 <= len(done_at_kill) < n, "the run was not killed mid-series; make its frames slower"
+    assert not (tmp_path / "out" / "metrics.json").exists()
+    # what a kill during a chunk write leaves: a partial chunk file; and a chunk cut short on disk
+    chunks = tmp_path / "out" / "volume.zarr" / "0"
+    (chunks / f"{n - 1}.0.0.0.deadbeef.partial").write_bytes(b"\0" * 10)
+    cut = chunks / f"{done_at_kill[0]}.0.0.0"
+    cut.write_bytes(cut.read_bytes()[: len(cut.read_bytes()) // 2])
+
+    resumed = _cli("run", str(cfg), "--resume", cwd=tmp_path)
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    assert f"{len(done_at_kill) - 1} of {n} frames are done" in out  # the cut chunk is redone, the others skipped
+    assert not list(chunks.glob("*.partial"))
+    ref_out, ref_err = reference.communicate(timeout=300)
+    assert reference.returncode == 0, ref_err
+    a, b = _store(tmp_path), _store(tmp_path, "ref")
+    assert np.isfinite(a).all()
+    assert all(np.array_equal(a[t], b[t]) for t in range(n))  # bit for bit, frame by frame
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert [f["status"] for f in metrics["frames"]] == ["done"] * n
+
+
+def test_the_store_is_ome_zarr_with_the_voxel_size_and_holds_the_tiff_volumes(tmp_path, rng):
+    cfg = _series(tmp_path, rng)
+    assert main(["run", str(cfg), "--workers", "0"]) == 0
+    assert main(["run", str(cfg), "--set", "output.format=tiff", "--set", f"output.dir={tmp_path / 'tif'}"]) == 0
+    attrs = json.loads((tmp_path / "out" / "volume.zarr" / ".zattrs").read_text())
+    (ms,) = attrs["multiscales"]
+    assert ms["version"] == "0.4" and [a["name"] for a in ms["axes"]] == ["t", "z", "y", "x"]
+    assert [a.get("unit") for a in ms["axes"]] == [None, "micrometer", "micrometer", "micrometer"]
+    assert ms["datasets"][0]["coordinateTransformations"][0]["scale"] == [1.0, 2.0, 0.5, 0.5]
+    arr = zarr.open_array(str(tmp_path / "out" / "volume.zarr" / "0"), mode="r")
+    assert arr.shape == (5, 2, 12, 15) and arr.chunks == (1, 2, 12, 15) and arr.dtype == np.float32
+    for t in range(5):
+        vol, _ = read_volume(tmp_path / "tif" / f"volume_t{t:04d}.tif")
+        np.testing.assert_array_equal(arr[t], vol)
+    header = json.loads((tmp_path / "out" / "volume.zarr" / MANIFEST).read_text().splitlines()[0])
+    import lfdeconv
+
+    assert header["lfdeconv_version"] == lfdeconv.__version__ and len(header["config_hash"]) == 64
+
+
+def test_a_store_is_never_clobbered_and_a_store_of_another_config_is_refused(tmp_path, rng, capsys):
+    cfg = _series(tmp_path, rng, n_frames=2)
+    assert main(["run", str(cfg), "--workers", "0"]) == 0
+    before = _store(tmp_path)
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--workers", "0"]) == 2
+    assert "already exists; pass --resume" in capsys.readouterr().err
+    assert main(["run", str(cfg), "--workers", "0", "--resume", "--set", "reconstruction.iterations=4"]) == 2
+    err = capsys.readouterr().err
+    assert "written by another config" in err and len(err.strip().splitlines()) == 1
+    np.testing.assert_array_equal(_store(tmp_path), before)
+    # where the outputs go does not change the hash; --overwrite starts again
+    assert main(["run", str(cfg), "--workers", "0", "--resume", "--set", "output.metrics=m.json"]) == 0
+    assert main(["run", str(cfg), "--workers", "0", "--overwrite", "--set", "reconstruction.iterations=4"]) == 0
+    assert not np.array_equal(_store(tmp_path), before)
+
+
+def test_frames_of_different_shapes_are_refused_before_any_work(tmp_path, rng, capsys, monkeypatch):
+    cfg = _series(tmp_path, rng, images="frames")
+    (tmp_path / "frames").mkdir()
+    write_image(tmp_path / "frames" / "a.tif", rng.poisson(20.0, (12, 15)).astype(np.uint16))
+    write_image(tmp_path / "frames" / "b.tif", rng.poisson(20.0, (12, 16)).astype(np.uint16))
+    import lfdeconv.runner as runner
+
+    monkeypatch.setattr(runner, "_load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
+    assert main(["run", str(cfg), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "differ in shape" in err and "b.tif" in err and "12 x 16" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_nan_frame_is_marked_failed_and_the_series_goes_on(tmp_path, rng, capsys):
+    frames = rng.poisson(20.0, size=(4, 12, 15)).astype(np.float32)
+    frames[2, 3, 4] = np.nan
+    cfg = _series(tmp_path, rng, frames=frames)
+    assert main(["run", str(cfg), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "1 of 4 frames failed" in err and "t=2" in err and "NaN" in err
+    status = {r["t"]: r["status"] for r in _records(tmp_path)}
+    assert status == {0: "done", 1: "done", 2: "failed", 3: "done"}
+    store = _store(tmp_path)
+    assert np.isfinite(store[[0, 1, 3]]).all() and np.isnan(store[2]).all()
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["frames"][2]["status"] == "failed"
+
+
+def test_a_full_disk_mid_series_keeps_the_written_frames_and_names_the_frame(tmp_path, rng, capsys, monkeypatch):
+    cfg = _series(tmp_path, rng, n_frames=4)
+    assert main(["run", str(cfg), "--workers", "0", "--set", f"output.dir={tmp_path / 'ref'}"]) == 0
+    write = VolumeSeriesStore.write_frame
+
+    def full_at_2(self, t, volume, **info):
+        if t == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write(self, t, volume, **info)
+
+    monkeypatch.setattr(VolumeSeriesStore, "write_frame", full_at_2)
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "frame t=2" in err and "No space left on device" in err and "2 frames written before it" in err
+    store, ref = _store(tmp_path), _store(tmp_path, "ref")
+    np.testing.assert_array_equal(store[:2], ref[:2])
+    monkeypatch.setattr(VolumeSeriesStore, "write_frame", write)  # space freed
+    assert main(["run", str(cfg), "--workers", "0", "--resume"]) == 0
+    np.testing.assert_array_equal(_store(tmp_path), ref)
+
+
+def test_a_folder_of_tiffs_and_a_zarr_array_are_series_like_a_multipage_tiff(tmp_path, rng):
+    frames = rng.poisson(20.0, size=(3, 12, 15)).astype(np.uint16)
+    cfg = _series(tmp_path, rng, frames=frames)
+    assert main(["run", str(cfg), "--workers", "0"]) == 0
+    (tmp_path / "frames").mkdir()
+    for t in range(3):
+        write_image(tmp_path / "frames" / f"f{t:02d}.tif", frames[t])
+    zarr.save_array(str(tmp_path / "frames.zarr"), frames, zarr_format=2)
+    for source in ("frames", "frames.zarr"):
+        assert main(["run", str(cfg), "--workers", "0", "--set", f"data.images=[{tmp_path / source}]",
+                     "--set", f"output.dir={tmp_path / ('out_' + source)}"]) == 0
+        np.testing.assert_array_equal(_store(tmp_path, "out_" + source), _store(tmp_path))
+    assert main(["run", str(cfg), "--workers", "0", "--set", f"data.images=[{tmp_path / 'frames.zarr'}]",
+                 "--set", "data.frames=[2, 0]", "--set", f"output.dir={tmp_path / 'sel'}"]) == 0
+    np.testing.assert_array_equal(_store(tmp_path, "sel"), _store(tmp_path)[[2, 0]])
+
+
+def test_a_local_cluster_of_two_workers_gives_the_volumes_of_one_process(tmp_path, rng, capsys):
+    cfg = _series(tmp_path, rng, n_frames=6)
+    assert main(["run", str(cfg), "--workers", "0", "--set", f"output.dir={tmp_path / 'one'}"]) == 0
+    assert main(["run", str(cfg), "--workers", "2", "--batch", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "local Dask cluster, 2 worker threads x" in out
+    np.testing.assert_allclose(_store(tmp_path), _store(tmp_path, "one"), rtol=1e-6, atol=0)
+
+
+def test_series_options_are_checked(tmp_path, rng, capsys):
+    cfg = _series(tmp_path, rng, n_frames=2)
+    assert main(["run", str(cfg), "--workers", "-1"]) == 2
+    assert "--workers" in capsys.readouterr().err
+    assert main(["run", str(cfg), "--set", "output.format=tiff", "--resume"]) == 2
+    assert "output.format: zarr" in capsys.readouterr().err
+    assert main(["run", str(cfg), "--set", "output.format=n5"]) == 2
+    assert "output.format: 'n5' is not allowed" in capsys.readouterr().err
