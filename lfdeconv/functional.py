@@ -20,26 +20,66 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from .voxel_grid import VoxelGrid, voxel_grid
+
 
 class AxisTaps(NamedTuple):
-    """Polyphase tap range of one axis: period ``n``, kernel size ``k``, taps ``d_min..d_max``."""
+    """Polyphase tap range of one axis: output period ``n``, kernel size ``k``, taps ``d_min..d_max``.
+
+    ``n_in`` is the input period (the kernel's classes) and ``anchors[m]`` the position of input
+    class ``m`` on the output grid within its period (:mod:`lfdeconv.voxel_grid`); ``None`` means
+    one grid, ``n_in = n`` and ``anchors[m] = m``.
+    """
 
     n: int
     k: int
     d_min: int
     d_max: int
+    n_in: int | None = None
+    anchors: tuple[int, ...] | None = None
 
     @property
     def n_taps(self) -> int:
         return self.d_max - self.d_min + 1
 
+    @property
+    def period_in(self) -> int:
+        return self.n if self.n_in is None else self.n_in
 
-def axis_taps(period: int, kernel_size: int) -> AxisTaps:
-    """Tap range of one axis (SPEC §6)."""
+    def anchor_list(self) -> tuple[int, ...]:
+        return tuple(range(self.n)) if self.anchors is None else self.anchors
+
+
+def axis_taps(period: int, kernel_size: int, *, n_in: int | None = None, anchors: tuple[int, ...] | None = None) -> AxisTaps:
+    """Tap range of one axis (SPEC §6), for input classes at ``anchors`` on an output grid of ``period``.
+
+    Input ``p = a·n_in + m`` and output ``q = b·n + u`` interact through tap ``d = b − a`` at kernel
+    index ``d·n + u − anchors[m] + c``; ``d_min = −⌊(n − 1 + c − min anchors)/n⌋`` and
+    ``d_max = ⌊(k − 1 + max anchors − c)/n⌋``. Without ``anchors`` (one grid) these are SPEC §6.
+    """
     c = kernel_size // 2
-    d_min = -((period - 1 + c) // period)
-    d_max = (kernel_size - 1 + period - 1 - c) // period
-    return AxisTaps(period, kernel_size, d_min, d_max)
+    if anchors is None:
+        lo, hi = 0, period - 1
+    else:
+        anchors = tuple(int(a) for a in anchors)
+        lo, hi = min(anchors), max(anchors)
+    d_min = -((period - 1 + c - lo) // period)
+    d_max = (kernel_size - 1 + hi - c) // period
+    return AxisTaps(period, kernel_size, d_min, d_max, n_in, anchors)
+
+
+def grid_taps(grid: VoxelGrid, kernel: tuple[int, int], forward: bool) -> tuple[AxisTaps, AxisTaps]:
+    """Row and column taps of the forward projection (``forward``: voxels → pixels, kernel of ``H``)
+    or of the back projection (pixels → voxels, kernel of ``Ht``) on ``grid``."""
+    out = []
+    for axis, k in zip(grid, kernel):
+        if axis.native:
+            out.append(axis_taps(axis.period, k))
+        elif forward:
+            out.append(axis_taps(axis.period, k, n_in=axis.voxels, anchors=tuple(axis.voxel_anchors().tolist())))
+        else:
+            out.append(axis_taps(axis.voxels, k, n_in=axis.period, anchors=tuple(axis.pixel_anchors().tolist())))
+    return out[0], out[1]
 
 
 def _axis_kernel_index(taps: AxisTaps) -> torch.Tensor:
@@ -50,50 +90,63 @@ def _axis_kernel_index(taps: AxisTaps) -> torch.Tensor:
     """
     n, k = taps.n, taps.k
     u = torch.arange(n).view(n, 1, 1)
-    m = torch.arange(n).view(1, n, 1)
+    m = torch.tensor(taps.anchor_list(), dtype=torch.int64).view(1, -1, 1)
     d = taps.d_max - torch.arange(taps.n_taps).view(1, 1, -1)
     idx = d * n + u - m + k // 2
     return torch.where((idx >= 0) & (idx < k), idx, torch.full_like(idx, k))
 
 
-def polyphase_weight(K: torch.Tensor, depth_in_input: bool) -> torch.Tensor:
+def _native_grid(K: torch.Tensor) -> VoxelGrid:
+    return voxel_grid((int(K.shape[1]), int(K.shape[2])))
+
+
+def polyphase_weight(K: torch.Tensor, depth_in_input: bool, grid: VoxelGrid | None = None) -> torch.Tensor:
     """The conv2d weight of the polyphase form of ``K`` (a PSF ``H`` or a transposed PSF ``Ht``).
 
     Parameters
     ----------
-    K : tensor ``(n_z, n_y, n_x, n_t, n_s)``
+    K : tensor ``(n_z, c_y, c_x, n_t, n_s)``
+        ``H`` (``c = s`` voxel classes) or ``Ht`` (``c = N`` pixel classes).
     depth_in_input : bool
         ``True`` for the forward projector (depths stack into the *input* channels):
-        weight ``(T_y, T_x, n_y·n_x, n_z·n_y·n_x)``. ``False`` for the back projector (depths
-        stack into the *output* channels): weight ``(T_y, T_x, n_z·n_y·n_x, n_y·n_x)``.
+        weight ``(T_y, T_x, N_y·N_x, n_z·s_y·s_x)``. ``False`` for the back projector (depths
+        stack into the *output* channels): weight ``(T_y, T_x, n_z·s_y·s_x, N_y·N_x)``.
         The layout is tap-major, one ``(C_out, C_in)`` matrix per tap; ``weight.permute(2, 3, 0, 1)``
         is the ordinary ``conv2d`` weight.
+    grid : VoxelGrid, optional
+        The lateral grid; ``None`` means one voxel per pixel (``s = N`` = ``K``'s classes).
 
     Peak memory: the weight plus one copy of ``K`` (zero-padded by one row and column).
     """
-    n_z, n_y, n_x, n_t, n_s = K.shape
-    ty, tx = axis_taps(n_y, n_t), axis_taps(n_x, n_s)
+    n_z, c_y, c_x, n_t, n_s = K.shape
+    grid = _native_grid(K) if grid is None else grid
+    expected = grid.voxels if depth_in_input else grid.period
+    if (c_y, c_x) != tuple(expected):
+        what = "voxel classes (voxels per lenslet)" if depth_in_input else "pixel classes (pixels per lenslet)"
+        raise ValueError(f"the kernel has {c_y} × {c_x} classes but the grid has {expected[0]} × {expected[1]} {what}")
+    ty, tx = grid_taps(grid, (n_t, n_s), forward=depth_in_input)
     iy = _axis_kernel_index(ty).to(K.device)  # (u_y, m_y, t_y)
     ix = _axis_kernel_index(tx).to(K.device)  # (u_x, m_x, t_x)
     K_pad = F.pad(K, (0, 1, 0, 1))
     # Result axes before reshape: (t_y, t_x, u_y, u_x, z, m_y, m_x), or (t_y, t_x, z, u_y, u_x, m_y, m_x).
     T_y, T_x = ty.n_taps, tx.n_taps
+    o_y, o_x = ty.n, tx.n  # output classes
     iy = iy.permute(2, 0, 1)  # (t_y, u_y, m_y)
     ix = ix.permute(2, 0, 1)  # (t_x, u_x, m_x)
     z = torch.arange(n_z, device=K.device)
-    my = torch.arange(n_y, device=K.device)
-    mx = torch.arange(n_x, device=K.device)
+    my = torch.arange(c_y, device=K.device)
+    mx = torch.arange(c_x, device=K.device)
     if depth_in_input:
         zi = z.view(1, 1, 1, 1, n_z, 1, 1)
-        ri = iy.reshape(T_y, 1, n_y, 1, 1, n_y, 1)
-        ci = ix.reshape(1, T_x, 1, n_x, 1, 1, n_x)
-        w = K_pad[zi, my.view(1, 1, 1, 1, 1, n_y, 1), mx.view(1, 1, 1, 1, 1, 1, n_x), ri, ci]
-        return w.reshape(T_y, T_x, n_y * n_x, n_z * n_y * n_x)
+        ri = iy.reshape(T_y, 1, o_y, 1, 1, c_y, 1)
+        ci = ix.reshape(1, T_x, 1, o_x, 1, 1, c_x)
+        w = K_pad[zi, my.view(1, 1, 1, 1, 1, c_y, 1), mx.view(1, 1, 1, 1, 1, 1, c_x), ri, ci]
+        return w.reshape(T_y, T_x, o_y * o_x, n_z * c_y * c_x)
     zi = z.view(1, 1, n_z, 1, 1, 1, 1)
-    ri = iy.reshape(T_y, 1, 1, n_y, 1, n_y, 1)
-    ci = ix.reshape(1, T_x, 1, 1, n_x, 1, n_x)
-    w = K_pad[zi, my.view(1, 1, 1, 1, 1, n_y, 1), mx.view(1, 1, 1, 1, 1, 1, n_x), ri, ci]
-    return w.reshape(T_y, T_x, n_z * n_y * n_x, n_y * n_x)
+    ri = iy.reshape(T_y, 1, 1, o_y, 1, c_y, 1)
+    ci = ix.reshape(1, T_x, 1, 1, o_x, 1, c_x)
+    w = K_pad[zi, my.view(1, 1, 1, 1, 1, c_y, 1), mx.view(1, 1, 1, 1, 1, 1, c_x), ri, ci]
+    return w.reshape(T_y, T_x, n_z * o_y * o_x, c_y * c_x)
 
 
 def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -142,33 +195,74 @@ def depth_to_space(x: torch.Tensor, period: tuple[int, int]) -> torch.Tensor:
     return x.reshape(B, C, Ay * n_y, Ax * n_x)
 
 
-def _polyphase_apply(x: torch.Tensor, weight: torch.Tensor, period: tuple[int, int], kernel: tuple[int, int]) -> torch.Tensor:
-    """Shared body of both projections: ``x`` ``(B, C_in, Y, X)`` → ``(B, C_out, Y, X)``."""
-    B, _, Y, X = x.shape
-    n_y, n_x = period
-    ty, tx = axis_taps(n_y, kernel[0]), axis_taps(n_x, kernel[1])
-    Ay, Ax = -(-Y // n_y), -(-X // n_x)
-    x = F.pad(x, (0, Ax * n_x - X, 0, Ay * n_y - Y))  # zero outside the bounds
-    x = space_to_depth(x, period)
-    x = F.pad(x, (tx.d_max, -tx.d_min, ty.d_max, -ty.d_min))
+def _polyphase_apply(
+    x: torch.Tensor, weight: torch.Tensor, taps: tuple[AxisTaps, AxisTaps], out_shape: tuple[int, int]
+) -> torch.Tensor:
+    """Shared body of both projections: ``x`` ``(B, C_in, V_y, V_x)`` on the input grid → ``(B, C_out, Y, X)``."""
+    B, _, V_y, V_x = x.shape
+    ty, tx = taps
+    p_in = (ty.period_in, tx.period_in)
+    Y, X = out_shape
+    Ay, Ax = -(-V_y // p_in[0]), -(-V_x // p_in[1])  # input blocks
+    By, Bx = -(-Y // ty.n), -(-X // tx.n)  # output blocks
+    x = F.pad(x, (0, Ax * p_in[1] - V_x, 0, Ay * p_in[0] - V_y))  # zero outside the bounds
+    x = space_to_depth(x, p_in)
+    # block b of the output reads input blocks b − d_max … b − d_min; a negative pad crops blocks no output reads
+    x = F.pad(x, (tx.d_max, Bx - Ax - tx.d_min, ty.d_max, By - Ay - ty.d_min))
     y = polyphase_correlate(x, weight)
-    return depth_to_space(y, period)[:, :, :Y, :X]  # nothing is recorded outside the image
+    return depth_to_space(y, (ty.n, tx.n))[:, :, :Y, :X]  # nothing is recorded outside the image
 
 
-def forward_project(volume: torch.Tensor, weight: torch.Tensor, period: tuple[int, int], kernel: tuple[int, int]) -> torch.Tensor:
-    """SPEC §2 without background: ``volume`` ``(B, n_z, Y, X)`` → image ``(B, Y, X)``.
+def _grid(grid: VoxelGrid | None, period: tuple[int, int], forward: bool) -> VoxelGrid:
+    """``grid``, or the one-grid model of ``period``; checks that ``period`` is the input's classes."""
+    if grid is None:
+        return voxel_grid(period)
+    expected = grid.voxels if forward else grid.period
+    if tuple(period) != tuple(expected):
+        raise ValueError(f"period {tuple(period)} does not match the grid's {'voxels' if forward else 'pixels'} per lenslet {tuple(expected)}")
+    return grid
 
-    ``weight`` is ``polyphase_weight(H, depth_in_input=True)``; ``kernel`` is ``(n_t, n_s)`` of ``H``.
+
+def forward_project(
+    volume: torch.Tensor,
+    weight: torch.Tensor,
+    period: tuple[int, int],
+    kernel: tuple[int, int],
+    *,
+    grid: VoxelGrid | None = None,
+    image_shape: tuple[int, int] | None = None,
+) -> torch.Tensor:
+    """SPEC §2 without background: ``volume`` ``(B, n_z, V_y, V_x)`` → image ``(B, Y, X)``.
+
+    ``weight`` is ``polyphase_weight(H, depth_in_input=True, grid=grid)``; ``period`` is ``H``'s
+    classes (voxels per lenslet) and ``kernel`` its ``(n_t, n_s)``. ``image_shape`` defaults to the
+    volume's shape on one grid and to ``grid.image_shape(volume)`` (the smallest image) otherwise.
     """
-    return _polyphase_apply(volume, weight, period, kernel)[:, 0]
+    grid = _grid(grid, period, True)
+    if image_shape is None:
+        image_shape = grid.image_shape(tuple(volume.shape[-2:]))
+    return _polyphase_apply(volume, weight, grid_taps(grid, kernel, True), tuple(image_shape))[:, 0]
 
 
-def back_project(image: torch.Tensor, weight: torch.Tensor, period: tuple[int, int], kernel: tuple[int, int]) -> torch.Tensor:
-    """SPEC §3: ``image`` ``(B, Y, X)`` → volume ``(B, n_z, Y, X)``.
+def back_project(
+    image: torch.Tensor,
+    weight: torch.Tensor,
+    period: tuple[int, int],
+    kernel: tuple[int, int],
+    *,
+    grid: VoxelGrid | None = None,
+    volume_shape: tuple[int, int] | None = None,
+) -> torch.Tensor:
+    """SPEC §3: ``image`` ``(B, Y, X)`` → volume ``(B, n_z, V_y, V_x)``.
 
-    ``weight`` is ``polyphase_weight(Ht, depth_in_input=False)``; ``kernel`` is ``(n_t, n_s)`` of ``Ht``.
+    ``weight`` is ``polyphase_weight(Ht, depth_in_input=False, grid=grid)``; ``period`` is ``Ht``'s
+    classes (pixels per lenslet) and ``kernel`` its ``(n_t', n_s')``. ``volume_shape`` defaults to
+    ``grid.volume_shape(image)`` (the image's shape on one grid).
     """
-    return _polyphase_apply(image[:, None], weight, period, kernel)
+    grid = _grid(grid, period, False)
+    if volume_shape is None:
+        volume_shape = grid.volume_shape(tuple(image.shape[-2:]))
+    return _polyphase_apply(image[:, None], weight, grid_taps(grid, kernel, False), tuple(volume_shape))
 
 
 class PolyphasePair(NamedTuple):
@@ -177,7 +271,8 @@ class PolyphasePair(NamedTuple):
     ``weight_forward`` is ``polyphase_weight(H, depth_in_input=True)`` with ``kernel = (n_t, n_s)``
     of ``H``; ``weight_back`` is ``polyphase_weight(Ht, depth_in_input=False)`` with ``kernel_t``
     of the exact ``Ht`` (so that :func:`back_project` with it is the adjoint of
-    :func:`forward_project`).
+    :func:`forward_project`). ``period`` is ``H``'s classes; ``grid`` the lateral grid (``None``:
+    one voxel per pixel).
     """
 
     weight_forward: torch.Tensor
@@ -185,96 +280,132 @@ class PolyphasePair(NamedTuple):
     period: tuple[int, int]
     kernel: tuple[int, int]
     kernel_t: tuple[int, int]
+    grid: VoxelGrid | None = None
+
+    def resolved_grid(self) -> VoxelGrid:
+        return voxel_grid(self.period) if self.grid is None else self.grid
 
 
 class _Project(torch.autograd.Function):
     """``H g`` whose vector–Jacobian product is ``Hᵀ`` by the exact ``Ht`` (and vice versa).
 
     Both operators are linear, so nothing is saved for the backward pass but the weights, which
-    are the projector's own cached tensors (no copy, no shifted inputs).
+    are the projector's own cached tensors (no copy, no shifted inputs), and the two shapes.
     """
 
     @staticmethod
-    def forward(volume: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:  # type: ignore[override]
-        return forward_project(volume, pair.weight_forward, pair.period, pair.kernel)
+    def forward(volume: torch.Tensor, pair: PolyphasePair, image_shape: tuple[int, int]) -> torch.Tensor:  # type: ignore[override]
+        return forward_project(volume, pair.weight_forward, pair.period, pair.kernel, grid=pair.grid, image_shape=image_shape)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
         ctx.pair = inputs[1]
+        ctx.other_shape = tuple(inputs[0].shape[-2:])
+        ctx.shape = inputs[2]
 
     @staticmethod
     def backward(ctx, grad_image: torch.Tensor):  # type: ignore[override]
-        return _BackProject.apply(grad_image, ctx.pair), None
+        return _BackProject.apply(grad_image, ctx.pair, ctx.other_shape), None, None
 
     @staticmethod
-    def jvp(ctx, tangent_volume: torch.Tensor, _tangent_pair=None) -> torch.Tensor:  # type: ignore[override]
-        return _Project.apply(tangent_volume, ctx.pair)  # linear: the JVP is the operator itself
+    def jvp(ctx, tangent_volume: torch.Tensor, _tangent_pair=None, _tangent_shape=None) -> torch.Tensor:  # type: ignore[override]
+        return _Project.apply(tangent_volume, ctx.pair, ctx.shape)  # linear: the JVP is the operator itself
 
 
 class _BackProject(torch.autograd.Function):
     """``Hᵀ f`` by the exact ``Ht`` whose vector–Jacobian product is ``H``."""
 
     @staticmethod
-    def forward(image: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:  # type: ignore[override]
-        return back_project(image, pair.weight_back, pair.period, pair.kernel_t)
+    def forward(image: torch.Tensor, pair: PolyphasePair, volume_shape: tuple[int, int]) -> torch.Tensor:  # type: ignore[override]
+        return back_project(image, pair.weight_back, pair.resolved_grid().period, pair.kernel_t, grid=pair.grid, volume_shape=volume_shape)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
         ctx.pair = inputs[1]
+        ctx.other_shape = tuple(inputs[0].shape[-2:])
+        ctx.shape = inputs[2]
 
     @staticmethod
     def backward(ctx, grad_volume: torch.Tensor):  # type: ignore[override]
-        return _Project.apply(grad_volume, ctx.pair), None
+        return _Project.apply(grad_volume, ctx.pair, ctx.other_shape), None, None
 
     @staticmethod
-    def jvp(ctx, tangent_image: torch.Tensor, _tangent_pair=None) -> torch.Tensor:  # type: ignore[override]
-        return _BackProject.apply(tangent_image, ctx.pair)
+    def jvp(ctx, tangent_image: torch.Tensor, _tangent_pair=None, _tangent_shape=None) -> torch.Tensor:  # type: ignore[override]
+        return _BackProject.apply(tangent_image, ctx.pair, ctx.shape)
 
 
-def project_adjoint_pair(volume: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:
+def project_adjoint_pair(volume: torch.Tensor, pair: PolyphasePair, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
     """:func:`forward_project` whose gradient is :func:`back_project` with ``pair.weight_back``.
 
-    ``volume`` ``(B, n_z, Y, X)`` → image ``(B, Y, X)``. The backward pass runs the exact back
+    ``volume`` ``(B, n_z, V_y, V_x)`` → image ``(B, Y, X)`` (``image_shape``; default as in
+    :func:`forward_project`). The backward pass runs the exact back
     projector (the same kernels as Richardson–Lucy) instead of differentiating the tap loop, and
     keeps no activations. Twice differentiable (each direction's VJP is the other), and forward-mode
     (``torch.func.jvp``) gives the operator itself; ``vmap`` is not supported. The weights
     must not require grad: for gradients with respect to the PSF use :func:`forward_project`.
     """
-    return _Project.apply(volume, pair)
+    if image_shape is None:
+        image_shape = pair.resolved_grid().image_shape(tuple(volume.shape[-2:]))
+    return _Project.apply(volume, pair, tuple(int(n) for n in image_shape))
 
 
-def backproject_adjoint_pair(image: torch.Tensor, pair: PolyphasePair) -> torch.Tensor:
-    """:func:`back_project` whose gradient is :func:`forward_project`: image ``(B, Y, X)`` → volume ``(B, n_z, Y, X)``."""
-    return _BackProject.apply(image, pair)
+def backproject_adjoint_pair(image: torch.Tensor, pair: PolyphasePair, volume_shape: tuple[int, int] | None = None) -> torch.Tensor:
+    """:func:`back_project` whose gradient is :func:`forward_project`: image ``(B, Y, X)`` → volume ``(B, n_z, V_y, V_x)``."""
+    if volume_shape is None:
+        volume_shape = pair.resolved_grid().volume_shape(tuple(image.shape[-2:]))
+    return _BackProject.apply(image, pair, tuple(int(n) for n in volume_shape))
 
 
-def forward_project_direct(volume: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+def _direct_anchors(grid: VoxelGrid | None, n_classes: tuple[int, int], forward: bool):
+    if grid is None:
+        grid = voxel_grid(n_classes)
+    if forward:
+        return grid, [(a.period, a.voxels, a.voxel_anchors()) for a in grid]
+    return grid, [(a.voxels, a.period, a.pixel_anchors()) for a in grid]
+
+
+def forward_project_direct(
+    volume: torch.Tensor, H: torch.Tensor, *, grid: VoxelGrid | None = None, image_shape: tuple[int, int] | None = None
+) -> torch.Tensor:
     """The definition of SPEC §2 as an explicit sum over voxels (slow; a reference for tests).
 
-    ``volume`` ``(n_z, Y, X)``, ``H`` ``(n_z, n_y, n_x, n_t, n_s)`` → image ``(Y, X)``.
+    ``volume`` ``(n_z, V_y, V_x)``, ``H`` ``(n_z, s_y, s_x, n_t, n_s)`` → image ``(Y, X)``: voxel
+    ``v`` adds ``g[v] · H[v mod s]`` with the kernel centre on its anchor pixel ``P(v)``
+    (:mod:`lfdeconv.voxel_grid`; on one grid ``P(v) = v``).
     """
-    n_z, Y, X = volume.shape
+    n_z, V_y, V_x = volume.shape
     _, n_y, n_x, n_t, n_s = H.shape
+    grid, ((Ny, sy, oy), (Nx, sx, ox)) = _direct_anchors(grid, (n_y, n_x), True)
+    Y, X = grid.image_shape((V_y, V_x)) if image_shape is None else image_shape
     c_t, c_s = n_t // 2, n_s // 2
-    image = volume.new_zeros(Y + n_t, X + n_s)  # working canvas with margins
+    image = volume.new_zeros(max(Y, Ny * -(-V_y // sy)) + 2 * n_t, max(X, Nx * -(-V_x // sx)) + 2 * n_s)  # canvas with margins
     for z in range(n_z):
-        for y in range(Y):
-            for x in range(X):
-                # kernel tap (j, i) lands on pixel (y + j − c_t, x + i − c_s)
-                image[y : y + n_t, x : x + n_s] += volume[z, y, x] * H[z, y % n_y, x % n_x]
-    return image[c_t : c_t + Y, c_s : c_s + X]
+        for y in range(V_y):
+            py = (y // sy) * Ny + int(oy[y % sy])
+            for x in range(V_x):
+                px = (x // sx) * Nx + int(ox[x % sx])
+                # kernel tap (j, i) lands on pixel (P_y + j − c_t, P_x + i − c_s), canvas offset n_t, n_s
+                image[py + n_t - c_t : py + 2 * n_t - c_t, px + n_s - c_s : px + 2 * n_s - c_s] += volume[z, y, x] * H[z, y % sy, x % sx]
+    return image[n_t : n_t + Y, n_s : n_s + X]
 
 
-def back_project_direct(image: torch.Tensor, Ht: torch.Tensor) -> torch.Tensor:
+def back_project_direct(
+    image: torch.Tensor, Ht: torch.Tensor, *, grid: VoxelGrid | None = None, volume_shape: tuple[int, int] | None = None
+) -> torch.Tensor:
     """The definition of SPEC §3 as an explicit sum over pixels (slow; a reference for tests).
 
-    ``image`` ``(Y, X)``, ``Ht`` ``(n_z, n_y, n_x, n_t, n_s)`` → volume ``(n_z, Y, X)``.
+    ``image`` ``(Y, X)``, ``Ht`` ``(n_z, N_y, N_x, n_t', n_s')`` → volume ``(n_z, V_y, V_x)``: pixel
+    ``q`` adds ``f[q] · Ht[q mod N]`` with the kernel centre on its anchor voxel ``R(q)``.
     """
     Y, X = image.shape
     n_z, n_y, n_x, n_t, n_s = Ht.shape
+    grid, ((sy, Ny, ry), (sx, Nx, rx)) = _direct_anchors(grid, (n_y, n_x), False)
+    V_y, V_x = grid.volume_shape((Y, X)) if volume_shape is None else volume_shape
     c_t, c_s = n_t // 2, n_s // 2
-    volume = image.new_zeros(n_z, Y + n_t, X + n_s)
+    volume = image.new_zeros(n_z, max(V_y, sy * -(-Y // Ny)) + 2 * n_t, max(V_x, sx * -(-X // Nx)) + 2 * n_s)
     for yy in range(Y):
+        qy = (yy // Ny) * sy + int(ry[yy % Ny])
         for xx in range(X):
-            volume[:, yy : yy + n_t, xx : xx + n_s] += image[yy, xx] * Ht[:, yy % n_y, xx % n_x]
-    return volume[:, c_t : c_t + Y, c_s : c_s + X]
+            qx = (xx // Nx) * sx + int(rx[xx % Nx])
+            volume[:, qy + n_t - c_t : qy + 2 * n_t - c_t, qx + n_s - c_s : qx + 2 * n_s - c_s] += image[yy, xx] * Ht[:, yy % Ny, xx % Nx]
+    return volume[:, n_t : n_t + V_y, n_s : n_s + V_x]

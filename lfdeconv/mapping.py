@@ -12,6 +12,16 @@ and an involution: transposing ``Ht`` gives back ``H`` bit for bit. It is exact 
 (any ``n_x``, ``n_y``, odd or even; ``n_s < n_x``; non-square) — it is what makes the back
 projection of SPEC §3 the exact adjoint of the forward projection of SPEC §2.
 
+On a coarser voxel grid (``s`` voxels per ``N``-pixel lenslet, ``transpose_psf(H,
+lenslet_period=(N_y, N_x))``) the same derivation gives, per axis, for pixel class ``u`` and
+back-projection tap ``j'``::
+
+    w = r(u) + j' − c',   Ht[.., u, .., j', ..] = H[.., w mod s, .., u − (⌊w/s⌋·N + o(w mod s)) + c, ..]
+
+with the anchors ``o`` (voxel → pixel) and ``r`` (pixel → voxel) of :mod:`lfdeconv.voxel_grid`.
+It is still separable and still a pure gather; ``Ht`` has ``N`` pixel classes per axis and odd
+kernels measured in voxels. For ``s = N`` it is the formula above.
+
 Even kernel sizes are padded by one zero row/column at the high end first
 (:func:`lfdeconv.psf.pad_kernel_to_odd`), so ``transpose_psf`` returns shape
 ``(n_z, n_y, n_x, n_t | 1, n_s | 1)``. The padding is virtual: the tables point at it with ``-1``
@@ -30,7 +40,8 @@ import numpy as np
 import torch
 
 from . import _gather
-from .psf import ArrayLike, PSFShape, odd_kernel_shape, psf_shape
+from .psf import ArrayLike, PSFShape, psf_shape
+from .voxel_grid import GridAxis, VoxelGrid, voxel_grid
 
 TransposeMode = Literal["exact", "prevedel"]
 _MODES = ("exact", "prevedel")
@@ -60,8 +71,11 @@ class TransposeIndex(NamedTuple):
     class_x, kernel_x : ndarray of int64, shape ``(n_x, n_s_out)``
         Source class column ``M`` and kernel column ``I`` for each output column pair ``(m', i')``.
     in_shape, out_shape : PSFShape
-        Shapes of ``H`` and ``Ht`` (``out_shape`` has odd kernel sizes in exact mode).
+        Shapes of ``H`` and ``Ht`` (``out_shape`` has odd kernel sizes in exact mode, and
+        ``N_y × N_x`` pixel classes on a coarser voxel grid).
     mode : str
+    grid : VoxelGrid
+        The lateral grid (voxels and pixels per lenslet).
     """
 
     class_y: np.ndarray
@@ -71,6 +85,7 @@ class TransposeIndex(NamedTuple):
     in_shape: PSFShape
     out_shape: PSFShape
     mode: str
+    grid: VoxelGrid | None = None
 
     def offsets(self) -> tuple[np.ndarray, np.ndarray]:
         """Flat source offsets within one C-contiguous depth of ``H``: ``(row_off, col_off)``.
@@ -104,17 +119,33 @@ class TransposeIndex(NamedTuple):
         return rows, cols
 
 
-def _exact_axis(n_class: int, n_kernel: int) -> tuple[np.ndarray, np.ndarray]:
-    """One axis of the exact mapping on the odd-padded kernel size; ``-1`` where the source is padding."""
-    n_odd = n_kernel | 1
-    c = n_odd // 2
-    out_class = np.arange(n_class)[:, None]
-    out_tap = np.arange(n_odd)[None, :]
-    src_class = (out_class + out_tap - c) % n_class
-    src_tap = np.broadcast_to(n_odd - 1 - out_tap, src_class.shape).copy()
-    src_tap[src_tap >= n_kernel] = -1  # the virtual zero padding at the high end
-    src_class = np.where(src_tap >= 0, src_class, -1)
-    return src_class.astype(np.int64), src_tap.astype(np.int64)
+def _exact_axis(axis: GridAxis, n_kernel: int) -> tuple[np.ndarray, np.ndarray]:
+    """One axis of the exact mapping: tables ``(N, k')`` of source class and source tap, ``-1`` for zeros.
+
+    Pixel class ``u`` and back-projection tap ``j'`` (voxel offset ``δ = j' − c'`` from the pixel's
+    anchor voxel ``r(u)``) read the voxel ``w = r(u) + δ`` counted from the pixel's lenslet: class
+    ``w mod s`` and kernel tap ``u − P(w) + c``, with ``P(w) = ⌊w/s⌋·N + o(w mod s)`` its anchor pixel
+    and ``c = k // 2`` (see :mod:`lfdeconv.voxel_grid`). ``c'`` is the largest ``|δ|`` any tap of
+    ``H`` reaches, so ``k' = 2c' + 1`` is odd and centred. For ``s = N`` this is SPEC §4:
+    class ``(u + j' − c) mod N``, tap ``k|1 − 1 − j'``, with the virtual high-end pad of an even
+    kernel marked ``-1``.
+    """
+    N, s, k = axis.period, axis.voxels, n_kernel
+    c = k // 2
+    o, r = axis.voxel_anchors(), axis.pixel_anchors()
+    w = np.arange(s * (-(k // N) - 2), s * ((N + c) // N + 2), dtype=np.int64)  # covers every voxel that reaches
+    anchor = (w // s) * N + o[w % s]  # P(w), strictly increasing
+    tap = np.arange(N, dtype=np.int64)[:, None] - anchor[None, :] + c  # (u, w)
+    valid = (tap >= 0) & (tap < k)
+    delta = w[None, :] - r[:, None]
+    c_out = int(np.abs(delta[valid]).max())
+    src_class = np.full((N, 2 * c_out + 1), -1, np.int64)
+    src_tap = np.full((N, 2 * c_out + 1), -1, np.int64)
+    uu, ww = np.nonzero(valid)
+    jj = delta[uu, ww] + c_out
+    src_class[uu, jj] = w[ww] % s
+    src_tap[uu, jj] = tap[uu, ww]
+    return src_class, src_tap
 
 
 def _prevedel_axis(n_class: int, n_kernel: int) -> tuple[np.ndarray, np.ndarray]:
@@ -138,20 +169,37 @@ def _prevedel_axis(n_class: int, n_kernel: int) -> tuple[np.ndarray, np.ndarray]
     return src_class, src_tap
 
 
-def transpose_index(shape: tuple[int, ...] | torch.Size, mode: TransposeMode = "exact") -> TransposeIndex:
-    """The gather index that builds ``Ht`` from a PSF of ``shape`` (two small tables, see :class:`TransposeIndex`)."""
+def transpose_index(
+    shape: tuple[int, ...] | torch.Size,
+    mode: TransposeMode = "exact",
+    *,
+    lenslet_period: tuple[int, int] | None = None,
+) -> TransposeIndex:
+    """The gather index that builds ``Ht`` from a PSF of ``shape`` (two small tables, see :class:`TransposeIndex`).
+
+    ``lenslet_period`` ``(N_y, N_x)`` is the sensor's pixels per lenslet when ``H`` has a coarser
+    voxel grid (its class axes are then ``(s_y, s_x)`` voxels per lenslet, ``s ≤ N``); ``None``
+    means ``N = s``, the one-grid model. ``Ht`` then has ``N_y × N_x`` pixel classes and kernels
+    measured in voxels (:mod:`lfdeconv.voxel_grid`).
+    """
     s = psf_shape(shape)
+    grid = voxel_grid(lenslet_period if lenslet_period is not None else (s.n_y, s.n_x), (s.n_y, s.n_x))
     if mode == "exact":
-        out = odd_kernel_shape(s)
-        cy, ky = _exact_axis(s.n_y, s.n_t)
-        cx, kx = _exact_axis(s.n_x, s.n_s)
+        cy, ky = _exact_axis(grid.y, s.n_t)
+        cx, kx = _exact_axis(grid.x, s.n_s)
+        out = PSFShape(s.n_z, grid.y.period, grid.x.period, cy.shape[1], cx.shape[1])
     elif mode == "prevedel":
+        if not grid.native:
+            raise ValueError(
+                f"mode='prevedel' reproduces calcHt.m, which knows only one voxel per pixel; this PSF has "
+                f"{s.n_y} × {s.n_x} voxels per {grid.y.period} × {grid.x.period}-pixel lenslet: use mode='exact'"
+            )
         out = s
         cy, ky = _prevedel_axis(s.n_y, s.n_t)
         cx, kx = _prevedel_axis(s.n_x, s.n_s)
     else:
         raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
-    return TransposeIndex(cy, ky, cx, kx, s, out, mode)
+    return TransposeIndex(cy, ky, cx, kx, s, out, mode, grid)
 
 
 def prevedel_dropped_mass(H: ArrayLike) -> float:
@@ -224,20 +272,29 @@ def _check_mode(mode: str, H: ArrayLike) -> None:
         warnings.warn(CompatibilityWarning(message, dropped), stacklevel=3)
 
 
-def transpose_psf_by_depth(H: ArrayLike, mode: TransposeMode = "exact") -> Iterator[tuple[int, ArrayLike]]:
+def transpose_psf_by_depth(
+    H: ArrayLike, mode: TransposeMode = "exact", *, lenslet_period: tuple[int, int] | None = None
+) -> Iterator[tuple[int, ArrayLike]]:
     """Yield ``(z, Ht[z])`` one depth at a time, reading only ``H[z]`` for each.
 
     With a memory-mapped ``H`` (``np.load(..., mmap_mode="r")``, ``tifffile.memmap``) this streams
     a PSF larger than memory: peak memory is one input and one output depth. Each ``Ht[z]`` has
-    shape ``(n_y, n_x, n_t | 1, n_s | 1)`` in exact mode.
+    shape ``(n_y, n_x, n_t | 1, n_s | 1)`` in exact mode (``(N_y, N_x, n_t', n_s')`` with
+    ``lenslet_period``, as in :func:`transpose_psf`).
     """
-    index = transpose_index(H.shape, mode)  # errors now, not at the first next()
+    index = transpose_index(H.shape, mode, lenslet_period=lenslet_period)  # errors now, not at the first next()
     _check_mode(mode, H)
     offsets = index.offsets()
     return ((z, _transpose_depth(H[z], index, offsets, None)) for z in range(index.in_shape.n_z))
 
 
-def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | None = None) -> ArrayLike:
+def transpose_psf(
+    H: ArrayLike,
+    mode: TransposeMode = "exact",
+    out: ArrayLike | None = None,
+    *,
+    lenslet_period: tuple[int, int] | None = None,
+) -> ArrayLike:
     """The transposed PSF ``Ht`` of SPEC §3–4, built by the separable gather index.
 
     Parameters
@@ -253,6 +310,12 @@ def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | 
     out : same kind as ``H``, optional
         Preallocated result (for example a ``np.memmap`` on disk), written depth by depth. It must
         have ``H``'s dtype (and, for tensors, device): the transpose never converts values.
+    lenslet_period : (N_y, N_x), optional
+        Pixels per lenslet when ``H`` is on a coarser voxel grid: ``H`` is then
+        ``(n_z, s_y, s_x, n_t, n_s)`` with ``s ≤ N`` voxels per lenslet and ``Ht`` is
+        ``(n_z, N_y, N_x, n_t', n_s')``: one back-projection kernel per pixel class, in voxels,
+        odd and centred on the pixel's anchor voxel (:mod:`lfdeconv.voxel_grid`). ``None`` (or
+        ``N = s``) is the one-grid model, bit for bit.
 
     Returns
     -------
@@ -268,7 +331,7 @@ def transpose_psf(H: ArrayLike, mode: TransposeMode = "exact", out: ArrayLike | 
     """
     if not isinstance(H, (torch.Tensor, np.ndarray)):
         raise TypeError(f"H must be a torch.Tensor or numpy.ndarray, got {type(H).__name__}")
-    index = transpose_index(H.shape, mode)
+    index = transpose_index(H.shape, mode, lenslet_period=lenslet_period)
     _check_mode(mode, H)
     o = index.out_shape
     if out is None:

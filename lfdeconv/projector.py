@@ -10,6 +10,7 @@ from torch import nn
 from . import functional as fn
 from .mapping import TransposeMode, transpose_psf
 from .psf import PSFShape, validate_psf
+from .voxel_grid import VoxelGrid, voxel_grid
 
 Background = Union[None, float, torch.Tensor, np.ndarray]
 Gain = Union[None, float, torch.Tensor, np.ndarray]
@@ -36,6 +37,11 @@ class LightFieldProjector(nn.Module):
     transpose_mode : {"exact", "prevedel"}
         How the back projector's ``Ht`` is built (:func:`lfdeconv.transpose_psf`). Only ``"exact"``
         gives the true adjoint.
+    lenslet_period : (N_y, N_x), optional
+        Pixels per lenslet when ``H`` is on a coarser voxel grid: ``H``'s class axes are then the
+        ``s_y × s_x`` voxels per lenslet (``1 ≤ s ≤ N``). ``None``: one voxel per pixel, ``N = s``
+        (today's model bit for bit). Polyphase channels are ``n_z·s_y·s_x`` voxel-side and
+        ``N_y·N_x`` pixel-side per tap.
 
     Operators
     ---------
@@ -56,7 +62,9 @@ class LightFieldProjector(nn.Module):
     Shapes
     ------
     volume ``(n_z, Y, X)`` or ``(B, n_z, Y, X)`` ↔ image ``(Y, X)`` or ``(B, Y, X)``, any ``Y``, ``X``.
-    Voxel ``(y, x)`` sits over pixel ``(y, x)``; the lenslet lattice starts at index 0.
+    Voxel ``(y, x)`` sits over pixel ``(y, x)``; the lenslet lattice starts at index 0. With
+    ``lenslet_period`` the volume is on a coarser grid of ``H``'s ``s_y × s_x`` voxels per lenslet;
+    its lateral shape follows from the image (:meth:`volume_shape`, :mod:`lfdeconv.voxel_grid`).
 
     Device and dtype follow the module (``.to()``); inputs must match the module's dtype. A move
     is all or nothing: if any tensor cannot be converted (a complex dtype, a float32 conversion
@@ -75,9 +83,17 @@ class LightFieldProjector(nn.Module):
         gain: Gain = None,
         *,
         transpose_mode: TransposeMode = "exact",
+        lenslet_period: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
         self.shape: PSFShape = validate_psf(H)
+        self.grid: VoxelGrid = voxel_grid(
+            (self.shape.n_y, self.shape.n_x) if lenslet_period is None else tuple(lenslet_period),
+            (self.shape.n_y, self.shape.n_x),
+        )
+        if transpose_mode == "prevedel" and not self.grid.native:
+            raise ValueError("transpose_mode='prevedel' exists only for one voxel per pixel; use 'exact' on a coarser voxel grid")
+        self._image_shapes: dict[tuple[int, int], tuple[int, int]] = {}
         H_t = torch.as_tensor(H)
         self.psf_requires_grad = isinstance(H, nn.Parameter) or bool(H_t.requires_grad)
         if isinstance(H, nn.Parameter):
@@ -87,12 +103,12 @@ class LightFieldProjector(nn.Module):
             # it from its graph (and from the caller's leaf), so no gradient would reach it.
             self.register_buffer("H", H_t)
         self.transpose_mode = transpose_mode
-        Ht = transpose_psf(H_t.detach(), mode=transpose_mode)
+        Ht = transpose_psf(H_t.detach(), mode=transpose_mode, lenslet_period=self.grid.period)
         self.kernel_t: tuple[int, int] = (int(Ht.shape[3]), int(Ht.shape[4]))
         if not self.psf_requires_grad:
             # Cached polyphase weights (derived from H; not saved in the state dict).
-            self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True), persistent=False)
-            self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False), persistent=False)
+            self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True, grid=self.grid), persistent=False)
+            self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid), persistent=False)
         del Ht
         self.flushed_subnormals = self._flush_subnormal_weights()
         self.set_background(background)
@@ -108,9 +124,9 @@ class LightFieldProjector(nn.Module):
         if not self.psf_requires_grad and prefix + "H" in state_dict:
             validate_psf(self.H)
             with torch.no_grad():
-                Ht = transpose_psf(self.H, mode=self.transpose_mode)
-                self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True)
-                self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False)
+                Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)
+                self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid)
+                self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
             self.flushed_subnormals = self._flush_subnormal_weights()
 
     def _flush_subnormal_weights(self) -> int:
@@ -175,7 +191,33 @@ class LightFieldProjector(nn.Module):
 
     @property
     def period(self) -> tuple[int, int]:
-        return self.shape.period
+        """Pixels per lenslet ``(N_y, N_x)`` (equal to ``H``'s classes on one grid)."""
+        return self.grid.period
+
+    @property
+    def voxels_per_lenslet(self) -> tuple[int, int]:
+        """Voxels per lenslet ``(s_y, s_x)``: ``H``'s class axes."""
+        return self.grid.voxels
+
+    def volume_shape(self, image_shape: tuple[int, ...] | torch.Size) -> tuple[int, int, int]:
+        """The volume ``(n_z, V_y, V_x)`` for an image ``(..., Y, X)`` (:mod:`lfdeconv.voxel_grid`)."""
+        return (self.n_z,) + self.grid.volume_shape(tuple(int(n) for n in image_shape[-2:]))
+
+    def image_shape(self, volume_shape: tuple[int, ...] | torch.Size) -> tuple[int, int]:
+        """The image ``(Y, X)`` that :meth:`project` makes of a volume ``(..., V_y, V_x)``.
+
+        On one grid, the volume's shape. On a coarser grid several image sizes share one volume
+        size, so: the shape of an image background or gain that fits, else of the last image
+        back projected to this volume shape, else the smallest image (``VoxelGrid.image_shape``).
+        Pass ``image_shape=`` to :meth:`project` to choose.
+        """
+        lateral = tuple(int(n) for n in volume_shape[-2:])
+        if self.grid.native:
+            return lateral
+        for t in (self.background, self.gain):
+            if t is not None and t.ndim == 2 and self.grid.volume_shape(tuple(t.shape)) == lateral:
+                return tuple(int(n) for n in t.shape)
+        return self._image_shapes.get(lateral, self.grid.image_shape(lateral))
 
     @property
     def dtype(self) -> torch.dtype:
@@ -260,7 +302,7 @@ class LightFieldProjector(nn.Module):
 
     def transposed_psf(self) -> torch.Tensor:
         """``Ht`` of this projector's PSF (computed on demand; see :func:`lfdeconv.transpose_psf`)."""
-        return transpose_psf(self.H.detach(), mode=self.transpose_mode)
+        return transpose_psf(self.H.detach(), mode=self.transpose_mode, lenslet_period=self.grid.period)
 
     # -- checks --------------------------------------------------------------------------------
     def _check(self, x: torch.Tensor, kind: str) -> tuple[torch.Tensor, bool]:
@@ -293,13 +335,13 @@ class LightFieldProjector(nn.Module):
     def _forward_weight(self) -> torch.Tensor:
         if not self.psf_requires_grad:
             return self.weight_forward
-        return fn.polyphase_weight(self.H, depth_in_input=True)
+        return fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid)
 
     def _back_weight(self) -> torch.Tensor:
         if not self.psf_requires_grad:
             return self.weight_back
-        Ht = transpose_psf(self.H, mode=self.transpose_mode)  # torch path: differentiable
-        return fn.polyphase_weight(Ht, depth_in_input=False)
+        Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)  # torch path: differentiable
+        return fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
 
     def _adjoint_pair(self) -> fn.PolyphasePair | None:
         """The cached weights as one autograd pair, or None where autograd must differentiate the kernels.
@@ -309,32 +351,55 @@ class LightFieldProjector(nn.Module):
         """
         if self.psf_requires_grad or self.transpose_mode != "exact":
             return None
-        return fn.PolyphasePair(self.weight_forward, self.weight_back, self.period, self.shape.kernel, self.kernel_t)
+        return fn.PolyphasePair(
+            self.weight_forward, self.weight_back, self.grid.voxels, self.shape.kernel, self.kernel_t, None if self.grid.native else self.grid
+        )
 
     # -- operators -----------------------------------------------------------------------------
-    def project(self, volume: torch.Tensor) -> torch.Tensor:
-        """``H g`` (the PSF alone, no gain): volume ``([B,] n_z, Y, X)`` → image ``([B,] Y, X)``."""
+    def project(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
+        """``H g`` (the PSF alone, no gain): volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``.
+
+        ``image_shape`` defaults to :meth:`image_shape` (the volume's own shape on one grid).
+        """
         v, batched = self._check(volume, "volume")
+        shape = self._resolve_image_shape(v, image_shape)
         pair = self._adjoint_pair()
         if pair is not None:
-            out = fn.project_adjoint_pair(v, pair)
+            out = fn.project_adjoint_pair(v, pair, shape)
         else:
-            out = fn.forward_project(v, self._forward_weight(), self.period, self.shape.kernel)
+            out = fn.forward_project(
+                v, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid, image_shape=shape
+            )
         return out if batched else out[0]
+
+    def _resolve_image_shape(self, v: torch.Tensor, image_shape: tuple[int, int] | None) -> tuple[int, int]:
+        if image_shape is None:
+            return self.image_shape(v.shape)
+        shape = tuple(int(n) for n in image_shape[-2:])
+        if self.grid.volume_shape(shape) != tuple(v.shape[-2:]):
+            raise ValueError(
+                f"an image of {shape} has a volume of {self.grid.volume_shape(shape)} voxels on this grid "
+                f"({self.grid.voxels} voxels per {self.grid.period}-pixel lenslet), not {tuple(v.shape[-2:])}; "
+                "make the volume with projector.volume_shape(image.shape)"
+            )
+        return shape
 
     def backproject(self, image: torch.Tensor) -> torch.Tensor:
         """``Hᵀ f`` with ``Ht`` (SPEC §3), no gain: image ``([B,] Y, X)`` → volume ``([B,] n_z, Y, X)``."""
         f, batched = self._check(image, "image")
+        lateral = self.grid.volume_shape(tuple(f.shape[-2:]))
+        if not self.grid.native:
+            self._image_shapes[lateral] = tuple(int(n) for n in f.shape[-2:])
         pair = self._adjoint_pair()
         if pair is not None:
-            out = fn.backproject_adjoint_pair(f, pair)
+            out = fn.backproject_adjoint_pair(f, pair, lateral)
         else:
-            out = fn.back_project(f, self._back_weight(), self.period, self.kernel_t)
+            out = fn.back_project(f, self._back_weight(), self.grid.period, self.kernel_t, grid=self.grid, volume_shape=lateral)
         return out if batched else out[0]
 
-    def A(self, volume: torch.Tensor) -> torch.Tensor:
-        """The linear part of the model, ``gain · (H g)``: volume ``([B,] n_z, Y, X)`` → image ``([B,] Y, X)``."""
-        out = self.project(volume)
+    def A(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
+        """The linear part of the model, ``gain · (H g)``: volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``."""
+        out = self.project(volume, image_shape)
         if self.gain is not None:
             self.check_image_shape(out.shape)
             out = out * self.gain
@@ -348,16 +413,16 @@ class LightFieldProjector(nn.Module):
             image = image * self.gain
         return self.backproject(image)
 
-    def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        """The model ``gain · (H g) + b``: volume ``([B,] n_z, Y, X)`` → expected image ``([B,] Y, X)``."""
-        out = self.A(volume)
+    def forward(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
+        """The model ``gain · (H g) + b``: volume ``([B,] n_z, V_y, V_x)`` → expected image ``([B,] Y, X)``."""
+        out = self.A(volume, image_shape)
         self.check_image_shape(out.shape)
         if self.background is not None:
             out = out + self.background
         return out
 
     def sensitivity(self, shape: tuple[int, int]) -> torch.Tensor:
-        """``A_adjoint(1) = Hᵀ gain`` for an image of ``shape`` ``(Y, X)``: how much each voxel is seen, ``(n_z, Y, X)``."""
+        """``A_adjoint(1) = Hᵀ gain`` for an image of ``shape`` ``(Y, X)``: how much each voxel is seen, ``(n_z, V_y, V_x)``."""
         ones = torch.ones(tuple(shape), dtype=self.dtype, device=self.device)
         return self.A_adjoint(ones)
 
@@ -373,7 +438,9 @@ class LightFieldProjector(nn.Module):
     def extra_repr(self) -> str:
         s = self.shape
         return (
-            f"n_z={s.n_z}, period=({s.n_y}, {s.n_x}), kernel=({s.n_t}, {s.n_s}), "
+            f"n_z={s.n_z}, period={self.grid.period}, "
+            + ("" if self.grid.native else f"voxels_per_lenslet={self.grid.voxels}, ")
+            + f"kernel=({s.n_t}, {s.n_s}), "
             f"background={'none' if self.background is None else tuple(self.background.shape) or 'scalar'}, "
             f"gain={'none' if self.gain is None else tuple(self.gain.shape) or 'scalar'}"
         )

@@ -319,9 +319,9 @@ class GradientReconstruction(nn.Module):
             self._data_norm = 0.5 * (f.to(torch.float64) ** 2).flatten(1).sum(1)
 
     def _volume_shape(self) -> tuple[int, ...]:
-        n_z = self.projector.n_z
-        B, Y, X = self.data.shape
-        return (B, n_z, Y, X) if self.batched else (n_z, Y, X)
+        B = self.data.shape[0]
+        volume_shape = self.projector.volume_shape(self.data.shape)
+        return (B,) + volume_shape if self.batched else volume_shape
 
     def _initial_latent(self, init: float | torch.Tensor | np.ndarray | None) -> torch.Tensor:
         shape = self._volume_shape()

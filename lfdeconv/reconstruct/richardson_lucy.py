@@ -315,7 +315,7 @@ class RichardsonLucy(nn.Module):
 
     def _expected(self, volume: torch.Tensor, data: _ScaledData) -> torch.Tensor:
         """``H g + b`` in the scaled units, ``(B, Y, X)``."""
-        mu = self.projector.A(volume)
+        mu = self.projector.A(volume, tuple(data.f_n.shape[-2:]))
         return mu if data.b_n is None else mu + data.b_n
 
     def _nll(self, mu: torch.Tensor, data: _ScaledData) -> float:
@@ -364,14 +364,15 @@ class RichardsonLucy(nn.Module):
         return ""
 
     def _initial_volume(self, init: torch.Tensor | None, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
-        """The start ``(B, n_z, Y, X)`` in scaled units: ``init`` if given, else the mean flux (:mod:`.start`); 0 where unseen."""
+        """The start ``(B, n_z, V_y, V_x)`` in scaled units: ``init`` if given, else the mean flux (:mod:`.start`); 0 where unseen."""
         P = self.projector
         f_n, b_n, scale, batched = data.f_n, data.b_n, data.scale, data.batched
-        B, Y, X = f_n.shape
-        n_z, seen = P.n_z, sens.seen
+        B = f_n.shape[0]
+        seen = sens.seen
         if init is not None:
             init = torch.as_tensor(init, dtype=P.dtype, device=P.device)
-            expected_shape = (B, n_z, Y, X) if batched else (n_z, Y, X)
+            volume_shape = P.volume_shape(f_n.shape)
+            expected_shape = (B,) + volume_shape if batched else volume_shape
             if tuple(init.shape) != expected_shape:
                 raise ValueError(f"init has shape {tuple(init.shape)}; expected {expected_shape}")
             if not bool(torch.isfinite(init).all()) or bool((init < 0).any()):
