@@ -195,7 +195,7 @@ def demo_figure(
                      fontsize=9)
         ax.set_xlabel("x offset (pixels)")
         ax.set_ylabel("y offset (pixels)")
-        fig.colorbar(im, ax=ax, label=f"Hᵀ ({psf_unit})", shrink=0.8)
+        fig.colorbar(im, ax=ax, label=f"Hᵀ ({psf_unit})", shrink=0.8, format="%.2g")  # no offset text
     summed = class_sum(H, z)
     ax = fig.add_subplot(grid[2, 2])
     im = ax.imshow(summed, cmap="viridis", extent=_kernel_extent(*summed.shape))
@@ -203,7 +203,7 @@ def demo_figure(
                  f"z = {depths[z]:+.1f} µm", fontsize=9)
     ax.set_xlabel("x offset (pixels)")
     ax.set_ylabel("y offset (pixels)")
-    fig.colorbar(im, ax=ax, label=f"sum of H ({psf_unit})", shrink=0.8)
+    fig.colorbar(im, ax=ax, label=f"sum of H ({psf_unit})", shrink=0.8, format="%.2g")
     ax = fig.add_subplot(grid[0:2, 3])
     order = np.argsort(depths)
     if truth is not None:
