@@ -59,8 +59,8 @@ def _folder_files(path: Path) -> list[Path]:
 
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith("."))
     if not files:
-        raise FormatError(f"{path}: a folder without TIFF images (*.tif, *.tiff); give a folder of frames, a TIFF "
-                          "file or a Zarr array")
+        raise FormatError(f"{path} is a folder without TIFF images (*.tif, *.tiff) and not a Zarr array; give a "
+                          "folder of frames, a TIFF file or a Zarr array")
     return files
 
 

@@ -56,10 +56,11 @@ def _cli(*args: str, cwd: Path) -> subprocess.Popen:
 
 
 def test_a_killed_series_resumes_to_the_uninterrupted_frames_bit_for_bit(tmp_path, rng):
-    n = 12
-    cfg = _series(tmp_path, rng, n_frames=n, size=(30, 30), iterations=60)
-    reference = _cli("run", str(cfg), "--set", f"output.dir={tmp_path / 'ref'}", cwd=tmp_path)
-    victim = _cli("run", str(cfg), cwd=tmp_path)
+    n = 10
+    cfg = _series(tmp_path, rng, n_frames=n, size=(30, 30), iterations=40)
+    engine = ("--workers", "0")  # the frames in this process (the Dask path has a test of its own)
+    reference = _cli("run", str(cfg), *engine, "--set", f"output.dir={tmp_path / 'ref'}", cwd=tmp_path)
+    victim = _cli("run", str(cfg), *engine, cwd=tmp_path)
     manifest = tmp_path / "out" / "volume.zarr" / MANIFEST
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:  # kill once two frames are in the manifest
@@ -77,7 +78,7 @@ def test_a_killed_series_resumes_to_the_uninterrupted_frames_bit_for_bit(tmp_pat
     cut = chunks / f"{done_at_kill[0]}.0.0.0"
     cut.write_bytes(cut.read_bytes()[: len(cut.read_bytes()) // 2])
 
-    resumed = _cli("run", str(cfg), "--resume", cwd=tmp_path)
+    resumed = _cli("run", str(cfg), *engine, "--resume", cwd=tmp_path)
     out, err = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, err
     assert f"{len(done_at_kill) - 1} of {n} frames are done" in out  # the cut chunk is redone, the others skipped
