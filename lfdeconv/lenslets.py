@@ -646,7 +646,19 @@ class Rectification:
 
     @property
     def output_shape(self) -> tuple[int, int]:
+        """``(K_y·n_y, K_x·n_x)`` rectified pixels."""
         return (self.n_periods[0] * self.period[0], self.n_periods[1] * self.period[1])
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, YAML-safe dict (for a run's provenance)."""
+        return {
+            "period": list(self.period),
+            "n_periods": list(self.n_periods),
+            "first_lenslet": list(self.first_lenslet),
+            "output_shape": list(self.output_shape),
+            "matrix": [list(row) for row in self.matrix],
+            "offset": list(self.offset),
+        }
 
 
 def _period(grid: str, n: int) -> tuple[int, int]:

@@ -196,6 +196,8 @@ def test_rectify_of_a_rectified_frame_is_the_identity(rng, grid, n):
     frame = rng.random((4 * n_y, 5 * n))
     plan = plan_rectification(frame.shape, lat, n)
     assert plan.n_periods == (4, 5) and plan.first_lenslet == (0, 0)
+    assert plan.to_dict()["output_shape"] == list(frame.shape)
+    assert np.allclose(plan.matrix, np.eye(2)) and np.allclose(plan.offset, 0.0)
     for order in (0, 1, 3, 5):
         out = rectify(frame, lat, n, order=order)
         assert out.shape == frame.shape
