@@ -78,7 +78,7 @@ _WINDOW = 0.95      # centroid window radius / inradius of the lattice cell
 _WINDOW_FLAT = 0.5  # the window is 1 out to this fraction of its radius, then falls as cos²
 _PROBE_PX = 0.25    # window step that measures the centroid's pull
 _PULL_REGION_LENSLETS = 30  # the pull is measured on the central 30 × 30 lenslets
-_USABLE = 0.6 # lenslets dimmer than this (relative to the vignetting envelope) are rejected
+_USABLE = 0.8       # lenslets dimmer than this (relative to the vignetting envelope) are rejected
 ArrayLike = Union[np.ndarray, float, None]
 
 
@@ -471,7 +471,8 @@ def _envelope_image(coef: np.ndarray, shape: tuple[int, int], degree: int = 4) -
 def _fit_envelope(centres: np.ndarray, sums: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Coefficients of a degree-4 polynomial (:func:`_poly_terms`) through the lit lenslets' intensities.
 
-    Lenslets under 60 % of the fitted surface (dead, clipped) are left out, iteratively.
+    Lenslets under :data:`_USABLE` of the fitted surface (dead, or clipped by a field stop) are
+    left out, iteratively, so that they neither bend the surface nor enter the lattice fit.
     """
     lit = sums > 0.2 * np.percentile(sums, 90)
     a = _poly_terms(centres, shape)
@@ -483,7 +484,7 @@ def _fit_envelope(centres: np.ndarray, sums: np.ndarray, shape: tuple[int, int])
             break
         coef = scipy.linalg.lstsq(a[lit], sums[lit])[0]
         model = a @ coef
-        new = sums > 0.6 * model
+        new = sums > _USABLE * model
         if np.array_equal(new, lit):
             break
         lit = new

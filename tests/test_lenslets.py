@@ -67,7 +67,8 @@ def test_find_lattice_inside_a_circular_field_stop(rng, grid):
     fit = find_lattice(white, grid)
     centres = truth.centers(shape)
     lit = np.hypot(*(centres - 255.5).T) < 0.35 * 512 - 8
-    assert np.sqrt(np.mean(fit.distance_to(truth, shape)[lit] ** 2)) <= 0.05
+    # 0.014 px measured; 0.034 while lenslets clipped by the stop still bent the envelope
+    assert np.sqrt(np.mean(fit.distance_to(truth, shape)[lit] ** 2)) <= 0.025
     assert abs(fit.angle_deg - truth.angle_deg) <= 0.01
     assert fit.n_rejected > (~lit).sum() * 0.8  # the dark lenslets are not fitted
 
