@@ -396,3 +396,39 @@ def test_clamp_reports_its_energy(small):
     clamped = simulate_psf(small, [0.0, 5.0], kernel_shape=(31, 31), clamp_relative=1e-2)
     assert torch.all(clamped.clamped_energy > 0)
     assert torch.allclose(clamped.collected_fraction + clamped.clamped_energy, plain.collected_fraction, rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- coarser voxel grids
+def test_coarse_grid_kernels_are_the_native_kernels_at_the_voxel_centres(small):
+    # 9-pixel lenslets, 3 voxels per lenslet: voxel m is centred on pixel 3m + 1 exactly, so its
+    # kernel must be the one-grid kernel of that pixel's class.
+    optics = small.replace(pixel_um=45.5 / 9)
+    native = simulate_psf(optics, [0.0, -3.0], kernel_shape=(21, 21))
+    coarse = simulate_psf(optics, [0.0, -3.0], kernel_shape=(21, 21), voxels_per_lenslet=3)
+    assert coarse.H.shape == (2, 3, 3, 21, 21) and coarse.voxels_per_lenslet == (3, 3)
+    assert torch.allclose(coarse.H, native.H[:, 1::3, 1::3], rtol=0, atol=1e-12 * float(native.H.max()))
+    assert coarse.computed_classes == 3  # (0, 0), (0, 1), (1, 1); the rest by mirrors and transposition
+    assert coarse.voxel_um == pytest.approx((45.5 / 20 / 3,) * 2)  # lenslet pitch in the sample / s
+
+
+def test_voxel_centred_on_a_pixel_edge_is_imaged_there(small):
+    # 8-pixel lenslets, 4 voxels: voxel m is centred at 2m + 0.5 (a pixel edge), anchored at 2m + 1.
+    # The mirror about the lenslet axis (3.5) maps voxel 0 onto voxel 3 with their anchors one pixel
+    # apart, so K3[j] = flip(K0)[j + 1]; a wrong sub-pixel offset breaks this by a whole pattern.
+    optics = small.replace(pixel_um=45.5 / 8)
+    direct = simulate_psf(optics, [0.0, -3.0], kernel_shape=(21, 21), voxels_per_lenslet=4, use_symmetry=False)
+    H = direct.H
+    k0, k3 = H[:, :, 0].flip(-1), H[:, :, 3]
+    assert float((k0[..., 1:] - k3[..., :-1]).abs().max()) < 2e-3 * float(H.max())  # window edges only
+    assert float((k0 - k3).abs().max()) > 0.1 * float(H.max())
+    fast = simulate_psf(optics, [0.0, -3.0], kernel_shape=(21, 21), voxels_per_lenslet=4)
+    assert fast.computed_classes < 16  # the edge-centred classes are not mirrored, the others are
+    assert torch.allclose(fast.H, H, rtol=0, atol=1e-11 * float(H.max()))
+
+
+def test_s_equal_to_the_period_is_the_one_grid_psf_bit_for_bit(small):
+    a = simulate_psf(small, [0.0, 3.0], kernel_shape=(21, 21))
+    b = simulate_psf(small, [0.0, 3.0], kernel_shape=(21, 21), voxels_per_lenslet=7)
+    assert torch.equal(a.H, b.H) and b.voxel_grid.native
+    with pytest.raises(ValueError, match="outside 1"):
+        simulate_psf(small, [0.0], kernel_shape=(21, 21), voxels_per_lenslet=8)

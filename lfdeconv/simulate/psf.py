@@ -42,7 +42,8 @@ from .microlens import (
 )
 from .params import OpticsParams, load_optics
 from .propagate import pixel_intensity, propagate, transfer_function
-from .symmetry import ClassOp, apply_to_kernel, class_orbits, symmetry_group
+from ..voxel_grid import VoxelGrid, hex_voxels, voxel_grid
+from .symmetry import ClassOp, apply_to_kernel, class_orbits, symmetry_group, voxel_class_orbits
 
 Scalar = Union[float, torch.Tensor]
 
@@ -95,6 +96,19 @@ class SimulatedPSF:
     grid: str
     computed_classes: int
     optics: OpticsParams = field(repr=False)
+    voxels_per_lenslet: tuple[int, int] | None = None
+
+    @property
+    def voxel_grid(self) -> VoxelGrid:
+        """The lateral grid: ``voxels_per_lenslet`` voxels per ``period``-pixel lenslet."""
+        return voxel_grid(self.period, self.voxels_per_lenslet)
+
+    @property
+    def voxel_um(self) -> tuple[float, float]:
+        """Lateral voxel size ``(dy, dx)`` in the sample, µm: the lenslet pitch in the sample over ``s``."""
+        per_pixel = self.optics.voxel_pitch_um
+        g = self.voxel_grid
+        return (per_pixel[0] * g.y.voxel_size_px, per_pixel[1] * g.x.voxel_size_px)
 
     @property
     def lenslet_axis_px(self) -> tuple[float, float]:
@@ -111,7 +125,8 @@ class SimulatedPSF:
         theory = self.collected_fraction_theory
         lines = [
             f"H {tuple(self.H.shape)} ({self.grid} grid, period {self.period}, oversampling {self.oversampling}, "
-            f"{self.computed_classes} of {self.period[0] * self.period[1]} classes computed)",
+            f"{self.computed_classes} of {self.H.shape[1] * self.H.shape[2]} classes computed"
+            + ("" if self.voxel_grid.native else f", {self.voxel_grid.voxels} voxels per lenslet") + ")",
             f"collected fraction: theory {theory:.5f}, patterns {float(self.collected_fraction.min()):.5f}"
             f"–{float(self.collected_fraction.max()):.5f}",
             f"largest loss per voxel / theory: cropping {float(self.cropped_energy.max()) / theory:.2e}, "
@@ -243,8 +258,13 @@ def _class_patterns(
     device: torch.device | str | None,
     transfer_cache: dict,
     max_chunk_elements: int,
+    offset_px: tuple[float, float] = (0.0, 0.0),
 ) -> torch.Tensor:
     """Sensor patterns of one depth for the given classes on a ``(2W_t+1) × (2W_s+1)`` pixel window.
+
+    ``classes`` are the pixels the kernels are centred on; the point source sits ``offset_px``
+    (rows, columns; |·| ≤ ½) from that pixel's centre (0 on one grid; a coarser voxel's centre
+    otherwise).
 
     Returns
     -------
@@ -259,7 +279,7 @@ def _class_patterns(
     x_rel = ((i_x + 0.5) / q - w_s - 0.5) * dx
     z = torch.as_tensor([depth_um], dtype=dtype, device=device) + physics.defocus_offset_um
     nip = native_image_field(
-        y_rel, x_rel, z, na=physics.na, magnification=physics.magnification,
+        y_rel - offset_px[0] * dy, x_rel - offset_px[1] * dx, z, na=physics.na, magnification=physics.magnification,
         wavelength_um=physics.wavelength_um, immersion_index=physics.immersion_index,
         apodization=optics.apodization)[0]
     key = (n_y_s, n_x_s)
@@ -395,6 +415,7 @@ def simulate_psf(
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
     max_chunk_elements: int = 1 << 22,
+    voxels_per_lenslet: int | tuple[int, int] | None = None,
 ) -> SimulatedPSF:
     """Simulate the wave-optics light-field PSF ``H`` for the requested depths.
 
@@ -417,6 +438,11 @@ def simulate_psf(
     dtype : real dtype of the computation and of ``H`` (``float64`` or ``float32``).
     device : torch device.
     max_chunk_elements : bound on complex samples held per FFT batch (memory).
+    voxels_per_lenslet : ``s`` (or ``(s_y, s_x)``) voxels per lenslet and axis, ``1 ≤ s ≤ N``;
+        ``None`` is one voxel per pixel. ``H`` then has ``s_y × s_x`` voxel classes, each imaging a
+        point at its voxel's centre with the kernel centred on the anchor pixel
+        (:mod:`lfdeconv.voxel_grid`); only those classes are computed (fewer still by symmetry).
+        On a hexagonal cell one number gives square voxels (:func:`lfdeconv.voxel_grid.hex_voxels`).
 
     Returns
     -------
@@ -454,12 +480,21 @@ def simulate_psf(
     period = optics.period
     centre = optics.lenslet_centre_px
     dy, dx = optics.pixel_size_um
+    if voxels_per_lenslet is not None and optics.grid == "hex" and not isinstance(voxels_per_lenslet, (tuple, list)):
+        voxels_per_lenslet = hex_voxels(period, int(voxels_per_lenslet))
+    grid = voxel_grid(period, voxels_per_lenslet)
     if use_symmetry and not physics.has_pitch_override:
         group = symmetry_group(period, optics.grid, square_pixels=math.isclose(dy, dx, rel_tol=1e-12))
     else:
         group = [ClassOp()]
-    orbits = class_orbits(period, optics.lenslet_axis_px, group)
+    if grid.native:
+        orbits = class_orbits(period, optics.lenslet_axis_px, group)
+    else:
+        orbits = voxel_class_orbits(period, grid.voxels, group)
+        centre = (grid.y.voxels // 2, grid.x.voxels // 2)  # the voxel class nearest the lenslet axis
     reps = list(orbits)
+    anchors = (grid.y.voxel_anchors(), grid.x.voxel_anchors())
+    offsets = tuple([(m + 0.5) * a.period / a.voxels - 0.5 - int(o[m]) for m in range(a.voxels)] for a, o in zip(grid, anchors))
     guard = (math.ceil(_guard_um(nominal) / dy) + 1, math.ceil(_guard_um(nominal) / dx) + 1)
     transfer_cache: dict = {}
     theory = collected_fraction(physics.na, physics.immersion_index)
@@ -471,13 +506,26 @@ def simulate_psf(
     def compute(z: float, classes: Sequence[tuple[int, int]], box: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Patterns cropped to ``box`` (half-sizes) and the power on the whole window, per class."""
         half_window = (_window_half(box[0] + guard[0], q), _window_half(box[1] + guard[1], q))
-        patterns = _class_patterns(physics, optics, z, classes, half_window, q, dtype, device,
-                                   transfer_cache, max_chunk_elements)
+        if grid.native:
+            patterns = _class_patterns(physics, optics, z, classes, half_window, q, dtype, device,
+                                       transfer_cache, max_chunk_elements)
+        else:  # one NIP field per sub-pixel offset of the voxel centres from their anchor pixels
+            groups: dict[tuple[float, float], list[int]] = {}
+            for i, (a, b) in enumerate(classes):
+                groups.setdefault((offsets[0][a], offsets[1][b]), []).append(i)
+            parts: list[torch.Tensor | None] = [None] * len(classes)
+            for offset, members in groups.items():
+                pixels = [(int(anchors[0][classes[i][0]]), int(anchors[1][classes[i][1]])) for i in members]
+                out = _class_patterns(physics, optics, z, pixels, half_window, q, dtype, device,
+                                      transfer_cache, max_chunk_elements, offset_px=offset)
+                for i, pattern in zip(members, out):
+                    parts[i] = pattern
+            patterns = torch.stack(parts, 0)  # type: ignore[arg-type]
         return _centre_crop(patterns, box), patterns.sum(dim=(-2, -1))
 
     def per_class(values: torch.Tensor) -> torch.Tensor:
-        """Spread one value per representative to ``(n_y, n_x)``."""
-        return _assemble(values[:, None, None], orbits, period)[..., 0, 0]
+        """Spread one value per representative to ``(s_y, s_x)`` (``(n_y, n_x)`` on one grid)."""
+        return _assemble(values[:, None, None], orbits, grid.voxels)[..., 0, 0]
 
     # The lenslet-centre class and the cell-corner class bound how far the patterns reach.
     probe_classes = [centre, (0, 0)] if centre != (0, 0) else [centre]
@@ -516,7 +564,7 @@ def simulate_psf(
                 support = (max(support), max(support))
             rep_patterns = _centre_crop(rep_patterns, support)
         window_sums.append(per_class(rep_window))
-        kernel = _assemble(rep_patterns, orbits, period)
+        kernel = _assemble(rep_patterns, orbits, grid.voxels)
         if clamp_relative is not None:
             keep = kernel.detach() >= clamp_relative * kernel.detach().amax()
             clamped_kernel = kernel * keep
@@ -551,6 +599,7 @@ def simulate_psf(
         grid=optics.grid,
         computed_classes=len(reps),
         optics=optics,
+        voxels_per_lenslet=grid.voxels,
     )
 
 

@@ -99,3 +99,54 @@ def class_orbits(period: tuple[int, int], centre: tuple[float, float],
                     members.append((image, op))
             orbits[(a, b)] = members
     return orbits
+
+
+def voxel_class_orbits(period: tuple[int, int], voxels: tuple[int, int],
+                       group: list[ClassOp]) -> dict[tuple[int, int], list[tuple[tuple[int, int], ClassOp]]]:
+    """:func:`class_orbits` for a grid of ``voxels = (s_y, s_x)`` voxels per ``period``-pixel lenslet.
+
+    Voxel class ``m`` is centred at ``(m + ½)·N/s − ½`` pixels and its kernel on the anchor pixel
+    ``o(m) = ⌊(2m + 1)·N/(2s)⌋`` (:mod:`lfdeconv.voxel_grid`). The mirror about the lenslet axis
+    maps ``m → s − 1 − m`` and the anchors onto each other (``o(s−1−m) = N − 1 − o(m)``) unless the
+    centre lies on a pixel edge (``(2m + 1)·N / (2s)`` whole): then the mirrored kernel would sit one
+    pixel off, so such classes are not mirrored (they are computed). The half-period shift of even
+    hexagonal cells needs even ``s`` too.
+    """
+    (n_y, n_x), (s_y, s_x) = period, voxels
+    tie_y = [((2 * m + 1) * n_y) % (2 * s_y) == 0 for m in range(s_y)]
+    tie_x = [((2 * m + 1) * n_x) % (2 * s_x) == 0 for m in range(s_x)]
+    shift_ok = s_y % 2 == 0 and s_x % 2 == 0 and n_y % 2 == 0 and n_x % 2 == 0
+
+    def image(op: ClassOp, a: int, b: int) -> tuple[int, int] | None:
+        if op.transpose:
+            if (n_y, s_y) != (n_x, s_x):
+                return None
+            a, b = b, a
+        if op.flip_rows:
+            if tie_y[a]:
+                return None
+            a = s_y - 1 - a
+        if op.flip_cols:
+            if tie_x[b]:
+                return None
+            b = s_x - 1 - b
+        if op.shift_half:
+            if not shift_ok:
+                return None
+            a, b = (a + s_y // 2) % s_y, (b + s_x // 2) % s_x
+        return (a, b)
+
+    orbits: dict[tuple[int, int], list[tuple[tuple[int, int], ClassOp]]] = {}
+    assigned: set[tuple[int, int]] = set()
+    for a in range(s_y):
+        for b in range(s_x):
+            if (a, b) in assigned:
+                continue
+            members = []
+            for op in group:
+                target = image(op, a, b)
+                if target is not None and target not in assigned:
+                    assigned.add(target)
+                    members.append((target, op))
+            orbits[(a, b)] = members
+    return orbits
