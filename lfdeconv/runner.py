@@ -214,6 +214,7 @@ class _Psf:
     voxel: tuple[float, float]  # lateral voxel size (dy, dx), µm
     meta: dict[str, Any]  # provenance stored with psf.save
     index: list[int] | None = None  # depths for the Scene (None: all of H)
+    lenslet_period: tuple[int, int] | None = None  # pixels per lenslet on a coarser voxel grid (None: H's classes)
 
     @property
     def dz(self) -> float:
@@ -365,12 +366,20 @@ def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
     _say(f"simulating the PSF ({source}, {len(cfg.scene.depths_um)} depths)...", quiet)
     with timer("simulate PSF"):
         try:
-            sim = simulate_psf(optics, cfg.scene.depths_um, dtype=dtype, **cfg.psf.simulate.options)
+            sim = simulate_psf(optics, cfg.scene.depths_um, dtype=dtype, voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
+                               **cfg.psf.simulate.options)
         except TypeError as exc:
             raise ConfigError(f"psf.simulate.options: {exc}") from exc
-    voxel = tuple(float(v) for v in optics.voxel_pitch_um)
-    return _Psf(sim.H.detach().to(dtype), [float(d) for d in sim.depths_um], voxel,
-                {"voxel_um": list(voxel), "optics": to_mapping(optics)})
+        except ValueError as exc:
+            if cfg.scene.voxels_per_lenslet is None:
+                raise
+            raise ConfigError(f"scene.voxels_per_lenslet: {exc}") from exc
+    voxel = tuple(float(v) for v in sim.voxel_um)
+    meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
+    if not sim.voxel_grid.native:
+        meta.update(voxels_per_lenslet=list(sim.voxels_per_lenslet), lenslet_period=list(sim.period))
+    return _Psf(sim.H.detach().to(dtype), [float(d) for d in sim.depths_um], voxel, meta,
+                lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
 
 
 def _available_memory() -> int | None:
@@ -535,6 +544,11 @@ def _load_psf(cfg: Any, source: Any, dtype: Any, timer: Timer, quiet: bool) -> _
     """
     import lfdeconv
 
+    if source is not None and cfg.scene.voxels_per_lenslet is not None:
+        from .schema import ConfigError
+
+        raise ConfigError("scene.voxels_per_lenslet: applies to a simulated PSF (psf.simulate); a PSF file has its "
+                          "own voxel classes")
     psf = _simulated_psf(cfg, dtype, timer, quiet) if source is None else _psf_from_file(cfg, source, dtype, timer)
     if cfg.scene.voxel_um:
         psf.voxel = tuple(cfg.scene.voxel_um)
@@ -568,12 +582,15 @@ def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer,
     from .scene import Scene
 
     roi = tuple(cfg.scene.roi) if cfg.scene.roi is not None else None
-    scene = Scene(depths=psf.index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold)
+    scene = Scene(depths=psf.index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold,
+                  lenslet_period=psf.lenslet_period)
     with timer("build projector"):
         projector, crop_report = scene.projector(psf.H, dtype=dtype, transpose_mode=cfg.psf.transpose)
         projector = projector.to(device)
     n_z, n_y, n_x, n_t, n_s = projector.H.shape
-    _say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {n_y} x {n_x} px, kernel {n_t} x {n_s} px"
+    grid = "" if projector.grid.native else f" ({n_y} x {n_x} voxels of {psf.voxel[0]:.4g} x {psf.voxel[1]:.4g} µm per lenslet)"
+    _say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {projector.period[0]} x {projector.period[1]} px{grid}, "
+         f"kernel {n_t} x {n_s} px"
          + (f"; kernels cropped at {cfg.scene.kernel_threshold:g} of the peak, dropping at most "
             f"{100 * crop_report.max_dropped_energy:.3g}% of a depth's energy" if crop_report else ""), quiet)
     return scene, projector
@@ -590,11 +607,11 @@ def _synthetic_data(cfg: Any, psf: _Psf, projector: Any, background: Any, timer:
     Y, X = synthetic.size
     rng = np.random.default_rng(cfg.seed)
     with timer("phantom"):
-        g = make_phantom(synthetic.phantom, (projector.n_z, Y, X), synthetic.count, rng,
+        g = make_phantom(synthetic.phantom, projector.volume_shape((Y, X)), synthetic.count, rng,
                          z_scale_px=psf.dz / max(psf.voxel[1], 1e-12) if psf.voxel != (1.0, 1.0) else 4.0)
     with timer("project + Poisson noise"):
         with torch.no_grad():
-            clean = projector.project(torch.from_numpy(g).to(dtype=dtype, device=device))
+            clean = projector.project(torch.from_numpy(g).to(dtype=dtype, device=device), image_shape=(Y, X))
         scale = synthetic.photons / float(clean.max())
         truth = g * scale
         bg_t = background if background is not None else 0.0
@@ -1103,10 +1120,11 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     _set_background(projector, scene, background, image_shape, _background_path(cfg))
     shape = (projector.n_z, *image_shape)
     with _open_store(cfg, plan, frames, psf, shape, digest, resume, quiet) as store:
-        records = _reconstruct_series(cfg, frames, job, store, engine, timer, quiet)
+        records, engine_info = _reconstruct_series(cfg, frames, job, store, engine, timer, quiet)
     metrics = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
                "psf_shape": list(projector.H.shape), "depths_um": psf.depths, "voxel_um": list(psf.voxel_um),
-               "store": str(plan.store), "config_hash": digest, "frames": records}
+               "store": str(plan.store), "config_hash": digest, "engine": engine_info,
+               "frames": records}
     if job.calibration is not None:
         metrics["raw"] = {**job.calibration.provenance(), **decided}
     _write_series_files(cfg, plan, metrics, timer, job)
@@ -1140,10 +1158,11 @@ def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | 
 
 
 def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job: _FrameJob, store: Any,
-                        engine: Any, timer: Timer, quiet: bool) -> list[dict[str, Any]]:
+                        engine: Any, timer: Timer, quiet: bool) -> tuple[list[dict[str, Any]], Any]:
     """Reconstruct the frames the store lacks on the engine; write each volume into the store as it comes.
 
-    Returns the manifest record of every frame. A write that fails (a full disk) stops the run
+    Returns the manifest record of every frame and what the engine was (workers, threads, peak
+    memory per worker; None when no frame was left to do). A write that fails (a full disk) stops the run
     with an ``OSError`` naming the frame; the frames written before it stay in the store.
     """
     from .series import FrameEngine, batches_of
@@ -1152,8 +1171,11 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
     todo = [(t, *frames[t]) for t in range(len(frames)) if t not in done]
     if done:
         _say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to go", quiet)
+    def records() -> list[dict[str, Any]]:
+        return [store.records().get(t, {"t": t, "status": "missing"}) for t in range(len(frames))]
+
     if not todo:
-        return [store.records()[t] for t in range(len(frames))]
+        return records(), None
     method = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy",
               "gradient": "gradient"}[cfg.reconstruction.method]
     with FrameEngine(engine, log=lambda m: _say(m, quiet)) as runner, \
@@ -1168,7 +1190,8 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
                 elif bar.disable:  # no progress bar (not a terminal): a line per frame
                     _say(f"frame t={rec['t']} ({frames[rec['t']][0] or 'image'}): {rec['iterations']} iterations "
                          f"({rec['stop_reason']}) in {rec['seconds']:.2f} s", quiet)
-    return [store.records().get(t, {"t": t, "status": "missing"}) for t in range(len(frames))]
+    return records(), {"workers": engine.workers, "processes": engine.processes, "scheduler": engine.scheduler,
+                    "batch": engine.batch, "torch_threads": runner.threads, "peak_rss_bytes": runner.peak_rss}
 
 
 def _store_frame(store: Any, rec: dict[str, Any], frames: list[tuple[str, str, int | None]]) -> None:

@@ -21,7 +21,8 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 __all__ = ["EngineOptions", "FrameEngine", "config_hash", "series_frames", "read_series_frame", "frame_shape", "frame_name",
-           "torch_threads_per_worker", "TIFF_SUFFIXES"]
+           "torch_threads_per_worker", "peak_rss_bytes",
+           "TIFF_SUFFIXES"]
 
 log = logging.getLogger("lfdeconv.series")
 
@@ -220,6 +221,7 @@ class FrameEngine:
         self._stack = contextlib.ExitStack()
         self.client: Any = None
         self.threads = 1
+        self.peak_rss: dict[str, int] = {}  # worker -> peak resident memory (bytes), once the engine closes
 
     def __enter__(self) -> "FrameEngine":
         opt = self.options
@@ -257,7 +259,13 @@ class FrameEngine:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._stack.close()
+        try:
+            if self.client is None:
+                self.peak_rss = {"this process": peak_rss_bytes()}
+            elif exc[0] is None:
+                self.peak_rss = {str(k): int(v) for k, v in self.client.run(peak_rss_bytes).items()}
+        finally:
+            self._stack.close()
 
     def map(self, func: Callable[[Any, Any], Any], context: Any, batches: Sequence[Any]) -> Iterator[tuple[Any, Any]]:
         """Yield ``(items, func(context, items))`` for each batch, as they finish."""
@@ -276,6 +284,18 @@ class FrameEngine:
         finally:
             for fut in futures:
                 fut.cancel()
+
+
+def peak_rss_bytes() -> int:
+    """The peak resident memory of this process (bytes; Linux and macOS), 0 where unknown."""
+    try:
+        import resource
+        import sys
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return int(peak) * (1 if sys.platform == "darwin" else 1024)
+    except (ImportError, OSError):
+        return 0
 
 
 def _takes_n_workers(client: Any) -> bool:
