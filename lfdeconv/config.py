@@ -99,6 +99,9 @@ class SceneConfig:
         simulation's optics or the PSF file's metadata; else 1).
     kernel_threshold : crop each depth's kernels to their support above this fraction of the
         depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
+    voxels_per_lenslet : ``s``, lateral voxels per lenslet and axis (1 … pixels per lenslet) for a
+        simulated PSF; None: one voxel per pixel. The volume's lateral shape follows from the image
+        (:mod:`lfdeconv.voxel_grid`) and the run records the voxel size in µm.
     """
 
     depths_um: list[float] | None = None
@@ -106,6 +109,7 @@ class SceneConfig:
     background: float | str = 0.0
     voxel_um: list[float] | None = None
     kernel_threshold: float | None = None
+    voxels_per_lenslet: int | None = None
 
     def __post_init__(self) -> None:
         if self.depths_um is not None:
@@ -123,6 +127,10 @@ class SceneConfig:
             _positive(self.background, "scene.background", allow_zero=True)
         if self.kernel_threshold is not None and not 0 < self.kernel_threshold < 1:
             raise ConfigError(f"scene.kernel_threshold: a fraction of the peak in (0, 1), got {self.kernel_threshold}")
+        if self.voxels_per_lenslet is not None and (
+            isinstance(self.voxels_per_lenslet, bool) or not isinstance(self.voxels_per_lenslet, int) or self.voxels_per_lenslet < 1
+        ):
+            raise ConfigError(f"scene.voxels_per_lenslet: a whole number ≥ 1 (at most the pixels per lenslet), got {self.voxels_per_lenslet!r}")
         if self.voxel_um is not None and (len(self.voxel_um) != 2 or min(self.voxel_um) <= 0):
             raise ConfigError(f"scene.voxel_um: expected [dy, dx] in µm, both > 0, got {self.voxel_um}")
 

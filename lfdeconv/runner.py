@@ -222,6 +222,14 @@ class _Psf:
         return float(np.mean(np.abs(np.diff(self.depths)))) if len(self.depths) > 1 else 1.0
 
     @property
+    def pixel_um(self) -> tuple[float, float]:
+        """The image pixel (dy, dx) in the sample, µm: the voxel on one grid, voxel · s / N on a coarser one."""
+        if self.lenslet_period is None:
+            return self.voxel
+        s_y, s_x = (int(n) for n in self.H.shape[1:3])
+        return (self.voxel[0] * s_y / self.lenslet_period[0], self.voxel[1] * s_x / self.lenslet_period[1])
+
+    @property
     def voxel_um(self) -> tuple[float, float, float]:
         """(dz, dy, dx) in µm, for the volume TIFFs."""
         return (self.dz or 1.0, self.voxel[0], self.voxel[1])
@@ -870,12 +878,12 @@ def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projecto
         if results.truth is not None:
             write_volume(files["truth"], results.truth.astype(np.float32), voxel_um=psf.voxel_um,
                          depths_um=psf.depths, overwrite=overwrite, metadata={"what": "ground truth (photons per voxel)"})
-            write_image(files["image"], results.images[0], pixel_um=psf.voxel, overwrite=overwrite,
+            write_image(files["image"], results.images[0], pixel_um=psf.pixel_um, overwrite=overwrite,
                         metadata={"what": "simulated light-field image with Poisson noise (photons)"})
         if results.calibration is not None:
             results.calibration.lattice.to_yaml(files["lattice"], overwrite=overwrite)
             write_image(files["rectified"], np.stack(results.images) if len(results.images) > 1 else results.images[0],
-                        pixel_um=psf.voxel, overwrite=overwrite,
+                        pixel_um=psf.pixel_um, overwrite=overwrite,
                         metadata={"what": "raw frame(s) rectified onto the lenslet grid (camera units)",
                                   "first_lenslet": list(results.calibration.plan.first_lenslet)})
         if "psf" in files:

@@ -120,6 +120,9 @@ class Scene:
         to one (a size-1 axis is kept).
     kernel_threshold : float, optional
         Crop kernels to their support above this fraction of each depth's peak.
+    lenslet_period : (N_y, N_x), optional
+        Pixels per lenslet when the PSF is on a coarser voxel grid (its classes are the voxels per
+        lenslet; :mod:`lfdeconv.voxel_grid`). A region must then start on a lenslet boundary.
     """
 
     depths: Optional[Sequence[int]] = None
@@ -127,6 +130,7 @@ class Scene:
     background: Background = None
     kernel_threshold: Optional[float] = None
     gain: Gain = None
+    lenslet_period: Optional[tuple[int, int]] = None
 
     def restrict_psf(self, H: ArrayLike) -> tuple[torch.Tensor, Optional[KernelSupport]]:
         """The PSF restricted to this scene, and the kernel-crop report (``None`` without cropping)."""
@@ -144,7 +148,10 @@ class Scene:
             H_s = H_s.to(dtype)
         background = self._crop_pixels(self.background, "background")
         gain = self._crop_pixels(self.gain, "gain")
-        return LightFieldProjector(H_s, background=background, gain=gain, transpose_mode=transpose_mode), report
+        P = LightFieldProjector(
+            H_s, background=background, gain=gain, transpose_mode=transpose_mode, lenslet_period=self.lenslet_period
+        )
+        return P, report
 
     def _crop_pixels(self, value, name: str):
         """A per-pixel image of the model (background, gain) cut to the region; scalars and None as they are.
@@ -210,7 +217,16 @@ def restrict_psf(H: ArrayLike, scene: Scene) -> tuple[torch.Tensor, Optional[Ker
     if scene.roi is not None:
         if len(scene.roi) != 4:
             raise ValueError(f"scene.roi must be (y0, y1, x0, x1), got {scene.roi}")
-        H_t = shift_lattice(H_t, (scene.roi[0], scene.roi[2]))
+        if scene.lenslet_period is not None and tuple(scene.lenslet_period) != tuple(H_t.shape[1:3]):
+            n_y, n_x = scene.lenslet_period
+            if scene.roi[0] % n_y or scene.roi[2] % n_x:
+                raise ValueError(
+                    f"scene.roi {tuple(scene.roi)} starts inside a lenslet; on a grid of {tuple(H_t.shape[1:3])} voxels per "
+                    f"{n_y} x {n_x}-pixel lenslet a region must start on a lenslet boundary (y0 a multiple of {n_y}, "
+                    f"x0 of {n_x})"
+                )
+        else:
+            H_t = shift_lattice(H_t, (scene.roi[0], scene.roi[2]))
     report = None
     if scene.kernel_threshold is not None:
         H_t, report = crop_kernels(H_t, scene.kernel_threshold)

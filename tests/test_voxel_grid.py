@@ -252,3 +252,31 @@ def test_richardson_lucy_on_a_coarser_grid_lowers_the_nll(gen):
     assert est.shape == truth.shape
     assert all(b <= a + 1e-6 * abs(a) for a, b in zip(rl.history.nll, rl.history.nll[1:]))
     assert rl.history.nll[-1] < rl.history.nll[0]
+
+
+# -- runs ---------------------------------------------------------------------------------------
+
+
+def test_a_run_with_voxels_per_lenslet_records_the_voxel_size(tmp_path):
+    from lfdeconv.config import config_from_mapping
+    import tifffile
+    from lfdeconv.runner import execute
+
+    mapping = {
+        "seed": 0, "dtype": "float32",
+        "psf": {"simulate": {"optics": "small", "options": {"kernel_shape": [21, 21]}}},
+        "scene": {"depths_um": [-3.0, 3.0], "background": 1.0, "voxels_per_lenslet": 3},
+        "reconstruction": {"method": "rl", "iterations": 3},
+        "data": {"synthetic": {"phantom": "beads", "size": [30, 30], "count": 3, "photons": 100.0}},
+        "output": {"dir": str(tmp_path / "run"), "figure": None},
+    }
+    metrics = execute(config_from_mapping(mapping), quiet=True)
+    pixel_um = 6.5 / 20.0  # small preset: 6.5 µm pixels, 20x
+    assert metrics["voxel_um"][1:] == pytest.approx([pixel_um * 7 / 3] * 2)  # 7-pixel lenslets, 3 voxels each
+    volume = tifffile.imread(tmp_path / "run" / "volume.tif")
+    assert volume.shape == (2, 13, 13)  # 30 px = 4 lenslets + 2 px; o = (1, 3, 5): 4·3 + 1 voxels
+    with pytest.raises(lfdeconv.schema.ConfigError, match="voxels_per_lenslet"):
+        config_from_mapping({**mapping, "scene": {**mapping["scene"], "voxels_per_lenslet": 0}})
+    bad = {**mapping, "scene": {**mapping["scene"], "voxels_per_lenslet": 8}, "output": {"dir": str(tmp_path / "bad")}}
+    with pytest.raises(lfdeconv.schema.ConfigError, match="voxels_per_lenslet"):
+        execute(config_from_mapping(bad), quiet=True)
