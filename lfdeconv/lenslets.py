@@ -57,7 +57,7 @@ __all__ = [
 
 #: Spline order of :func:`rectify`. Measured by ``scripts/bench_lattice.py``: rectifying a
 #: rotated 15.38-px rendering to N = 15 is off by 1e-4 RMS (5e-4 max) of the peak for a white
-#: image and 8e-4 (1.4e-2) for sharp σ = 1.2 px spots, against 7e-3 / 1e-2 with order 1; RL on a
+#: image and 8e-4 (1.4e-2) for sharp σ = 1.2 px spots (order 1: 7e-3 and 1.1e-2 RMS); RL on a
 #: frame rectified from a 7.7-px raw frame loses 0.02–0.04 dB PSNR to the ideal rectified frame
 #: with order 3 (order 5: the same; order 1: 0.5–0.6 dB; order 0: 1.3–1.5 dB).
 DEFAULT_ORDER = 3
