@@ -27,12 +27,13 @@ import time
 import warnings
 import weakref
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
+from ..antialias import DepthLowPass
 from ..projector import LightFieldProjector
 from .data import prepare_image
 from .losses import poisson_nll
@@ -68,6 +69,7 @@ class RLHistory:
     input_dtype: str = ""
     compute_dtype: str = ""
     clamped_pixels: int = 0
+    antialias_widths: list[tuple[float, float]] | None = None  # per depth, voxels (rows, cols); None: no filter
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -181,6 +183,15 @@ class RichardsonLucy(nn.Module):
         Show a tqdm progress bar (off by default in the library; the CLI turns it on).
     clamp_negative : bool
         Set negative data to 0 instead of raising (reported in the history).
+    antialias : bool or DepthLowPass
+        Low-pass the estimate after every update with the depth-dependent anti-aliasing filter of
+        Stefanoiu et al. 2019 (:mod:`lfdeconv.antialias`), which removes the lenslet-periodic
+        artifacts near the native focal plane. ``True`` needs ``antialias_widths``; or pass a
+        :class:`~lfdeconv.antialias.DepthLowPass`. Default off: the filtered iteration is no longer
+        the maximum-likelihood EM step (its NLL may rise slightly; ``history.nll`` reports the NLL of
+        the filtered estimates) and it trades resolution where the light field cannot resolve.
+    antialias_widths : per depth, the filter width in voxels (one number or ``(rows, columns)``),
+        e.g. :func:`lfdeconv.antialias.widths_for_optics`.
 
     Shapes
     ------
@@ -197,6 +208,8 @@ class RichardsonLucy(nn.Module):
         accelerate: bool = False,
         progress: bool = False,
         clamp_negative: bool = False,
+        antialias: "bool | DepthLowPass" = False,
+        antialias_widths: Sequence[float | tuple[float, float]] | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(projector, LightFieldProjector):
@@ -221,8 +234,30 @@ class RichardsonLucy(nn.Module):
         self.accelerate = accelerate
         self.progress = progress
         self.clamp_negative = clamp_negative
+        self.antialias = self._antialias_filter(antialias, antialias_widths, projector)
         self._sensitivity: dict[tuple[int, int], tuple[tuple, torch.Tensor]] = {}  # shape -> (sources, Hᵀ1)
         self.history: RLHistory | None = None
+
+    @staticmethod
+    def _antialias_filter(antialias, widths, projector: LightFieldProjector) -> "DepthLowPass | None":
+        if isinstance(antialias, DepthLowPass):
+            flt = antialias
+        elif antialias is True:
+            if widths is None:
+                raise ValueError(
+                    "antialias=True needs antialias_widths (the filter width per depth, in voxels), e.g. "
+                    "lfdeconv.antialias.widths_for_optics(optics, depths_um, voxel_um)"
+                )
+            flt = DepthLowPass(widths)
+        elif antialias is False or antialias is None:
+            if widths is not None:
+                raise ValueError("antialias_widths is given but antialias is off; pass antialias=True")
+            return None
+        else:
+            raise TypeError(f"antialias must be True, False or a DepthLowPass, got {type(antialias).__name__}")
+        if flt.n_z != projector.n_z:
+            raise ValueError(f"the anti-aliasing filter has {flt.n_z} depths but the projector has {projector.n_z}")
+        return flt.to(projector.device)
 
     def sensitivity(self, image_shape: tuple[int, int]) -> torch.Tensor:
         """``Hᵀ1`` for this image shape, ``(n_z, Y, X)``; computed once and cached.
@@ -254,6 +289,8 @@ class RichardsonLucy(nn.Module):
     def reconstruct(self, image: torch.Tensor | np.ndarray, init: torch.Tensor | None = None, callback: Callback | None = None) -> RLResult:
         """Run RL on ``image``; see the class docstring. ``callback(k, volume, stats)`` may return True to stop."""
         data, hist = self._prepare(image)
+        if self.antialias is not None:
+            hist.antialias_widths = list(self.antialias.widths)
         sens = self._sensitivity_of(data, hist)
         g = self._initial_volume(init, data, sens)
         extrapolation = _Extrapolation() if self.accelerate else None
@@ -326,6 +363,8 @@ class RichardsonLucy(nn.Module):
         """One multiplicative RL step from ``y`` with expected image ``mu``: ``y · Hᵀ(f / max(mu, guard)) / Hᵀ1``."""
         ratio = data.f_n / torch.maximum(mu, data.guard)
         g_new = y * self.projector.A_adjoint(ratio) * sens.inverse
+        if self.antialias is not None:
+            g_new = self.antialias(g_new) * sens.seen  # unseen voxels stay 0
         # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
         # the subnormal range in long runs, where CPU arithmetic is ~20× slower.
         g_new.masked_fill_(g_new < torch.finfo(g_new.dtype).tiny, 0)

@@ -1,0 +1,106 @@
+"""The depth-dependent anti-aliasing filter (Stefanoiu et al. 2019) and Richardson–Lucy with it."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from lfdeconv import LightFieldProjector
+from lfdeconv.antialias import DepthLowPass, lanczos_kernel, sampling_period_um, widths_for_optics
+from lfdeconv.reconstruct import RichardsonLucy
+from lfdeconv.reconstruct.losses import poisson_nll
+from lfdeconv.simulate import load_optics, simulate_psf
+
+
+def test_constant_volume_is_unchanged_edges_included():
+    flt = DepthLowPass([0.5, 1.0, 2.3, (7.0, 3.5), 11.0])
+    for c in (1.0, 3.7e-3, 2.5e4):
+        v = torch.full((2, 5, 17, 23), c, dtype=torch.float64)
+        assert torch.allclose(flt(v), v, rtol=1e-13, atol=0)
+    assert not DepthLowPass([2.0]).is_identity and DepthLowPass([1.0, 0.3]).is_identity
+
+
+def test_lanczos_kernel_passes_below_and_stops_above_its_cutoff():
+    width = 4.0  # cutoff 1/(2·4) = 0.125 cycles per voxel
+    h = lanczos_kernel(width)
+    assert h.numel() % 2 == 1 and torch.allclose(h, h.flip(0)) and float(h.sum()) == pytest.approx(1.0, abs=1e-15)
+    x = torch.arange(400, dtype=torch.float64)
+    flt = DepthLowPass([width])
+
+    def gain(freq: float) -> float:
+        wave = torch.cos(2 * math.pi * freq * x)[None, None, None, :].expand(1, 1, 9, 400) + 2.0
+        out = flt(wave)[0, 0, 4, 100:300] - 2.0
+        return float(out.abs().max())
+
+    assert gain(0.02) > 0.9  # a sixth of the cutoff passes
+    assert gain(0.25) < 0.05  # twice the cutoff (the lenslet-periodic pattern) is stopped
+    assert lanczos_kernel(0.9).tolist() == [1.0]
+
+
+def test_sampling_period_is_the_lenslet_pitch_near_focus_and_shrinks_as_one_over_z():
+    p, na, n = 2.275, 0.5, 1.33
+    tan_theta = math.tan(math.asin(na / n))
+    w = sampling_period_um([0.0, 0.5, -0.5, 10.0, -20.0], p, na, n)
+    assert w[0] == w[1] == w[2] == p  # the cone covers at most one lenslet
+    assert w[3] == pytest.approx(p * p / (2 * 10.0 * tan_theta)) and w[4] == pytest.approx(w[3] / 2)
+    knee = p / (2 * tan_theta)  # where the cone spans one lenslet: continuous there
+    assert sampling_period_um([knee * 0.999, knee * 1.001], p, na, n) == pytest.approx([p, p], rel=2e-3)
+    with pytest.raises(ValueError, match="NA"):
+        sampling_period_um([0.0], p, 1.4, 1.33)
+
+
+def test_filter_is_differentiable():
+    flt = DepthLowPass([2.5, 1.5])
+    v = (torch.rand(2, 5, 4, dtype=torch.float64) + 0.5).requires_grad_()
+    assert torch.autograd.gradcheck(flt, (v,), fast_mode=True)
+
+
+@pytest.fixture(scope="module")
+def native_plane_scene():
+    """A small simulated LFM with a thin ring exactly at the native focal plane and beads off it."""
+    optics = load_optics("small")
+    depths = [-4.0, 0.0, 4.0]
+    psf = simulate_psf(optics, depths, support_threshold=1e-2, dtype=torch.float32)
+    P = LightFieldProjector(psf.H, background=2.0)
+    yy, xx = torch.meshgrid(torch.arange(63.0), torch.arange(63.0), indexing="ij")
+    truth = torch.zeros(3, 63, 63)
+    r = torch.sqrt((yy - 31.3) ** 2 + (xx - 30.7) ** 2)
+    truth[1] = torch.exp(-((r - 13) ** 2) / (2 * 1.5**2))
+    truth[0] = torch.exp(-((yy - 20) ** 2 + (xx - 40) ** 2) / 8.0)
+    truth[2] = torch.exp(-((yy - 44) ** 2 + (xx - 22) ** 2) / 8.0)
+    truth *= 50
+    image = torch.poisson(P(truth), generator=torch.Generator().manual_seed(1))
+    return optics, depths, P, truth, image
+
+
+def _corr(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / (a.norm() * b.norm()))
+
+
+def test_filter_improves_the_native_plane_and_reports_its_nll(native_plane_scene):
+    optics, depths, P, truth, image = native_plane_scene
+    widths = widths_for_optics(optics, depths, optics.voxel_pitch_um)
+    assert widths[1] == pytest.approx((7.0, 7.0))  # the lenslet pitch at the native plane, 7 voxels
+    plain = RichardsonLucy(P, max_iter=30)
+    filtered = RichardsonLucy(P, max_iter=30, antialias=True, antialias_widths=widths)
+    g0, g1 = plain(image), filtered(image)
+    c0, c1 = _corr(g0[1], truth[1]), _corr(g1[1], truth[1])
+    print(f"native-plane correlation with the truth: {c0:.3f} plain, {c1:.3f} filtered")
+    assert c1 > c0 + 0.07, (c0, c1)  # measured: 0.47 plain, 0.61 filtered (half of that gain required)
+    hist = filtered.history
+    assert hist.antialias_widths == [tuple(w) for w in widths] and plain.history.antialias_widths is None
+    assert len(hist.nll) == 30 and math.isfinite(hist.final_nll)
+    # the reported NLL is that of the filtered estimate the run returns
+    assert hist.final_nll == pytest.approx(float(poisson_nll(P(g1).double(), image.double())), rel=1e-5)
+
+
+def test_antialias_errors(native_plane_scene):
+    _, _, P, _, _ = native_plane_scene
+    with pytest.raises(ValueError, match="antialias_widths"):
+        RichardsonLucy(P, antialias=True)
+    with pytest.raises(ValueError, match="depths"):
+        RichardsonLucy(P, antialias=DepthLowPass([2.0, 2.0]))
+    with pytest.raises(ValueError, match="antialias=True"):
+        RichardsonLucy(P, antialias_widths=[1.0, 2.0, 3.0])
