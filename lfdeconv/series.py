@@ -247,7 +247,7 @@ class FrameEngine:
             else:
                 self.threads = torch_threads_per_worker(opt.workers)
                 cluster = self._stack.enter_context(LocalCluster(
-                    n_workers=opt.workers, threads_per_worker=1, processes=opt.processes, dashboard_address=None,
+                    n_workers=opt.workers, threads_per_worker=1, processes=opt.processes, dashboard_address=":0",
                     silence_logs=logging.ERROR))
                 self.client = self._stack.enter_context(Client(cluster))
                 kind = "worker processes" if opt.processes else "worker threads"
