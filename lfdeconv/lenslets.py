@@ -44,6 +44,8 @@ import yaml
 from scipy import ndimage
 from scipy.signal import windows
 
+from .simulate.params import lattice_period
+
 __all__ = [
     "DEFAULT_ORDER",
     "LensletLattice",
@@ -662,10 +664,6 @@ class Rectification:
         }
 
 
-def _period(grid: str, n: int) -> tuple[int, int]:
-    return (n, n) if grid == "square" else (round(_SQRT3 * n), n)
-
-
 def plan_rectification(shape: Sequence[int], lattice: LensletLattice, pixels_per_lenslet: int) -> Rectification:
     """The largest block of whole lenslet periods of ``lattice`` whose samples lie inside ``shape``.
 
@@ -681,7 +679,7 @@ def plan_rectification(shape: Sequence[int], lattice: LensletLattice, pixels_per
     if n != pixels_per_lenslet or n < 2:
         raise ValueError(f"pixels_per_lenslet: {pixels_per_lenslet!r} must be a whole number ≥ 2")
     h, w = int(shape[-2]), int(shape[-1])
-    n_y, n_x = _period(lattice.grid, n)
+    n_y, n_x = lattice_period(lattice.grid, n)
     c_y, c_x = (n_y - 1) / 2.0, (n_x - 1) / 2.0
     # lattice coordinates (s, t) = L @ (u, v) + l0 for output pixel (u, v) of the block starting at cell (0, 0)
     if lattice.grid == "square":

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["rectified_optics", "periodic_white_model", "sensor_gain", "estimate_background", "RawCalibration",
-           "calibrate_raw", "rectify_frame", "expected_period"]
+           "calibrate_raw", "rectify_frame"]
 
 
 def rectified_optics(camera_optics: Any, pixels_per_lenslet: int) -> Any:
@@ -60,12 +60,6 @@ def rectified_optics(camera_optics: Any, pixels_per_lenslet: int) -> Any:
     return from_mapping(OpticsParams, mapping, where="optics")
 
 
-def expected_period(grid: str, pixels_per_lenslet: int) -> tuple[int, int]:
-    """The PSF period ``(n_y, n_x)`` of a rectified grid: ``(N, N)``, or ``(round(√3·N), N)`` for hex."""
-    n = int(pixels_per_lenslet)
-    return (n, n) if grid == "square" else (round(3 ** 0.5 * n), n)
-
-
 def _fold(values: np.ndarray, start: int, period: int, axis: int) -> np.ndarray:
     """Sum ``values`` along ``axis`` into ``period`` bins, element ``k`` going to ``(start + k) mod period``."""
     n = values.shape[axis]
@@ -77,7 +71,7 @@ def _fold(values: np.ndarray, start: int, period: int, axis: int) -> np.ndarray:
     return out
 
 
-def periodic_white_model(H: Any) -> np.ndarray:
+def periodic_white_model(H: Any, lenslet_period: tuple[int, int] | None = None) -> np.ndarray:
     """The image of a uniform unit volume over ``H``'s depths, for one lenslet period.
 
     For an unbounded uniform volume ``g = 1`` the forward model gives a periodic image;
@@ -87,10 +81,13 @@ def periodic_white_model(H: Any) -> np.ndarray:
     Parameters
     ----------
     H : PSF ``(n_z, n_y, n_x, n_t, n_s)`` (tensor or array).
+    lenslet_period : ``(N_y, N_x)`` pixels per lenslet when ``H`` is on a coarser voxel grid (its
+        classes are then the voxels per lenslet, each anchored at pixel ``o(m)``;
+        :mod:`lfdeconv.voxel_grid`). ``None``: one voxel per pixel.
 
     Returns
     -------
-    ``(n_y, n_x)`` float64 array: the predicted white image of one period (image units per unit
+    ``(N_y, N_x)`` float64 array: the predicted white image of one period (image units per unit
     voxel value, summed over depths).
     """
     if hasattr(H, "detach"):
@@ -98,18 +95,23 @@ def periodic_white_model(H: Any) -> np.ndarray:
     H = np.asarray(H)
     if H.ndim != 5:
         raise ValueError(f"H: expected (n_z, n_y, n_x, n_t, n_s), got shape {H.shape}")
+    from .voxel_grid import voxel_grid
+
     _, n_y, n_x, n_t, n_s = H.shape
+    grid = voxel_grid(lenslet_period if lenslet_period is not None else (n_y, n_x), (n_y, n_x))
+    o_y, o_x = grid.y.voxel_anchors(), grid.x.voxel_anchors()  # o(m) = m on one grid
+    N_y, N_x = grid.period
     per_class = H.sum(axis=0, dtype=np.float64)  # (n_y, n_x, n_t, n_s)
-    out = np.zeros((n_y, n_x))
+    out = np.zeros((N_y, N_x))
     for cy in range(n_y):
-        rows = _fold(per_class[cy], cy - n_t // 2, n_y, axis=1)  # (n_x, n_y, n_s)
+        rows = _fold(per_class[cy], int(o_y[cy]) - n_t // 2, N_y, axis=1)  # (n_x, N_y, n_s)
         for cx in range(n_x):
-            out += _fold(rows[cx], cx - n_s // 2, n_x, axis=1)
+            out += _fold(rows[cx], int(o_x[cx]) - n_s // 2, N_x, axis=1)
     return out
 
 
 def sensor_gain(white: np.ndarray, H: Any, *, background: float | np.ndarray = 0.0,
-                lit_fraction: float = 0.05) -> np.ndarray:
+                lit_fraction: float = 0.05, lenslet_period: tuple[int, int] | None = None) -> np.ndarray:
     """Per-pixel gain: the rectified white image over the model's white image, mean 1.
 
     Parameters
@@ -120,6 +122,7 @@ def sensor_gain(white: np.ndarray, H: Any, *, background: float | np.ndarray = 0
     background : camera offset of the white image (subtracted; a number or a ``(Y, X)`` image).
     lit_fraction : pixels whose model white is below this fraction of its maximum are given gain 0
         (the model says no light reaches them; the measured value there is noise or stray light).
+    lenslet_period : pixels per lenslet for a PSF on a coarser voxel grid (see :func:`periodic_white_model`).
 
     Returns
     -------
@@ -128,7 +131,7 @@ def sensor_gain(white: np.ndarray, H: Any, *, background: float | np.ndarray = 0
     white = np.asarray(white, dtype=np.float64)
     if white.ndim != 2:
         raise ValueError(f"white: expected one rectified image (y, x), got shape {white.shape}")
-    model = periodic_white_model(H)
+    model = periodic_white_model(H, lenslet_period)
     n_y, n_x = model.shape
     Y, X = white.shape
     tiled = np.tile(model, (-(-Y // n_y), -(-X // n_x)))[:Y, :X]

@@ -531,13 +531,13 @@ def _psf_from_file(cfg: Any, psf: Any, dtype: Any, timer: Timer) -> _Psf:
 
 def _check_raw_period(cfg: Any, period: tuple[int, int], path: str) -> None:
     """A PSF file for a raw frame must have the period that ``data.raw.pixels_per_lenslet`` rectifies to."""
-    from .rawdata import expected_period
+    from .simulate.params import lattice_period
     from .schema import ConfigError
 
     raw = cfg.data.raw
     if raw is None:
         return
-    want = expected_period(raw.grid, raw.pixels_per_lenslet)
+    want = lattice_period(raw.grid, raw.pixels_per_lenslet)
     if tuple(period) != want:
         raise ConfigError(f"psf.file: {path} has a lenslet period of {period[0]} x {period[1]} px, but data.raw "
                           f"rectifies to {want[0]} x {want[1]} px ({raw.grid} grid, pixels_per_lenslet "
@@ -740,7 +740,8 @@ def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: 
     if raw.flat != "none":
         white_offset = dark if dark is not None else (background if np.isscalar(background) else 0.0)
         gain = sensor_gain(crop(calibration.white), projector.H, background=crop(white_offset)
-                           if isinstance(white_offset, np.ndarray) else float(white_offset or 0.0))
+                           if isinstance(white_offset, np.ndarray) else float(white_offset or 0.0),
+                           lenslet_period=projector.period)
         decided["gain_range"] = [float(gain[gain > 0].min()), float(gain.max())]
         if raw.flat == "gain":
             projector.set_gain(torch.from_numpy(gain).to(dtype=projector.dtype, device=projector.device))
@@ -1008,26 +1009,34 @@ def _series_task(job: _FrameJob, items: list[tuple[int, str, str, int | None]]) 
     """Reconstruct frames ``(t, label, file, frame)`` of a series; one record per frame.
 
     A frame the data checks refuse (NaN, negative values, an unreadable page) is returned as
-    ``{"status": "failed", "reason": ...}`` so that the series goes on.
+    ``{"status": "failed", "reason": ...}`` so that the series goes on. Richardson–Lucy
+    reconstructs the other frames of the task together, as one batch ``(B, Y, X)`` (it stops when
+    every frame of the batch has met the stop); the gradient method takes them one by one.
     """
     import torch
 
     from .io.errors import FormatError
 
-    out = []
+    out, ready = [], []
+    t0 = time.perf_counter()
     for t, label, path, frame in items:
-        t0 = time.perf_counter()
         try:
-            image = _series_image(job, path, frame)
+            ready.append((t, _series_image(job, path, frame)))
         except (UserError, FormatError) as exc:
             out.append({"t": t, "status": "failed", "reason": " ".join(str(exc).split())})
-            continue
-        with torch.no_grad():
-            vol, summary = _reconstruct(job.projector, torch.from_numpy(np.ascontiguousarray(image)).to(
-                job.projector.device), job.cfg.reconstruction, job.cfg.data.clamp_negative, False)
-        keep = ("iterations", "stop_reason", "final_nll", "final_loss", "last_rel_change", "clamped_pixels")
-        out.append({"t": t, "status": "done", "volume": vol.detach().cpu().numpy().astype(np.float32),
-                    "seconds": time.perf_counter() - t0, **{k: summary[k] for k in keep if k in summary}})
+    batched = job.cfg.reconstruction.method != "gradient"
+    groups = [ready] if batched and ready else [[r] for r in ready]
+    keep = ("iterations", "stop_reason", "final_nll", "final_loss", "last_rel_change")
+    for group in groups:
+        images = torch.from_numpy(np.stack([img for _, img in group])).to(job.projector.device)
+        vols, summary = _reconstruct(job.projector, images if batched else images[0], job.cfg.reconstruction,
+                                     job.cfg.data.clamp_negative, False)
+        vols = vols.detach().cpu().numpy().astype(np.float32).reshape(len(group), *vols.shape[-3:])
+        seconds = (time.perf_counter() - t0) / len(group)
+        for (t, _), vol in zip(group, vols):
+            out.append({"t": t, "status": "done", "volume": vol, "seconds": seconds, "batch": len(group),
+                        **{k: summary[k] for k in keep if k in summary}})
+        t0 = time.perf_counter()
     return out
 
 
@@ -1052,7 +1061,8 @@ def _check_series_shapes(cfg: Any, frames: list[tuple[str, str, int | None]]) ->
                               f"{first[2][1]}; reconstruct frames of each shape in a run of their own")
 
 
-def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: bool, digest: str) -> None:
+def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: bool, digest: str,
+                          batch: int) -> None:
     """Before any work: the store may be created (or resumed), the other outputs written, the folder is writable."""
     import tempfile
 
@@ -1067,11 +1077,15 @@ def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: 
         if not (store / MANIFEST).is_file():
             raise StoreMismatchError(f"{store} is not an lfdeconv series store (no {MANIFEST}); choose another "
                                      "output.dir")
-        theirs = _read_journal(store / MANIFEST).header.get("config_hash")
+        header = _read_journal(store / MANIFEST).header
+        theirs = header.get("config_hash")
         if theirs != digest:
             raise StoreMismatchError(
                 f"{store} was written by another config (hash {str(theirs)[:12]}, this config {digest[:12]}); "
                 "resume with the config that wrote it, or pass --overwrite (without --resume) to start again")
+        if header.get("batch", 1) != batch:
+            raise StoreMismatchError(f"{store} was written with --batch {header.get('batch', 1)} (frames reconstructed "
+                                     f"together); resume with --batch {header.get('batch', 1)}, not {batch}")
     elif store.exists() and not overwrite:
         raise OutputExistsError(f"output {store} already exists; pass --resume to finish its frames or --overwrite "
                                 "to start again")
@@ -1107,7 +1121,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     engine = engine or _default_engine()
     digest = config_hash(to_mapping(cfg))
     _check_series_shapes(cfg, frames)
-    _check_series_outputs(cfg, plan, overwrite, resume, digest)
+    _check_series_outputs(cfg, plan, overwrite, resume, digest, engine.batch)
     timer = Timer()
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     with _psf_source(cfg) as source:
@@ -1127,7 +1141,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
         decided = {}
     _set_background(projector, scene, background, image_shape, _background_path(cfg))
     shape = (projector.n_z, *image_shape)
-    with _open_store(cfg, plan, frames, psf, shape, digest, resume, quiet) as store:
+    with _open_store(cfg, plan, frames, psf, shape, digest, resume, engine.batch) as store:
         records, engine_info = _reconstruct_series(cfg, frames, job, store, engine, timer, quiet)
     metrics = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
                "psf_shape": list(projector.H.shape), "depths_um": psf.depths, "voxel_um": list(psf.voxel_um),
@@ -1148,7 +1162,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
 
 @contextlib.contextmanager
 def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], psf: _Psf,
-                shape: tuple[int, ...], digest: str, resume: bool, quiet: bool) -> Iterator[Any]:
+                shape: tuple[int, ...], digest: str, resume: bool, batch: int) -> Iterator[Any]:
     """The store of the series: resumed (same config and shape), or new (replacing an old one with --overwrite)."""
     import lfdeconv
 
@@ -1160,7 +1174,7 @@ def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | 
     else:
         store = VolumeSeriesStore.create(plan.store, len(frames), shape, psf.voxel_um, digest,
                                          lfdeconv.__version__, sources, overwrite=True,
-                                         name=Path(cfg.output.volume).stem)
+                                         name=Path(cfg.output.volume).stem, extra={"batch": batch})
     with store:
         yield store
 
@@ -1176,9 +1190,13 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
     from .series import FrameEngine, batches_of
 
     done = set(store.done_frames())
-    todo = [(t, *frames[t]) for t in range(len(frames)) if t not in done]
+    # batches are aligned to the series (frames t // B together), and one with a frame missing is
+    # redone whole, so that every frame is reconstructed in the same batch as in an uninterrupted run
+    batches = [[(t, *frames[t]) for t in group] for group in batches_of(range(len(frames)), engine.batch)
+               if any(t not in done for t in group)]
+    todo = [item for batch in batches for item in batch]
     if done:
-        _say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to go", quiet)
+        _say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to (re)do", quiet)
     def records() -> list[dict[str, Any]]:
         return [store.records().get(t, {"t": t, "status": "missing"}) for t in range(len(frames))]
 
@@ -1189,7 +1207,7 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
     with FrameEngine(engine, log=lambda m: _say(m, quiet)) as runner, \
             _progress(None, quiet, "frames", total=len(todo), unit="frame") as bar, \
             timer(f"reconstruct series ({method})"):
-        for _, results in runner.map(_series_task, job, batches_of(todo, engine.batch)):
+        for _, results in runner.map(_series_task, job, batches):
             for rec in results:
                 _store_frame(store, rec, frames)
                 bar.update(1)

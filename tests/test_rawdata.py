@@ -17,8 +17,8 @@ from lfdeconv.io import write_image
 from lfdeconv.lenslets import LensletLattice, find_lattice, rectify
 from lfdeconv.metrics import volume_metrics
 from lfdeconv.phantom import make_phantom
-from lfdeconv.rawdata import (estimate_background, expected_period, periodic_white_model, rectified_optics,
-                              sensor_gain)
+from lfdeconv.rawdata import estimate_background, periodic_white_model, rectified_optics, sensor_gain
+from lfdeconv.simulate.params import lattice_period
 from lfdeconv.reconstruct import RichardsonLucy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +38,7 @@ def test_rectified_optics_follow_the_rectified_pixel():
     assert optics.pixel_um == pytest.approx(12.5) and optics.relay_magnification == 1.0
     assert optics.period == (8, 8)
     assert optics.voxel_pitch_um == pytest.approx((12.5 / 60, 12.5 / 60))
-    assert rectified_optics({**camera, "grid": "hex"}, 8).period == expected_period("hex", 8) == (14, 8)
+    assert rectified_optics({**camera, "grid": "hex"}, 8).period == lattice_period("hex", 8) == (14, 8)
     with pytest.raises(ValueError, match="pixels_per_lenslet"):
         rectified_optics(camera, 1)
 

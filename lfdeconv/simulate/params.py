@@ -42,6 +42,19 @@ PRESETS: dict[str, str] = {
 }
 
 
+def lattice_period(grid: str, pixels_per_pitch: int) -> tuple[int, int]:
+    """The period rectangle ``(n_y, n_x)`` of a lattice with ``pixels_per_pitch`` pixels per pitch along x.
+
+    Square: ``(n, n)``. Hexagonal (rows along x): ``(round(√3·n), n)``, two rows of lenslets high.
+    """
+    n = int(pixels_per_pitch)
+    if grid == "square":
+        return (n, n)
+    if grid == "hex":
+        return (round(math.sqrt(3.0) * n), n)
+    raise ValueError(f"grid: {grid!r} is not 'square' or 'hex'")
+
+
 @dataclass(frozen=True)
 class OpticsParams:
     """Optical parameters of a light-field microscope (lengths in µm).
@@ -144,10 +157,7 @@ class OpticsParams:
     @property
     def period(self) -> tuple[int, int]:
         """Lenslet period in pixels ``(n_y, n_x)`` (see the module docstring for the hex rectangle)."""
-        n_x = round(self.pitch_um / self.sensor_pixel_um)
-        if self.grid == "square":
-            return (n_x, n_x)
-        return (round(math.sqrt(3.0) * n_x), n_x)
+        return lattice_period(self.grid, round(self.pitch_um / self.sensor_pixel_um))
 
     @property
     def pixel_size_um(self) -> tuple[float, float]:
