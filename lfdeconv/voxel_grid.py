@@ -140,3 +140,31 @@ def hex_voxels(period: tuple[int, int], voxels: int) -> tuple[int, int]:
     n_y, n_x = period
     s_y = int(round(voxels * n_y / n_x))
     return (max(1, min(n_y, s_y)), int(voxels))
+
+
+def pixel_voxel_index(axis: GridAxis, n_pixels: int) -> np.ndarray:
+    """For each pixel ``q`` of an axis of ``n_pixels``, its anchor voxel ``R(q) = ⌊q/N⌋·s + r(q mod N)`` (int64).
+
+    ``R(q)`` can reach one past the last voxel of the volume (a pixel whose cell's anchor lies
+    outside the image); callers clip it.
+    """
+    q = np.arange(int(n_pixels), dtype=np.int64)
+    return (q // axis.period) * axis.voxels + axis.pixel_anchors()[q % axis.period]
+
+
+def expand_to_pixels(volume, grid: VoxelGrid, image_shape: tuple[int, int]):
+    """A coarse-grid volume ``(..., V_y, V_x)`` shown on the pixel grid ``(..., Y, X)``, for comparisons.
+
+    Each pixel takes the value of the voxel whose cell holds its centre, divided by the cell's area
+    ``(N_y/s_y)·(N_x/s_x)`` pixels, so that a voxel's total (the light of its cell) is spread evenly
+    over the cell. Works on numpy arrays and torch tensors.
+    """
+    iy = np.minimum(pixel_voxel_index(grid.y, image_shape[0]), volume.shape[-2] - 1)
+    ix = np.minimum(pixel_voxel_index(grid.x, image_shape[1]), volume.shape[-1] - 1)
+    area = grid.y.voxel_size_px * grid.x.voxel_size_px
+    if hasattr(volume, "index_select"):
+        import torch
+
+        out = volume.index_select(-2, torch.as_tensor(iy, device=volume.device))
+        return out.index_select(-1, torch.as_tensor(ix, device=volume.device)) / area
+    return volume[..., iy, :][..., :, ix] / area

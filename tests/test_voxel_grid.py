@@ -280,3 +280,32 @@ def test_a_run_with_voxels_per_lenslet_records_the_voxel_size(tmp_path):
     bad = {**mapping, "scene": {**mapping["scene"], "voxels_per_lenslet": 8}, "output": {"dir": str(tmp_path / "bad")}}
     with pytest.raises(lfdeconv.schema.ConfigError, match="voxels_per_lenslet"):
         execute(config_from_mapping(bad), quiet=True)
+
+
+def test_expanding_a_coarse_volume_keeps_each_cells_light():
+    from lfdeconv.voxel_grid import expand_to_pixels
+
+    grid = voxel_grid((6, 6), 3)  # cells of 2 × 2 pixels
+    v = torch.arange(2 * 6 * 6, dtype=torch.float64).reshape(2, 6, 6)
+    out = expand_to_pixels(v, grid, (12, 12))
+    assert out.shape == (2, 12, 12)
+    assert torch.equal(out[:, ::2, ::2], v / 4) and torch.equal(out[:, 1::2, 1::2], v / 4)
+    assert torch.allclose(out.sum(), v.sum())
+    assert np.array_equal(expand_to_pixels(v.numpy(), grid, (12, 12)), out.numpy())
+    native = voxel_grid((5, 5))
+    assert torch.equal(expand_to_pixels(v[:, :5, :5], native, (5, 5)), v[:, :5, :5])
+
+
+@pytest.mark.parametrize("shape,period", [((2, 3, 3, 11, 9), (7, 7)), ((1, 2, 4, 12, 7), (5, 6)), ((2, 5, 4, 9, 8), (5, 4))])
+def test_white_model_is_the_image_of_a_uniform_volume_on_a_coarser_grid(shape, period, gen):
+    from lfdeconv.rawdata import periodic_white_model
+
+    H = random_psf(shape, gen)
+    P = LightFieldProjector(H, lenslet_period=period)
+    k = 6  # lenslets per side; the centre lenslet sees no edge
+    image_shape = (k * period[0], k * period[1])
+    white = P(torch.ones(P.volume_shape(image_shape), dtype=torch.float64), image_shape=image_shape)
+    model = periodic_white_model(H, period)
+    assert model.shape == period
+    centre = white[3 * period[0] : 4 * period[0], 3 * period[1] : 4 * period[1]]
+    assert np.allclose(model, centre.numpy(), rtol=1e-12)
