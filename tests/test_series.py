@@ -122,6 +122,8 @@ def test_a_store_is_never_clobbered_and_a_store_of_another_config_is_refused(tmp
     assert main(["run", str(cfg), "--workers", "0", "--resume", "--set", "reconstruction.iterations=4"]) == 2
     err = capsys.readouterr().err
     assert "written by another config" in err and len(err.strip().splitlines()) == 1
+    assert main(["run", str(cfg), "--workers", "0", "--resume", "--batch", "2"]) == 2
+    assert "written with --batch 1" in capsys.readouterr().err
     np.testing.assert_array_equal(_store(tmp_path), before)
     # where the outputs go does not change the hash; --overwrite starts again
     assert main(["run", str(cfg), "--workers", "0", "--resume", "--set", "output.metrics=m.json"]) == 0
@@ -203,6 +205,9 @@ def test_a_local_cluster_of_two_workers_gives_the_volumes_of_one_process(tmp_pat
     out = capsys.readouterr().out
     assert "local Dask cluster, 2 worker threads x" in out
     np.testing.assert_allclose(_store(tmp_path), _store(tmp_path, "one"), rtol=1e-6, atol=0)
+    assert {r["batch"] for r in _records(tmp_path)} == {2}  # RL took the frames of a task as one batch
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["engine"]["workers"] == 2 and len(metrics["engine"]["peak_rss_bytes"]) == 2
 
 
 def test_series_options_are_checked(tmp_path, rng, capsys):

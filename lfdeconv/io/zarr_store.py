@@ -100,11 +100,11 @@ class VolumeSeriesStore:
     @classmethod
     def create(cls, path: PathLike, n_frames: int, volume_shape: Sequence[int], voxel_um: Sequence[float],
                config_hash: str, version: str, frames: Sequence[Any] = (), overwrite: bool = False,
-               name: str = "lfdeconv") -> "VolumeSeriesStore":
+               name: str = "lfdeconv", extra: dict[str, Any] | None = None) -> "VolumeSeriesStore":
         """A new, empty store of ``n_frames`` float32 volumes of ``volume_shape`` (z, y, x).
 
         ``voxel_um`` is (dz, dy, dx) in µm; ``frames`` describes each frame's source (recorded in
-        the manifest header). An existing store is refused unless ``overwrite`` (then removed).
+        the manifest header, with ``extra``). An existing store is refused unless ``overwrite`` (then removed).
         """
         import zarr
 
@@ -125,7 +125,8 @@ class VolumeSeriesStore:
         group.create_array(_ARRAY, shape=shape, chunks=(1, *shape[1:]), dtype="float32", fill_value=np.nan)
         group.attrs.update(_ngff_metadata(name, voxel_um))
         header = {"kind": "lfdeconv series manifest", "lfdeconv_version": version, "config_hash": config_hash,
-                  "shape": list(shape), "voxel_um": [float(v) for v in voxel_um], "frames": list(frames)}
+                  "shape": list(shape), "voxel_um": [float(v) for v in voxel_um], **(extra or {}),
+                  "frames": list(frames)}
         with open(path / MANIFEST, "w", encoding="utf-8") as fh:
             fh.write(json.dumps(header) + "\n")
             fh.flush()
