@@ -481,8 +481,55 @@ def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tu
     return [shapes[p] if p in shapes else frame_shape(p, f) for _, p, f in frames]
 
 
+def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsize: int, *, batch: int = 1,
+               workers: int = 1, processes: bool = False) -> dict[str, int]:
+    """The peak memory of a reconstruction, in bytes, estimated from the shapes alone (nothing is allocated).
+
+    ``psf_shape`` is ``H``'s ``(n_z, n_y, n_x, n_t, n_s)`` as the scene models it; ``image_shape``
+    the ``(Y, X)`` of a frame. Returns the parts and their ``total``:
+
+    - ``psf``: ``H``; ``weights``: the forward and back polyphase weights,
+      ``2 · T_y T_x · n_z (n_y n_x)²`` entries (SPEC §6 taps ``T``); ``build``: what building the
+      projector adds for a moment (a copy of ``Hᵀ`` and of a zero-padded PSF, about 2 |H|);
+    - ``frames``: about 10 volumes ``(n_z, Y, X)`` per frame in flight (the estimate, the ratio's
+      back projection, the sensitivity, acceleration and convolution buffers), ``batch`` frames
+      per task and one task per worker;
+    - worker processes hold a projector each, beside the one of the ``lfdeconv run`` process.
+    """
+    from .functional import axis_taps
+
+    n_z, n_y, n_x, n_t, n_s = psf_shape
+    Y, X = image_shape
+    psf = n_z * n_y * n_x * n_t * n_s * itemsize
+    taps = axis_taps(n_y, n_t).n_taps * axis_taps(n_x, n_s).n_taps
+    weights = 2 * taps * n_z * (n_y * n_x) ** 2 * itemsize
+    frames = 10 * n_z * Y * X * itemsize * batch * max(workers, 1)
+    copies = 1 + (max(workers, 1) if processes else 0)
+    total = copies * (psf + weights) + max(2 * psf, frames)
+    return {"psf": psf, "weights": weights, "build": 2 * psf, "frames": frames, "copies": copies, "total": total}
+
+
+def _check_run_memory(cfg: Any, psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsize: int,
+                      device: Any, engine: Any) -> None:
+    """Refuse, in one line, a run whose estimated peak memory (:func:`run_memory`) exceeds what is available."""
+    local = engine is None or engine.scheduler is None
+    est = run_memory(psf_shape, image_shape, itemsize, batch=engine.batch if engine else 1,
+                     workers=(engine.workers if engine and local else 1),
+                     processes=bool(engine and local and engine.processes))
+    parts = (f"PSF {_format_bytes(est['psf'])} + polyphase weights {_format_bytes(est['weights'])}"
+             + (f", x {est['copies']} processes" if est["copies"] > 1 else "")
+             + f", then the larger of the projector's build ({_format_bytes(est['build'])}) and the frames in "
+               f"flight ({_format_bytes(est['frames'])})")
+    advice = ("reduce it with fewer depths (scene.depths_um), a region (scene.roi), cropped kernels "
+              "(scene.kernel_threshold)" + (", dtype float32" if itemsize > 4 else "")
+              + (", a smaller --batch" if engine and engine.batch > 1 else "")
+              + (", fewer --workers or threads instead of --processes" if est["copies"] > 1 else
+                 ", fewer --workers" if engine and engine.workers > 1 else ""))
+    _check_memory(est["total"], f"this run ({parts})", device, advice)
+
+
 def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], source: Any,
-                     dtype: Any, device: Any) -> None:
+                     dtype: Any, device: Any, engine: Any = None) -> None:
     """Refuse a PSF that cannot fit in memory and outputs that cannot fit on disk, before reading the PSF.
 
     The PSF is counted in the run's dtype for the depths the scene models (a simulated PSF is
@@ -508,6 +555,9 @@ def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, i
     sizes = _image_sizes(cfg, frames)
     if sizes is None:
         return
+    if source is not None:
+        _check_run_memory(cfg, (n_z, *source.shape[1:]), max(sizes, key=lambda s: s[0] * s[1]), itemsize, device,
+                          engine)
     need = sum(n_z * Y * X * itemsize for Y, X in sizes) + (psf_bytes if cfg.psf.save else 0)
     if cfg.data.synthetic is not None:
         Y, X = sizes[0]
@@ -1125,7 +1175,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     timer = Timer()
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     with _psf_source(cfg) as source:
-        _check_resources(cfg, plan, frames, source, dtype, device)
+        _check_resources(cfg, plan, frames, source, dtype, device, engine)
         torch.manual_seed(cfg.seed)
         psf = _load_psf(cfg, source, dtype, timer, quiet)
     background = _read_background(cfg, dtype)

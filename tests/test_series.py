@@ -218,3 +218,22 @@ def test_series_options_are_checked(tmp_path, rng, capsys):
     assert "output.format: zarr" in capsys.readouterr().err
     assert main(["run", str(cfg), "--set", "output.format=n5"]) == 2
     assert "output.format: 'n5' is not allowed" in capsys.readouterr().err
+
+
+def test_a_run_too_large_for_memory_is_refused_in_one_line_before_the_psf_is_read(tmp_path, rng, capsys,
+                                                                                   monkeypatch):
+    import lfdeconv.runner as runner
+    from lfdeconv.runner import run_memory
+
+    cfg = _series(tmp_path, rng, n_frames=2)
+    threads = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, batch=2)
+    procs = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, processes=True, batch=2)
+    assert procs["copies"] == 3 and procs["total"] == threads["total"] + 2 * (procs["psf"] + procs["weights"])
+    monkeypatch.setattr(runner, "_available_memory", lambda: (threads["total"] + procs["total"]) // 2)
+    with monkeypatch.context() as m:
+        m.setattr(runner, "_load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
+        assert main(["run", str(cfg), "--workers", "2", "--processes", "--batch", "2"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "this run (PSF" in err and "x 3 processes" in err
+        assert "a smaller --batch" in err and "threads instead of --processes" in err and "scene.roi" in err
+    assert main(["run", str(cfg), "--workers", "2", "--batch", "2"]) == 0  # threads share one projector: it fits
