@@ -265,6 +265,62 @@ def back_project(
     return _polyphase_apply(image[:, None], weight, grid_taps(grid, kernel, False), tuple(volume_shape))
 
 
+def polyphase_correlate_adjoint(y: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """The adjoint of :func:`polyphase_correlate` with the same tap-major ``weight`` ``(T_y, T_x, C_out, C_in)``.
+
+    ``y`` ``(B, C_out, A_y, A_x)`` → ``(B, C_in, A_y + T_y − 1, A_x + T_x − 1)``: each tap's
+    transposed matrix (a view, never a copy) accumulates into the input window it read. One
+    GEMM per tap and batch item, like the forward.
+    """
+    B, C_out, A_y, A_x = y.shape
+    T_y, T_x, _, C_in = weight.shape
+    Hp = A_y + T_y - 1
+    x = y.new_zeros((B, C_in, Hp, A_x + T_x - 1))
+    flat = y.reshape(B, C_out, A_y * A_x)
+    acc = y.new_empty((B, C_in, Hp * A_x))  # one column shift, all row shifts
+    for t_x in range(T_x):
+        acc.zero_()
+        for t_y in range(T_y):
+            w_t = weight[t_y, t_x].T
+            for b in range(B):
+                acc[b, :, t_y * A_x : (t_y + A_y) * A_x].addmm_(w_t, flat[b])
+        x[:, :, :, t_x : t_x + A_x] += acc.view(B, C_in, Hp, A_x)
+    return x
+
+
+def back_project_shared(
+    image: torch.Tensor,
+    weight_forward: torch.Tensor,
+    period: tuple[int, int],
+    kernel: tuple[int, int],
+    *,
+    grid: VoxelGrid | None = None,
+    volume_shape: tuple[int, int] | None = None,
+) -> torch.Tensor:
+    """SPEC §3 with the *forward* weight: the exact adjoint of :func:`forward_project`.
+
+    ``image`` ``(B, Y, X)`` → volume ``(B, n_z, V_y, V_x)``. ``weight_forward``, ``period`` and
+    ``kernel`` are those of :func:`forward_project` (``H``'s). Each step of the forward is undone
+    by its adjoint (crop ↔ zero pad, ``depth_to_space`` ↔ ``space_to_depth``, the tap GEMMs ↔
+    their transposes), so no back weight is stored: the back weight is, tap by tap, the
+    transposed forward weight in reversed tap order. Equals :func:`back_project` with the
+    weight of the exact ``Ht`` to rounding.
+    """
+    grid = _grid(grid, period, True)
+    if volume_shape is None:
+        volume_shape = grid.volume_shape(tuple(image.shape[-2:]))
+    ty, tx = grid_taps(grid, kernel, True)
+    B, Y, X = image.shape
+    V_y, V_x = volume_shape
+    p_in = (ty.period_in, tx.period_in)
+    Ay, Ax = -(-V_y // p_in[0]), -(-V_x // p_in[1])  # input blocks of the forward
+    By, Bx = -(-Y // ty.n), -(-X // tx.n)  # its output blocks
+    y = space_to_depth(F.pad(image[:, None], (0, Bx * tx.n - X, 0, By * ty.n - Y)), (ty.n, tx.n))
+    x = polyphase_correlate_adjoint(y, weight_forward)
+    x = F.pad(x, (-tx.d_max, tx.d_min - (Bx - Ax), -ty.d_max, ty.d_min - (By - Ay)))  # the forward's pad, undone
+    return depth_to_space(x, p_in)[:, :, :V_y, :V_x]
+
+
 class PolyphasePair(NamedTuple):
     """The cached weights of one forward/back projector pair and the sizes they were built for.
 

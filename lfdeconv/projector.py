@@ -42,6 +42,12 @@ class LightFieldProjector(nn.Module):
         ``s_y × s_x`` voxels per lenslet (``1 ≤ s ≤ N``). ``None``: one voxel per pixel, ``N = s``
         (today's model bit for bit). Polyphase channels are ``n_z·s_y·s_x`` voxel-side and
         ``N_y·N_x`` pixel-side per tap.
+    weights : {"both", "shared"}
+        ``"both"`` (default) caches the forward weight and the back weight built from the exact
+        ``Ht`` by the paper's index mapping. ``"shared"`` caches only the forward weight and
+        back-projects with its transposes, tap by tap in reversed tap order
+        (:func:`lfdeconv.functional.back_project_shared`, the exact adjoint to rounding): about
+        half the weights' memory. Exact transpose mode only.
 
     Operators
     ---------
@@ -84,8 +90,15 @@ class LightFieldProjector(nn.Module):
         *,
         transpose_mode: TransposeMode = "exact",
         lenslet_period: tuple[int, int] | None = None,
+        weights: str = "both",
     ) -> None:
         super().__init__()
+        if weights not in ("both", "shared"):
+            raise ValueError(f"weights must be 'both' or 'shared', got {weights!r}")
+        if weights == "shared" and transpose_mode != "exact":
+            raise ValueError("weights='shared' back-projects with the adjoint of the forward weight, which is the "
+                             "exact Ht; use transpose_mode='exact' (or weights='both' for 'prevedel')")
+        self.weights = weights
         self.shape: PSFShape = validate_psf(H)
         self.grid: VoxelGrid = voxel_grid(
             (self.shape.n_y, self.shape.n_x) if lenslet_period is None else tuple(lenslet_period),
@@ -108,7 +121,8 @@ class LightFieldProjector(nn.Module):
         if not self.psf_requires_grad:
             # Cached polyphase weights (derived from H; not saved in the state dict).
             self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True, grid=self.grid), persistent=False)
-            self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid), persistent=False)
+            self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
+                                 if weights == "both" else None, persistent=False)
         del Ht
         self.flushed_subnormals = self._flush_subnormal_weights()
         self.set_background(background)
@@ -126,7 +140,8 @@ class LightFieldProjector(nn.Module):
             with torch.no_grad():
                 Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)
                 self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid)
-                self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
+                if self.weights == "both":
+                    self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
             self.flushed_subnormals = self._flush_subnormal_weights()
 
     def _flush_subnormal_weights(self) -> int:
@@ -140,7 +155,7 @@ class LightFieldProjector(nn.Module):
             return 0
         count = 0
         for w in (self.weight_forward, self.weight_back):
-            if not w.is_floating_point():
+            if w is None or not w.is_floating_point():
                 continue
             tiny = torch.finfo(w.dtype).tiny
             for tap in w:  # one tap at a time keeps the temporary mask small
@@ -349,7 +364,7 @@ class LightFieldProjector(nn.Module):
         Not with a PSF that requires grad (its gradient needs the plain graph), and not in
         ``"prevedel"`` mode (that ``Ht`` is not the adjoint, so it cannot be the gradient).
         """
-        if self.psf_requires_grad or self.transpose_mode != "exact":
+        if self.psf_requires_grad or self.transpose_mode != "exact" or self.weights == "shared":
             return None
         return fn.PolyphasePair(
             self.weight_forward, self.weight_back, self.grid.voxels, self.shape.kernel, self.kernel_t, None if self.grid.native else self.grid
@@ -391,7 +406,10 @@ class LightFieldProjector(nn.Module):
         if not self.grid.native:
             self._image_shapes[lateral] = tuple(int(n) for n in f.shape[-2:])
         pair = self._adjoint_pair()
-        if pair is not None:
+        if self.weights == "shared":
+            out = fn.back_project_shared(f, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid,
+                                         volume_shape=lateral)
+        elif pair is not None:
             out = fn.backproject_adjoint_pair(f, pair, lateral)
         else:
             out = fn.back_project(f, self._back_weight(), self.grid.period, self.kernel_t, grid=self.grid, volume_shape=lateral)
