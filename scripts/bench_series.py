@@ -1,8 +1,11 @@
 """Frames per second of a time series on the Dask engine: workers, threads against processes, frames per task.
 
-Run from the repository root (about 5 min on this project's 2-core machine)::
+Run from the repository root (about 10 min on this project's 2-core machine)::
 
-    python scripts/bench_series.py [--frames 64] [--iterations 40]
+    python scripts/bench_series.py [--frames 64] [--iterations 40] [--weights-only]
+
+First, the projector's memory modes: back projection with ``weights="both"`` against
+``weights="shared"`` (time and projector memory, ratios to "both" in the same run).
 
 The series is the demo geometry (simulated "small" optics, 5 depths, 63 x 63 px): the demo's
 image resampled with Poisson noise, ``--frames`` times. Each configuration writes the series
@@ -37,11 +40,44 @@ def _series(folder: Path, n_frames: int) -> Path:
     return folder / "demo" / "psf.npz"
 
 
+def weights_table(repeats: int = 5) -> None:
+    """Back projection with ``weights="both"`` (the exact Ht's weight) against ``"shared"`` (the forward weight's
+    transposes): projector memory and time per back projection, measured in the same run."""
+    import time
+
+    import torch
+
+    import lfdeconv
+
+    print("\n| PSF (n_z, n_y, n_x, n_t, n_s) | image | weights | projector MiB | backproject s | time ratio | memory ratio |")
+    print("|---|---|---|---|---|---|---|")
+    for shape, image in (((5, 7, 7, 41, 41), (63, 63)), ((7, 15, 15, 91, 91), (150, 150))):
+        H = torch.rand(shape, generator=torch.Generator().manual_seed(0))
+        f = torch.rand(image, generator=torch.Generator().manual_seed(1))
+        base = None
+        for mode in ("both", "shared"):
+            P = lfdeconv.LightFieldProjector(H, weights=mode)
+            P.backproject(f)
+            best = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                P.backproject(f)
+                best = min(best, time.perf_counter() - t0)
+            base = base or (best, P.nbytes)
+            print(f"| {shape} | {image[0]} x {image[1]} | {mode} | {P.nbytes / 2**20:.1f} | {best:.4f} | "
+                  f"{best / base[0]:.2f} | {P.nbytes / base[1]:.2f} |", flush=True)
+            del P
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=64)
     ap.add_argument("--iterations", type=int, default=40)
+    ap.add_argument("--weights-only", action="store_true", help="only the projector-memory table")
     args = ap.parse_args()
+    weights_table()
+    if args.weights_only:
+        return
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         psf = _series(folder, args.frames)
