@@ -120,6 +120,7 @@ def demo_figure(
     title: str = "lfdeconv",
     count_unit: str = "photons",
     psf_unit: str = "fraction of a voxel's light",
+    image_title: str = "light-field image (noisy)",
     overwrite: bool = False,
 ) -> Path:
     """The demo's summary picture.
@@ -142,6 +143,7 @@ def demo_figure(
         plotted against the iteration (optional); ``convergence_label`` names it.
     count_unit : the unit of the image's values (the volumes are in ``count_unit`` per voxel).
     psf_unit : the unit of the PSF's values (a simulated PSF holds fractions of a voxel's light).
+    image_title : the title over the image (for measured data, say what it is).
     """
     recon = _np(reconstruction)
     truth = None if truth is None else _np(truth)
@@ -177,9 +179,9 @@ def demo_figure(
     fig.colorbar(im, ax=mip_axes, label=f"{count_unit} per voxel (MIP)", shrink=0.8)
     if image is not None:
         img = _np(image)
-        ax = fig.add_subplot(grid[0:2, 2])
+        ax = fig.add_subplot(grid[0:2, len(panels)])  # next to the last volume panel
         im = ax.imshow(img, cmap="gray", extent=_lateral_extent(img.shape[0], img.shape[1], dy, dx))
-        ax.set_title("light-field image (noisy)")
+        ax.set_title(image_title)
         ax.set_xlabel("x (µm)")
         ax.set_ylabel("y (µm)")
         _scale_bar(ax, img.shape[1] * dx, "µm")

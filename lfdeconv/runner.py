@@ -6,6 +6,7 @@ command line (:mod:`lfdeconv.cli`) only parses arguments and reports errors.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -482,7 +483,7 @@ def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tu
 
 
 def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsize: int, *, batch: int = 1,
-               workers: int = 1, processes: bool = False) -> dict[str, int]:
+               workers: int = 1, processes: bool = False, shared_weights: bool = False) -> dict[str, int]:
     """The peak memory of a reconstruction, in bytes, estimated from the shapes alone (nothing is allocated).
 
     ``psf_shape`` is ``H``'s ``(n_z, n_y, n_x, n_t, n_s)`` as the scene models it; ``image_shape``
@@ -494,7 +495,8 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
     - ``frames``: about 10 volumes ``(n_z, Y, X)`` per frame in flight (the estimate, the ratio's
       back projection, the sensitivity, acceleration and convolution buffers), ``batch`` frames
       per task and one task per worker;
-    - worker processes hold a projector each, beside the one of the ``lfdeconv run`` process.
+    - worker processes hold a projector each, beside the one of the ``lfdeconv run`` process;
+    - ``shared_weights``: the projectors keep only the forward weight (``kept``) once built.
     """
     from .functional import axis_taps
 
@@ -505,8 +507,11 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
     weights = 2 * taps * n_z * (n_y * n_x) ** 2 * itemsize
     frames = 10 * n_z * Y * X * itemsize * batch * max(workers, 1)
     copies = 1 + (max(workers, 1) if processes else 0)
-    total = copies * (psf + weights) + max(2 * psf, frames)
-    return {"psf": psf, "weights": weights, "build": 2 * psf, "frames": frames, "copies": copies, "total": total}
+    kept = weights // 2 if shared_weights else weights
+    build = 2 * psf + weights - kept  # while building, the client also holds Ht, a padded copy and both weights
+    total = copies * (psf + kept) + max(build, frames)
+    return {"psf": psf, "weights": weights, "kept": kept, "build": build, "frames": frames, "copies": copies,
+            "total": total}
 
 
 def _check_run_memory(cfg: Any, psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsize: int,
@@ -515,13 +520,15 @@ def _check_run_memory(cfg: Any, psf_shape: tuple[int, ...], image_shape: tuple[i
     local = engine is None or engine.scheduler is None
     est = run_memory(psf_shape, image_shape, itemsize, batch=engine.batch if engine else 1,
                      workers=(engine.workers if engine and local else 1),
-                     processes=bool(engine and local and engine.processes))
-    parts = (f"PSF {_format_bytes(est['psf'])} + polyphase weights {_format_bytes(est['weights'])}"
+                     processes=bool(engine and local and engine.processes),
+                     shared_weights=bool(engine and engine.weights == "shared"))
+    parts = (f"PSF {_format_bytes(est['psf'])} + polyphase weights {_format_bytes(est['kept'])}"
              + (f", x {est['copies']} processes" if est["copies"] > 1 else "")
              + f", then the larger of the projector's build ({_format_bytes(est['build'])}) and the frames in "
                f"flight ({_format_bytes(est['frames'])})")
     advice = ("reduce it with fewer depths (scene.depths_um), a region (scene.roi), cropped kernels "
               "(scene.kernel_threshold)" + (", dtype float32" if itemsize > 4 else "")
+              + (", --weights shared" if not (engine and engine.weights == "shared") else "")
               + (", a smaller --batch" if engine and engine.batch > 1 else "")
               + (", fewer --workers or threads instead of --processes" if est["copies"] > 1 else
                  ", fewer --workers" if engine and engine.workers > 1 else ""))
@@ -635,7 +642,8 @@ def _read_background(cfg: Any, dtype: Any) -> Any:
     return float(cfg.scene.background) if cfg.scene.background else None
 
 
-def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer, quiet: bool) -> tuple[Any, Any]:
+def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer, quiet: bool,
+                     weights: str = "both") -> tuple[Any, Any]:
     """The :class:`~lfdeconv.scene.Scene` and its projector on ``device``; reports the PSF used."""
     from .scene import Scene
 
@@ -645,6 +653,8 @@ def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer,
     with timer("build projector"):
         projector, crop_report = scene.projector(psf.H, dtype=dtype, transpose_mode=cfg.psf.transpose)
         projector = projector.to(device)
+        if weights == "shared":
+            projector.share_weights()
     n_z, n_y, n_x, n_t, n_s = projector.H.shape
     grid = "" if projector.grid.native else f" ({n_y} x {n_x} voxels of {psf.voxel[0]:.4g} x {psf.voxel[1]:.4g} µm per lenslet)"
     _say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {projector.period[0]} x {projector.period[1]} px{grid}, "
@@ -885,7 +895,11 @@ def _draw_figure(cfg: Any, path: Path, psf: _Psf, projector: Any, results: _Resu
                             convergence=first.get("rel_change") or first.get("loss"),
                             convergence_label="relative change of the volume" if "rel_change" in first
                             else "objective",
-                            title=f"lfdeconv {cfg.reconstruction.method}")
+                            title=f"lfdeconv {cfg.reconstruction.method}",
+                            **({} if results.truth is not None else {
+                                "count_unit": "camera units",
+                                "image_title": "rectified raw frame" if cfg.data.raw is not None
+                                else "light-field image"}))
 
 
 def _write_outputs(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projector: Any, results: _Results,
@@ -970,20 +984,23 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False, resume: b
     _check_inputs(cfg)
     frames = [("", None, None)] if cfg.data.synthetic else _frames(cfg)
     plan = _plan_outputs(cfg, frames)
+    engine = engine or _default_engine()
+    if engine.weights == "shared" and cfg.psf.transpose != "exact":
+        raise ConfigError("--weights shared back-projects with the exact Ht; it needs psf.transpose: exact")
     if plan.store is not None:
         return _execute_series(cfg, frames, plan, device, overwrite, quiet, resume, engine)
-    if resume or (engine is not None and engine != _default_engine()):
+    if resume or dataclasses.replace(engine, weights="both") != _default_engine():
         raise ConfigError("--resume, --workers, --processes, --scheduler and --batch run a series frame by frame "
                           "into a store: set output.format: zarr")
     with OutputSet(plan.paths(), overwrite, _input_paths(cfg)) as outputs:
-        metrics = _run(cfg, frames, plan, outputs, device, quiet)
+        metrics = _run(cfg, frames, plan, outputs, device, quiet, engine)
         outputs.publish()
     _say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
     return metrics
 
 
 def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan, outputs: Any, device: Any,
-         quiet: bool) -> dict[str, Any]:
+         quiet: bool, engine: Any) -> dict[str, Any]:
     """The work of :func:`execute` once the inputs and outputs are checked; stages every output."""
     import torch
 
@@ -992,13 +1009,13 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
     timer = Timer()
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     with _psf_source(cfg) as source:
-        _check_resources(cfg, plan, frames, source, dtype, device)
+        _check_resources(cfg, plan, frames, source, dtype, device, engine)
         torch.manual_seed(cfg.seed)
         psf = _load_psf(cfg, source, dtype, timer, quiet)
     if source is None and cfg.psf.save:  # a simulated PSF's size is known now, before the reconstruction
         check_free_space(plan.dir, psf.H.numel() * psf.H.element_size(), f"psf.save ({cfg.psf.save})")
     background = _read_background(cfg, dtype)
-    scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet)
+    scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet, engine.weights)
     if cfg.data.synthetic:
         results = _synthetic_data(cfg, psf, projector, background, timer)
     elif cfg.data.raw is not None:
@@ -1112,7 +1129,7 @@ def _check_series_shapes(cfg: Any, frames: list[tuple[str, str, int | None]]) ->
 
 
 def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: bool, digest: str,
-                          batch: int) -> None:
+                          batch: int, weights: str = "both") -> None:
     """Before any work: the store may be created (or resumed), the other outputs written, the folder is writable."""
     import tempfile
 
@@ -1133,6 +1150,9 @@ def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: 
             raise StoreMismatchError(
                 f"{store} was written by another config (hash {str(theirs)[:12]}, this config {digest[:12]}); "
                 "resume with the config that wrote it, or pass --overwrite (without --resume) to start again")
+        if header.get("weights", "both") != weights:
+            raise StoreMismatchError(f"{store} was written with --weights {header.get('weights', 'both')}; resume with "
+                                     "the same --weights")
         if header.get("batch", 1) != batch:
             raise StoreMismatchError(f"{store} was written with --batch {header.get('batch', 1)} (frames reconstructed "
                                      f"together); resume with --batch {header.get('batch', 1)}, not {batch}")
@@ -1171,7 +1191,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     engine = engine or _default_engine()
     digest = config_hash(to_mapping(cfg))
     _check_series_shapes(cfg, frames)
-    _check_series_outputs(cfg, plan, overwrite, resume, digest, engine.batch)
+    _check_series_outputs(cfg, plan, overwrite, resume, digest, engine.batch, engine.weights)
     timer = Timer()
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     with _psf_source(cfg) as source:
@@ -1179,7 +1199,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
         torch.manual_seed(cfg.seed)
         psf = _load_psf(cfg, source, dtype, timer, quiet)
     background = _read_background(cfg, dtype)
-    scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet)
+    scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet, engine.weights)
     job = _FrameJob(cfg, projector, scene)
     if cfg.data.raw is not None:
         first, job.calibration = _raw_data(cfg, frames, scene, timer, quiet, n_frames=1)
@@ -1191,7 +1211,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
         decided = {}
     _set_background(projector, scene, background, image_shape, _background_path(cfg))
     shape = (projector.n_z, *image_shape)
-    with _open_store(cfg, plan, frames, psf, shape, digest, resume, engine.batch) as store:
+    with _open_store(cfg, plan, frames, psf, shape, digest, resume, engine) as store:
         records, engine_info = _reconstruct_series(cfg, frames, job, store, engine, timer, quiet)
     metrics = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
                "psf_shape": list(projector.H.shape), "depths_um": psf.depths, "voxel_um": list(psf.voxel_um),
@@ -1212,7 +1232,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
 
 @contextlib.contextmanager
 def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], psf: _Psf,
-                shape: tuple[int, ...], digest: str, resume: bool, batch: int) -> Iterator[Any]:
+                shape: tuple[int, ...], digest: str, resume: bool, engine: Any) -> Iterator[Any]:
     """The store of the series: resumed (same config and shape), or new (replacing an old one with --overwrite)."""
     import lfdeconv
 
@@ -1224,7 +1244,8 @@ def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | 
     else:
         store = VolumeSeriesStore.create(plan.store, len(frames), shape, psf.voxel_um, digest,
                                          lfdeconv.__version__, sources, overwrite=True,
-                                         name=Path(cfg.output.volume).stem, extra={"batch": batch})
+                                         name=Path(cfg.output.volume).stem,
+                                         extra={"batch": engine.batch, "weights": engine.weights})
     with store:
         yield store
 
