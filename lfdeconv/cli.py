@@ -354,7 +354,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, args.overrides)
     engine = EngineOptions(workers=args.workers, processes=args.processes, scheduler=args.scheduler,
-                           batch=args.batch)
+                           batch=args.batch, weights=args.weights)
     execute(cfg, overwrite=args.overwrite, quiet=args.quiet, resume=args.resume, engine=engine)
     return 0
 
@@ -447,6 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
     series.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="run the frames on an existing dask.distributed cluster, e.g. tcp://10.0.0.5:8786")
     series.add_argument("--batch", type=int, default=1, metavar="B", help="frames per task (default 1)")
+    p.add_argument("--weights", choices=["both", "shared"], default="both",
+                   help="projector memory: both polyphase weights (default), or the forward one used both ways "
+                        "(about half the weights' memory, back projection 1.1-1.5x slower)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("demo", parents=[common], help="simulate, reconstruct and plot a small example (no files needed)",

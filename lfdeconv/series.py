@@ -161,12 +161,15 @@ class EngineOptions:
     scheduler : address of an existing ``dask.distributed`` scheduler (``tcp://host:8786``);
         ``workers`` and ``processes`` are then the cluster's business.
     batch : frames per task (reconstructed together as a batch ``(B, Y, X)``).
+    weights : the projector's memory mode (:class:`lfdeconv.LightFieldProjector`): ``"both"``
+        polyphase weights, or the forward one ``"shared"`` both ways (any run, not only a series).
     """
 
     workers: int = 1
     processes: bool = False
     scheduler: str | None = None
     batch: int = 1
+    weights: str = "both"
 
     def __post_init__(self) -> None:
         from .schema import ConfigError
@@ -175,6 +178,8 @@ class EngineOptions:
             raise ConfigError(f"--workers: a whole number >= 0 (0: no Dask, in this process), got {self.workers}")
         if self.batch < 1:
             raise ConfigError(f"--batch: frames per task, a whole number >= 1, got {self.batch}")
+        if self.weights not in ("both", "shared"):
+            raise ConfigError(f"--weights: 'both' or 'shared', got {self.weights!r}")
 
 
 def torch_threads_per_worker(workers: int, cores: int | None = None) -> int:

@@ -229,6 +229,8 @@ def test_a_run_too_large_for_memory_is_refused_in_one_line_before_the_psf_is_rea
     threads = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, batch=2)
     procs = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, processes=True, batch=2)
     assert procs["copies"] == 3 and procs["total"] == threads["total"] + 2 * (procs["psf"] + procs["weights"])
+    shared = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, processes=True, batch=2, shared_weights=True)
+    assert shared["kept"] == procs["weights"] // 2 and shared["total"] < procs["total"]
     monkeypatch.setattr(runner, "_available_memory", lambda: (threads["total"] + procs["total"]) // 2)
     with monkeypatch.context() as m:
         m.setattr(runner, "_load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
@@ -236,4 +238,18 @@ def test_a_run_too_large_for_memory_is_refused_in_one_line_before_the_psf_is_rea
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "this run (PSF" in err and "x 3 processes" in err
         assert "a smaller --batch" in err and "threads instead of --processes" in err and "scene.roi" in err
+        assert "--weights shared" in err
     assert main(["run", str(cfg), "--workers", "2", "--batch", "2"]) == 0  # threads share one projector: it fits
+
+
+def test_shared_weights_give_the_volumes_of_both_and_are_recorded_for_resume(tmp_path, rng, capsys):
+    cfg = _series(tmp_path, rng, n_frames=3)
+    assert main(["run", str(cfg), "--workers", "0", "--set", f"output.dir={tmp_path / 'both'}"]) == 0
+    assert main(["run", str(cfg), "--workers", "0", "--weights", "shared"]) == 0
+    np.testing.assert_allclose(_store(tmp_path), _store(tmp_path, "both"), rtol=1e-5, atol=0)
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--workers", "0", "--resume"]) == 2
+    assert "written with --weights shared" in capsys.readouterr().err
+    assert main(["run", str(cfg), "--workers", "0", "--weights", "shared", "--set", "psf.transpose=prevedel",
+                 "--overwrite"]) == 2
+    assert "psf.transpose: exact" in capsys.readouterr().err
