@@ -358,14 +358,6 @@ class LightFieldProjector(nn.Module):
         Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)  # torch path: differentiable
         return fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
 
-    def share_weights(self) -> "LightFieldProjector":
-        """Switch to ``weights="shared"`` in place: the cached back weight is dropped (its memory freed); returns self."""
-        if self.transpose_mode != "exact":
-            raise ValueError("weights='shared' needs transpose_mode='exact' (the shared weight's adjoint is the exact Ht)")
-        self.weights = "shared"
-        self.weight_back = None
-        return self
-
     def _adjoint_pair(self) -> fn.PolyphasePair | None:
         """The cached weights as one autograd pair, or None where autograd must differentiate the kernels.
 

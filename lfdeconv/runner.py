@@ -508,7 +508,7 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
     frames = 10 * n_z * Y * X * itemsize * batch * max(workers, 1)
     copies = 1 + (max(workers, 1) if processes else 0)
     kept = weights // 2 if shared_weights else weights
-    build = 2 * psf + weights - kept  # while building, the client also holds Ht, a padded copy and both weights
+    build = 2 * psf  # while building, the client also holds Ht and a zero-padded copy
     total = copies * (psf + kept) + max(build, frames)
     return {"psf": psf, "weights": weights, "kept": kept, "build": build, "frames": frames, "copies": copies,
             "total": total}
@@ -651,10 +651,8 @@ def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer,
     scene = Scene(depths=psf.index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold,
                   lenslet_period=psf.lenslet_period)
     with timer("build projector"):
-        projector, crop_report = scene.projector(psf.H, dtype=dtype, transpose_mode=cfg.psf.transpose)
+        projector, crop_report = scene.projector(psf.H, dtype=dtype, transpose_mode=cfg.psf.transpose, weights=weights)
         projector = projector.to(device)
-        if weights == "shared":
-            projector.share_weights()
     n_z, n_y, n_x, n_t, n_s = projector.H.shape
     grid = "" if projector.grid.native else f" ({n_y} x {n_x} voxels of {psf.voxel[0]:.4g} x {psf.voxel[1]:.4g} µm per lenslet)"
     _say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {projector.period[0]} x {projector.period[1]} px{grid}, "

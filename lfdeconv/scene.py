@@ -137,11 +137,13 @@ class Scene:
         return restrict_psf(H, self)
 
     def projector(
-        self, H: ArrayLike, dtype: torch.dtype | None = None, *, transpose_mode: TransposeMode = "exact"
+        self, H: ArrayLike, dtype: torch.dtype | None = None, *, transpose_mode: TransposeMode = "exact",
+        weights: str = "both",
     ) -> tuple[LightFieldProjector, Optional[KernelSupport]]:
         """A :class:`LightFieldProjector` for this scene, and the kernel-crop report.
 
-        ``transpose_mode`` is the projector's (:class:`LightFieldProjector`): how its ``Ht`` is built.
+        ``transpose_mode`` and ``weights`` are the projector's (:class:`LightFieldProjector`): how
+        its ``Ht`` is built and which polyphase weights it keeps.
         """
         H_s, report = self.restrict_psf(H)
         if dtype is not None:
@@ -149,7 +151,8 @@ class Scene:
         background = self._crop_pixels(self.background, "background")
         gain = self._crop_pixels(self.gain, "gain")
         P = LightFieldProjector(
-            H_s, background=background, gain=gain, transpose_mode=transpose_mode, lenslet_period=self.lenslet_period
+            H_s, background=background, gain=gain, transpose_mode=transpose_mode, lenslet_period=self.lenslet_period,
+            weights=weights,
         )
         return P, report
 
