@@ -213,7 +213,11 @@ class LensletLattice:
         missing = {"grid", "origin_px", "vectors_px"} - set(d)
         if missing:
             raise ValueError(f"lenslet lattice: missing keys {sorted(missing)}")
-        return cls(**{k: v for k, v in d.items() if k in fields})
+        try:
+            return cls(**{k: v for k, v in d.items() if k in fields})
+        except (TypeError, ValueError) as exc:  # e.g. origin_px: 5, residual_px: abc
+            raise ValueError(f"lenslet lattice: {exc}; expected origin_px: [y, x], vectors_px: [[dy, dx], [dy, dx]] "
+                             "in pixels and plain numbers elsewhere") from None
 
     def to_yaml(self, path: Union[str, Path], overwrite: bool = False) -> None:
         """Write the lattice as YAML (floats by ``repr``, so :meth:`from_yaml` gives it back exactly).
@@ -229,11 +233,19 @@ class LensletLattice:
 
     @classmethod
     def from_yaml(cls, path: Union[str, Path]) -> "LensletLattice":
-        """Read a lattice written by :meth:`to_yaml`."""
-        d = yaml.safe_load(Path(path).read_text())
+        """Read a lattice written by :meth:`to_yaml`; a malformed file is a ``ValueError`` naming it."""
+        try:
+            d = yaml.safe_load(Path(path).read_text())
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
+            raise ValueError(f"{where}: not valid YAML ({getattr(exc, 'problem', None) or exc})") from None
         if not isinstance(d, Mapping):
             raise ValueError(f"{path}: not a lenslet lattice (expected a mapping, got {type(d).__name__})")
-        return cls.from_dict(d)
+        try:
+            return cls.from_dict(d)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
 
 def _sites_inside(origin: np.ndarray, basis: np.ndarray, shape: Sequence[int], margin: float) -> np.ndarray:
@@ -765,6 +777,9 @@ def rectify(raw: np.ndarray, lattice: LensletLattice, pixels_per_lenslet: int, d
     flat : the raw (Y, X) white image; if given, the result is divided by
         :func:`rectified_flat` of it (with the same ``dark``); unlit pixels (gain 0) are set to 0.
     order : spline order of :func:`scipy.ndimage.affine_transform` (default :data:`DEFAULT_ORDER`).
+        Spline orders ≥ 2 overshoot next to sharp features (a hot pixel or a bead rings to
+        negative values), so each resampled frame is clipped to its own recorded range
+        ``[min, max]`` (after the dark subtraction): resampling creates no value the camera did not see.
 
     Returns
     -------
@@ -792,6 +807,7 @@ def rectify(raw: np.ndarray, lattice: LensletLattice, pixels_per_lenslet: int, d
         f = _subtract_dark(frame.astype(np.float64), dark, "raw")
         ndimage.affine_transform(f, np.array(plan.matrix), offset=np.array(plan.offset), output=out[t],
                                  order=order, mode="nearest")
+        np.clip(out[t], f.min(), f.max(), out=out[t])  # splines ring at sharp spots; record no value never seen
         del f
         if gain is not None:
             lit = gain > 0

@@ -226,7 +226,10 @@ def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
             raise ValueError(f"{key}: the image is {img.shape} but the raw frames are {tuple(frame_shape)}; "
                              "use the white and dark images of the same camera crop")
     if raw.lattice:
-        lattice = lenslets.LensletLattice.from_yaml(raw.lattice)
+        try:
+            lattice = lenslets.LensletLattice.from_yaml(raw.lattice)
+        except ValueError as exc:
+            raise ValueError(f"data.raw.lattice: {exc}") from None
         source = f"read from {raw.lattice}"
         if lattice.grid != raw.grid:
             raise ValueError(f"data.raw.lattice: {raw.lattice} is a {lattice.grid} lattice but data.raw.grid is "

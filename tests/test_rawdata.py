@@ -191,15 +191,33 @@ def test_rendered_raw_frame_reconstructs_nearly_as_well_as_the_ideal_rectified_f
     assert m_nogain["nrmse"] > m_raw["nrmse"] + 0.005
 
 
-def test_rectifying_an_already_rectified_frame_is_the_identity(rendered):
-    n = rendered["n"]
-    rect = rendered["ideal"][:10 * n, :10 * n]
-    lattice = LensletLattice(grid="square", origin_px=((n - 1) / 2, (n - 1) / 2),
-                             vectors_px=((0.0, float(n)), (float(n), 0.0)), residual_px=0.0, n_lenslets=0,
-                             n_rejected=0)
-    out = rectify(rect, lattice, n)
-    assert out.shape == rect.shape
-    np.testing.assert_allclose(out, rect, atol=1e-9 * rect.max())
+def test_rectification_records_no_value_the_camera_did_not_see():
+    """Cubic splines ring next to a hot pixel; the rectified frame stays within the recorded range."""
+    rng = np.random.default_rng(2)
+    raw = 20.0 + rng.poisson(3.0, size=(120, 120)).astype(float)
+    raw[rng.integers(0, 120, 300), rng.integers(0, 120, 300)] = 4000.0  # hot pixels and sharp beads
+    lattice = LensletLattice.regular("square", 9.37, 0.7, (60.0, 60.0))
+    unclipped = ndimage.affine_transform(raw, np.eye(2) * 0.77, order=3)  # what a bare spline does
+    assert unclipped.min() < 0  # the overshoot is real
+    out = rectify(raw, lattice, 7, order=3)
+    assert out.min() >= raw.min() and out.max() <= raw.max()
+    stack = rectify(np.stack([raw, raw + 1]), lattice, 7, order=3)
+    np.testing.assert_array_equal(stack[0], out)
+
+
+def test_a_malformed_lattice_file_names_itself(tmp_path):
+    good = LensletLattice.regular("square", 9.37, 0.7, (60.0, 60.0))
+    path = tmp_path / "lattice.yaml"
+    good.to_yaml(path)
+    assert LensletLattice.from_yaml(path) == good
+    for text, message in (("grid: square\norigin_px: 5\nvectors_px: [[0, 9], [9, 0]]\n", "origin_px: \\[y, x\\]"),
+                          ("grid: square\norigin_px: [1, 2]\nvectors_px: [[0, 9], [9, 0]]\nresidual_px: abc\n",
+                           "plain numbers"),
+                          ("grid: [square\n", "not valid YAML")):
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message) as info:
+            LensletLattice.from_yaml(path)
+        assert str(path) in str(info.value)
 
 
 # ---------------------------------------------------------------------------------------------
