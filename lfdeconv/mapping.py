@@ -288,6 +288,20 @@ def transpose_psf_by_depth(
     return ((z, _transpose_depth(H[z], index, offsets, None)) for z in range(index.in_shape.n_z))
 
 
+def _overlaps(a: "np.ndarray | torch.Tensor", b: "np.ndarray | torch.Tensor") -> bool:
+    """Whether two arrays, or two tensors on one device, may share memory (their storages overlap)."""
+    if isinstance(a, torch.Tensor):
+        if a.device != b.device or a.device.type == "meta":
+            return False
+        def extent(t: torch.Tensor) -> tuple[int, int]:  # first and one-past-last byte a view can touch
+            span = sum((n - 1) * abs(st) for n, st in zip(t.shape, t.stride())) if t.numel() else -1
+            return t.data_ptr(), t.data_ptr() + (span + 1) * t.element_size()
+
+        (a0, a1), (b0, b1) = extent(a), extent(b)
+        return a0 < b1 and b0 < a1
+    return bool(np.may_share_memory(a, b))
+
+
 def transpose_psf(
     H: ArrayLike,
     mode: TransposeMode = "exact",
@@ -359,6 +373,9 @@ def transpose_psf(
                 raise ValueError(f"out is on {out.device} but H is on {H.device}; allocate out on {H.device}")
             if out.is_conj() or out.is_neg():
                 raise ValueError("out is a conjugate or negative view; pass a plain tensor (e.g. torch.empty_like)")
+        if _overlaps(H, out):
+            raise ValueError("out shares memory with H; the gather reads H while it writes out, so it cannot "
+                             "work in place: allocate a separate out")
     offsets = index.offsets()
     for z in range(o.n_z):
         _transpose_depth(H[z], index, offsets, out[z])

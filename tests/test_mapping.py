@@ -284,3 +284,20 @@ def test_the_compiled_transpose_keeps_torchs_thread_count(rng):
             assert torch.get_num_threads() == threads
     finally:
         torch.set_num_threads(before)
+
+
+def test_out_may_not_share_memory_with_h():
+    H = np.random.default_rng(0).random((2, 3, 3, 5, 5))
+    with pytest.raises(ValueError, match="shares memory with H"):
+        transpose_psf(H, out=H)
+    Ht = torch.from_numpy(H.copy())
+    with pytest.raises(ValueError, match="shares memory with H"):
+        transpose_psf(Ht, out=Ht)
+    big = torch.zeros(2, *H.shape, dtype=torch.float64)
+    big[0] = torch.from_numpy(H)
+    transpose_psf(big[0], out=big[1])  # two halves of one buffer do not overlap: allowed
+    torch.testing.assert_close(big[1], torch.from_numpy(transpose_psf(H)), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="shares memory with H"):  # an overlapping view is not
+        transpose_psf(big.view(-1)[1:H.size + 1].view(H.shape), out=big[0])
+    out = np.empty_like(H)
+    np.testing.assert_array_equal(transpose_psf(H, out=out), transpose_psf(H))
