@@ -16,6 +16,10 @@ def test_deepinv_adapter_without_deepinv_says_what_to_install(monkeypatch):
 
 
 def test_the_interop_package_imports_no_optional_library():
-    import lfdeconv.interop  # noqa: F401
+    """In a fresh interpreter, importing lfdeconv and lfdeconv.interop loads no optional library."""
+    import subprocess
 
-    assert "deepinv" not in sys.modules or importlib.util.find_spec("deepinv") is not None
+    code = ("import sys, lfdeconv, lfdeconv.interop; "
+            "print(','.join(m for m in ('deepinv', 'torchvision') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
