@@ -340,6 +340,14 @@ class RunConfig:
         dev = self.device
         if not (dev in ("cpu", "cuda", "mps", "auto") or (dev.startswith("cuda:") and dev[5:].isdigit())):
             raise ConfigError(f"device: {dev!r} is not allowed; choose one of ['cpu', 'cuda', 'cuda:N', 'mps', 'auto']")
+        raw = self.data.raw
+        if raw is not None and isinstance(self.scene.background, str) and self.scene.background != BACKGROUND_AUTO:
+            raise ConfigError("scene.background: an image background is in camera pixels, not in the rectified "
+                              "frame's; with data.raw give the camera offset as data.raw.dark (an image is "
+                              "rectified with the lattice), a number, or auto")
+        if raw is not None and raw.dark is not None and self.scene.background not in (0, 0.0, BACKGROUND_AUTO):
+            raise ConfigError(f"scene.background: {self.scene.background!r} and data.raw.dark both give the camera "
+                              "offset; keep one (data.raw.dark is modelled as the background)")
         if self.scene.background == BACKGROUND_AUTO and self.data.raw is None:
             raise ConfigError("scene.background: 'auto' estimates the camera offset of a raw frame (data.raw); give "
                               "a number or a background image for data.images or data.synthetic")

@@ -718,7 +718,8 @@ def _check_image(image: np.ndarray, path: str, frame: int | None, cfg: Any) -> N
 
     from .reconstruct.data import NegativeImageError, prepare_image
 
-    where = f"data.images: {path}" + (f", frame {frame}" if frame is not None else "")
+    key = "data.raw.image" if cfg.data.raw is not None else "data.images"
+    where = f"{key}: {path}" + (f", frame {frame}" if frame is not None else "")
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     try:
         prepare_image(image, dtype=dtype, clamp_negative=cfg.data.clamp_negative)
@@ -767,6 +768,7 @@ def _raw_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any, t
     with timer("rectify"):
         for k, (label, path, frame) in enumerate(frames[:n_frames]):
             images.append(_rectify(cfg, calibration, scene, first if k == 0 else read_frame(path, frame)))
+            _check_image(images[-1], path, frame, cfg)
     return _Results(images, None), calibration
 
 
@@ -784,7 +786,7 @@ def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: 
     raw = cfg.data.raw
     crop = lambda a: np.asarray(scene.crop_image(a))  # noqa: E731
     dark = calibration.dark
-    if cfg.scene.background == BACKGROUND_AUTO:
+    if cfg.scene.background == BACKGROUND_AUTO or (dark is not None and not cfg.scene.background):
         if dark is not None:
             background = dark if np.isscalar(dark) else torch.from_numpy(crop(dark)).to(projector.dtype)
             how = f"the dark frame {raw.dark}"
@@ -854,7 +856,7 @@ def _reconstruct_frames(cfg: Any, frames: list[tuple[str, str, int | None]], pro
         vol_np = vol.detach().cpu().numpy()
         results.volumes.append(vol_np)
         results.summaries.append(summary)
-        _say(f"reconstructed {label or 'image'} {tuple(results.images[0].shape)} -> volume {vol_np.shape}: "
+        _say(f"reconstructed {label or 'image'} {tuple(image.shape)} -> volume {vol_np.shape}: "
              f"{summary['iterations']} iterations ({summary['stop_reason']}) in {summary['seconds']:.2f} s", quiet)
 
 
@@ -947,7 +949,9 @@ def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projecto
             results.calibration.lattice.to_yaml(files["lattice"], overwrite=overwrite)
             write_image(files["rectified"], np.stack(results.images) if len(results.images) > 1 else results.images[0],
                         pixel_um=psf.pixel_um, overwrite=overwrite,
-                        metadata={"what": "raw frame(s) rectified onto the lenslet grid (camera units)",
+                        metadata={"what": "raw frame(s) rectified onto the lenslet grid (camera units)"
+                                  + (", divided by the sensor gain (data.raw.flat: divide)"
+                                     if cfg.data.raw.flat == "divide" else ""),
                                   "first_lenslet": list(results.calibration.plan.first_lenslet)})
         if "psf" in files:
             write_psf(files["psf"], projector.H.detach().cpu().numpy(), "H", depths_um=psf.depths, metadata=psf.meta,

@@ -374,6 +374,18 @@ def test_a_dark_frame_is_modelled_as_the_background_not_subtracted(tmp_path, ren
     # the rectified frame is written as recorded: nothing was subtracted
     rect, _ = lfdeconv.io.read_image(tmp_path / "a" / "rectified.tif")
     assert rect.min() >= 0 and np.percentile(rect, 1) > 5  # the 20-count offset is still there
+    # with scene.background left at its default (0) the dark frame is still the modelled offset
+    mapping = _raw_mapping(files, tmp_path / "d", dark=20.0)
+    del mapping["scene"]["background"]
+    m3 = execute(config_from_mapping(mapping), quiet=True)
+    assert m3["raw"]["background"] == 20.0
+    vd, _ = lfdeconv.io.read_volume(tmp_path / "d" / "volume.tif")
+    np.testing.assert_array_equal(vd, va)
+    # an offset given twice, or a background image in camera pixels, is refused before any work
+    with pytest.raises(ConfigError, match="both give the camera offset"):
+        config_from_mapping({**mapping, "scene": {"depths_um": [0.0], "background": 5.0}})
+    with pytest.raises(ConfigError, match="an image background is in camera pixels"):
+        config_from_mapping({**mapping, "scene": {"depths_um": [0.0], "background": str(dark)}})
     bad = tmp_path / "dark_small.tif"
     write_image(bad, np.zeros((10, 10), dtype=np.float32))
     with pytest.raises(ValueError, match="data.raw.dark: the image is"):
