@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["rectified_optics", "periodic_white_model", "sensor_gain", "estimate_background", "RawCalibration",
+__all__ = ["rectified_optics", "rectified_shape", "periodic_white_model", "sensor_gain", "estimate_background", "RawCalibration",
            "calibrate_raw", "rectify_frame"]
 
 
@@ -253,3 +253,30 @@ def rectify_frame(raw: Any, calibration: RawCalibration, frame: np.ndarray) -> n
 
     order = lenslets.DEFAULT_ORDER if raw.order is None else raw.order
     return lenslets.rectify(np.asarray(frame), calibration.lattice, raw.pixels_per_lenslet, order=order)
+
+
+def rectified_shape(raw: Any, frame_shape: tuple[int, int], camera_optics: Any = None) -> tuple[int, int] | None:
+    """The ``(Y, X)`` a raw frame rectifies to, before the lattice is measured (for memory and disk checks).
+
+    Exact when ``raw.lattice`` names a lattice file; otherwise estimated from the camera optics'
+    pixels per lenslet (``pitch_um / (pixel_um / relay_magnification)``), rounded up to whole
+    lenslets (an upper bound: the rectification keeps only whole lenslets inside the frame).
+    None when neither is known.
+    """
+    from . import lenslets
+    from .simulate.params import lattice_period, optics_mapping
+
+    n = raw.pixels_per_lenslet
+    if raw.lattice:
+        return lenslets.plan_rectification(frame_shape, lenslets.LensletLattice.from_yaml(raw.lattice), n).output_shape
+    if camera_optics is None:
+        return None
+    m = optics_mapping(camera_optics)
+    try:
+        camera_px = float(m["pitch_um"]) / (float(m["pixel_um"]) / float(m.get("relay_magnification", 1.0)))
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return None
+    n_y, n_x = lattice_period(raw.grid, n)
+    cells_y = -(-frame_shape[0] // (camera_px * n_y / n_x))  # hex cells are √3 pitches tall
+    cells_x = -(-frame_shape[1] // camera_px)
+    return (int(cells_y) * n_y, int(cells_x) * n_x)

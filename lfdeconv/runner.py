@@ -473,11 +473,15 @@ def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tu
 
     if cfg.data.synthetic is not None:
         return [tuple(cfg.data.synthetic.size)]
-    if getattr(cfg.data, "raw", None) is not None:  # known once the frames are rectified
-        return None
     if cfg.scene.roi is not None:
         y0, y1, x0, x1 = cfg.scene.roi
         return [(y1 - y0, x1 - x0)] * len(frames)
+    if cfg.data.raw is not None:  # the rectified shape: exact from a lattice file, else bounded from the optics
+        from .rawdata import rectified_shape
+
+        optics = cfg.psf.simulate.optics if cfg.psf.simulate is not None else None
+        shape = rectified_shape(cfg.data.raw, frame_shape(frames[0][1], frames[0][2]), optics)
+        return None if shape is None else [shape] * len(frames)
     shapes = {path: frame_shape(path, None) for path in {p for _, p, _ in frames} if not Path(path).is_dir()}
     return [shapes[p] if p in shapes else frame_shape(p, f) for _, p, f in frames]
 

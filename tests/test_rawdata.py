@@ -390,3 +390,23 @@ def test_a_dark_frame_is_modelled_as_the_background_not_subtracted(tmp_path, ren
     write_image(bad, np.zeros((10, 10), dtype=np.float32))
     with pytest.raises(ValueError, match="data.raw.dark: the image is"):
         execute(config_from_mapping(_raw_mapping(files, tmp_path / "c", dark=str(bad))), quiet=True)
+
+
+def test_rectified_shape_before_calibration(tmp_path):
+    """Memory and disk checks run before the lattice is measured: exact from a lattice file, bounded from the optics."""
+    import dataclasses
+
+    from lfdeconv.config import load_config
+    from lfdeconv.lenslets import plan_rectification
+    from lfdeconv.rawdata import rectified_shape
+
+    cfg = load_config(ROOT / "configs" / "guv_experimental.yaml")
+    white = lfdeconv.io.read_image(GUV / "Radiometry_GUVExperim1.tif")[0]
+    lattice = find_lattice(white)
+    actual = plan_rectification(white.shape, lattice, 8).output_shape
+    bound = rectified_shape(cfg.data.raw, white.shape, cfg.psf.simulate.optics)
+    assert bound[0] >= actual[0] and bound[1] >= actual[1] and bound[0] <= actual[0] + 16
+    path = tmp_path / "lattice.yaml"
+    lattice.to_yaml(path)
+    assert rectified_shape(dataclasses.replace(cfg.data.raw, lattice=str(path)), white.shape) == actual
+    assert rectified_shape(cfg.data.raw, white.shape) is None  # neither a lattice nor optics: unknown
