@@ -381,6 +381,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if out.suffix.lower() not in (".yaml", ".yml"):
         raise UserError(f"-o {out}: the lattice is written as YAML; give a .yaml file name")
     figure = Path(args.figure) if args.figure else out.with_name(out.stem + ".png")
+    if figure.suffix.lower() != ".png":
+        raise UserError(f"--figure {figure}: the figure is written as PNG; give a .png file name")
     inputs = [p for p in (args.white, args.dark) if p]
     for p in (out, figure):
         check_output(p, args.overwrite, inputs)
@@ -401,8 +403,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(f"{args.white}: {exc}") from None
     seconds = time.perf_counter() - t0
-    lattice.to_yaml(out, overwrite=args.overwrite)
-    figures.lattice_figure(figure, white, lattice, pixel_um=args.pixel_um, overwrite=args.overwrite)
+    from .io.atomic import OutputSet
+
+    with OutputSet([out, figure], args.overwrite, inputs=inputs) as outputs:  # both files appear, or neither
+        lattice.to_yaml(outputs.staged(out))
+        figures.lattice_figure(outputs.staged(figure), white, lattice, pixel_um=args.pixel_um)
+        outputs.publish()
     _say(f"{lattice.grid} lattice of {lattice.n_lenslets} lenslets ({lattice.n_rejected} rejected): "
          f"{figures.pitch_text(lattice)}, angle {lattice.angle_deg:+.4f} deg, residual {lattice.residual_px:.4f} px RMS "
          f"({seconds:.2f} s)", args.quiet)

@@ -410,3 +410,20 @@ def test_rectified_shape_before_calibration(tmp_path):
     lattice.to_yaml(path)
     assert rectified_shape(dataclasses.replace(cfg.data.raw, lattice=str(path)), white.shape) == actual
     assert rectified_shape(cfg.data.raw, white.shape) is None  # neither a lattice nor optics: unknown
+
+
+def test_cli_calibrate_writes_both_outputs_or_neither(tmp_path, rendered, capsys, monkeypatch):
+    from lfdeconv import figures
+
+    files = _raw_run_files(tmp_path, rendered)
+    out = tmp_path / "cal" / "lattice.yaml"
+
+    def no_space(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(figures, "lattice_figure", no_space)
+    assert main(["calibrate", str(files["white"]), "-o", str(out)]) == 2
+    assert "No space left" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "cal" / "lattice.png").exists()
+    assert main(["calibrate", str(files["white"]), "-o", str(out), "--figure", str(tmp_path / "f.jpg")]) == 2
+    assert "PNG" in capsys.readouterr().err
