@@ -391,7 +391,7 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     centres = np.asarray(lattice.centers((Y, X)), dtype=np.float64)
     fig = _figure(11.0, 5.4)
     ax_full, ax_zoom = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.0]})
-    extent = [-0.5 * s, (X - 0.5) * s, (Y - 0.5) * s, -0.5 * s]
+    extent = _lateral_extent(Y, X, s, s)
     im = ax_full.imshow(w, cmap="gray", extent=extent, interpolation="nearest")
     ax_full.plot(centres[:, 1] * s, centres[:, 0] * s, "+", color="tab:red", ms=4, mew=0.8)
     ax_full.set_title(f"{len(centres)} lenslet centres")
@@ -446,7 +446,7 @@ def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um:
     cols = 2 + len(picks)
     fig = _figure(2.6 * cols + 0.6, 5.6)
     axes = fig.subplots(2, cols, squeeze=False)
-    ext = [0, X * voxel_um, Y * voxel_um, 0]
+    ext = _lateral_extent(Y, X, voxel_um, voxel_um)
     for row, (vol, name) in enumerate(zip(vols, names)):
         top = float(np.percentile(vol, 99.9)) or 1.0
         ax = axes[row, 0]
@@ -454,7 +454,7 @@ def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um:
         ax.set_title(f"{name}: MIP along z", fontsize=9)
         ax = axes[row, 1]
         xz = vol.max(axis=1)[order]
-        ax.pcolormesh(np.arange(X + 1) * voxel_um, edges, xz, cmap="magma", vmin=0, vmax=top * 1.05)
+        ax.pcolormesh((np.arange(X + 1) - 0.5) * voxel_um, edges, xz, cmap="magma", vmin=0, vmax=top * 1.05)
         ax.invert_yaxis()
         ax.set_title(f"{name}: MIP along y", fontsize=9)
         ax.set_ylabel("z (µm)")

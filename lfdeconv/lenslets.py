@@ -822,6 +822,11 @@ def rectified_flat(white: np.ndarray, lattice: LensletLattice, pixels_per_lensle
     Lit pixels are those above :data:`FLAT_FLOOR` × the 99th percentile of the rectified
     (dark-subtracted) white image; every other pixel gets gain 0 (unlit: no signal to model or to
     divide by). Shape as :func:`rectify`.
+
+    This is the classic flat field: it holds the optics' own white pattern as well as the sensor's
+    response. A reconstruction whose PSF already predicts that pattern needs only the part the
+    model does not know, :func:`lfdeconv.rawdata.sensor_gain` (the white over the model's white),
+    which is what ``lfdeconv run`` with ``data.raw.flat`` uses.
     """
     img = _as_image(white, "white image")
     rect = rectify(img, lattice, pixels_per_lenslet, dark=dark, order=order)
