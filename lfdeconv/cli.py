@@ -405,10 +405,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - t0
     from .io.atomic import OutputSet
 
-    with OutputSet([out, figure], args.overwrite, inputs=inputs) as outputs:  # both files appear, or neither
-        lattice.to_yaml(outputs.staged(out))
-        figures.lattice_figure(outputs.staged(figure), white, lattice, pixel_um=args.pixel_um)
-        outputs.publish()
+    # both files appear, or neither (one output set per folder: the figure's set is published first)
+    from contextlib import ExitStack
+
+    with ExitStack() as stack:
+        folders = {out.resolve().parent: [out]}
+        folders.setdefault(figure.resolve().parent, []).append(figure)
+        sets = {}
+        for paths in folders.values():
+            one = stack.enter_context(OutputSet(paths, args.overwrite, inputs=inputs))
+            sets.update({p: one for p in paths})
+        lattice.to_yaml(sets[out].staged(out))
+        figures.lattice_figure(sets[figure].staged(figure), white, lattice, pixel_um=args.pixel_um)
+        for s in sorted(set(sets.values()), key=lambda s: s is sets[out]):
+            s.publish()
     _say(f"{lattice.grid} lattice of {lattice.n_lenslets} lenslets ({lattice.n_rejected} rejected): "
          f"{figures.pitch_text(lattice)}, angle {lattice.angle_deg:+.4f} deg, residual {lattice.residual_px:.4f} px RMS "
          f"({seconds:.2f} s)", args.quiet)

@@ -427,3 +427,7 @@ def test_cli_calibrate_writes_both_outputs_or_neither(tmp_path, rendered, capsys
     assert not out.exists() and not (tmp_path / "cal" / "lattice.png").exists()
     assert main(["calibrate", str(files["white"]), "-o", str(out), "--figure", str(tmp_path / "f.jpg")]) == 2
     assert "PNG" in capsys.readouterr().err
+    monkeypatch.undo()
+    fig = tmp_path / "figs" / "lattice.png"  # a figure in another folder than the lattice
+    assert main(["calibrate", str(files["white"]), "-o", str(out), "--figure", str(fig)]) == 0
+    assert out.is_file() and fig.is_file()
