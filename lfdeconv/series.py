@@ -197,7 +197,8 @@ def _set_threads(n: int) -> None:
     import torch
 
     if _WORKER_THREADS.get(os.getpid()) != n:
-        torch.set_num_threads(n)
+        if torch.get_num_threads() != n:  # setting it again, even to the same count, slows torch's pool
+            torch.set_num_threads(n)
         _WORKER_THREADS[os.getpid()] = n
 
 
@@ -251,9 +252,13 @@ class FrameEngine:
                           f"{self.threads} torch thread per task")
             else:
                 self.threads = torch_threads_per_worker(opt.workers)
+                # worker processes start their thread pools at this size: the nanny's default is 1, and
+                # torch.set_num_threads raising the count later makes small parallel ops (a log over an
+                # image) several hundred times slower
+                env = {k: str(self.threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
                 cluster = self._stack.enter_context(LocalCluster(
                     n_workers=opt.workers, threads_per_worker=1, processes=opt.processes, dashboard_address=":0",
-                    silence_logs=logging.ERROR))
+                    silence_logs=logging.ERROR, **({"env": env} if opt.processes else {})))
                 self.client = self._stack.enter_context(Client(cluster))
                 kind = "worker processes" if opt.processes else "worker threads"
                 self._log(f"engine: local Dask cluster, {opt.workers} {kind} x {self.threads} torch threads each "
@@ -292,7 +297,18 @@ class FrameEngine:
 
 
 def peak_rss_bytes() -> int:
-    """The peak resident memory of this process (bytes; Linux and macOS), 0 where unknown."""
+    """The peak resident memory of this process (bytes), 0 where unknown.
+
+    Linux's ``VmHWM`` (the high-water mark of this process's own memory; ``ru_maxrss`` would
+    carry over the parent's peak into a spawned worker), else ``getrusage`` (macOS).
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
     try:
         import resource
         import sys

@@ -4,14 +4,15 @@ Run from the repository root (about 10 min on this project's 2-core machine)::
 
     python scripts/bench_series.py [--frames 64] [--iterations 40] [--weights-only]
 
-First, the projector's memory modes: back projection with ``weights="both"`` against
+Then the projector's memory modes: back projection with ``weights="both"`` against
 ``weights="shared"`` (time and projector memory, ratios to "both" in the same run).
 
 The series is the demo geometry (simulated "small" optics, 5 depths, 63 x 63 px): the demo's
 image resampled with Poisson noise, ``--frames`` times. Each configuration writes the series
 into an OME-Zarr store (``output.format: zarr``). It prints the reconstruction frames per second
 (the series step of the run, without the cluster's start), the ratio to one worker of the same
-kind and B = 1, and the peak resident memory per worker (a thread worker shares its process).
+kind and B = 1, and the peak resident memory per worker (thread workers share the benchmark's
+process, so theirs is that process's peak so far).
 """
 from __future__ import annotations
 
@@ -75,8 +76,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=40)
     ap.add_argument("--weights-only", action="store_true", help="only the projector-memory table")
     args = ap.parse_args()
-    weights_table()
     if args.weights_only:
+        weights_table()
         return
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -106,6 +107,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for kind, workers, batch, threads, fps, ratio, peak in rows:
         print(f"| {workers} | {kind} | {batch} | {threads} | {fps:.2f} | {ratio:.2f} | {peak:.0f} |")
+    weights_table()  # last: its larger projector would raise the peak memory of the thread workers above
 
 
 if __name__ == "__main__":
