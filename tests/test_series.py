@@ -253,3 +253,14 @@ def test_shared_weights_give_the_volumes_of_both_and_are_recorded_for_resume(tmp
     assert main(["run", str(cfg), "--workers", "0", "--weights", "shared", "--set", "psf.transpose=prevedel",
                  "--overwrite"]) == 2
     assert "psf.transpose: exact" in capsys.readouterr().err
+
+
+def test_scheduler_sends_the_frames_to_an_existing_cluster(tmp_path, rng, capsys):
+    from distributed import LocalCluster
+
+    cfg = _series(tmp_path, rng, n_frames=3)
+    assert main(["run", str(cfg), "--workers", "0", "--set", f"output.dir={tmp_path / 'one'}"]) == 0
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cluster:
+        assert main(["run", str(cfg), "--scheduler", cluster.scheduler_address]) == 0
+    assert f"scheduler {cluster.scheduler_address}, 1 workers, 2 worker threads" in capsys.readouterr().out
+    np.testing.assert_allclose(_store(tmp_path), _store(tmp_path, "one"), rtol=1e-6, atol=0)
