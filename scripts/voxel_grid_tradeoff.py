@@ -7,7 +7,8 @@ voxels per lenslet (PSFs simulated for each grid), with and without the depth-de
 anti-aliasing filter. Each coarse volume is compared with the truth on the pixel grid
 (:func:`lfdeconv.voxel_grid.expand_to_pixels`). Reports PSNR/SSIM, the native plane's correlation
 with the truth, seconds per iteration and its ratio to s = 7 in the same run, the simulation time,
-and the memory of ``H`` and of the projector's weights.
+and the memory of ``H`` and of the projector's weights. Seconds per iteration are the fastest
+iteration of each run (robust to other jobs on a shared machine).
 
     python scripts/voxel_grid_tradeoff.py                       # table to stdout, docs/voxel_grid_tradeoff.{json,png}
     python scripts/voxel_grid_tradeoff.py --iterations 60 --voxels 1 2 3 4 5 6 7
@@ -82,20 +83,21 @@ def main() -> None:
         for antialias in (False, True):
             rl = RichardsonLucy(P, max_iter=args.iterations, antialias=antialias,
                                 antialias_widths=widths if antialias else None)
-            t0 = time.perf_counter()
             est = rl(image)
-            seconds = time.perf_counter() - t0
+            # the fastest iteration: robust to other jobs on a shared machine
+            stamps = [0.0] + list(rl.history.seconds)
+            per_iteration = min(b - a for a, b in zip(stamps, stamps[1:]))
             on_pixels = expand_to_pixels(est, P.grid, (Y, X)).double().numpy()
             m = volume_metrics(truth_ph, on_pixels)
             rows.append({
                 "s": s, "antialias": antialias, "volume": list(est.shape), "voxel_um": psf.voxel_um[1],
                 "psnr_db": m["psnr_db"], "ssim": m["ssim"], "native_plane_corr": _corr(on_pixels[native_z], truth_ph[native_z]),
-                "s_per_iteration": seconds / args.iterations, "simulate_s": t_sim, "computed_classes": psf.computed_classes,
+                "s_per_iteration": per_iteration, "simulate_s": t_sim, "computed_classes": psf.computed_classes,
                 "H_MB": h_mb, "weights_MB": w_mb, "final_nll": rl.history.final_nll,
                 "filter_widths_native_plane": widths[native_z][1],
             })
             print(f"s={s} antialias={antialias}: PSNR {m['psnr_db']:.2f} dB, SSIM {m['ssim']:.3f}, "
-                  f"native-plane corr {rows[-1]['native_plane_corr']:.3f}, {seconds / args.iterations:.4f} s/it", flush=True)
+                  f"native-plane corr {rows[-1]['native_plane_corr']:.3f}, {per_iteration:.4f} s/it", flush=True)
     ref = {r["antialias"]: r["s_per_iteration"] for r in rows if r["s"] == N}
     print(f"\nScene: small optics ({N}-pixel lenslets), depths {depths} µm, image {Y}×{X}, {args.photons:g} peak photons + "
           f"background 2, RL {args.iterations} iterations, float32; native PSF simulated in {t_sim_native:.1f} s.\n")
