@@ -432,3 +432,15 @@ def test_s_equal_to_the_period_is_the_one_grid_psf_bit_for_bit(small):
     assert torch.equal(a.H, b.H) and b.voxel_grid.native
     with pytest.raises(ValueError, match="outside 1"):
         simulate_psf(small, [0.0], kernel_shape=(21, 21), voxels_per_lenslet=8)
+
+
+def test_hexagonal_cell_on_a_coarser_grid_mirrors_like_direct_computation(small_hex):
+    from lfdeconv.voxel_grid import hex_voxels
+
+    assert small_hex.period == (14, 8) and hex_voxels(small_hex.period, 3) == (5, 3)
+    fast = simulate_psf(small_hex, [0.0, 3.0], kernel_shape=(25, 25), voxels_per_lenslet=3)
+    direct = simulate_psf(small_hex, [0.0, 3.0], kernel_shape=(25, 25), voxels_per_lenslet=3, use_symmetry=False)
+    assert fast.H.shape == (2, 5, 3, 25, 25) and fast.computed_classes < 15
+    assert torch.allclose(fast.H, direct.H, rtol=0, atol=1e-11 * float(direct.H.max()))
+    P = LightFieldProjector(fast.H, lenslet_period=fast.period)
+    assert P.volume_shape((28, 16)) == (2, 10, 6)

@@ -309,3 +309,14 @@ def test_white_model_is_the_image_of_a_uniform_volume_on_a_coarser_grid(shape, p
     assert model.shape == period
     centre = white[3 * period[0] : 4 * period[0], 3 * period[1] : 4 * period[1]]
     assert np.allclose(model, centre.numpy(), rtol=1e-12)
+
+
+def test_gradient_reconstruction_on_a_coarser_grid(gen):
+    from lfdeconv import GradientReconstruction
+
+    P = LightFieldProjector(random_psf((2, 3, 3, 15, 15), gen, torch.float32), background=1.0, lenslet_period=(7, 7))
+    image = torch.poisson(P(torch.rand(P.volume_shape((30, 30)), generator=gen), image_shape=(30, 30)), generator=gen)
+    model = GradientReconstruction(P, image)
+    history = model.fit(5, "adam", lr=0.1)
+    assert model.volume().shape == (2, 13, 13)
+    assert history.final_loss < history.loss[0]
