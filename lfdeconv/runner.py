@@ -1261,8 +1261,9 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
     """Reconstruct the frames the store lacks on the engine; write each volume into the store as it comes.
 
     Returns the manifest record of every frame and what the engine was (workers, threads, peak
-    memory per worker; None when no frame was left to do). A write that fails (a full disk) stops the run
-    with an ``OSError`` naming the frame; the frames written before it stay in the store.
+    memory per worker; None when no frame was left to do). A write that fails (a full disk)
+    stops the run with an ``OSError`` naming the frame; the frames written before it stay in the
+    store.
     """
     from .series import FrameEngine, batches_of
 
@@ -1274,6 +1275,7 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
     todo = [item for batch in batches for item in batch]
     if done:
         _say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to (re)do", quiet)
+
     def records() -> list[dict[str, Any]]:
         return [store.records().get(t, {"t": t, "status": "missing"}) for t in range(len(frames))]
 
@@ -1293,14 +1295,16 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
                 elif bar.disable:  # no progress bar (not a terminal): a line per frame
                     _say(f"frame t={rec['t']} ({frames[rec['t']][0] or 'image'}): {rec['iterations']} iterations "
                          f"({rec['stop_reason']}) in {rec['seconds']:.2f} s", quiet)
-    return records(), {"workers": engine.workers, "processes": engine.processes, "scheduler": engine.scheduler,
-                    "batch": engine.batch, "torch_threads": runner.threads, "peak_rss_bytes": runner.peak_rss}
+    info = {"workers": engine.workers, "processes": engine.processes, "scheduler": engine.scheduler,
+            "batch": engine.batch, "weights": engine.weights, "torch_threads": runner.threads,
+            "peak_rss_bytes": runner.peak_rss}
+    return records(), info
 
 
 def _store_frame(store: Any, rec: dict[str, Any], frames: list[tuple[str, str, int | None]]) -> None:
     """Write one finished frame (or its failure) into the store; a failed write names the frame."""
     t = rec["t"]
-    label, path, frame = frames[t]
+    _, path, frame = frames[t]
     info = {"file": path, "frame": frame}
     try:
         if rec["status"] == "failed":
