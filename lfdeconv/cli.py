@@ -171,6 +171,11 @@ def cmd_transpose(args: argparse.Namespace) -> int:
             _say(f"note: {psf.format} files cannot be memory-mapped; each depth is read as it is needed"
                  if psf.format != "mat5" else "note: MATLAB v5 files are read whole (use v7.3, npz or TIFF for "
                  "PSFs larger than memory)", args.quiet)
+        period = psf.metadata.get("extra", {}).get("lenslet_period")
+        if period is not None and tuple(period) != tuple(psf.shape[1:3]):
+            raise UserError(f"{src} is a PSF on a coarser voxel grid ({psf.shape[1]} x {psf.shape[2]} voxels per "
+                            f"{period[0]} x {period[1]}-pixel lenslet); `lfdeconv transpose` handles one voxel per "
+                            "pixel only: use lfdeconv.transpose_psf(H, lenslet_period=...) in Python")
         if dst.suffix.lower() == ".mat":
             _check_mat_output(dst, psf, args.mat_version)
         _check_transpose_resources(psf, dst, args.by_depth, args.with_input)

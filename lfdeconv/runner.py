@@ -463,7 +463,7 @@ def _psf_source(cfg: Any) -> Iterator[Any]:
         if psf.kind != "H":
             raise UserError(f"psf.file: {path} holds {psf.kind}; a run needs H "
                             f"(`lfdeconv transpose` turns Ht back into H)")
-        _check_raw_period(cfg, tuple(psf.shape[1:3]), path)
+        _check_raw_period(cfg, _file_lenslet_period(psf), path)
         yield psf
 
 
@@ -587,7 +587,15 @@ def _psf_from_file(cfg: Any, psf: Any, dtype: Any, timer: Timer) -> _Psf:
         for j, i in enumerate(index):  # no second copy of the PSF in the file's dtype
             H[j] = torch.from_numpy(psf.depth(i))
     voxel_meta = psf.metadata.get("extra", {}).get("voxel_um")
-    return _Psf(H, depths, tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0)), {})
+    period = _file_lenslet_period(psf)
+    return _Psf(H, depths, tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0)), {},
+                lenslet_period=None if period == tuple(psf.shape[1:3]) else period)
+
+
+def _file_lenslet_period(psf: Any) -> tuple[int, int]:
+    """Pixels per lenslet of a PSF file: recorded for a coarser voxel grid (``lenslet_period``), else its classes."""
+    period = psf.metadata.get("extra", {}).get("lenslet_period")
+    return tuple(int(n) for n in period) if period is not None else tuple(int(n) for n in psf.shape[1:3])
 
 
 def _check_raw_period(cfg: Any, period: tuple[int, int], path: str) -> None:

@@ -320,3 +320,33 @@ def test_gradient_reconstruction_on_a_coarser_grid(gen):
     history = model.fit(5, "adam", lr=0.1)
     assert model.volume().shape == (2, 13, 13)
     assert history.final_loss < history.loss[0]
+
+
+def test_a_saved_coarse_psf_is_read_back_on_its_grid(tmp_path):
+    import tifffile
+
+    from lfdeconv.cli import main as cli_main
+    from lfdeconv.config import config_from_mapping
+    from lfdeconv.runner import execute
+
+    first = {
+        "seed": 0, "dtype": "float32",
+        "psf": {"simulate": {"optics": "small", "options": {"kernel_shape": [21, 21]}}, "save": "psf.npz"},
+        "scene": {"depths_um": [-3.0, 3.0], "background": 1.0, "voxels_per_lenslet": 3},
+        "reconstruction": {"method": "rl", "iterations": 2},
+        "data": {"synthetic": {"phantom": "beads", "size": [30, 30], "count": 3, "photons": 100.0}},
+        "output": {"dir": str(tmp_path / "a"), "figure": None},
+    }
+    execute(config_from_mapping(first), quiet=True)
+    second = {
+        "dtype": "float32", "psf": {"file": str(tmp_path / "a" / "psf.npz")},
+        "scene": {"depths_um": [-3.0, 3.0], "background": 1.0},
+        "reconstruction": {"method": "rl", "iterations": 2},
+        "data": {"images": [str(tmp_path / "a" / "image.tif")]},
+        "output": {"dir": str(tmp_path / "b"), "figure": None},
+    }
+    execute(config_from_mapping(second), quiet=True)
+    assert tifffile.imread(tmp_path / "b" / "volume.tif").shape == (2, 13, 13)  # the 3-voxel grid, not one per pixel
+    # the one-grid transpose command refuses it rather than transposing it wrongly
+    assert cli_main(["transpose", str(tmp_path / "a" / "psf.npz"), "-o", str(tmp_path / "ht.npz")]) != 0
+    assert not (tmp_path / "ht.npz").exists()
