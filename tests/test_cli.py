@@ -763,7 +763,8 @@ def test_unknown_reconstruction_options_are_refused_before_any_work(tmp_path, rn
     cfg = _write_run(tmp_path, rng)
     assert main(["run", str(cfg), "--set", "reconstruction.options={bogus: 1}"]) == 2
     line = _one_line_error(capsys.readouterr().err)
-    assert "reconstruction.options: 'bogus' is not an option of RichardsonLucy (method 'rl'); allowed: []" in line
+    assert ("reconstruction.options: 'bogus' is not an option of RichardsonLucy (method 'rl'); "
+            "allowed: ['antialias', 'antialias_widths']") in line
     assert main(["run", str(cfg), "--set", "reconstruction.method=gradient", "--set",
                  "reconstruction.options={max_iter: 3}"]) == 2
     assert "'max_iter' is set by reconstruction.iterations" in _one_line_error(capsys.readouterr().err)
