@@ -153,6 +153,13 @@ class LightFieldProjector(nn.Module):
         """
         if self.psf_requires_grad:
             return 0
+        if self.H.is_floating_point() and self.H.dtype == self.weight_forward.dtype:
+            # Every weight entry is an entry of H (or a zero), so a PSF without subnormals gives
+            # weights without them: one pass over H (per depth, small masks) instead of over the weights.
+            tiny = torch.finfo(self.H.dtype).tiny
+            H = self.H.detach()
+            if not any(bool(((d != 0) & (d.abs() < tiny)).any()) for d in H):
+                return 0
         count = 0
         for w in (self.weight_forward, self.weight_back):
             if w is None or not w.is_floating_point():
