@@ -330,12 +330,13 @@ class PolyphasePair(NamedTuple):
     ``weight_forward`` is ``polyphase_weight(H, depth_in_input=True)`` with ``kernel = (n_t, n_s)``
     of ``H``; ``weight_back`` is ``polyphase_weight(Ht, depth_in_input=False)`` with ``kernel_t``
     of the exact ``Ht`` (so that :func:`back_project` with it is the adjoint of
-    :func:`forward_project`). ``period`` is ``H``'s classes; ``grid`` the lateral grid (``None``:
-    one voxel per pixel).
+    :func:`forward_project`), or ``None`` for shared weights (:func:`back_project_shared` with the
+    forward weight). ``period`` is ``H``'s classes; ``grid`` the lateral grid (``None``: one voxel
+    per pixel).
     """
 
     weight_forward: torch.Tensor
-    weight_back: torch.Tensor
+    weight_back: torch.Tensor | None
     period: tuple[int, int]
     kernel: tuple[int, int]
     kernel_t: tuple[int, int]
@@ -376,6 +377,9 @@ class _BackProject(torch.autograd.Function):
 
     @staticmethod
     def forward(image: torch.Tensor, pair: PolyphasePair, volume_shape: tuple[int, int]) -> torch.Tensor:  # type: ignore[override]
+        if pair.weight_back is None:  # shared weights: the adjoint of the forward weight's GEMMs
+            return back_project_shared(image, pair.weight_forward, pair.period, pair.kernel, grid=pair.grid,
+                                       volume_shape=volume_shape)
         return back_project(image, pair.weight_back, pair.resolved_grid().period, pair.kernel_t, grid=pair.grid, volume_shape=volume_shape)
 
     @staticmethod

@@ -369,9 +369,10 @@ class LightFieldProjector(nn.Module):
         """The cached weights as one autograd pair, or None where autograd must differentiate the kernels.
 
         Not with a PSF that requires grad (its gradient needs the plain graph), and not in
-        ``"prevedel"`` mode (that ``Ht`` is not the adjoint, so it cannot be the gradient).
+        ``"prevedel"`` mode (that ``Ht`` is not the adjoint, so it cannot be the gradient). With
+        shared weights the pair's back projection is the adjoint of the forward weight's GEMMs.
         """
-        if self.psf_requires_grad or self.transpose_mode != "exact" or self.weights == "shared":
+        if self.psf_requires_grad or self.transpose_mode != "exact":
             return None
         return fn.PolyphasePair(
             self.weight_forward, self.weight_back, self.grid.voxels, self.shape.kernel, self.kernel_t, None if self.grid.native else self.grid
@@ -413,11 +414,11 @@ class LightFieldProjector(nn.Module):
         if not self.grid.native:
             self._image_shapes[lateral] = tuple(int(n) for n in f.shape[-2:])
         pair = self._adjoint_pair()
-        if self.weights == "shared":
+        if pair is not None:
+            out = fn.backproject_adjoint_pair(f, pair, lateral)
+        elif self.weights == "shared":  # a PSF that requires grad: autograd through the shared adjoint
             out = fn.back_project_shared(f, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid,
                                          volume_shape=lateral)
-        elif pair is not None:
-            out = fn.backproject_adjoint_pair(f, pair, lateral)
         else:
             out = fn.back_project(f, self._back_weight(), self.grid.period, self.kernel_t, grid=self.grid, volume_shape=lateral)
         return out if batched else out[0]

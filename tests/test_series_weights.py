@@ -59,3 +59,24 @@ def test_weights_mode_errors():
         lfdeconv.LightFieldProjector(H, weights="half")
     with pytest.raises(ValueError, match="transpose_mode='exact'"):
         lfdeconv.LightFieldProjector(H, weights="shared", transpose_mode="prevedel")
+
+
+@pytest.mark.parametrize("period", [None, (5, 5)])
+def test_shared_weights_are_one_autograd_pair_that_saves_nothing(period, gen):
+    """With shared weights too, the VJP of project is the (shared) back projection and vice versa,
+    and a gradient step keeps no activations (plain autograd through the tap loop kept 25 tensors)."""
+    shape = (2, 3, 3, 11, 11)
+    both, shared = _pair(shape, period, gen)
+    image = (15, 20)
+    g = torch.rand(2, *both.volume_shape(image), generator=gen, dtype=torch.float64, requires_grad=True)
+    f = torch.rand(2, *image, generator=gen, dtype=torch.float64, requires_grad=True)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
+        loss = shared.project(g, image).sum() + shared.backproject(f).sum()
+    assert saved == []
+    loss.backward()
+    ones_f, ones_g = torch.ones_like(f), torch.ones_like(g)
+    assert torch.equal(g.grad, shared.backproject(ones_f))
+    assert torch.equal(f.grad, shared.project(ones_g, image))
+    ref = both.backproject(ones_f)
+    assert float((g.grad - ref).abs().max()) <= 1e-13 * float(ref.abs().max())
