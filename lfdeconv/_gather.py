@@ -108,3 +108,47 @@ def gather_depth_torch(
             vals = vals * r_valid.to(dev, src.dtype)[:, None]
         rows.append(vals.reshape(-1, n_xo, n_so).permute(1, 0, 2))
     return torch.stack(rows, 0)
+
+
+if _HAVE_NUMBA:
+
+    @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
+    def _polyphase_kernel(K, out, iy, ix):  # pragma: no cover - compiled
+        # out[ty, tx, uy, ux, z, my, mx] = K[z, my, mx, iy[ty, uy, my], ix[tx, ux, mx]] (-1: zero)
+        T_y, T_x, o_y, o_x, n_z, c_y, c_x = out.shape
+        for q in numba.prange(T_y * o_y):
+            ty = q // o_y
+            uy = q - ty * o_y
+            for z in range(n_z):
+                for my in range(c_y):
+                    r = iy[ty, uy, my]
+                    for tx in range(T_x):
+                        for ux in range(o_x):
+                            if r < 0:
+                                for mx in range(c_x):
+                                    out[ty, tx, uy, ux, z, my, mx] = 0
+                                continue
+                            for mx in range(c_x):
+                                c = ix[tx, ux, mx]
+                                if c < 0:
+                                    out[ty, tx, uy, ux, z, my, mx] = 0
+                                else:
+                                    out[ty, tx, uy, ux, z, my, mx] = K[z, my, mx, r, c]
+
+
+def polyphase_gather_numba(K: np.ndarray, out: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
+    """Compiled polyphase gather ``out[ty, tx, uy, ux, z, my, mx] = K[z, my, mx, iy[ty, uy, my], ix[tx, ux, mx]]``.
+
+    ``K`` ``(n_z, c_y, c_x, n_t, n_s)``; ``out`` a 7-D array (any strides: the back weight's
+    layout is passed as a transposed view); ``iy`` ``(T_y, o_y, c_y)`` and ``ix`` ``(T_x, o_x, c_x)``
+    int64 kernel indices, ``-1`` for a zero. Parallel over ``(ty, uy)``; for each ``(z, my)`` the
+    source rows ``K[z, my, :, r, :]`` stay in cache while every column tap reads them.
+    """
+    threads = torch.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        _polyphase_kernel(np.ascontiguousarray(K), out, iy, ix)
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+    return out

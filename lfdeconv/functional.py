@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -100,6 +101,33 @@ def _native_grid(K: torch.Tensor) -> VoxelGrid:
     return voxel_grid((int(K.shape[1]), int(K.shape[2])))
 
 
+def _compiled_gather_applies(K: torch.Tensor) -> bool:
+    """The compiled gather serves CPU tensors of numba's dtypes that need no gradient."""
+    from ._gather import numba_supports
+
+    return (K.device.type == "cpu" and not K.requires_grad and not K.is_conj() and not K.is_neg()
+            and K.dtype in (torch.float32, torch.float64) and numba_supports(np.empty(0, dtype=K.numpy().dtype)))
+
+
+def _polyphase_weight_compiled(K: torch.Tensor, depth_in_input: bool, iy: torch.Tensor, ix: torch.Tensor,
+                               sizes: tuple[int, int, int, int]) -> torch.Tensor:
+    """:func:`polyphase_weight` by the compiled gather (same values, written once, no temporaries)."""
+    from ._gather import polyphase_gather_numba
+
+    n_z, c_y, c_x, n_t, n_s = K.shape
+    T_y, T_x, o_y, o_x = sizes
+    iy_np = np.where(iy.numpy() >= n_t, -1, iy.numpy()).astype(np.int64)  # the zero pad becomes -1
+    ix_np = np.where(ix.numpy() >= n_s, -1, ix.numpy()).astype(np.int64)
+    K_np = K.detach().numpy()
+    if depth_in_input:
+        w = np.empty((T_y, T_x, o_y, o_x, n_z, c_y, c_x), dtype=K_np.dtype)
+        polyphase_gather_numba(K_np, w, iy_np, ix_np)
+        return torch.from_numpy(w).reshape(T_y, T_x, o_y * o_x, n_z * c_y * c_x)
+    w = np.empty((T_y, T_x, n_z, o_y, o_x, c_y, c_x), dtype=K_np.dtype)
+    polyphase_gather_numba(K_np, w.transpose(0, 1, 3, 4, 2, 5, 6), iy_np, ix_np)
+    return torch.from_numpy(w).reshape(T_y, T_x, n_z * o_y * o_x, c_y * c_x)
+
+
 def polyphase_weight(K: torch.Tensor, depth_in_input: bool, grid: VoxelGrid | None = None) -> torch.Tensor:
     """The conv2d weight of the polyphase form of ``K`` (a PSF ``H`` or a transposed PSF ``Ht``).
 
@@ -132,6 +160,8 @@ def polyphase_weight(K: torch.Tensor, depth_in_input: bool, grid: VoxelGrid | No
     iy = _axis_kernel_index(ty).to(K.device).permute(2, 0, 1)  # (t_y, u_y, m_y); index n_t is a zero pad
     ix = _axis_kernel_index(tx).to(K.device).permute(2, 0, 1)  # (t_x, u_x, m_x); index n_s is a zero pad
     T_y, T_x, o_y, o_x = ty.n_taps, tx.n_taps, ty.n, tx.n  # taps and output classes
+    if _compiled_gather_applies(K):
+        return _polyphase_weight_compiled(K, depth_in_input, iy, ix, (T_y, T_x, o_y, o_x))
     if depth_in_input:
         w = K.new_empty((T_y, T_x, o_y, o_x, n_z, c_y, c_x))
 

@@ -477,3 +477,24 @@ def test_richardson_lucy_sensitivity_follows_the_gain(gen):
     assert torch.allclose(rl.sensitivity((6, 6)), 2 * plain, rtol=1e-14)
     P.gain.mul_(2)
     assert torch.allclose(rl.sensitivity((6, 6)), 4 * plain, rtol=1e-14)
+
+
+@pytest.mark.parametrize("shape,period", [((2, 5, 4, 9, 12), None), ((3, 7, 7, 21, 20), None), ((2, 3, 3, 11, 11), (5, 5)),
+                                          ((1, 2, 3, 8, 9), (7, 5)), ((2, 4, 4, 1, 1), None)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_polyphase_weight_equals_the_torch_gather(shape, period, dtype, gen):
+    """The compiled gather and the torch gather build the same weights, value for value, both directions."""
+    import lfdeconv.functional as fn
+    from lfdeconv.voxel_grid import voxel_grid
+
+    H = torch.rand(shape, generator=gen, dtype=torch.float64).to(dtype)
+    grid = None if period is None else voxel_grid(period, shape[1:3])
+    Ht = lfdeconv.transpose_psf(H, lenslet_period=None if grid is None else grid.period)
+    assert fn._compiled_gather_applies(H)
+    for K, forward in ((H, True), (Ht, False)):
+        compiled = fn.polyphase_weight(K, forward, grid)
+        H_grad = K.clone().requires_grad_(True)  # a tensor that needs a gradient takes the torch path
+        assert not fn._compiled_gather_applies(H_grad)
+        reference = fn.polyphase_weight(H_grad, forward, grid)
+        assert compiled.shape == reference.shape and compiled.dtype == dtype
+        assert torch.equal(compiled, reference.detach())
