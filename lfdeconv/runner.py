@@ -1013,21 +1013,29 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False, resume: b
     return metrics
 
 
-def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan, outputs: Any, device: Any,
-         quiet: bool, engine: Any) -> dict[str, Any]:
-    """The work of :func:`execute` once the inputs and outputs are checked; stages every output."""
+def _checked_psf(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], device: Any, engine: Any,
+                 timer: Timer, quiet: bool) -> tuple[Any, _Psf]:
+    """The run's dtype and PSF: memory and disk checked before the PSF is read or simulated, and a
+    simulated PSF to save checked against the free space once its size is known."""
     import torch
 
     from .io.atomic import check_free_space
 
-    timer = Timer()
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     with _psf_source(cfg) as source:
         _check_resources(cfg, plan, frames, source, dtype, device, engine)
         torch.manual_seed(cfg.seed)
         psf = _load_psf(cfg, source, dtype, timer, quiet)
-    if source is None and cfg.psf.save:  # a simulated PSF's size is known now, before the reconstruction
+    if source is None and cfg.psf.save:
         check_free_space(plan.dir, psf.H.numel() * psf.H.element_size(), f"psf.save ({cfg.psf.save})")
+    return dtype, psf
+
+
+def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan, outputs: Any, device: Any,
+         quiet: bool, engine: Any) -> dict[str, Any]:
+    """The work of :func:`execute` once the inputs and outputs are checked; stages every output."""
+    timer = Timer()
+    dtype, psf = _checked_psf(cfg, plan, frames, device, engine, timer, quiet)
     background = _read_background(cfg, dtype)
     scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet, engine.weights)
     if cfg.data.synthetic:
@@ -1195,8 +1203,6 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     or create the store, reconstruct the frames not yet done on the engine and write each as it
     finishes, then write the metrics and the resolved config.
     """
-    import torch
-
     import lfdeconv
 
     from .schema import to_mapping
@@ -1207,11 +1213,7 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     _check_series_shapes(cfg, frames)
     _check_series_outputs(cfg, plan, overwrite, resume, digest, engine.batch, engine.weights)
     timer = Timer()
-    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
-    with _psf_source(cfg) as source:
-        _check_resources(cfg, plan, frames, source, dtype, device, engine)
-        torch.manual_seed(cfg.seed)
-        psf = _load_psf(cfg, source, dtype, timer, quiet)
+    dtype, psf = _checked_psf(cfg, plan, frames, device, engine, timer, quiet)
     background = _read_background(cfg, dtype)
     scene, projector = _build_projector(cfg, psf, dtype, device, timer, quiet, engine.weights)
     job = _FrameJob(cfg, projector, scene)

@@ -65,15 +65,6 @@ def _folder_files(path: Path) -> list[Path]:
     return files
 
 
-def _select(n_t: int, frames: Sequence[int] | None, path: Path) -> list[int]:
-    if frames is None:
-        return list(range(n_t))
-    bad = [int(f) for f in frames if not 0 <= int(f) < n_t]
-    if bad:
-        raise IndexError(f"{path} has {n_t} frames (0 to {n_t - 1}); frames {bad} do not exist")
-    return [int(f) for f in frames]
-
-
 def series_frames(path: str | os.PathLike, frames: Sequence[int] | None = None) -> list[int | None]:
     """The frames of a data source to reconstruct, from headers alone.
 
@@ -82,6 +73,7 @@ def series_frames(path: str | os.PathLike, frames: Sequence[int] | None = None) 
     checked (IndexError for frames the source does not hold).
     """
     from .io import image_frames
+    from .io.tiff import select_frames
 
     p = Path(path)
     if _is_zarr(p):
@@ -90,9 +82,9 @@ def series_frames(path: str | os.PathLike, frames: Sequence[int] | None = None) 
             if frames is not None:
                 raise IndexError(f"{p} is a single image (y, x) with no frames to select")
             return [None]
-        return list(_select(int(arr.shape[0]), frames, p))
+        return select_frames(int(arr.shape[0]), frames, p)
     if p.is_dir():
-        return list(_select(len(_folder_files(p)), frames, p))
+        return select_frames(len(_folder_files(p)), frames, p)
     return image_frames(p, frames)
 
 

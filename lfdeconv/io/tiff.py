@@ -359,12 +359,16 @@ def image_frames(path: PathLike, frames: Sequence[int] | None = None) -> list[in
             raise IndexError(f"{path} is a single image (y, x) with no frames to select; select frames only "
                              "for time series (t, y, x)")
         return [None]
-    n_t = info.shape[0]
+    return select_frames(info.shape[0], frames, path)
+
+
+def select_frames(n_t: int, frames: Sequence[int] | None, where: PathLike) -> list[int]:
+    """The 0-based frames of a series of ``n_t``: all, or ``frames`` once checked (IndexError naming ``where``)."""
     if frames is None:
         return list(range(n_t))
     bad = [int(f) for f in frames if not 0 <= int(f) < n_t]
     if bad:
-        raise IndexError(f"{path} has {n_t} frames (0 to {n_t - 1}); frames {bad} do not exist")
+        raise IndexError(f"{where} has {n_t} frames (0 to {n_t - 1}); frames {bad} do not exist")
     return [int(f) for f in frames]
 
 
