@@ -803,8 +803,9 @@ def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: 
             background = dark if np.isscalar(dark) else torch.from_numpy(crop(dark)).to(projector.dtype)
             how = f"the dark frame {raw.dark}"
         else:
-            background = estimate_background(np.stack(results.images))
-            how = f"{background:.4g} (0.5th percentile of the rectified frames)"
+            # from the first frame, as a series store decides it before the other frames are read
+            background = estimate_background(results.images[0])
+            how = f"{background:.4g} (0.5th percentile of the first rectified frame)"
     else:
         how = "scene.background"
     decided: dict[str, Any] = {"background": how if not np.isscalar(background) else float(background or 0.0),

@@ -14,14 +14,15 @@ from .test_rawdata import _raw_mapping, _raw_run_files, rendered  # noqa: F401  
 zarr = pytest.importorskip("zarr")
 
 
-def test_a_raw_series_in_a_store_equals_the_per_frame_tiffs(tmp_path, rendered):  # noqa: F811
+@pytest.mark.parametrize("background", [20.0, "auto"])
+def test_a_raw_series_in_a_store_equals_the_per_frame_tiffs(tmp_path, rendered, background):  # noqa: F811
     flat = "gain"
     files = _raw_run_files(tmp_path, rendered)
     rng = np.random.default_rng(1)
     write_image(files["raw"], np.stack([rendered["raw"], rng.poisson(rendered["raw"])]).astype(np.float32),
                 overwrite=True)
     base = _raw_mapping(files, tmp_path / "tif", flat=flat)
-    base["scene"]["background"] = 20.0  # "auto" estimates it from all frames (tiff) or the first (series)
+    base["scene"]["background"] = background  # "auto": both formats estimate it from the first frame
     execute(config_from_mapping(base), quiet=True)
     base["output"] = {"dir": str(tmp_path / "zarr"), "format": "zarr"}
     metrics = execute(config_from_mapping(base), quiet=True, engine=EngineOptions(workers=0))
