@@ -34,11 +34,19 @@ def available_bytes() -> int:
     return 8 << 30
 
 
-class PeakRSS:
-    """Context manager sampling the RSS every 2 ms; ``.peak`` is the highest value seen, in bytes."""
+class PeakSampler:
+    """Context manager sampling ``read()`` (bytes) every ``interval`` s on a thread.
 
-    def __enter__(self) -> "PeakRSS":
-        self.peak = rss_bytes()
+    ``.peak`` is the highest value seen and ``.start`` the value on entry; subclasses set ``read``.
+    """
+
+    interval = 0.002
+
+    def read(self) -> int:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def __enter__(self) -> "PeakSampler":
+        self.start = self.peak = self.read()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -46,13 +54,20 @@ class PeakRSS:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.peak = max(self.peak, rss_bytes())
-            time.sleep(0.002)
+            self.peak = max(self.peak, self.read())
+            time.sleep(self.interval)
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._thread.join()
-        self.peak = max(self.peak, rss_bytes())
+        self.peak = max(self.peak, self.read())
+
+
+class PeakRSS(PeakSampler):
+    """``.peak``: the highest resident set size seen, in bytes (sampled every 2 ms)."""
+
+    def read(self) -> int:
+        return rss_bytes()
 
 
 def matmul_rate(n: int = 4096, repeats: int = 3) -> float:

@@ -26,12 +26,10 @@ from __future__ import annotations
 import argparse
 import ctypes
 import gc
-import threading
-import time
 
 import torch
 
-from _benchutil import best_time
+from _benchutil import PeakSampler, best_time
 
 import lfdeconv
 
@@ -58,34 +56,22 @@ class _MallInfo2(ctypes.Structure):
                 ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
 
 
-class PeakHeap:
-    """Context manager: ``.peak`` is the most bytes ``malloc`` had handed out (glibc), sampled every ms, above the start."""
+class PeakHeap(PeakSampler):
+    """``.peak``: the most bytes ``malloc`` had handed out (glibc), sampled every ms, above the start."""
+
+    interval = 0.001
 
     def __init__(self) -> None:
         self._libc = ctypes.CDLL("libc.so.6")
         self._libc.mallinfo2.restype = _MallInfo2
 
-    def in_use(self) -> int:
+    def read(self) -> int:
         m = self._libc.mallinfo2()
         return int(m.uordblks + m.hblkhd)
 
-    def __enter__(self) -> "PeakHeap":
-        self.start = self.in_use()
-        self._max = self.start
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self._max = max(self._max, self.in_use())
-            time.sleep(0.001)
-
     def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self._max, self.in_use()) - self.start
+        super().__exit__(*exc)
+        self.peak -= self.start
 
 
 def main() -> None:
