@@ -131,12 +131,13 @@ def frame_name(path: str | os.PathLike, frame: int | None) -> str:
 
 
 def config_hash(mapping: dict[str, Any]) -> str:
-    """SHA-256 (hex) of what decides the volumes of a run: its config mapping without ``output``.
+    """SHA-256 (hex) of what decides the volumes of a run: its config mapping without ``output`` and ``threads``.
 
-    ``mapping`` is :func:`lfdeconv.schema.to_mapping` of a run config. Where the outputs go and
-    what else is written beside them do not change a single voxel, so they do not change the hash.
+    ``mapping`` is :func:`lfdeconv.schema.to_mapping` of a run config. Where the outputs go, what
+    else is written beside them and the torch threads (like ``--workers``) are not part of the
+    hash, so a series can be resumed on another machine.
     """
-    decisive = {k: v for k, v in mapping.items() if k != "output"}
+    decisive = {k: v for k, v in mapping.items() if k not in ("output", "threads")}
     return hashlib.sha256(json.dumps(decisive, sort_keys=True, default=str).encode("utf-8")).hexdigest()
 
 
@@ -175,27 +176,20 @@ class EngineOptions:
 
 
 def torch_threads_per_worker(workers: int, cores: int | None = None) -> int:
-    """Torch threads for each of ``workers`` workers, so that workers × threads ≤ the cores (at least 1)."""
-    if cores is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, int(cores) // max(1, workers))
+    """Torch threads for each of ``workers`` workers, so that workers × threads ≤ the cores (at least 1).
 
+    ``cores`` defaults to :func:`lfdeconv.threads.usable_cores` (affinity, cgroup quota, the user's
+    ``LFDECONV_THREADS`` / ``OMP_NUM_THREADS``, the load of other jobs).
+    """
+    from .threads import threads_per_process, usable_cores
 
-_WORKER_THREADS: dict[int, int] = {}  # pid -> torch threads set in this process
-
-
-def _set_threads(n: int) -> None:
-    """Set torch's intra-op threads once per process (a worker), to ``n``."""
-    import torch
-
-    if _WORKER_THREADS.get(os.getpid()) != n:
-        if torch.get_num_threads() != n:  # setting it again, even to the same count, slows torch's pool
-            torch.set_num_threads(n)
-        _WORKER_THREADS[os.getpid()] = n
+    return threads_per_process(workers, usable_cores().count if cores is None else cores)
 
 
 def _run_task(func: Callable[[Any, Any], Any], context: Any, threads: int, items: Any) -> Any:
-    _set_threads(threads)
+    from .threads import set_torch_threads
+
+    set_torch_threads(threads)  # once per worker process (a thread worker shares its process's)
     return func(context, items)
 
 
@@ -210,15 +204,21 @@ class FrameEngine:
 
     The context is scattered to every worker once (``broadcast``); results come back in the
     order they finish. Torch threads per worker are set so that workers × threads do not exceed
-    the cores of this machine (local cluster), and reported through ``log``.
+    the cores of this machine (local cluster; ``cores``, default
+    :func:`lfdeconv.threads.usable_cores`), or to ``threads`` where that is a number, and
+    reported through ``log``.
     """
 
-    def __init__(self, options: EngineOptions, log: Callable[[str], None] = log.info) -> None:
+    def __init__(self, options: EngineOptions, log: Callable[[str], None] = log.info, *,
+                 threads: int | str = "auto", cores: Any = None) -> None:
         self.options = options
         self._log = log
+        self._requested = threads
+        self._cores = cores
         self._stack = contextlib.ExitStack()
         self.client: Any = None
         self.threads = 1
+        self.threads_reason = ""  # why that many (the log line's words)
         self.peak_rss: dict[str, int] = {}  # worker -> peak resident memory (bytes), once the engine closes
 
     def __enter__(self) -> "FrameEngine":
@@ -227,6 +227,7 @@ class FrameEngine:
             import torch
 
             self.threads = torch.get_num_threads()
+            self.threads_reason = "this process's torch threads"
             self._log(f"engine: this process, {self.threads} torch threads")
             return self
         from distributed import Client, LocalCluster
@@ -239,11 +240,17 @@ class FrameEngine:
                     self.client.scheduler_info()
                 workers = info.get("workers", {})
                 cores = sum(int(w.get("nthreads", 1)) for w in workers.values()) or 1
-                self.threads = 1  # each worker thread runs one frame; cluster workers are sized by their launcher
+                # each worker thread runs one frame; cluster workers are sized by their launcher
+                self.threads = 1 if self._requested == "auto" else int(self._requested)
+                self.threads_reason = ("one per task: the cluster's workers are sized by their launcher"
+                                       if self._requested == "auto" else f"threads: {self._requested} in the config")
                 self._log(f"engine: scheduler {opt.scheduler}, {len(workers)} workers, {cores} worker threads, "
-                          f"{self.threads} torch thread per task")
+                          f"{self.threads} torch thread{'s' * (self.threads != 1)} per task")
             else:
-                self.threads = torch_threads_per_worker(opt.workers)
+                from .threads import choose_threads
+
+                choice = choose_threads(self._requested, opt.workers, self._cores)
+                self.threads, self.threads_reason = choice.threads, choice.reason
                 # worker processes start their thread pools at this size: the nanny's default is 1, and
                 # torch.set_num_threads raising the count later makes small parallel ops (a log over an
                 # image) several hundred times slower
@@ -254,7 +261,7 @@ class FrameEngine:
                 self.client = self._stack.enter_context(Client(cluster))
                 kind = "worker processes" if opt.processes else "worker threads"
                 self._log(f"engine: local Dask cluster, {opt.workers} {kind} x {self.threads} torch threads each "
-                          "(workers x threads <= cores)")
+                          f"({choice.reason})")
         except BaseException:
             self._stack.close()
             raise

@@ -1,0 +1,236 @@
+"""How many cores this process may use, and how many torch threads to give it (one home for both).
+
+A run chooses its torch intra-op threads once, at its start:
+
+1. ``threads: N`` in the run config (or ``--threads N``) is used as given, per process.
+2. Else the cores this run may use: ``LFDECONV_THREADS`` or ``OMP_NUM_THREADS`` where the user set
+   them (used as given), else the cores of this process's CPU affinity, capped by a cgroup CPU
+   quota (v2 ``cpu.max``, v1 ``cpu.cfs_quota_us``; 1.5 cores of quota count as 1).
+3. Where the cores were not given by the user, a machine that other jobs load counts fewer: the
+   1-minute load average, read at the start of the run, leaves ``round(online CPUs - load)`` cores
+   free (at least 1), and no more of them are used. On this project's 2-core machine a projection
+   on 2 torch threads ran 16-33x slower than idle under one other busy process, 1 thread at most
+   5.5x (``scripts/bench_threads.py``; the README has the table).
+4. The cores are shared among the workers of a local Dask cluster: ``cores // workers`` each
+   (at least 1).
+
+Setting torch's threads again in a process slows its thread pool (raising the count later makes
+small parallel ops several hundred times slower), so :func:`set_torch_threads` sets them only
+where they differ from what torch has.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = ["Cores", "ThreadChoice", "ENV_THREADS", "available_cores", "usable_cores", "threads_per_process",
+           "choose_threads", "set_torch_threads"]
+
+#: the environment variable that gives the cores of a run (all its workers together)
+ENV_THREADS = "LFDECONV_THREADS"
+_CGROUP_ROOT = Path("/sys/fs/cgroup")
+
+
+@dataclass(frozen=True)
+class Cores:
+    """Cores a run may use: ``count``, and why (``source``); ``explicit`` when a user gave them."""
+
+    count: int
+    source: str
+    explicit: bool = False
+
+
+@dataclass(frozen=True)
+class ThreadChoice:
+    """The torch threads of a process: ``threads``, chosen for ``workers`` workers from ``cores``.
+
+    ``requested`` is the config's ``threads`` (``"auto"`` or a number, which is then used as given).
+    """
+
+    threads: int
+    workers: int
+    cores: Cores
+    requested: int | str = "auto"
+
+    @property
+    def reason(self) -> str:
+        """Why this many: ``2 cores available, 1 worker``."""
+        workers = f"{self.workers} worker{'s' * (self.workers != 1)}"
+        if self.requested != "auto":
+            why = f"threads: {self.requested} in the config"
+            if self.threads * self.workers > self.cores.count:
+                why += f"; {workers} x {self.threads} threads > {self.cores.count} cores available"
+            return why
+        return f"{self.cores.source}, {workers}"
+
+    def describe(self) -> str:
+        """One line for the log, e.g. ``torch threads: 2 (2 cores available, 1 worker)``."""
+        return f"torch threads: {self.threads} ({self.reason})"
+
+    def to_dict(self) -> dict[str, Any]:
+        """What metrics.json records: the threads, the workers, the cores and why."""
+        return {"torch_threads": self.threads, "workers": self.workers, "cores": self.cores.count,
+                "requested": self.requested, "reason": self.reason}
+
+
+def _env_count(environ: Mapping[str, str], name: str, strict: bool) -> int | None:
+    """A positive whole number from ``environ[name]`` (OpenMP's list ``4,2``: the first); None if unset."""
+    raw = environ.get(name, "").strip()
+    if not raw:
+        return None
+    first = raw.split(",")[0].strip()
+    if first.isdigit() and int(first) >= 1:
+        return int(first)
+    if strict:
+        from .schema import ConfigError
+
+        raise ConfigError(f"{name}={raw!r}: expected a whole number of cores >= 1; unset it to choose automatically")
+    return None  # someone else's variable, not ours to reject
+
+
+def _read(path: Path) -> str | None:
+    try:
+        return path.read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def _cgroup_dirs(root: Path, controller: str | None) -> list[Path]:
+    """The cgroup folders of this process (and their parents) under ``root``; ``controller`` for v1."""
+    text = _read(Path("/proc/self/cgroup")) or ""
+    dirs: list[Path] = []
+    for line in text.splitlines():
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, names, rel = parts
+        if (controller is None and names == "") or (controller is not None and controller in names.split(",")):
+            base = root if controller is None else root / names
+            if controller is not None and not base.is_dir():
+                base = root / controller
+            node = base / rel.lstrip("/")
+            while True:
+                dirs.append(node)
+                if node == base or node.parent == node:
+                    break
+                node = node.parent
+    if controller is None:
+        dirs.append(root)
+    else:
+        dirs.append(root / controller)
+    return list(dict.fromkeys(dirs))
+
+
+def cgroup_cpu_limit(root: str | os.PathLike | None = None) -> float | None:
+    """Cores of CPU quota of this process's cgroup (the smallest along its path), None if unlimited.
+
+    cgroup v2: ``cpu.max`` (``"200000 100000"`` is 2 cores, ``"max 100000"`` none); v1:
+    ``cpu.cfs_quota_us`` / ``cpu.cfs_period_us`` (a quota of -1 is none).
+    """
+    root = _CGROUP_ROOT if root is None else Path(root)
+    limits = []
+    for d in _cgroup_dirs(root, None):
+        text = _read(d / "cpu.max")
+        if text:
+            quota, _, period = text.partition(" ")
+            if quota != "max" and quota.isdigit() and period.strip().isdigit() and int(period) > 0:
+                limits.append(int(quota) / int(period))
+    for d in _cgroup_dirs(root, "cpu"):
+        quota, period = _read(d / "cpu.cfs_quota_us"), _read(d / "cpu.cfs_period_us")
+        if quota and period and quota.lstrip("-").isdigit() and period.isdigit() and int(quota) > 0 < int(period):
+            limits.append(int(quota) / int(period))
+    return min(limits) if limits else None
+
+
+def _affinity() -> int:
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def available_cores(environ: Mapping[str, str] | None = None, *, affinity: int | None = None,
+                    cgroup_root: str | os.PathLike | None = None) -> Cores:
+    """The cores this process may use, and why.
+
+    ``LFDECONV_THREADS`` (then ``OMP_NUM_THREADS``) where set in ``environ`` (default
+    ``os.environ``): used as given, ``explicit``. Else the CPU affinity (``affinity`` overrides
+    ``os.sched_getaffinity`` in tests), capped by the cgroup quota under ``cgroup_root``
+    (rounded down, at least 1). A malformed ``LFDECONV_THREADS`` is a ConfigError naming it.
+    """
+    environ = os.environ if environ is None else environ
+    for name, strict in ((ENV_THREADS, True), ("OMP_NUM_THREADS", False)):
+        n = _env_count(environ, name, strict)
+        if n is not None:
+            return Cores(n, f"{name}={n}", explicit=True)
+    cpus = _affinity() if affinity is None else int(affinity)
+    quota = cgroup_cpu_limit(cgroup_root)
+    if quota is not None and quota < cpus:
+        n = max(1, math.floor(quota + 1e-9))
+        return Cores(n, f"{n} core{'s' * (n != 1)} available (cgroup quota {quota:g} CPUs)")
+    return Cores(cpus, f"{cpus} core{'s' * (cpus != 1)} available")
+
+
+def usable_cores(cores: Cores | None = None, *, load: float | None = None, online: int | None = None) -> Cores:
+    """``cores`` (default :func:`available_cores`) less those that other jobs keep busy.
+
+    Where the user gave the cores (``explicit``) they are kept. Else the 1-minute load average
+    ``load`` (default ``os.getloadavg()``) over the ``online`` CPUs (default ``os.cpu_count()``)
+    leaves ``round(online - load)`` free, at least 1: no more than those are used.
+    """
+    cores = available_cores() if cores is None else cores
+    if cores.explicit:
+        return cores
+    if load is None:
+        try:
+            load = os.getloadavg()[0]
+        except (OSError, AttributeError):  # not on this platform
+            return cores
+    online = (os.cpu_count() or cores.count) if online is None else online
+    free = max(1, math.floor(online - load + 0.5))
+    if free >= cores.count:
+        return cores
+    return Cores(free, f"{cores.source}; 1-minute load {load:.2f} on {online} CPUs leaves {free} free")
+
+
+def threads_per_process(workers: int, cores: int) -> int:
+    """Torch threads for each of ``workers`` workers so that workers x threads <= ``cores`` (at least 1)."""
+    return max(1, int(cores) // max(1, int(workers)))
+
+
+def choose_threads(requested: int | str = "auto", workers: int = 1, cores: Cores | None = None) -> ThreadChoice:
+    """The torch threads of each of ``workers`` processes (or worker threads) of a run.
+
+    ``requested``: a number is used as given; ``"auto"`` shares ``cores`` (default
+    :func:`usable_cores`, read now) among the workers.
+    """
+    workers = max(1, int(workers))
+    if requested != "auto":
+        if isinstance(requested, bool) or not isinstance(requested, int) or requested < 1:
+            from .schema import ConfigError
+
+            raise ConfigError(f"threads: 'auto' or a whole number >= 1, got {requested!r}")
+        return ThreadChoice(requested, workers, cores or available_cores(), requested)
+    cores = usable_cores() if cores is None else cores
+    return ThreadChoice(threads_per_process(workers, cores.count), workers, cores)
+
+
+_SET: dict[int, int] = {}  # pid -> torch threads set by lfdeconv in that process
+
+
+def set_torch_threads(n: int) -> bool:
+    """Set torch's intra-op threads of this process to ``n``, only where they differ; True if set now.
+
+    A forked child does not inherit the record (it is kept per process id).
+    """
+    import torch
+
+    if _SET.get(os.getpid()) == n and torch.get_num_threads() == n:
+        return False
+    changed = torch.get_num_threads() != n
+    if changed:  # setting it again, even to the same count, slows torch's pool
+        torch.set_num_threads(n)
+    _SET[os.getpid()] = n
+    return changed

@@ -1,0 +1,153 @@
+"""Torch threads on a loaded machine: a projection with 1, 2 and 4 threads against artificial load.
+
+Run from the repository root (about 2 minutes on this project's 2-core machine)::
+
+    python scripts/bench_threads.py [--threads 1 2 4] [--repeats 9] [--back]
+
+Each thread count runs in its own process, which sets its torch threads once at start (as a run
+or a Dask worker does) and builds the projector of the 15-pixel benchmark geometry on a coarser
+grid: 7 depths, 5 x 5 voxels per lenslet, 181² kernels, a 495² image (volume (7, 165, 165);
+``--geometry demo``: the demo's 5 x 7 x 7 x 41² PSF on a 63² image). The parent then loads the
+machine in turn with nothing, 1 and 2 busy-loop processes (``while True: pass``) and one other
+torch process doing 4096² matmuls on its default threads, and asks every child for ``--repeats``
+forward projections (``--back``: back projections too) under each load.
+
+The table gives the median time of a projection as a ratio to the median of the first thread
+count (1) on the idle machine, both measured in this run, and the worst of the repeats the same way. It also
+prints the 1-minute load average and the running tasks of ``/proc/loadavg`` under each load,
+which is what a run sees when it chooses its threads (``lfdeconv.threads``).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+_LOADS = {
+    "idle": [],
+    "1 busy loop": [[sys.executable, "-c", "while True: pass"]],
+    "2 busy loops": [[sys.executable, "-c", "while True: pass"]] * 2,
+    "torch matmul process": [[sys.executable, "-c",
+                              "import torch\na = torch.randn(4096, 4096)\nwhile True: a @ a"]],
+}
+
+
+def _child(threads: int, geometry: str, back: bool) -> None:
+    """Set the torch threads once, build the projector, then time projections on each ``go`` line of stdin."""
+    import torch
+
+    torch.set_num_threads(threads)
+    import lfdeconv
+
+    gen = torch.Generator().manual_seed(0)
+    if geometry == "demo":
+        H, period, image = torch.rand((5, 7, 7, 41, 41), generator=gen), 7, (63, 63)
+    else:
+        H, period, image = torch.rand((7, 5, 5, 181, 181), generator=gen), 15, (495, 495)
+    P = lfdeconv.LightFieldProjector(H, lenslet_period=(period, period))
+    g = torch.rand(P.volume_shape(image), generator=gen)
+    f = torch.rand(image, generator=gen)
+    ops = [("forward", lambda: P.project(g, image_shape=image))]
+    if back:
+        ops.append(("back", lambda: P.backproject(f)))
+    with torch.no_grad():
+        for _, op in ops:
+            op()  # warm up
+        print("ready", flush=True)
+        for line in sys.stdin:
+            repeats = int(line)
+            out = []
+            for name, op in ops:
+                times = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    op()
+                    times.append(time.perf_counter() - t0)
+                out.append(name + ":" + ",".join(f"{t:.6f}" for t in times))
+            print(" ".join(out), flush=True)
+
+
+def _label(n: str) -> str:
+    k = n.rstrip("p")
+    return f"{k} thread{'s' * (k != '1')}" + (", passive wait" if n.endswith("p") else "")
+
+
+def _loadavg() -> tuple[float, str]:
+    with open("/proc/loadavg") as fh:
+        fields = fh.read().split()
+    return float(fields[0]), fields[3]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", nargs="+", default=["1", "2", "4", "2p"],
+                    help="torch threads of each process; a trailing p sets OMP_WAIT_POLICY=PASSIVE there")
+    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--settle", type=float, default=2.0, help="seconds a load runs before the timing starts")
+    ap.add_argument("--geometry", choices=["coarse", "demo"], default="coarse")
+    ap.add_argument("--back", action="store_true", help="time back projections too")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child is not None:
+        _child(int(args.child.rstrip("p")), args.geometry, args.back)
+        return
+    import torch
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    children = {}
+    for n in args.threads:
+        env = {**os.environ, **{k: n.rstrip("p") for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}}
+        env.pop("OMP_WAIT_POLICY", None)
+        if n.endswith("p"):
+            env["OMP_WAIT_POLICY"] = "PASSIVE"
+        cmd = [sys.executable, os.path.join(here, "bench_threads.py"), "--child", n, "--geometry", args.geometry]
+        children[n] = subprocess.Popen(cmd + (["--back"] if args.back else []), stdin=subprocess.PIPE,
+                                       stdout=subprocess.PIPE, text=True, env=env)
+    for n, p in children.items():
+        if p.stdout.readline().strip() != "ready":
+            raise SystemExit(f"the {n}-thread process did not start")
+    results: dict[tuple[str, str], dict[str, list[float]]] = {}
+    seen: dict[str, tuple[float, str]] = {}
+    try:
+        for load, cmds in _LOADS.items():
+            procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for c in cmds]
+            try:
+                time.sleep(args.settle if procs else 0.5)
+                for n, p in children.items():
+                    p.stdin.write(f"{args.repeats}\n")
+                    p.stdin.flush()
+                    reply = p.stdout.readline().split()
+                    results[load, n] = {part.split(":")[0]: [float(t) for t in part.split(":")[1].split(",")]
+                                        for part in reply}
+                seen[load] = _loadavg()
+            finally:
+                for q in procs:
+                    q.kill()
+                    q.wait()
+    finally:
+        for p in children.values():
+            p.stdin.close()
+            p.wait()
+    ops = list(next(iter(results.values())))
+    print(f"torch {torch.__version__}, {len(os.sched_getaffinity(0))} cores available, {os.cpu_count()} online; "
+          f"geometry {args.geometry}; median and worst of {args.repeats} projections per cell, as ratios to the "
+          f"median of {_label(args.threads[0])} on the idle machine (this run)")
+    for op in ops:
+        base = statistics.median(results["idle", args.threads[0]][op])
+        print(f"\n{op} projection, 1 thread idle: {base * 1e3:.1f} ms (median)\n")
+        print("| load | 1-min load avg, running tasks | " + " | ".join(_label(n) for n in args.threads) + " |")
+        print("|---|---|" + "---|" * len(args.threads))
+        for load in _LOADS:
+            cells = []
+            for n in args.threads:
+                t = results[load, n][op]
+                cells.append(f"{statistics.median(t) / base:.2f} (worst {max(t) / base:.2f})")
+            avg, running = seen[load]
+            print(f"| {load} | {avg:.2f}, {running} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
