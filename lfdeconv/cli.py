@@ -357,18 +357,29 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from .series import EngineOptions
 
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, args.overrides + _threads_override(args))
     engine = EngineOptions(workers=args.workers, processes=args.processes, scheduler=args.scheduler,
                            batch=args.batch, weights=args.weights)
     execute(cfg, overwrite=args.overwrite, quiet=args.quiet, resume=args.resume, engine=engine)
     return 0
 
 
+def _threads_override(args: argparse.Namespace) -> list[str]:
+    """``--threads N`` is ``--set threads=N`` (given last, so it wins)."""
+    return [] if args.threads is None else [f"threads={args.threads}"]
+
+
+def _add_threads_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", default=None, metavar="N|auto",
+                   help="torch threads per process (default: the config's threads, auto: the cores shared among "
+                        "the workers, fewer on a loaded machine; LFDECONV_THREADS=N sets the cores)")
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     """``lfdeconv demo``: the built-in demo run (no files needed)."""
     from .config import config_from_mapping
 
-    overrides = list(args.overrides)
+    overrides = list(args.overrides) + _threads_override(args)
     if args.out:
         overrides.append(f"output.dir={args.out}")
     cfg = config_from_mapping(DEMO_CONFIG, overrides, base_dir=Path.cwd())
@@ -471,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", choices=["both", "shared"], default="both",
                    help="projector memory: both polyphase weights (default), or the forward one used both ways "
                         "(about half the weights' memory, back projection 1.1-1.5x slower)")
+    _add_threads_option(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("demo", parents=[common], help="simulate, reconstruct and plot a small example (no files needed)",
@@ -481,6 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value of the built-in demo config (see configs/demo.yaml)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    _add_threads_option(p)
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("transpose", parents=[common], help="compute the transposed PSF Ht of a PSF file",

@@ -1,7 +1,7 @@
 """Run configurations: one YAML file describes a whole reconstruction.
 
 A run config has the sections ``psf``, ``scene``, ``reconstruction``, ``data`` and ``output`` and
-the keys ``dtype``, ``device`` and ``seed``. Each section is a frozen dataclass built with
+the keys ``dtype``, ``device``, ``seed`` and ``threads``. Each section is a frozen dataclass built with
 :func:`lfdeconv.schema.from_mapping`: unknown keys and wrong types are errors that name the key
 path and the allowed keys or values. Command-line overrides (``--set reconstruction.iterations=50``)
 are applied to the mapping before validation, so they are checked the same way.
@@ -330,11 +330,16 @@ class RunConfig:
     dtype: Literal["float32", "float64"] = "float32"
     device: str = "cpu"
     seed: int = 0
+    #: torch threads per process: ``auto`` (from the cores, the workers and the load; :mod:`lfdeconv.threads`) or N
+    threads: Any = "auto"  # "auto" | int, checked below (one message for every wrong value)
     version: int = CONFIG_VERSION
 
     def __post_init__(self) -> None:
         if self.version != CONFIG_VERSION:
             raise ConfigError(f"version: this lfdeconv reads config version {CONFIG_VERSION}, got {self.version}")
+        if not (self.threads == "auto" or (isinstance(self.threads, int) and not isinstance(self.threads, bool)
+                                           and self.threads >= 1)):
+            raise ConfigError(f"threads: 'auto' or a whole number of torch threads >= 1, got {self.threads!r}")
         if not 0 <= self.seed < 2**64:
             raise ConfigError(f"seed: a whole number from 0 to 2**64 - 1, got {self.seed}")
         dev = self.device

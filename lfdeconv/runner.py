@@ -1003,12 +1003,13 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False, resume: b
     if engine.weights == "shared" and cfg.psf.transpose != "exact":
         raise ConfigError("--weights shared back-projects with the exact Ht; it needs psf.transpose: exact")
     if plan.store is not None:
-        return _execute_series(cfg, frames, plan, device, overwrite, quiet, resume, engine)
+        return _execute_series(cfg, frames, plan, device, overwrite, quiet, resume, engine,
+                               _set_run_threads(cfg, engine, quiet))
     if resume or dataclasses.replace(engine, weights="both") != _default_engine():
         raise ConfigError("--resume, --workers, --processes, --scheduler and --batch run a series frame by frame "
                           "into a store: set output.format: zarr")
     with OutputSet(plan.paths(), overwrite, _input_paths(cfg)) as outputs:
-        metrics = _run(cfg, frames, plan, outputs, device, quiet, engine)
+        metrics = _run(cfg, frames, plan, outputs, device, quiet, engine, _set_run_threads(cfg, engine, quiet))
         outputs.publish()
     _say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
     return metrics
@@ -1032,8 +1033,25 @@ def _checked_psf(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int |
     return dtype, psf
 
 
+def _set_run_threads(cfg: Any, engine: Any, quiet: bool) -> tuple[Any, Any]:
+    """Set this process's torch threads once, at the start of a run, and log why; returns (choice, cores).
+
+    The cores are read once (the load average before this run adds to it) and shared with the
+    workers of a series. Worker threads of a local cluster share this process's threads, so it
+    gets their count; worker processes get theirs from :class:`~lfdeconv.series.FrameEngine`.
+    """
+    from .threads import choose_threads, set_torch_threads, usable_cores
+
+    cores = usable_cores()
+    thread_workers = engine.scheduler is None and engine.workers > 0 and not engine.processes
+    choice = choose_threads(cfg.threads, engine.workers if thread_workers else 1, cores)
+    set_torch_threads(choice.threads)
+    _say(choice.describe(), quiet)
+    return choice, cores
+
+
 def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan, outputs: Any, device: Any,
-         quiet: bool, engine: Any) -> dict[str, Any]:
+         quiet: bool, engine: Any, threads: tuple[Any, Any] | None = None) -> dict[str, Any]:
     """The work of :func:`execute` once the inputs and outputs are checked; stages every output."""
     timer = Timer()
     dtype, psf = _checked_psf(cfg, plan, frames, device, engine, timer, quiet)
@@ -1050,6 +1068,8 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
     _set_background(projector, scene, background, results.images[0].shape, _background_path(cfg))
     _reconstruct_frames(cfg, frames, projector, results, timer, quiet)
     metrics = _metrics(cfg, psf, projector, results, timer, quiet)
+    if threads is not None:
+        metrics["threads"] = threads[0].to_dict()
     _write_outputs(cfg, plan, outputs, psf, projector, results, metrics, timer)
     _say("times:\n" + timer.table(), quiet)
     return metrics
@@ -1196,7 +1216,8 @@ def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: 
 
 
 def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan, device: Any,
-                    overwrite: bool, quiet: bool, resume: bool, engine: Any) -> dict[str, Any]:
+                    overwrite: bool, quiet: bool, resume: bool, engine: Any,
+                    threads: tuple[Any, Any] | None = None) -> dict[str, Any]:
     """``output.format: zarr``: each volume goes into the store as soon as it is made; see :func:`execute`.
 
     The steps: check the frames and the outputs, load the PSF and build the projector once,
@@ -1229,11 +1250,14 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     _set_background(projector, scene, background, image_shape, _background_path(cfg))
     shape = (projector.n_z, *image_shape)
     with _open_store(cfg, plan, frames, psf, shape, digest, resume, engine) as store:
-        records, engine_info = _reconstruct_series(cfg, frames, job, store, engine, timer, quiet)
+        records, engine_info = _reconstruct_series(cfg, frames, job, store, engine, timer, quiet,
+                                                   None if threads is None else threads[1])
     metrics = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
                "psf_shape": list(projector.H.shape), "depths_um": psf.depths, "voxel_um": list(psf.voxel_um),
                "store": str(plan.store), "config_hash": digest, "engine": engine_info,
                "frames": records}
+    if threads is not None:
+        metrics["threads"] = threads[0].to_dict()
     if job.calibration is not None:
         metrics["raw"] = {**job.calibration.provenance(), **decided}
     _write_series_files(cfg, plan, metrics, timer, job)
@@ -1268,7 +1292,7 @@ def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | 
 
 
 def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job: _FrameJob, store: Any,
-                        engine: Any, timer: Timer, quiet: bool) -> tuple[list[dict[str, Any]], Any]:
+                        engine: Any, timer: Timer, quiet: bool, cores: Any = None) -> tuple[list[dict[str, Any]], Any]:
     """Reconstruct the frames the store lacks on the engine; write each volume into the store as it comes.
 
     Returns the manifest record of every frame and what the engine was (workers, threads, peak
@@ -1294,7 +1318,7 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
         return records(), None
     method = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy",
               "gradient": "gradient"}[cfg.reconstruction.method]
-    with FrameEngine(engine, log=lambda m: _say(m, quiet)) as runner, \
+    with FrameEngine(engine, log=lambda m: _say(m, quiet), threads=cfg.threads, cores=cores) as runner, \
             _progress(None, quiet, "frames", total=len(todo), unit="frame") as bar, \
             timer(f"reconstruct series ({method})"):
         for _, results in runner.map(_series_task, job, batches):
@@ -1308,6 +1332,7 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
                          f"({rec['stop_reason']}) in {rec['seconds']:.2f} s", quiet)
     info = {"workers": engine.workers, "processes": engine.processes, "scheduler": engine.scheduler,
             "batch": engine.batch, "weights": engine.weights, "torch_threads": runner.threads,
+            "torch_threads_reason": runner.threads_reason,
             "peak_rss_bytes": runner.peak_rss}
     return records(), info
 
