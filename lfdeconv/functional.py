@@ -15,7 +15,8 @@ functions here are differentiable and device-agnostic.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -110,7 +111,7 @@ def _compiled_gather_applies(K: torch.Tensor) -> bool:
 
 
 def _polyphase_weight_compiled(K: torch.Tensor, depth_in_input: bool, iy: torch.Tensor, ix: torch.Tensor,
-                               sizes: tuple[int, int, int, int]) -> torch.Tensor:
+                               sizes: tuple[int, int, int, int], order: Sequence[int] | None) -> torch.Tensor:
     """:func:`polyphase_weight` by the compiled gather (same values, written once, no temporaries)."""
     from ._gather import polyphase_gather_numba
 
@@ -121,14 +122,22 @@ def _polyphase_weight_compiled(K: torch.Tensor, depth_in_input: bool, iy: torch.
     K_np = K.detach().numpy()
     if depth_in_input:
         w = np.empty((T_y, T_x, o_y, o_x, n_z, c_y, c_x), dtype=K_np.dtype)
-        polyphase_gather_numba(K_np, w, iy_np, ix_np)
+        view = w
+    else:  # each tap's matrix stored transposed, (C_in, C_out) = (c_y, c_x, n_z, o_y, o_x)
+        w = np.empty((T_y, T_x, c_y, c_x, n_z, o_y, o_x), dtype=K_np.dtype)
+        view = w.transpose(0, 1, 5, 6, 4, 2, 3)  # indexed (t_y, t_x, o_y, o_x, z, m_y, m_x)
+    if order is None:
+        polyphase_gather_numba(K_np, view, iy_np, ix_np)
+    else:  # slot j holds depth order[j]: one depth at a time, no permuted copy of K
+        for j, z in enumerate(order):
+            polyphase_gather_numba(K_np[z : z + 1], view[:, :, :, :, j : j + 1], iy_np, ix_np)
+    if depth_in_input:
         return torch.from_numpy(w).reshape(T_y, T_x, o_y * o_x, n_z * c_y * c_x)
-    w = np.empty((T_y, T_x, n_z, o_y, o_x, c_y, c_x), dtype=K_np.dtype)
-    polyphase_gather_numba(K_np, w.transpose(0, 1, 3, 4, 2, 5, 6), iy_np, ix_np)
-    return torch.from_numpy(w).reshape(T_y, T_x, n_z * o_y * o_x, c_y * c_x)
+    return torch.from_numpy(w).reshape(T_y, T_x, c_y * c_x, n_z * o_y * o_x).transpose(2, 3)
 
 
-def polyphase_weight(K: torch.Tensor, depth_in_input: bool, grid: VoxelGrid | None = None) -> torch.Tensor:
+def polyphase_weight(K: torch.Tensor, depth_in_input: bool, grid: VoxelGrid | None = None,
+                     depth_order: Sequence[int] | None = None) -> torch.Tensor:
     """The conv2d weight of the polyphase form of ``K`` (a PSF ``H`` or a transposed PSF ``Ht``).
 
     Parameters
@@ -143,6 +152,14 @@ def polyphase_weight(K: torch.Tensor, depth_in_input: bool, grid: VoxelGrid | No
         is the ordinary ``conv2d`` weight.
     grid : VoxelGrid, optional
         The lateral grid; ``None`` means one voxel per pixel (``s = N`` = ``K``'s classes).
+    depth_order : sequence of int, optional
+        Depth slot ``j`` of the channels holds depth ``depth_order[j]`` (a permutation; see
+        :class:`DepthPlan`). ``None``: depth ``z`` in slot ``z``.
+
+    The back weight (``depth_in_input=False``) stores each tap's matrix transposed in memory
+    (``weight.transpose(2, 3)`` is contiguous), so that the taps of one row concatenate along
+    the GEMM's inner dimension (:func:`polyphase_correlate`'s im2col strategy); its shape and
+    values are as documented.
 
     Peak memory: the weight plus one class row of ``K`` (``|K| / c_y``, zero-padded); a separable
     gather from two small index tables, about 3× faster than one broadcast 7-D index and no
@@ -160,54 +177,282 @@ def polyphase_weight(K: torch.Tensor, depth_in_input: bool, grid: VoxelGrid | No
     iy = _axis_kernel_index(ty).to(K.device).permute(2, 0, 1)  # (t_y, u_y, m_y); index n_t is a zero pad
     ix = _axis_kernel_index(tx).to(K.device).permute(2, 0, 1)  # (t_x, u_x, m_x); index n_s is a zero pad
     T_y, T_x, o_y, o_x = ty.n_taps, tx.n_taps, ty.n, tx.n  # taps and output classes
+    order = _checked_order(depth_order, n_z)
     if _compiled_gather_applies(K):
-        return _polyphase_weight_compiled(K, depth_in_input, iy, ix, (T_y, T_x, o_y, o_x))
+        return _polyphase_weight_compiled(K, depth_in_input, iy, ix, (T_y, T_x, o_y, o_x), order)
     if depth_in_input:
         w = K.new_empty((T_y, T_x, o_y, o_x, n_z, c_y, c_x))
 
         def block(my: int, mx: int) -> torch.Tensor:  # (T_y, T_x, o_y, o_x, n_z) view into w
             return w[:, :, :, :, :, my, mx]
-    else:
-        w = K.new_empty((T_y, T_x, n_z, o_y, o_x, c_y, c_x))
+    else:  # tap matrices stored transposed: (T_y, T_x, c_y, c_x, n_z, o_y, o_x)
+        w = K.new_empty((T_y, T_x, c_y, c_x, n_z, o_y, o_x))
 
         def block(my: int, mx: int) -> torch.Tensor:
-            return w[:, :, :, :, :, my, mx].permute(0, 1, 3, 4, 2)
+            return w[:, :, my, mx].permute(0, 1, 3, 4, 2)
+    order_t = None if order is None else torch.tensor(order, dtype=torch.int64, device=K.device)
     for my in range(c_y):
-        rows = F.pad(K[:, my], (0, 1, 0, 1)).index_select(2, iy[:, :, my].reshape(-1))  # (n_z, c_x, T_y·o_y, n_s+1)
+        Km = K[:, my] if order_t is None else K[:, my].index_select(0, order_t)  # one class row, slots in order
+        rows = F.pad(Km, (0, 1, 0, 1)).index_select(2, iy[:, :, my].reshape(-1))  # (n_z, c_x, T_y·o_y, n_s+1)
         for mx in range(c_x):
             taps = rows[:, mx].index_select(2, ix[:, :, mx].reshape(-1))  # (n_z, T_y·o_y, T_x·o_x)
             block(my, mx).copy_(taps.view(n_z, T_y, o_y, T_x, o_x).permute(1, 3, 2, 4, 0))
     if depth_in_input:
         return w.reshape(T_y, T_x, o_y * o_x, n_z * c_y * c_x)
-    return w.reshape(T_y, T_x, n_z * o_y * o_x, c_y * c_x)
+    return w.reshape(T_y, T_x, c_y * c_x, n_z * o_y * o_x).transpose(2, 3)
 
 
-def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Multichannel 2-D cross-correlation (``conv2d`` semantics, 'valid') as one matmul per tap.
+def _checked_order(depth_order: Sequence[int] | None, n_z: int) -> tuple[int, ...] | None:
+    """``depth_order`` as a tuple (``None`` for none or the identity); a permutation of ``range(n_z)``."""
+    if depth_order is None:
+        return None
+    order = tuple(int(z) for z in depth_order)
+    if sorted(order) != list(range(n_z)):
+        raise ValueError(f"depth_order must be a permutation of 0 … {n_z - 1}, got {order}")
+    return None if order == tuple(range(n_z)) else order
 
-    ``x`` ``(B, C_in, A_y + T_y − 1, A_x + T_x − 1)`` and tap-major ``weight``
-    ``(T_y, T_x, C_out, C_in)`` → ``(B, C_out, A_y, A_x)``. Equal to
-    ``F.conv2d(x, weight.permute(2, 3, 0, 1))``. Each column shift is copied once and every row
-    shift of it is a zero-copy strided view, so the work is ``T_y · T_x`` large GEMMs; on CPU this
-    runs faster than ``conv2d`` for these channel-heavy, small-spatial shapes (see
-    ``scripts/bench_projector.py``). Differentiable.
+
+@dataclass(frozen=True)
+class TapPrefix:
+    """Which part of each tap's ``(C_out, C_in)`` matrix of a tap-major weight may be nonzero.
+
+    For tap ``(t_y, t_x)`` only the leading ``rows[i]`` output channels and ``cols[i]`` input
+    channels (``i = t_y·T_x + t_x``) can hold nonzero weights; every other entry is an exact zero,
+    so the GEMMs skip them (0 skips the tap). A superset of the nonzeros is always exact.
+    """
+
+    shape: tuple[int, int]
+    rows: tuple[int, ...]
+    cols: tuple[int, ...]
+
+    def at(self, t_y: int, t_x: int) -> tuple[int, int]:
+        i = t_y * self.shape[1] + t_x
+        return self.rows[i], self.cols[i]
+
+    def macs_per_column(self) -> int:
+        """Multiply–accumulates per output column (one output block of one frame) of the GEMMs that run."""
+        return sum(r * c for r, c in zip(self.rows, self.cols))
+
+    @staticmethod
+    def full(weight: torch.Tensor) -> "TapPrefix":
+        """No skipping: every tap, every channel."""
+        T_y, T_x, C_out, C_in = weight.shape
+        return TapPrefix((T_y, T_x), (C_out,) * (T_y * T_x), (C_in,) * (T_y * T_x))
+
+
+@dataclass(frozen=True)
+class DepthPlan:
+    """Per-depth kernel support of a projector's weights (exact: only exact zeros are skipped).
+
+    ``order[j]`` is the depth held in depth slot ``j`` of the weights' channels: depths sorted by
+    how many taps they reach, most first, so that at every tap the depths with any nonzero weight
+    are a prefix of the slots. ``forward`` is the :class:`TapPrefix` of the forward weight
+    (depths in the input channels) and ``back`` that of the back weight (depths in the output
+    channels; ``None`` without one). Built by :func:`depth_plan`.
+    """
+
+    order: tuple[int, ...]
+    forward: TapPrefix
+    back: TapPrefix | None = None
+
+    @property
+    def identity(self) -> bool:
+        return self.order == tuple(range(len(self.order)))
+
+    def to_slots(self, volume: torch.Tensor) -> torch.Tensor:
+        """``(B, n_z, …)`` with depth ``z`` at index ``z`` → depth ``order[j]`` at index ``j``."""
+        if self.identity:
+            return volume
+        return volume.index_select(1, torch.tensor(self.order, device=volume.device))
+
+    def from_slots(self, volume: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`to_slots`."""
+        if self.identity:
+            return volume
+        inverse = [0] * len(self.order)
+        for j, z in enumerate(self.order):
+            inverse[z] = j
+        return volume.index_select(1, torch.tensor(inverse, device=volume.device))
+
+
+def depth_tap_support(K: torch.Tensor, grid: VoxelGrid | None = None, *, forward: bool = True) -> torch.Tensor:
+    """``active[z, t_y, t_x]``: whether depth ``z`` of ``K`` has any nonzero weight at polyphase tap ``(t_y, t_x)``.
+
+    ``K`` ``(n_z, c_y, c_x, n_t, n_s)`` is ``H`` (``forward``) or ``Ht``. Per depth, the union
+    over classes of the nonzero kernel pixels (one min/max pass over ``K[z]``, no full-size
+    temporaries) is mapped through the two axis index tables: a tap is active where some output
+    and input class pair reads a nonzero pixel. Exact up to that union (a superset of the true
+    support, never a subset). Returns a bool tensor ``(n_z, T_y, T_x)`` on the CPU.
+    """
+    n_z, c_y, c_x, n_t, n_s = K.shape
+    grid = _native_grid(K) if grid is None else grid
+    ty, tx = grid_taps(grid, (n_t, n_s), forward=forward)
+
+    def reads(taps: AxisTaps, k: int) -> torch.Tensor:  # (T, k): tap t reads kernel index j for some classes
+        idx = _axis_kernel_index(taps).permute(2, 0, 1).reshape(taps.n_taps, -1)
+        r = torch.zeros(taps.n_taps, k + 1, dtype=torch.float64)
+        r.scatter_(1, idx, 1.0)
+        return r[:, :k]
+
+    Ry, Rx = reads(ty, n_t), reads(tx, n_s)
+    Kd = K.detach()
+    active = torch.empty((n_z, ty.n_taps, tx.n_taps), dtype=torch.bool)
+    for z in range(n_z):
+        lo, hi = torch.aminmax(Kd[z].reshape(c_y * c_x, n_t * n_s), dim=0)
+        support = ((lo != 0) | (hi != 0)).view(n_t, n_s).to("cpu", torch.float64)
+        active[z] = (Ry @ support @ Rx.T) > 0
+    return active
+
+
+def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor | None = None) -> DepthPlan:
+    """The :class:`DepthPlan` of ``H`` (and of its transpose ``Ht`` for a back weight), from their supports.
+
+    Depth slots are sorted by the number of taps each depth reaches (descending, stable, so a PSF
+    whose depths all reach every tap keeps ``order = 0 … n_z − 1``); a tap's prefix is one more than
+    the highest slot active there. Cost: one min/max pass over ``H`` (and ``Ht``).
+    """
+    n_z, c_y, c_x = (int(n) for n in H.shape[:3])
+    grid = _native_grid(H) if grid is None else grid
+    active = depth_tap_support(H, grid, forward=True)
+    reach = active.flatten(1).sum(1)
+    order = sorted(range(n_z), key=lambda z: -int(reach[z]))
+    rank = torch.empty(n_z, dtype=torch.int64)
+    rank[torch.tensor(order)] = torch.arange(n_z)
+
+    def prefix(act: torch.Tensor) -> torch.Tensor:  # (T_y·T_x,) active depth slots per tap
+        slots = torch.where(act, rank.view(-1, 1, 1) + 1, torch.zeros((), dtype=torch.int64))
+        return slots.amax(0).flatten()
+
+    n_pix = grid.period[0] * grid.period[1]
+    n_vox = c_y * c_x
+    p = prefix(active)
+    shape = (int(active.shape[1]), int(active.shape[2]))
+    fwd = TapPrefix(shape, tuple(n_pix * int(v > 0) for v in p), tuple(int(v) * n_vox for v in p))
+    back = None
+    if Ht is not None:
+        act_b = depth_tap_support(Ht, grid, forward=False)
+        pb = prefix(act_b)
+        back = TapPrefix((int(act_b.shape[1]), int(act_b.shape[2])), tuple(int(v) * n_vox for v in pb),
+                         tuple(n_pix * int(v > 0) for v in pb))
+    return DepthPlan(tuple(order), fwd, back)
+
+
+#: GEMM strategy rule, from ``scripts/bench_projector.py --table`` (one thread, 7 depths, periods 5–19):
+#: the im2col GEMM (a row's taps concatenated along the inner dimension) wins while one tap's GEMM
+#: is below about 1.2e8 multiply–accumulates; above it the per-tap GEMMs are as fast and copy nothing.
+IM2COL_MAX_TAP_MACS = 1.2e8
+#: Elements of im2col scratch (16 MB in float32): the copied columns of a run of taps.
+IM2COL_SCRATCH_ELEMENTS = 1 << 22
+
+STRATEGIES = ("auto", "tap", "im2col")
+
+
+def _choose_strategy(weight: torch.Tensor, columns: int, track: bool) -> str:
+    """``"im2col"`` where it applies (tap matrices stored transposed, no autograd) and wins, else ``"tap"``."""
+    T_y, T_x, C_out, C_in = weight.shape
+    if track or not weight.transpose(2, 3).is_contiguous() or columns * C_in > IM2COL_SCRATCH_ELEMENTS:
+        return "tap"
+    return "im2col" if C_out * C_in * columns < IM2COL_MAX_TAP_MACS else "tap"
+
+
+def _tap_runs(rows: Sequence[int], max_len: int) -> list[tuple[int, int, int]]:
+    """Consecutive taps ``(t0, t1, r)`` of one tap row to fuse into one GEMM with ``r`` output rows.
+
+    Inactive taps (``rows == 0``) are skipped; a run's ``r`` is the largest of its taps (a
+    superset, exact), and a run grows only while that multiplies at most 1/8 more zeros.
+    """
+    runs, t, n = [], 0, len(rows)
+    while t < n:
+        if rows[t] == 0:
+            t += 1
+            continue
+        t1, r, total = t + 1, rows[t], rows[t]
+        while t1 < n and t1 - t < max_len and rows[t1] > 0 and max(r, rows[t1]) * (t1 - t + 1) <= 1.125 * (total + rows[t1]):
+            r, total, t1 = max(r, rows[t1]), total + rows[t1], t1 + 1
+        runs.append((t, t1, r))
+        t = t1
+    return runs
+
+
+def _correlate_im2col(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix) -> torch.Tensor:
+    """:func:`polyphase_correlate` as one GEMM per run of taps of a tap row (im2col, output channel-last).
+
+    ``out^T (B·A, C_out) += col (B·A, c·C_in) @ W (c·C_in, C_out)``: ``col`` holds the ``c`` taps'
+    shifted input windows side by side (a copy of ``1/C_out`` of the GEMM's work) and ``W`` is a
+    view of the weight, whose tap matrices are stored transposed. Scratch ≤
+    :data:`IM2COL_SCRATCH_ELEMENTS` (at least one tap's window).
     """
     B, C_in, Hp, Wp = x.shape
     T_y, T_x, C_out, _ = weight.shape
     A_y, A_x = Hp - T_y + 1, Wp - T_x + 1
-    out = x.new_zeros((B, C_out, A_y * A_x))
+    M = B * A_y * A_x
+    wT = weight.transpose(2, 3)  # (T_y, T_x, C_in, C_out), contiguous
+    xc = x.permute(0, 2, 3, 1).contiguous()  # channel-last (B, Hp, Wp, C_in)
+    out = x.new_zeros((B, A_y, A_x, C_out))
+    o2 = out.view(M, C_out)
+    max_len = max(1, min(T_x, IM2COL_SCRATCH_ELEMENTS // max(1, M * C_in)))
+    scratch = x.new_empty(M * C_in * max_len)
+    strides = (Hp * Wp * C_in, Wp * C_in, C_in, C_in, 1)
+    for t_y in range(T_y):
+        rows = [prefix.at(t_y, t)[0] for t in range(T_x)]
+        for t0, t1, r in _tap_runs(rows, max_len):
+            c = t1 - t0
+            src = xc.as_strided((B, A_y, A_x, c, C_in), strides, xc.storage_offset() + (t_y * Wp + t0) * C_in)
+            col = scratch[: M * c * C_in].view(B, A_y, A_x, c, C_in)
+            col.copy_(src)
+            o2[:, :r].addmm_(col.view(M, c * C_in), wT[t_y, t0:t1].reshape(c * C_in, C_out)[:, :r])
+    return out.permute(0, 3, 1, 2)
+
+
+def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix | None = None,
+                        strategy: str = "auto") -> torch.Tensor:
+    """Multichannel 2-D cross-correlation (``conv2d`` semantics, 'valid') as tap GEMMs.
+
+    ``x`` ``(B, C_in, A_y + T_y − 1, A_x + T_x − 1)`` and tap-major ``weight``
+    ``(T_y, T_x, C_out, C_in)`` → ``(B, C_out, A_y, A_x)``. Equal to
+    ``F.conv2d(x, weight.permute(2, 3, 0, 1))``. ``prefix`` (:class:`TapPrefix`) says which
+    leading channels of each tap may be nonzero; the rest (exact zeros) are not multiplied.
+
+    ``strategy``: ``"tap"`` runs one GEMM per tap and batch item; each column shift is copied
+    once and every row shift of it is a zero-copy strided view. ``"im2col"`` (a weight whose tap
+    matrices are stored transposed, as :func:`polyphase_weight`'s back weight) concatenates runs
+    of a row's taps along the inner dimension into one GEMM over every frame's columns, for the
+    small per-tap GEMMs of small periods and small images. ``"auto"`` picks by
+    :func:`_choose_strategy`. Differentiable (autograd always takes the per-tap form).
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    B, C_in, Hp, Wp = x.shape
+    T_y, T_x, C_out, _ = weight.shape
+    A_y, A_x = Hp - T_y + 1, Wp - T_x + 1
     track = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+    if strategy == "auto":
+        strategy = _choose_strategy(weight, B * A_y * A_x, track)
+    if prefix is None or track:  # autograd: every tap in full (the skipped entries are zeros anyway)
+        prefix = TapPrefix.full(weight)
+    if strategy == "im2col" and not track:
+        if not weight.transpose(2, 3).is_contiguous():
+            raise ValueError("strategy='im2col' needs a weight whose tap matrices are stored transposed "
+                             "(weight.transpose(2, 3).is_contiguous()); use strategy='tap' or 'auto'")
+        return _correlate_im2col(x, weight, prefix)
+    out = x.new_zeros((B, C_out, A_y * A_x))
     for t_x in range(T_x):
-        shifted = x[:, :, :, t_x : t_x + A_x].contiguous()  # (B, C_in, Hp, A_x)
-        flat = shifted.view(B, C_in, Hp * A_x)
+        used = max(prefix.at(t_y, t_x)[1] for t_y in range(T_y))  # input channels any tap of this column reads
+        if used == 0:
+            continue
+        shifted = x[:, :used, :, t_x : t_x + A_x].contiguous()  # (B, used, Hp, A_x)
+        flat = shifted.view(B, used, Hp * A_x)
         for t_y in range(T_y):
-            rows = flat[:, :, t_y * A_x : (t_y + A_y) * A_x]  # rows t_y .. t_y + A_y − 1, a view
-            w = weight[t_y, t_x]
+            r, c = prefix.at(t_y, t_x)
+            if r == 0 or c == 0:
+                continue
+            rows = flat[:, :c, t_y * A_x : (t_y + A_y) * A_x]  # rows t_y .. t_y + A_y − 1, a view
+            w = weight[t_y, t_x, :r, :c]
             if track:
                 out = out + torch.matmul(w, rows)
             else:  # accumulate in place, one GEMM per batch item (a stride-0 batched GEMM is slow)
                 for b in range(B):
-                    out[b].addmm_(w, rows[b])
+                    out[b, :r].addmm_(w, rows[b])
     return out.view(B, C_out, A_y, A_x)
 
 
@@ -229,7 +474,8 @@ def depth_to_space(x: torch.Tensor, period: tuple[int, int]) -> torch.Tensor:
 
 
 def _polyphase_apply(
-    x: torch.Tensor, weight: torch.Tensor, taps: tuple[AxisTaps, AxisTaps], out_shape: tuple[int, int]
+    x: torch.Tensor, weight: torch.Tensor, taps: tuple[AxisTaps, AxisTaps], out_shape: tuple[int, int],
+    prefix: TapPrefix | None = None, strategy: str = "auto",
 ) -> torch.Tensor:
     """Shared body of both projections: ``x`` ``(B, C_in, V_y, V_x)`` on the input grid → ``(B, C_out, Y, X)``."""
     B, _, V_y, V_x = x.shape
@@ -242,7 +488,7 @@ def _polyphase_apply(
     x = space_to_depth(x, p_in)
     # block b of the output reads input blocks b − d_max … b − d_min; a negative pad crops blocks no output reads
     x = F.pad(x, (tx.d_max, Bx - Ax - tx.d_min, ty.d_max, By - Ay - ty.d_min))
-    y = polyphase_correlate(x, weight)
+    y = polyphase_correlate(x, weight, prefix, strategy)
     return depth_to_space(y, (ty.n, tx.n))[:, :, :Y, :X]  # nothing is recorded outside the image
 
 
@@ -264,17 +510,24 @@ def forward_project(
     *,
     grid: VoxelGrid | None = None,
     image_shape: tuple[int, int] | None = None,
+    plan: DepthPlan | None = None,
+    strategy: str = "auto",
 ) -> torch.Tensor:
     """SPEC §2 without background: ``volume`` ``(B, n_z, V_y, V_x)`` → image ``(B, Y, X)``.
 
     ``weight`` is ``polyphase_weight(H, depth_in_input=True, grid=grid)``; ``period`` is ``H``'s
     classes (voxels per lenslet) and ``kernel`` its ``(n_t, n_s)``. ``image_shape`` defaults to the
     volume's shape on one grid and to ``grid.image_shape(volume)`` (the smallest image) otherwise.
+    With ``plan`` (:func:`depth_plan`) the weight is built with ``depth_order=plan.order``, and
+    each tap multiplies only the depths that reach it. ``strategy``: see :func:`polyphase_correlate`.
     """
     grid = _grid(grid, period, True)
     if image_shape is None:
         image_shape = grid.image_shape(tuple(volume.shape[-2:]))
-    return _polyphase_apply(volume, weight, grid_taps(grid, kernel, True), tuple(image_shape))[:, 0]
+    if plan is not None:
+        volume = plan.to_slots(volume)
+    return _polyphase_apply(volume, weight, grid_taps(grid, kernel, True), tuple(image_shape),
+                            None if plan is None else plan.forward, strategy)[:, 0]
 
 
 def back_project(
@@ -285,39 +538,53 @@ def back_project(
     *,
     grid: VoxelGrid | None = None,
     volume_shape: tuple[int, int] | None = None,
+    plan: DepthPlan | None = None,
+    strategy: str = "auto",
 ) -> torch.Tensor:
     """SPEC §3: ``image`` ``(B, Y, X)`` → volume ``(B, n_z, V_y, V_x)``.
 
     ``weight`` is ``polyphase_weight(Ht, depth_in_input=False, grid=grid)``; ``period`` is ``Ht``'s
     classes (pixels per lenslet) and ``kernel`` its ``(n_t', n_s')``. ``volume_shape`` defaults to
-    ``grid.volume_shape(image)`` (the image's shape on one grid).
+    ``grid.volume_shape(image)`` (the image's shape on one grid). With ``plan`` (built with ``Ht``)
+    the weight is built with ``depth_order=plan.order`` and each tap computes only the depths it
+    reaches. ``strategy``: see :func:`polyphase_correlate`.
     """
     grid = _grid(grid, period, False)
     if volume_shape is None:
         volume_shape = grid.volume_shape(tuple(image.shape[-2:]))
-    return _polyphase_apply(image[:, None], weight, grid_taps(grid, kernel, False), tuple(volume_shape))
+    out = _polyphase_apply(image[:, None], weight, grid_taps(grid, kernel, False), tuple(volume_shape),
+                           None if plan is None else plan.back, strategy)
+    return out if plan is None else plan.from_slots(out)
 
 
-def polyphase_correlate_adjoint(y: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def polyphase_correlate_adjoint(y: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix | None = None) -> torch.Tensor:
     """The adjoint of :func:`polyphase_correlate` with the same tap-major ``weight`` ``(T_y, T_x, C_out, C_in)``.
 
     ``y`` ``(B, C_out, A_y, A_x)`` → ``(B, C_in, A_y + T_y − 1, A_x + T_x − 1)``: each tap's
     transposed matrix (a view, never a copy) accumulates into the input window it read. One
-    GEMM per tap and batch item, like the forward.
+    GEMM per tap and batch item, like the forward; ``prefix`` skips the same exact zeros.
     """
     B, C_out, A_y, A_x = y.shape
     T_y, T_x, _, C_in = weight.shape
+    if prefix is None:
+        prefix = TapPrefix.full(weight)
     Hp = A_y + T_y - 1
     x = y.new_zeros((B, C_in, Hp, A_x + T_x - 1))
     flat = y.reshape(B, C_out, A_y * A_x)
     acc = y.new_empty((B, C_in, Hp * A_x))  # one column shift, all row shifts
     for t_x in range(T_x):
-        acc.zero_()
+        used = max(prefix.at(t_y, t_x)[1] for t_y in range(T_y))
+        if used == 0:
+            continue
+        acc[:, :used].zero_()
         for t_y in range(T_y):
-            w_t = weight[t_y, t_x].T
+            r, c = prefix.at(t_y, t_x)
+            if r == 0 or c == 0:
+                continue
+            w_t = weight[t_y, t_x, :r, :c].T
             for b in range(B):
-                acc[b, :, t_y * A_x : (t_y + A_y) * A_x].addmm_(w_t, flat[b])
-        x[:, :, :, t_x : t_x + A_x] += acc.view(B, C_in, Hp, A_x)
+                acc[b, :c, t_y * A_x : (t_y + A_y) * A_x].addmm_(w_t, flat[b, :r])
+        x[:, :used, :, t_x : t_x + A_x] += acc[:, :used].view(B, used, Hp, A_x)
     return x
 
 
@@ -329,6 +596,7 @@ def back_project_shared(
     *,
     grid: VoxelGrid | None = None,
     volume_shape: tuple[int, int] | None = None,
+    plan: DepthPlan | None = None,
 ) -> torch.Tensor:
     """SPEC §3 with the *forward* weight: the exact adjoint of :func:`forward_project`.
 
@@ -337,7 +605,8 @@ def back_project_shared(
     by its adjoint (crop ↔ zero pad, ``depth_to_space`` ↔ ``space_to_depth``, the tap GEMMs ↔
     their transposes), so no back weight is stored: the back weight is, tap by tap, the
     transposed forward weight in reversed tap order. Equals :func:`back_project` with the
-    weight of the exact ``Ht`` to rounding.
+    weight of the exact ``Ht`` to rounding. ``plan``: that of :func:`forward_project` (its
+    ``forward`` prefix and depth order).
     """
     grid = _grid(grid, period, True)
     if volume_shape is None:
@@ -349,9 +618,10 @@ def back_project_shared(
     Ay, Ax = -(-V_y // p_in[0]), -(-V_x // p_in[1])  # input blocks of the forward
     By, Bx = -(-Y // ty.n), -(-X // tx.n)  # its output blocks
     y = space_to_depth(F.pad(image[:, None], (0, Bx * tx.n - X, 0, By * ty.n - Y)), (ty.n, tx.n))
-    x = polyphase_correlate_adjoint(y, weight_forward)
+    x = polyphase_correlate_adjoint(y, weight_forward, None if plan is None else plan.forward)
     x = F.pad(x, (-tx.d_max, tx.d_min - (Bx - Ax), -ty.d_max, ty.d_min - (By - Ay)))  # the forward's pad, undone
-    return depth_to_space(x, p_in)[:, :, :V_y, :V_x]
+    out = depth_to_space(x, p_in)[:, :, :V_y, :V_x]
+    return out if plan is None else plan.from_slots(out)
 
 
 class PolyphasePair(NamedTuple):
@@ -362,7 +632,7 @@ class PolyphasePair(NamedTuple):
     of the exact ``Ht`` (so that :func:`back_project` with it is the adjoint of
     :func:`forward_project`), or ``None`` for shared weights (:func:`back_project_shared` with the
     forward weight). ``period`` is ``H``'s classes; ``grid`` the lateral grid (``None``: one voxel
-    per pixel).
+    per pixel); ``plan`` the weights' :class:`DepthPlan` (``None``: depths in order, no skipping).
     """
 
     weight_forward: torch.Tensor
@@ -371,6 +641,7 @@ class PolyphasePair(NamedTuple):
     kernel: tuple[int, int]
     kernel_t: tuple[int, int]
     grid: VoxelGrid | None = None
+    plan: DepthPlan | None = None
 
     def resolved_grid(self) -> VoxelGrid:
         return voxel_grid(self.period) if self.grid is None else self.grid
@@ -385,7 +656,8 @@ class _Project(torch.autograd.Function):
 
     @staticmethod
     def forward(volume: torch.Tensor, pair: PolyphasePair, image_shape: tuple[int, int]) -> torch.Tensor:  # type: ignore[override]
-        return forward_project(volume, pair.weight_forward, pair.period, pair.kernel, grid=pair.grid, image_shape=image_shape)
+        return forward_project(volume, pair.weight_forward, pair.period, pair.kernel, grid=pair.grid, image_shape=image_shape,
+                               plan=pair.plan)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
@@ -409,8 +681,9 @@ class _BackProject(torch.autograd.Function):
     def forward(image: torch.Tensor, pair: PolyphasePair, volume_shape: tuple[int, int]) -> torch.Tensor:  # type: ignore[override]
         if pair.weight_back is None:  # shared weights: the adjoint of the forward weight's GEMMs
             return back_project_shared(image, pair.weight_forward, pair.period, pair.kernel, grid=pair.grid,
-                                       volume_shape=volume_shape)
-        return back_project(image, pair.weight_back, pair.resolved_grid().period, pair.kernel_t, grid=pair.grid, volume_shape=volume_shape)
+                                       volume_shape=volume_shape, plan=pair.plan)
+        return back_project(image, pair.weight_back, pair.resolved_grid().period, pair.kernel_t, grid=pair.grid,
+                            volume_shape=volume_shape, plan=pair.plan)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]

@@ -76,6 +76,12 @@ class LightFieldProjector(nn.Module):
     is all or nothing: if any tensor cannot be converted (a complex dtype, a float32 conversion
     that leaves no normal PSF value), every tensor stays as it was and the error is raised.
 
+    Per-depth kernel support: each depth's nonzero support is found once (:func:`lfdeconv.functional.depth_plan`,
+    kept in :attr:`plan`); the cached weights hold the depths in ``plan.order`` (the depths that reach
+    most taps first) and each tap's GEMM multiplies only the depths that reach it. Only exact zeros
+    are skipped. ``weight_forward`` / ``weight_back`` are therefore in that depth order: pass
+    ``plan=projector.plan`` to :mod:`lfdeconv.functional`'s projections that use them.
+
     Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
     where ``T ≈ n_t / n_y + 1`` taps per axis (SPEC §6; 3.3 × |H| for 15 × 15 classes and 181²
     kernels). Construction briefly adds one copy of ``Ht`` and of a zero-padded ``H``. See
@@ -118,10 +124,15 @@ class LightFieldProjector(nn.Module):
         self.transpose_mode = transpose_mode
         Ht = transpose_psf(H_t.detach(), mode=transpose_mode, lenslet_period=self.grid.period)
         self.kernel_t: tuple[int, int] = (int(Ht.shape[3]), int(Ht.shape[4]))
+        self.plan: fn.DepthPlan | None = None
         if not self.psf_requires_grad:
-            # Cached polyphase weights (derived from H; not saved in the state dict).
-            self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True, grid=self.grid), persistent=False)
-            self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
+            # Cached polyphase weights (derived from H; not saved in the state dict), depths in the
+            # plan's order so that each tap multiplies only the depths that reach it.
+            self.plan = fn.depth_plan(H_t, self.grid, Ht if weights == "both" else None)
+            self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True, grid=self.grid,
+                                                                       depth_order=self.plan.order), persistent=False)
+            self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
+                                                                    depth_order=self.plan.order)
                                  if weights == "both" else None, persistent=False)
         del Ht
         self.flushed_subnormals = self._flush_subnormal_weights()
@@ -139,9 +150,12 @@ class LightFieldProjector(nn.Module):
             validate_psf(self.H)
             with torch.no_grad():
                 Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)
-                self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid)
+                self.plan = fn.depth_plan(self.H, self.grid, Ht if self.weights == "both" else None)
+                self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid,
+                                                          depth_order=self.plan.order)
                 if self.weights == "both":
-                    self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
+                    self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
+                                                           depth_order=self.plan.order)
             self.flushed_subnormals = self._flush_subnormal_weights()
 
     def _flush_subnormal_weights(self) -> int:
@@ -365,6 +379,10 @@ class LightFieldProjector(nn.Module):
         Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)  # torch path: differentiable
         return fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
 
+    def _cached_plan(self) -> fn.DepthPlan | None:
+        """The cached weights' :class:`~lfdeconv.functional.DepthPlan`; ``None`` where the weights are rebuilt per call."""
+        return None if self.psf_requires_grad else self.plan
+
     def _adjoint_pair(self) -> fn.PolyphasePair | None:
         """The cached weights as one autograd pair, or None where autograd must differentiate the kernels.
 
@@ -375,7 +393,8 @@ class LightFieldProjector(nn.Module):
         if self.psf_requires_grad or self.transpose_mode != "exact":
             return None
         return fn.PolyphasePair(
-            self.weight_forward, self.weight_back, self.grid.voxels, self.shape.kernel, self.kernel_t, None if self.grid.native else self.grid
+            self.weight_forward, self.weight_back, self.grid.voxels, self.shape.kernel, self.kernel_t,
+            None if self.grid.native else self.grid, self.plan,
         )
 
     # -- operators -----------------------------------------------------------------------------
@@ -391,7 +410,8 @@ class LightFieldProjector(nn.Module):
             out = fn.project_adjoint_pair(v, pair, shape)
         else:
             out = fn.forward_project(
-                v, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid, image_shape=shape
+                v, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid, image_shape=shape,
+                plan=self._cached_plan(),
             )
         return out if batched else out[0]
 
@@ -418,9 +438,10 @@ class LightFieldProjector(nn.Module):
             out = fn.backproject_adjoint_pair(f, pair, lateral)
         elif self.weights == "shared":  # a PSF that requires grad: autograd through the shared adjoint
             out = fn.back_project_shared(f, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid,
-                                         volume_shape=lateral)
+                                         volume_shape=lateral, plan=self._cached_plan())
         else:
-            out = fn.back_project(f, self._back_weight(), self.grid.period, self.kernel_t, grid=self.grid, volume_shape=lateral)
+            out = fn.back_project(f, self._back_weight(), self.grid.period, self.kernel_t, grid=self.grid, volume_shape=lateral,
+                                  plan=self._cached_plan())
         return out if batched else out[0]
 
     def A(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
