@@ -6,11 +6,14 @@ A run chooses its torch intra-op threads once, at its start:
 2. Else the cores this run may use: ``LFDECONV_THREADS`` or ``OMP_NUM_THREADS`` where the user set
    them (used as given), else the cores of this process's CPU affinity, capped by a cgroup CPU
    quota (v2 ``cpu.max``, v1 ``cpu.cfs_quota_us``; 1.5 cores of quota count as 1).
-3. Where the cores were not given by the user, a machine that other jobs load counts fewer: the
-   1-minute load average, read at the start of the run, leaves ``round(online CPUs - load)`` cores
-   free (at least 1), and no more of them are used. On this project's 2-core machine a projection
-   on 2 torch threads ran 16-33x slower than idle under one other busy process, 1 thread at most
-   5.5x (``scripts/bench_threads.py``; the README has the table).
+3. Where the cores were not given by the user, a machine that other jobs load counts fewer. The
+   load of other jobs is the smaller of the 1-minute load average and the CPUs busy now (from
+   ``/proc/stat`` over 0.2 s at the start of the run, while this process waits): the average
+   alone would count a run that just ended, the moment alone a passing burst. It leaves
+   ``round(online CPUs - load)`` cores free (at least 1), and no more of them are used. On this
+   project's 2-core machine a projection on 2 torch threads ran up to 15x slower (median; 74x
+   worst) under other jobs than idle, 1 thread 3-7x (``scripts/bench_threads.py``; the README
+   has the table).
 4. The cores are shared among the workers of a local Dask cluster: ``cores // workers`` each
    (at least 1).
 
@@ -27,7 +30,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 __all__ = ["Cores", "ThreadChoice", "ENV_THREADS", "available_cores", "usable_cores", "threads_per_process",
-           "choose_threads", "set_torch_threads"]
+           "choose_threads", "set_torch_threads", "busy_cpus_now", "cgroup_cpu_limit"]
 
 #: the environment variable that gives the cores of a run (all its workers together)
 ENV_THREADS = "LFDECONV_THREADS"
@@ -173,12 +176,40 @@ def available_cores(environ: Mapping[str, str] | None = None, *, affinity: int |
     return Cores(cpus, f"{cpus} core{'s' * (cpus != 1)} available")
 
 
-def usable_cores(cores: Cores | None = None, *, load: float | None = None, online: int | None = None) -> Cores:
+def _cpu_times() -> tuple[int, int] | None:
+    """(busy, total) jiffies of all CPUs from ``/proc/stat``; None where there is none."""
+    text = _read(Path("/proc/stat"))
+    if not text or not text.startswith("cpu "):
+        return None
+    values = [int(v) for v in text.splitlines()[0].split()[1:9]]  # user nice system idle iowait irq softirq steal
+    idle = values[3] + values[4]
+    return sum(values) - idle, sum(values)
+
+
+def busy_cpus_now(interval: float = 0.2, online: int | None = None) -> float | None:
+    """CPUs busy over the next ``interval`` seconds (while this process sleeps), from ``/proc/stat``."""
+    import time
+
+    first = _cpu_times()
+    if first is None:
+        return None
+    time.sleep(interval)
+    second = _cpu_times()
+    if second is None or second[1] <= first[1]:
+        return None
+    online = (os.cpu_count() or 1) if online is None else online
+    return online * (second[0] - first[0]) / (second[1] - first[1])
+
+
+def usable_cores(cores: Cores | None = None, *, load: float | None = None, busy: float | None = None,
+                 online: int | None = None) -> Cores:
     """``cores`` (default :func:`available_cores`) less those that other jobs keep busy.
 
-    Where the user gave the cores (``explicit``) they are kept. Else the 1-minute load average
-    ``load`` (default ``os.getloadavg()``) over the ``online`` CPUs (default ``os.cpu_count()``)
-    leaves ``round(online - load)`` free, at least 1: no more than those are used.
+    Where the user gave the cores (``explicit``) they are kept. Else the other jobs' load is the
+    smaller of the 1-minute load average ``load`` (default ``os.getloadavg()``) and the CPUs
+    ``busy`` now (default :func:`busy_cpus_now`; unknown: the average alone); over the ``online``
+    CPUs (default ``os.cpu_count()``) it leaves ``round(online - load)`` free, at least 1, and no
+    more than those are used.
     """
     cores = available_cores() if cores is None else cores
     if cores.explicit:
@@ -189,10 +220,16 @@ def usable_cores(cores: Cores | None = None, *, load: float | None = None, onlin
         except (OSError, AttributeError):  # not on this platform
             return cores
     online = (os.cpu_count() or cores.count) if online is None else online
-    free = max(1, math.floor(online - load + 0.5))
+    if math.floor(online - load + 0.5) >= cores.count:
+        return cores  # not loaded: no need to look at the moment
+    if busy is None:
+        busy = busy_cpus_now(online=online)
+    others = load if busy is None else min(load, busy)
+    free = max(1, math.floor(online - others + 0.5))
     if free >= cores.count:
         return cores
-    return Cores(free, f"{cores.source}; 1-minute load {load:.2f} on {online} CPUs leaves {free} free")
+    now = "" if busy is None else f", {busy:.1f} busy now"
+    return Cores(free, f"{cores.source}; 1-minute load {load:.2f}{now} on {online} CPUs leaves {free} free")
 
 
 def threads_per_process(workers: int, cores: int) -> int:

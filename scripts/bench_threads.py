@@ -13,9 +13,10 @@ torch process doing 4096² matmuls on its default threads, and asks every child 
 forward projections (``--back``: back projections too) under each load.
 
 The table gives the median time of a projection as a ratio to the median of the first thread
-count (1) on the idle machine, both measured in this run, and the worst of the repeats the same way. It also
-prints the 1-minute load average and the running tasks of ``/proc/loadavg`` under each load,
-which is what a run sees when it chooses its threads (``lfdeconv.threads``).
+count (1) on the idle machine, both measured in this run, and the worst of the repeats the same
+way. Under each load it also prints what a run would see when it chooses ``threads: auto``
+(:func:`lfdeconv.threads.usable_cores`): the 1-minute load average (which includes this
+benchmark's own earlier timings), the CPUs busy now, and the cores it would use.
 """
 from __future__ import annotations
 
@@ -75,10 +76,13 @@ def _label(n: str) -> str:
     return f"{k} thread{'s' * (k != '1')}" + (", passive wait" if n.endswith("p") else "")
 
 
-def _loadavg() -> tuple[float, str]:
-    with open("/proc/loadavg") as fh:
-        fields = fh.read().split()
-    return float(fields[0]), fields[3]
+def _what_auto_sees() -> str:
+    """The 1-minute load average, the CPUs busy now and the cores ``threads: auto`` would use, under this load."""
+    from lfdeconv.threads import available_cores, busy_cpus_now, usable_cores
+
+    load, busy = os.getloadavg()[0], busy_cpus_now()
+    cores = available_cores({})
+    return f"{load:.2f}, {busy:.1f} → {usable_cores(cores, load=load, busy=busy).count}"
 
 
 def main() -> None:
@@ -110,19 +114,19 @@ def main() -> None:
         if p.stdout.readline().strip() != "ready":
             raise SystemExit(f"the {n}-thread process did not start")
     results: dict[tuple[str, str], dict[str, list[float]]] = {}
-    seen: dict[str, tuple[float, str]] = {}
+    seen: dict[str, str] = {}
     try:
         for load, cmds in _LOADS.items():
             procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for c in cmds]
             try:
                 time.sleep(args.settle if procs else 0.5)
                 for n, p in children.items():
+                    seen.setdefault(load, _what_auto_sees())  # before the first timing, as a run would
                     p.stdin.write(f"{args.repeats}\n")
                     p.stdin.flush()
                     reply = p.stdout.readline().split()
                     results[load, n] = {part.split(":")[0]: [float(t) for t in part.split(":")[1].split(",")]
                                         for part in reply}
-                seen[load] = _loadavg()
             finally:
                 for q in procs:
                     q.kill()
@@ -138,15 +142,14 @@ def main() -> None:
     for op in ops:
         base = statistics.median(results["idle", args.threads[0]][op])
         print(f"\n{op} projection, 1 thread idle: {base * 1e3:.1f} ms (median)\n")
-        print("| load | 1-min load avg, running tasks | " + " | ".join(_label(n) for n in args.threads) + " |")
+        print("| load | load avg, CPUs busy now → auto cores | " + " | ".join(_label(n) for n in args.threads) + " |")
         print("|---|---|" + "---|" * len(args.threads))
         for load in _LOADS:
             cells = []
             for n in args.threads:
                 t = results[load, n][op]
                 cells.append(f"{statistics.median(t) / base:.2f} (worst {max(t) / base:.2f})")
-            avg, running = seen[load]
-            print(f"| {load} | {avg:.2f}, {running} | " + " | ".join(cells) + " |")
+            print(f"| {load} | {seen[load]} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

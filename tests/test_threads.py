@@ -60,13 +60,28 @@ def test_the_smallest_quota_on_the_cgroup_path_counts(tmp_path):
     assert th.cgroup_cpu_limit(tmp_path / "absent") is None
 
 
-@pytest.mark.parametrize("cores, load, online, expected", [(2, 0.0, 2, 2), (2, 0.4, 2, 2), (2, 0.6, 2, 1),
-                                                           (2, 1.6, 2, 1), (2, 3.7, 2, 1), (8, 5.2, 8, 3),
-                                                           (2, 30.0, 64, 2), (2, 63.0, 64, 1)])
-def test_the_load_of_other_jobs_leaves_fewer_cores(cores, load, online, expected):
-    got = usable_cores(Cores(cores, f"{cores} cores available"), load=load, online=online)
+@pytest.mark.parametrize("cores, load, busy, online, expected", [
+    (2, 0.0, 2.0, 2, 2), (2, 0.4, 2.0, 2, 2),  # not loaded on average: a burst now does not count
+    (2, 0.6, 2.0, 2, 1), (2, 1.6, 1.0, 2, 1), (2, 3.7, 2.0, 2, 1), (8, 5.2, 6.0, 8, 3),
+    (2, 1.6, 0.1, 2, 2),  # the average still counts a run that just ended: the moment says idle
+    (2, 30.0, 30.0, 64, 2), (2, 63.0, 64.0, 64, 1),  # a container's few cores on a big machine
+])
+def test_the_load_of_other_jobs_leaves_fewer_cores(cores, load, busy, online, expected):
+    got = usable_cores(Cores(cores, f"{cores} cores available"), load=load, busy=busy, online=online)
     assert got.count == expected
     assert ("1-minute load" in got.source) == (expected < cores)
+
+
+def test_the_cpus_busy_now_come_from_two_readings_of_proc_stat(monkeypatch):
+    readings = iter([(100, 1000), (150, 1100)])
+    monkeypatch.setattr(th, "_cpu_times", lambda: next(readings))
+    assert th.busy_cpus_now(0.0, online=2) == pytest.approx(1.0)
+    monkeypatch.setattr(th, "_cpu_times", lambda: None)
+    assert th.busy_cpus_now(0.0, online=2) is None
+    assert usable_cores(Cores(2, "2 cores available"), load=1.5, online=2).count == 1  # unknown now: the average
+    monkeypatch.undo()
+    if Path("/proc/stat").is_file():  # Linux: a real reading lies between idle and all CPUs busy
+        assert 0.0 <= th.busy_cpus_now(0.05, online=2) <= 2.0
 
 
 def test_cores_the_user_gave_are_not_reduced_by_the_load():
