@@ -103,7 +103,8 @@ def main() -> None:
     here = os.path.dirname(os.path.abspath(__file__))
     children = {}
     for n in args.threads:
-        env = {**os.environ, **{k: n.rstrip("p") for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}}
+        env = {**os.environ, **{k: n.rstrip("p") for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                                                            "OPENBLAS_NUM_THREADS")}}
         env.pop("OMP_WAIT_POLICY", None)
         if n.endswith("p"):
             env["OMP_WAIT_POLICY"] = "PASSIVE"
