@@ -2,7 +2,7 @@
 
 Run from the repository root (about 2 minutes on this project's 2-core machine)::
 
-    python scripts/bench_threads.py [--threads 1 2 4] [--repeats 9] [--back]
+    python scripts/bench_threads.py [--threads 1 2 4 2p] [--repeats 3] [--rounds 3] [--back] [--geometry demo]
 
 Each thread count runs in its own process, which sets its torch threads once at start (as a run
 or a Dask worker does) and builds the projector of the 15-pixel benchmark geometry on a coarser
@@ -10,7 +10,8 @@ grid: 7 depths, 5 x 5 voxels per lenslet, 181² kernels, a 495² image (volume (
 ``--geometry demo``: the demo's 5 x 7 x 7 x 41² PSF on a 63² image). The parent then loads the
 machine in turn with nothing, 1 and 2 busy-loop processes (``while True: pass``) and one other
 torch process doing 4096² matmuls on its default threads, and asks every child for ``--repeats``
-forward projections (``--back``: back projections too) under each load.
+forward projections (``--back``: back projections too) under each load; ``--rounds`` sweeps
+over the loads interleave them. ``2p``: 2 threads with ``OMP_WAIT_POLICY=PASSIVE``.
 
 The table gives the median time of a projection as a ratio to the median of the first thread
 count (1) on the idle machine, both measured in this run, and the worst of the repeats the same
@@ -89,7 +90,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", nargs="+", default=["1", "2", "4", "2p"],
                     help="torch threads of each process; a trailing p sets OMP_WAIT_POLICY=PASSIVE there")
-    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--repeats", type=int, default=3, help="projections per cell and round")
+    ap.add_argument("--rounds", type=int, default=3, help="sweeps over the loads, one after the other")
     ap.add_argument("--settle", type=float, default=2.0, help="seconds a load runs before the timing starts")
     ap.add_argument("--geometry", choices=["coarse", "demo"], default="coarse")
     ap.add_argument("--back", action="store_true", help="time back projections too")
@@ -117,28 +119,30 @@ def main() -> None:
     results: dict[tuple[str, str], dict[str, list[float]]] = {}
     seen: dict[str, str] = {}
     try:
-        for load, cmds in _LOADS.items():
-            procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for c in cmds]
-            try:
-                time.sleep(args.settle if procs else 0.5)
-                for n, p in children.items():
+        for _ in range(args.rounds):  # rounds interleave the loads, so that a change in the machine's
+            for load, cmds in _LOADS.items():  # other work spreads over all of them
+                procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for c in cmds]
+                try:
+                    time.sleep(args.settle if procs else 0.5)
                     seen.setdefault(load, _what_auto_sees())  # before the first timing, as a run would
-                    p.stdin.write(f"{args.repeats}\n")
-                    p.stdin.flush()
-                    reply = p.stdout.readline().split()
-                    results[load, n] = {part.split(":")[0]: [float(t) for t in part.split(":")[1].split(",")]
-                                        for part in reply}
-            finally:
-                for q in procs:
-                    q.kill()
-                    q.wait()
+                    for n, p in children.items():
+                        p.stdin.write(f"{args.repeats}\n")
+                        p.stdin.flush()
+                        for part in p.stdout.readline().split():
+                            op, times = part.split(":")
+                            results.setdefault((load, n), {}).setdefault(op, []).extend(
+                                float(t) for t in times.split(","))
+                finally:
+                    for q in procs:
+                        q.kill()
+                        q.wait()
     finally:
         for p in children.values():
             p.stdin.close()
             p.wait()
     ops = list(next(iter(results.values())))
     print(f"torch {torch.__version__}, {len(os.sched_getaffinity(0))} cores available, {os.cpu_count()} online; "
-          f"geometry {args.geometry}; median and worst of {args.repeats} projections per cell, as ratios to the "
+          f"geometry {args.geometry}; median and worst of {args.rounds} x {args.repeats} projections per cell, as ratios to the "
           f"median of {_label(args.threads[0])} on the idle machine (this run)")
     for op in ops:
         base = statistics.median(results["idle", args.threads[0]][op])
