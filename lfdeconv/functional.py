@@ -337,10 +337,13 @@ def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor 
     return DepthPlan(tuple(order), fwd, back)
 
 
-#: GEMM strategy rule, from ``scripts/bench_projector.py --table`` (one thread, 7 depths, periods 5–19):
-#: the im2col GEMM (a row's taps concatenated along the inner dimension) wins while one tap's GEMM
-#: is below about 1.2e8 multiply–accumulates; above it the per-tap GEMMs are as fast and copy nothing.
+#: GEMM strategy rule, from ``scripts/bench_projector.py --table`` and ``--psf`` (one thread): the
+#: im2col GEMM (a row's taps concatenated along the inner dimension) wins where one tap's inner
+#: dimension ``C_in`` is short (below about 200: each per-tap GEMM then reads and writes its whole
+#: output for few multiply–accumulates) or one tap's GEMM is below about 1.2e8 multiply–accumulates;
+#: otherwise the per-tap GEMMs are as fast and copy nothing.
 IM2COL_MAX_TAP_MACS = 1.2e8
+IM2COL_MAX_INNER = 200
 #: Elements of im2col scratch (16 MB in float32): the copied columns of a run of taps.
 IM2COL_SCRATCH_ELEMENTS = 1 << 22
 
@@ -352,7 +355,7 @@ def _choose_strategy(weight: torch.Tensor, columns: int, track: bool) -> str:
     T_y, T_x, C_out, C_in = weight.shape
     if track or not weight.transpose(2, 3).is_contiguous() or columns * C_in > IM2COL_SCRATCH_ELEMENTS:
         return "tap"
-    return "im2col" if C_out * C_in * columns < IM2COL_MAX_TAP_MACS else "tap"
+    return "im2col" if C_in < IM2COL_MAX_INNER or C_out * C_in * columns < IM2COL_MAX_TAP_MACS else "tap"
 
 
 def _tap_runs(rows: Sequence[int], max_len: int) -> list[tuple[int, int, int]]:

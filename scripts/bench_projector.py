@@ -11,17 +11,32 @@ rate. Also checks on a crop that the float32 projection agrees with float64.
 
 With ``--voxels`` the volume has ``s`` voxels per 15-pixel lenslet per axis; the effective MACs
 are then ``n_voxels · n_t · n_s`` with the coarser voxel count.
+
+    python scripts/bench_projector.py --table --repeats 1
+    python scripts/bench_projector.py --psf /tmp/H.npy --image 224
+
+``--table``: periods 5, 8, 11, 15, 19 × images of 10, 20, 40, 60 lenslets × forward / back, 7 depths,
+kernel ``k = 2·round(6·n) + 1`` (about 12 lenslets across, 13 × 13 taps), random dense PSF; each
+cell is the effective MAC rate as a fraction of the same-run 4096² matmul, for the per-tap GEMMs of
+before (``strategy="tap"``; the back weight as a contiguous copy, the layout it had) and for the
+automatic choice now (``strategy="auto"``). ``--periods`` / ``--lenslets`` narrow it.
+
+``--psf``: a PSF saved with ``numpy.save`` (e.g. a simulated one with per-depth kernel sizes): MACs
+executed with the per-depth support plan against the padded count (every depth at the largest
+kernel) and the effective counts, and the time with and without skipping, in one run.
 """
 from __future__ import annotations
 
 import argparse
 import time
 
+import numpy as np
 import torch
 
 from _benchutil import best_time, matmul_rate
 
 import lfdeconv
+from lfdeconv import functional as fn
 
 TARGET_FRACTION = 0.60  # effective MAC rate ≥ 60 % of a float32 matmul in the same run
 
@@ -35,7 +50,15 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--voxels", type=int, nargs="+", default=None,
                    help="voxels per lenslet s to measure (default: the period, one voxel per pixel)")
+    p.add_argument("--table", action="store_true", help="period × image × direction table (before / after)")
+    p.add_argument("--periods", type=int, nargs="+", default=[5, 8, 11, 15, 19])
+    p.add_argument("--lenslets", type=int, nargs="+", default=[10, 20, 40, 60])
+    p.add_argument("--psf", default=None, help="a .npy PSF (n_z, n, n, n_t, n_s): per-depth support MACs and times")
     args = p.parse_args()
+    if args.table:
+        return table(args)
+    if args.psf:
+        return psf_support(args)
     gen = torch.Generator().manual_seed(0)
     voxels = args.voxels or [args.period]
     rate_mm = matmul_rate()
@@ -75,6 +98,113 @@ def main() -> None:
             print(f"| {s} | {vol} | {name} | {t:.3f} | {macs / t / 1e9:.1f} | **{frac:.2f}** | "
                   f"{'yes' if frac >= TARGET_FRACTION else '**no**'} | {t_build:.2f} | {h_mb:.0f} | {w_mb:.0f} |")
     print(f"float32 vs float64 forward (s = {voxels[-1]}): max relative error {err:.2e}")
+
+
+def _best(run, repeats: int) -> float:
+    """Best time of at least ``repeats`` calls after one warm-up, and of enough calls to fill about 0.3 s."""
+    first = best_time(run, 1)
+    return min(first, best_time(run, max(repeats, min(30, int(0.3 / max(first, 1e-6))))))
+
+
+def table(args: argparse.Namespace) -> None:
+    """Period × image × direction: effective MAC rate / same-run matmul rate, per-tap (before) and auto (now)."""
+    gen = torch.Generator().manual_seed(0)
+    rate_mm = matmul_rate()
+    rows = []
+    for n in args.periods:
+        k = 2 * round(6 * n) + 1
+        H = torch.rand((args.nz, n, n, k, k), generator=gen)
+        P = lfdeconv.LightFieldProjector(H)
+        w_old = P.weight_back.contiguous()  # the back weight's layout before (tap matrices row-major)
+        for L in args.lenslets:
+            Y = L * n
+            g = torch.rand((1, args.nz, Y, Y), generator=gen)
+            f = torch.rand((1, Y, Y), generator=gen)
+            macs = g.numel() * k * k
+            runs = {
+                ("forward", "tap"): lambda: fn.forward_project(g, P.weight_forward, P.period, P.shape.kernel, plan=P.plan, strategy="tap"),
+                ("forward", "auto"): lambda: fn.forward_project(g, P.weight_forward, P.period, P.shape.kernel, plan=P.plan),
+                ("back", "tap"): lambda: fn.back_project(f, w_old, P.period, P.kernel_t, strategy="tap"),
+                ("back", "auto"): lambda: fn.back_project(f, P.weight_back, P.period, P.kernel_t, plan=P.plan),
+            }
+            with torch.no_grad():
+                t = {key: _best(run, args.repeats) for key, run in runs.items()}
+            for d in ("forward", "back"):
+                C_out, C_in = (n * n, args.nz * n * n) if d == "forward" else (args.nz * n * n, n * n)
+                chosen = fn._choose_strategy(P.weight_forward if d == "forward" else P.weight_back, L * L, False)
+                rows.append((n, k, L, d, macs / t[d, "tap"], macs / t[d, "auto"], chosen, t[d, "auto"]))
+            print(f"  period {n}, {L} lenslets done", flush=True)
+        del P, w_old, H
+    rate_mm2 = matmul_rate()
+    rate = max(rate_mm, rate_mm2)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.nz} depths, kernel 2·round(6n)+1, "
+          f"13 × 13 taps, float32, best of {args.repeats}")
+    print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} / {rate_mm2 / 1e9:.1f} GMAC/s (before / after; fractions use the faster)")
+    print(f"target: ≥ {TARGET_FRACTION:g} of the matmul rate (effective MACs n_voxels · n_t · n_s)")
+    print("| period n | kernel | lenslets | image | direction | per-tap (before) | auto (now) | strategy chosen | now s | target met |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for n, k, L, d, r_old, r_new, chosen, t in rows:
+        frac = r_new / rate
+        print(f"| {n} | {k} | {L} | {L * n}² | {d} | {r_old / rate:.2f} | **{frac:.2f}** | {chosen} | {t:.3f} | "
+              f"{'yes' if frac >= TARGET_FRACTION else '**no**'} |")
+
+
+def psf_support(args: argparse.Namespace) -> None:
+    """MACs and times of a real PSF's projections with and without the per-depth support plan."""
+    H = torch.from_numpy(np.load(args.psf))
+    n_z, n_y, n_x, n_t, n_s = H.shape
+    t0 = time.perf_counter()
+    P = lfdeconv.LightFieldProjector(H)
+    t_build = time.perf_counter() - t0
+    plan = P.plan
+    Y = X = args.image
+    g = torch.rand((1, n_z, Y, X), generator=torch.Generator().manual_seed(0))
+    f = torch.rand((1, Y, X), generator=torch.Generator().manual_seed(1))
+    blocks = -(-Y // n_y) * -(-X // n_x)  # output blocks of either direction on one grid
+    # per-depth kernel boxes (the union over classes of each depth's nonzeros)
+    boxes = []
+    for z in range(n_z):
+        lo, hi = torch.aminmax(H[z].reshape(n_y * n_x, n_t * n_s), dim=0)
+        s = ((lo != 0) | (hi != 0)).view(n_t, n_s)
+        r, c = s.any(1).nonzero(), s.any(0).nonzero()
+        boxes.append(int(r.max() - r.min() + 1) * int(c.max() - c.min() + 1) if len(r) else 0)
+    eff = Y * X * n_t * n_s * n_z
+    eff_depth = Y * X * sum(boxes)
+    rate_mm = matmul_rate()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; PSF {tuple(H.shape)} ({H.numel() * 4 / 1e9:.2f} GB), "
+          f"image {Y} × {X}; projector built in {t_build:.1f} s; weights {(P.weight_forward.numel() + P.weight_back.numel()) * 4 / 1e9:.2f} GB")
+    print(f"matmul 4096² reference before: {rate_mm / 1e9:.1f} GMAC/s")
+    rows = []
+    for d, w, prefix in (("forward", P.weight_forward, plan.forward), ("back", P.weight_back, plan.back)):
+        full = fn.TapPrefix.full(w)
+        padded, executed = full.macs_per_column() * blocks, prefix.macs_per_column() * blocks
+        skip = fn.DepthPlan(plan.order, prefix if d == "forward" else plan.forward, prefix if d == "back" else None)
+        none = fn.DepthPlan(plan.order, full, full if d == "back" else None)
+        cases = [("padded, per tap (before)", none, "tap", padded), ("per-depth support, per tap", skip, "tap", executed)]
+        if d == "back":
+            cases.append(("per-depth support, auto (" + fn._choose_strategy(w, blocks, False) + ")", skip, "auto", executed))
+        t_pad = None
+        for name, q, strategy, m in cases:
+            if d == "forward":
+                run = lambda: fn.forward_project(g, w, P.period, P.shape.kernel, plan=q, strategy=strategy)
+            else:
+                run = lambda: fn.back_project(f, w, P.period, P.kernel_t, plan=q, strategy=strategy)
+            with torch.no_grad():
+                t = best_time(run, args.repeats)
+            t_pad = t if t_pad is None else t_pad
+            rows.append((d, name, m, padded, t, t_pad))
+    rate_mm2 = matmul_rate()
+    rate = max(rate_mm, rate_mm2)
+    print(f"matmul 4096² reference after: {rate_mm2 / 1e9:.1f} GMAC/s (fractions use the faster of the two)")
+    print("| direction | GEMMs | MACs executed (fraction of padded) | seconds | speed-up over padded | "
+          "fraction of matmul (MACs of each depth's own box) |")
+    print("|---|---|---|---|---|---|")
+    for d, name, m, padded, t, t_pad in rows:
+        print(f"| {d} | {name} | {m:.3e} ({m / padded:.2f}) | {t:.2f} | {t_pad / t:.2f}× | {eff_depth / t / rate:.2f} |")
+    print(f"MACs per projection: padded {padded:.3e}, executed {executed:.3e}, effective {eff:.3e} (definition, "
+          f"the common {n_t} × {n_s} kernel), {eff_depth:.3e} (each depth's own box)")
+    print(f"padded / executed MACs: {plan.forward and (fn.TapPrefix.full(P.weight_forward).macs_per_column() / plan.forward.macs_per_column()):.2f} "
+          f"(forward); depth order {plan.order}")
 
 
 if __name__ == "__main__":
