@@ -989,7 +989,9 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False, resume: b
     together at the end, so a run that fails leaves none of them. With ``output.format: zarr``
     each volume is written into the store as soon as it is reconstructed (:func:`_execute_series`);
     ``resume`` finishes the frames an earlier run of the same config did not, and ``engine``
-    (:class:`lfdeconv.series.EngineOptions`) says how the frames run.
+    (:class:`lfdeconv.series.EngineOptions`) says how the frames run. The torch threads are set
+    once, before any work (``cfg.threads``; :mod:`lfdeconv.threads`), logged and recorded in the
+    metrics (``threads``).
     """
     from .io.atomic import OutputSet
     from .schema import ConfigError
