@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -280,24 +281,26 @@ def test_shared_axis_fft_equals_plain_2d_fft(small, monkeypatch):
     # Both groupings (shared along rows and along columns), class order kept.
     physics = psf_module._Physics(small, None, torch.float64, None)
     for classes in ([(0, 0), (0, 3), (0, 5), (2, 3)], [(0, 1), (3, 1), (5, 1), (4, 6)]):
-        args = (physics, small, 2.0, classes, (9, 11), 3, torch.float64, None)
+        args = (physics, small, 2.0, classes, (9, 11), (4, 3), 3, torch.float64, None)
         monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", True)
-        a = psf_module._class_patterns(*args, {}, 1 << 22)
+        a, power_a = psf_module._class_patterns(*args, {}, 1 << 22)
         monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", False)
-        b = psf_module._class_patterns(*args, {}, 1 << 22)
+        b, power_b = psf_module._class_patterns(*args, {}, 1 << 22)
         assert a.shape == b.shape == (4, 19, 23)
         assert torch.allclose(a, b, rtol=0, atol=1e-13 * float(b.max()))
+        assert torch.allclose(power_a, power_b, rtol=1e-12)
 
 
 @pytest.mark.parametrize("preset", ["small", "small_hex"])
 def test_window_size_choice_changes_only_the_faint_tails(preset, monkeypatch):
-    """FFT sizes with factors 11 and 13 give smaller windows, never smaller than kernel + guard:
-    same supports, and H within the window-truncation level of the 7-smooth windows."""
+    """The FFT length only adds guard samples beyond kernel + guard: other fast sizes (here any
+    7-smooth length) give the same supports, and H within the window-truncation level."""
     from lfdeconv.simulate import psf as psf_module
 
     depths = [-5.0, 0.0, 6.0]
     dense = simulate_psf(preset, depths, support_threshold=1e-2)
     monkeypatch.setattr(psf_module, "FFT_PRIMES", (2, 3, 5, 7))
+    monkeypatch.setattr(psf_module, "FFT_MULTIPLE", 1)
     sparse = simulate_psf(preset, depths, support_threshold=1e-2)
     assert dense.supports == sparse.supports
     assert torch.allclose(dense.H, sparse.H, rtol=0, atol=1e-4 * float(sparse.H.max()))
@@ -444,3 +447,48 @@ def test_hexagonal_cell_on_a_coarser_grid_mirrors_like_direct_computation(small_
     assert torch.allclose(fast.H, direct.H, rtol=0, atol=1e-11 * float(direct.H.max()))
     P = LightFieldProjector(fast.H, lenslet_period=fast.period)
     assert P.volume_shape((28, 16)) == (2, 10, 6)
+
+
+def test_fft_sizes_are_fast_and_never_smaller():
+    from lfdeconv.simulate.psf import _fft_size
+
+    for n in [1, 7, 8, 9, 97, 250, 1341, 1458, 2047]:
+        size = _fft_size(n)
+        assert size >= n and size % 8 == 0 and size < 1.25 * n + 8
+        m = size
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        assert m == 1
+
+
+def test_matches_the_output_saved_before_the_speed_work():
+    """H of the small preset (5 depths, threshold 1e-2) equals the one saved from the simulator
+    before the probe / FFT-size / pruning changes (commit in the file), to the window-truncation
+    level: the FFT windows now hold a few more guard samples."""
+    ref = np.load(Path(__file__).parent / "data" / "simulate_small_reference.npz")
+    psf = simulate_psf("small", [float(z) for z in ref["depths_um"]], support_threshold=1e-2, dtype=torch.float64)
+    assert [list(s) for s in psf.supports] == ref["supports"].tolist()
+    H = psf.H[:, :4, :4].numpy()
+    peak = float(ref["H"].max())
+    # Measured: 6.4e-5 of the peak (both are within 5e-5 of a window 40 px wider, see below).
+    assert np.abs(H - ref["H"]).max() < 1e-4 * peak
+    theory = float(psf.collected_fraction_theory)
+    assert np.allclose(psf.truncated_energy.numpy(), ref["truncated_energy"], rtol=0, atol=2e-3 * theory)
+    assert np.allclose(psf.cropped_energy[:, :4, :4].numpy(), ref["cropped_energy"][:, :4, :4], rtol=0, atol=5e-3 * theory)
+
+
+def test_window_truncation_is_below_1e_4_of_the_peak(small, monkeypatch):
+    """The propagation window (kernel + guard) cuts the NIP field's slowly decaying tails; a window
+    40 px wider changes H by under 1e-4 of its peak (measured 4.7e-5 on the small preset, 4e-7 to
+    1.2e-6 on lfm_10x_na03), and the guard is the same for every depth's probe and kernel."""
+    from lfdeconv.simulate import psf as psf_module
+
+    depths = [-3.0, 3.0]
+    plain = simulate_psf(small, depths, support_threshold=1e-2)
+    walk = psf_module._guard_um
+    monkeypatch.setattr(psf_module, "_guard_um", lambda optics: walk(optics) + 40 * optics.pixel_size_um[0])
+    wide = simulate_psf(small, depths, support_threshold=1e-2)
+    assert plain.supports == wide.supports
+    assert float((plain.H - wide.H).abs().max()) < 1e-4 * float(wide.H.max())
+    assert (plain.truncated_energy > wide.truncated_energy).all()

@@ -41,7 +41,7 @@ from .microlens import (
     square_microlens_factors,
 )
 from .params import OpticsParams, load_optics
-from .propagate import pixel_intensity, propagate, transfer_function
+from .propagate import pixel_intensity, transfer_function
 from ..voxel_grid import VoxelGrid, hex_voxels, voxel_grid
 from .symmetry import ClassOp, apply_to_kernel, class_orbits, symmetry_group, voxel_class_orbits
 
@@ -54,6 +54,10 @@ DIFFERENTIABLE_PARAMETERS = (
 )
 
 _MAX_GROWTHS = 3
+
+#: Margin of the kept box over the probe's support: the larger of this many pixels and this fraction.
+PROBE_MARGIN_PX = 2
+PROBE_MARGIN_REL = 0.0
 
 
 @dataclass(frozen=True)
@@ -192,27 +196,6 @@ def _guard_um(optics: OpticsParams) -> float:
     return optics.sensor_distance_um * optics.na / optics.magnification + 0.5 * optics.pitch_um
 
 
-#: Prime factors allowed in an FFT size. pocketfft runs sizes with factors 11 and 13 at the same
-#: cost per sample as 7-smooth ones; with them the odd window sizes ``2W + 1`` are much denser
-#: (7-smooth odd sizes jump from 245 to 315), so windows are up to ~1.3× smaller per axis.
-FFT_PRIMES = (2, 3, 5, 7, 11, 13)
-
-
-def _smooth(n: int) -> bool:
-    for p in FFT_PRIMES:
-        while n % p == 0:
-            n //= p
-    return n == 1
-
-
-def _window_half(radius_px: int, q: int) -> int:
-    """Smallest ``W ≥ radius_px`` with ``(2W + 1)·q`` an FFT size with prime factors in :data:`FFT_PRIMES`."""
-    w = radius_px
-    while not _smooth((2 * w + 1) * q):
-        w += 1
-    return w
-
-
 class _Physics:
     """The continuous optical parameters as tensors (or floats), with overrides applied."""
 
@@ -247,76 +230,178 @@ class _Physics:
             raise AttributeError(name) from exc
 
 
+#: FFT sizes: the smallest multiple of 8 with no prime factor above 5 at or above the needed length.
+#: Measured with MKL (torch's CPU FFT), these run ~40 % faster per window than the former odd sizes
+#: ``(2W + 1)·q`` with factors up to 13, the size increase included (scripts/bench_psf.py).
+FFT_MULTIPLE = 8
+FFT_PRIMES = (2, 3, 5)
+
+
+def _smooth(n: int) -> bool:
+    for p in FFT_PRIMES:
+        while n % p == 0:
+            n //= p
+    return n == 1
+
+
+def _fft_size(n: int) -> int:
+    """Smallest ``N ≥ n`` that is a multiple of :data:`FFT_MULTIPLE` with prime factors in :data:`FFT_PRIMES`."""
+    m = max(1, -(-int(n) // FFT_MULTIPLE))
+    while not _smooth(m * FFT_MULTIPLE):
+        m += 1
+    return m * FFT_MULTIPLE
+
+
+@dataclass(frozen=True)
+class _Axis:
+    """One axis of a simulation window: ``2W + 1`` pixels of ``q`` samples, centred on the voxel's
+    pixel, inside an FFT grid of ``n`` samples (``lo`` extra samples before, the rest after)."""
+
+    half: int      # W, pixels each side of the voxel's pixel
+    q: int
+    n: int         # FFT length
+    lo: int        # extra samples before the (2W + 1)·q pixel samples
+
+    @staticmethod
+    def make(box: int, guard: int, q: int) -> "_Axis":
+        half = box + guard
+        core = (2 * half + 1) * q
+        n = _fft_size(core)
+        return _Axis(half, q, n, (n - core) // 2)
+
+    @property
+    def hi(self) -> int:
+        return self.n - (2 * self.half + 1) * self.q - self.lo
+
+    def positions(self, step_um: float, dtype: torch.dtype, device: Any) -> torch.Tensor:
+        """Sample positions (µm) relative to the voxel pixel's centre, symmetric about 0 when
+        ``lo == hi``: the ``n`` samples of :meth:`symmetric_positions` from ``hi − lo`` on."""
+        return self.symmetric_positions(step_um, dtype, device)[self.hi - self.lo:][:self.n]
+
+    def symmetric_positions(self, step_um: float, dtype: torch.dtype, device: Any) -> torch.Tensor:
+        """``(2W + 1)·q + 2·hi`` sample positions, symmetric about the voxel pixel's centre."""
+        count = (2 * self.half + 1) * self.q + 2 * self.hi
+        i = torch.arange(count, dtype=dtype, device=device)
+        return ((i - self.hi + 0.5) / self.q - self.half - 0.5) * step_um
+
+    def box_slice(self, box: int) -> slice:
+        """Samples of the pixels ``−box − 1 … box + 1`` around the voxel's pixel."""
+        start = self.lo + (self.half - box - 1) * self.q
+        return slice(start, start + (2 * box + 3) * self.q)
+
+
+def _nip_field(physics: "_Physics", optics: OpticsParams, depth_um: float, axes: tuple[_Axis, _Axis],
+               offset_px: tuple[float, float], dtype: torch.dtype, device: Any) -> torch.Tensor:
+    """NIP field ``(N_y, N_x)`` of the point ``offset_px`` from the voxel pixel's centre."""
+    dy, dx = optics.pixel_size_um
+    y_sym = axes[0].symmetric_positions(dy, dtype, device) - offset_px[0] * dy
+    x_sym = axes[1].symmetric_positions(dx, dtype, device) - offset_px[1] * dx
+    z = torch.as_tensor([depth_um], dtype=dtype, device=device) + physics.defocus_offset_um
+    nip = native_image_field(
+        y_sym, x_sym, z, na=physics.na, magnification=physics.magnification,
+        wavelength_um=physics.wavelength_um, immersion_index=physics.immersion_index,
+        apodization=optics.apodization)[0]
+    (ay, ax) = axes
+    return nip[ay.hi - ay.lo:ay.hi - ay.lo + ay.n, ax.hi - ax.lo:ax.hi - ax.lo + ax.n]
+
+
 def _class_patterns(
-    physics: _Physics,
+    physics: "_Physics",
     optics: OpticsParams,
     depth_um: float,
     classes: Sequence[tuple[int, int]],
-    half_window: tuple[int, int],
+    box: tuple[int, int],
+    guard: tuple[int, int],
     q: int,
     dtype: torch.dtype,
     device: torch.device | str | None,
     transfer_cache: dict,
     max_chunk_elements: int,
     offset_px: tuple[float, float] = (0.0, 0.0),
-) -> torch.Tensor:
-    """Sensor patterns of one depth for the given classes on a ``(2W_t+1) × (2W_s+1)`` pixel window.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sensor patterns of one depth for the given classes, cropped to ``(2·box_t+1) × (2·box_s+1)`` pixels.
 
     ``classes`` are the pixels the kernels are centred on; the point source sits ``offset_px``
     (rows, columns; |·| ≤ ½) from that pixel's centre (0 on one grid; a coarser voxel's centre
-    otherwise).
+    otherwise). The field is propagated on a window of ``box + guard`` pixels each side (more up to
+    the next fast FFT size); only the kept pixels (and one more each side, for the pixel
+    integration's end correction) are integrated.
 
     Returns
     -------
-    (len(classes), 2W_t+1, 2W_s+1) real tensor, power per pixel, centred on each voxel's pixel.
+    patterns : (len(classes), 2·box_t+1, 2·box_s+1) real tensor, power per pixel, centred on each
+        voxel's pixel.
+    window_power : (len(classes),) power on the whole propagation window (detached; Parseval).
     """
-    w_t, w_s = half_window
     dy, dx = optics.pixel_size_um
-    n_y_s, n_x_s = (2 * w_t + 1) * q, (2 * w_s + 1) * q
-    i_y = torch.arange(n_y_s, dtype=dtype, device=device)
-    i_x = torch.arange(n_x_s, dtype=dtype, device=device)
-    y_rel = ((i_y + 0.5) / q - w_t - 0.5) * dy
-    x_rel = ((i_x + 0.5) / q - w_s - 0.5) * dx
-    z = torch.as_tensor([depth_um], dtype=dtype, device=device) + physics.defocus_offset_um
-    nip = native_image_field(
-        y_rel - offset_px[0] * dy, x_rel - offset_px[1] * dx, z, na=physics.na, magnification=physics.magnification,
-        wavelength_um=physics.wavelength_um, immersion_index=physics.immersion_index,
-        apodization=optics.apodization)[0]
-    key = (n_y_s, n_x_s)
+    axes = (_Axis.make(box[0], guard[0], q), _Axis.make(box[1], guard[1], q))
+    n_y_s, n_x_s = axes[0].n, axes[1].n
+    y_rel = axes[0].positions(dy, dtype, device)
+    x_rel = axes[1].positions(dx, dtype, device)
+    nip = _nip_field(physics, optics, depth_um, axes, offset_px, dtype, device)
+    key = (n_y_s, n_x_s, q, dtype)
     if key not in transfer_cache:
-        transfer_cache[key] = transfer_function(
+        transfer = transfer_function(
             n_y_s, n_x_s, dy / q, dx / q, distance_um=physics.microlens_distance_um,
             wavelength_um=physics.wavelength_um, dtype=dtype, device=device)
+        transfer_cache[key] = transfer
+        transfer_cache[key, "lossless"] = bool((transfer.detach().abs() > 0).all())
     transfer = transfer_cache[key]
+    lossless = transfer_cache[key, "lossless"]
     c_y, c_x = optics.lenslet_axis_px
     origin = (c_y * dy, c_x * dx)
     chunk = max(1, max_chunk_elements // (n_y_s * n_x_s))
     area = (dy / q) * (dx / q)
+    if lossless:  # |t| = |T| = 1: every class carries the NIP field's power (Parseval)
+        nip_power = nip.detach().real.square().sum() + nip.detach().imag.square().sum()
+        window = (nip_power * area).expand(len(classes)).clone()
     if optics.grid == "square" and _FACTORIZE_SQUARE:
         if (key, "T") not in transfer_cache:
             transfer_cache[key, "T"] = transfer.transpose(0, 1).contiguous()
-        return _square_class_patterns(physics, nip, classes, y_rel, x_rel, dy, dx, origin, transfer,
-                                      transfer_cache[key, "T"], q, area, chunk)
-    out = []
-    for start in range(0, len(classes), chunk):
-        batch = classes[start:start + chunk]
-        a = torch.as_tensor([c[0] for c in batch], dtype=dtype, device=device)
-        b = torch.as_tensor([c[1] for c in batch], dtype=dtype, device=device)
-        y_abs = a[:, None] * dy + y_rel[None, :]
-        x_abs = b[:, None] * dx + x_rel[None, :]
-        if optics.grid == "square":
-            t_y, t_x = square_microlens_factors(
-                y_abs, x_abs, pitch_um=physics.pitch_um, f_microlens_um=physics.f_microlens_um,
-                wavelength_um=physics.wavelength_um, origin_um=origin)
-            behind = (nip[None] * t_y[:, :, None]) * t_x[:, None, :]
-        else:
-            behind = nip[None] * microlens_transmittance(
-                y_abs, x_abs, pitch_um=physics.pitch_um, f_microlens_um=physics.f_microlens_um,
-                wavelength_um=physics.wavelength_um, grid=optics.grid, origin_um=origin)
-        sensor = propagate(behind, transfer)
-        del behind
-        out.append(pixel_intensity(sensor, q, area))
-    return torch.cat(out, dim=0)
+        patterns, spectral = _square_class_patterns(
+            physics, nip, classes, y_rel, x_rel, dy, dx, origin, transfer, transfer_cache[key, "T"],
+            axes, box, area, chunk, need_power=not lossless)
+    else:
+        out, spectral = [], []
+        sy, sx = axes[0].box_slice(box[0]), axes[1].box_slice(box[1])
+        for start in range(0, len(classes), chunk):
+            batch = classes[start:start + chunk]
+            a = torch.as_tensor([c[0] for c in batch], dtype=dtype, device=device)
+            b = torch.as_tensor([c[1] for c in batch], dtype=dtype, device=device)
+            y_abs = a[:, None] * dy + y_rel[None, :]
+            x_abs = b[:, None] * dx + x_rel[None, :]
+            if optics.grid == "square":
+                t_y, t_x = square_microlens_factors(
+                    y_abs, x_abs, pitch_um=physics.pitch_um, f_microlens_um=physics.f_microlens_um,
+                    wavelength_um=physics.wavelength_um, origin_um=origin)
+                behind = (nip[None] * t_y[:, :, None]) * t_x[:, None, :]
+            else:
+                behind = nip[None] * microlens_transmittance(
+                    y_abs, x_abs, pitch_um=physics.pitch_um, f_microlens_um=physics.f_microlens_um,
+                    wavelength_um=physics.wavelength_um, grid=optics.grid, origin_um=origin)
+            spectrum = torch.fft.fft2(behind)
+            del behind
+            spectrum = spectrum * transfer if transfer.requires_grad else spectrum.mul_(transfer)
+            if not lossless:
+                spectral.append(_spectral_power(spectrum) * area)
+            sensor = torch.fft.ifft2(spectrum)[..., sy, sx]
+            del spectrum
+            out.append(_crop_one(pixel_intensity(sensor, q, area)))
+        patterns = torch.cat(out, dim=0)
+        spectral = torch.cat(spectral) if spectral else None
+    return patterns, (window if lossless else spectral)
+
+
+def _spectral_power(spectrum: torch.Tensor) -> torch.Tensor:
+    """``Σ|x|²`` of each ``(…, N_1, N_2)`` field from its unnormalized 2-D spectrum (detached)."""
+    s = spectrum.detach()
+    n = s.shape[-1] * s.shape[-2]
+    return (s.real.square().sum(dim=(-2, -1)) + s.imag.square().sum(dim=(-2, -1))) / n
+
+
+def _crop_one(pixels: torch.Tensor) -> torch.Tensor:
+    """Drop the outer pixel on each side (it only served the end correction of its neighbour)."""
+    return pixels[..., 1:-1, 1:-1]
 
 
 #: Square grids: share the FFT along one axis between the classes that have the same lenslet
@@ -324,26 +409,31 @@ def _class_patterns(
 _FACTORIZE_SQUARE = True
 
 
-def _square_class_patterns(physics: _Physics, nip: torch.Tensor, classes: Sequence[tuple[int, int]],
+def _square_class_patterns(physics: "_Physics", nip: torch.Tensor, classes: Sequence[tuple[int, int]],
                            y_rel: torch.Tensor, x_rel: torch.Tensor, dy: float, dx: float,
                            origin: tuple[float, float], transfer: torch.Tensor, transfer_t: torch.Tensor,
-                           q: int, area: float, chunk: int) -> torch.Tensor:
+                           axes: tuple[_Axis, _Axis], box: tuple[int, int], area: float, chunk: int,
+                           need_power: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
     """:func:`_class_patterns` for a square grid, whose transmittance is ``t_a(y)·t_b(x)``.
 
     ``fft2(U·t_a⊗t_b) = fft_y(t_a · fft_x(U·t_b))``: the FFT along x depends on the class column
     ``b`` only, so it is done once per distinct ``b`` (or along y once per ``a``, whichever has fewer
     distinct values) and shared by that column's classes. The shared half-transform is stored
-    transposed so that every per-class FFT runs along contiguous memory. Same result as the 2-D FFT
-    of the product to rounding (tested).
+    transposed so that every per-class FFT runs along contiguous memory.
+    Same result as the 2-D FFT of the product to rounding (tested).
     """
     rows_first = len({c[0] for c in classes}) < len({c[1] for c in classes})
+    q = axes[0].q
+    sy, sx = axes[0].box_slice(box[0]), axes[1].box_slice(box[1])
     # "shared": the axis transformed once per group; "own": the axis transformed per class.
     if rows_first:        # share along y (groups of equal a), per-class factor along x
         field, shared_rel, own_rel, shared_step, own_step = nip.transpose(0, 1), y_rel, x_rel, dy, dx
         shared_origin, own_origin, tf_t = origin[0], origin[1], transfer
+        own_slice, shared_slice = sx, sy
     else:                 # share along x (groups of equal b), per-class factor along y
         field, shared_rel, own_rel, shared_step, own_step = nip, x_rel, y_rel, dx, dy
         shared_origin, own_origin, tf_t = origin[1], origin[0], transfer_t
+        own_slice, shared_slice = sy, sx
     # tf_t is (N_shared, N_own), matching the transposed spectra.
     shared_key, own_key = (0, 1) if rows_first else (1, 0)
     groups: dict[int, list[int]] = {}
@@ -358,6 +448,7 @@ def _square_class_patterns(physics: _Physics, nip: torch.Tensor, classes: Sequen
         return torch.polar(torch.ones_like(phase), phase)
 
     results: list[torch.Tensor | None] = [None] * len(classes)
+    powers: list[torch.Tensor | None] = [None] * len(classes)
     for value, members in groups.items():
         t_shared = factor([value], shared_rel, shared_step, shared_origin)[0]
         # (N_own, N_shared) -> transposed, contiguous (N_shared, N_own)
@@ -367,16 +458,23 @@ def _square_class_patterns(physics: _Physics, nip: torch.Tensor, classes: Sequen
             t_own = factor([classes[i][own_key] for i in batch], own_rel, own_step, own_origin)
             spectrum_t = torch.fft.fft(half_t[None] * t_own[:, None, :], dim=-1)
             spectrum_t = spectrum_t * tf_t if tf_t.requires_grad else spectrum_t.mul_(tf_t)
-            sensor_t = torch.fft.ifft2(spectrum_t)             # (B, N_shared, N_own)
+            if need_power:
+                power = _spectral_power(spectrum_t) * area
+            # (B, N_shared, N_own); only the box's samples are integrated. (MKL's 2-D transform
+            # beats a pruned pair of 1-D ones: the one along the strided axis is ~4x slower.)
+            sensor_t = torch.fft.ifft2(spectrum_t)[..., shared_slice, own_slice]
             del spectrum_t
-            if rows_first:     # sensor_t is (B, N_y, N_x)
-                pixels = pixel_intensity(sensor_t, q, area)
-            else:              # sensor_t is (B, N_x, N_y)
-                pixels = pixel_intensity(sensor_t, q, area).transpose(-2, -1)
+            pixels = pixel_intensity(sensor_t, q, area)        # (B, shared, own) pixels
             del sensor_t
+            if not rows_first:
+                pixels = pixels.transpose(-2, -1)
+            pixels = _crop_one(pixels)
             for i, index in enumerate(batch):
                 results[index] = pixels[i]
-    return torch.stack(results, dim=0)  # type: ignore[arg-type]
+                if need_power:
+                    powers[index] = power[i]
+    return (torch.stack(results, dim=0),  # type: ignore[arg-type]
+            torch.stack(powers, dim=0) if need_power else None)  # type: ignore[arg-type]
 
 
 def _support(patterns: torch.Tensor, threshold: float) -> tuple[int, int]:
@@ -495,59 +593,72 @@ def simulate_psf(
     reps = list(orbits)
     anchors = (grid.y.voxel_anchors(), grid.x.voxel_anchors())
     offsets = tuple([(m + 0.5) * a.period / a.voxels - 0.5 - int(o[m]) for m in range(a.voxels)] for a, o in zip(grid, anchors))
-    guard = (math.ceil(_guard_um(nominal) / dy) + 1, math.ceil(_guard_um(nominal) / dx) + 1)
+    # Guard band: the walk during propagation plus one lenslet period, so that the window's edge
+    # (where the NIP field is cut) stays away from the kept pixels; H is then within 1e-4 (small
+    # preset) to 1e-6 (lfm_10x_na03) of its peak of H on a much larger window
+    # (test_window_truncation_is_below_1e_4_of_the_peak).
+    guard = (math.ceil(_guard_um(nominal) / dy) + 1 + period[0],
+             math.ceil(_guard_um(nominal) / dx) + 1 + period[1])
     transfer_cache: dict = {}
     theory = collected_fraction(physics.na, physics.immersion_index)
 
-    half_extent = lenslet_half_extent_um(optics.pitch_um, optics.grid)
-    cell_px = (math.ceil(half_extent[0] / dy), math.ceil(half_extent[1] / dx))
     square = optics.grid == "square" and math.isclose(dy, dx, rel_tol=1e-12)
 
-    def compute(z: float, classes: Sequence[tuple[int, int]], box: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Patterns cropped to ``box`` (half-sizes) and the power on the whole window, per class."""
-        half_window = (_window_half(box[0] + guard[0], q), _window_half(box[1] + guard[1], q))
+    def compute(z: float, classes: Sequence[tuple[int, int]], box: tuple[int, int],
+                probe: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Patterns cropped to ``box`` (half-sizes) and the power on the whole window, per class;
+        ``probe``: at the probe's sampling and precision."""
+        phys, samples, real = (probe_physics, q_probe, probe_dtype) if probe else (physics, q, dtype)
         if grid.native:
-            patterns = _class_patterns(physics, optics, z, classes, half_window, q, dtype, device,
-                                       transfer_cache, max_chunk_elements)
-        else:  # one NIP field per sub-pixel offset of the voxel centres from their anchor pixels
-            groups: dict[tuple[float, float], list[int]] = {}
-            for i, (a, b) in enumerate(classes):
-                groups.setdefault((offsets[0][a], offsets[1][b]), []).append(i)
-            parts: list[torch.Tensor | None] = [None] * len(classes)
-            for offset, members in groups.items():
-                pixels = [(int(anchors[0][classes[i][0]]), int(anchors[1][classes[i][1]])) for i in members]
-                out = _class_patterns(physics, optics, z, pixels, half_window, q, dtype, device,
-                                      transfer_cache, max_chunk_elements, offset_px=offset)
-                for i, pattern in zip(members, out):
-                    parts[i] = pattern
-            patterns = torch.stack(parts, 0)  # type: ignore[arg-type]
-        return _centre_crop(patterns, box), patterns.sum(dim=(-2, -1))
+            return _class_patterns(phys, optics, z, classes, box, guard, samples, real, device,
+                                   transfer_cache, max_chunk_elements)
+        # one NIP field per sub-pixel offset of the voxel centres from their anchor pixels
+        groups: dict[tuple[float, float], list[int]] = {}
+        for i, (a, b) in enumerate(classes):
+            groups.setdefault((offsets[0][a], offsets[1][b]), []).append(i)
+        parts: list[torch.Tensor | None] = [None] * len(classes)
+        powers: list[torch.Tensor | None] = [None] * len(classes)
+        for offset, members in groups.items():
+            pixels = [(int(anchors[0][classes[i][0]]), int(anchors[1][classes[i][1]])) for i in members]
+            out, power = _class_patterns(phys, optics, z, pixels, box, guard, samples, real, device,
+                                         transfer_cache, max_chunk_elements, offset_px=offset)
+            for j, i in enumerate(members):
+                parts[i], powers[i] = out[j], power[j]
+        return torch.stack(parts, 0), torch.stack(powers, 0)  # type: ignore[arg-type]
 
     def per_class(values: torch.Tensor) -> torch.Tensor:
         """Spread one value per representative to ``(s_y, s_x)`` (``(n_y, n_x)`` on one grid)."""
         return _assemble(values[:, None, None], orbits, grid.voxels)[..., 0, 0]
 
-    # The lenslet-centre class and the cell-corner class bound how far the patterns reach.
-    probe_classes = [centre, (0, 0)] if centre != (0, 0) else [centre]
+    # The probe: the representatives of the classes on the two lines through the lenslet centre
+    # (these reach farthest: the row extent follows the class row, the column extent its column),
+    # simulated at the minimum unaliased sampling (a quarter of the cost or less), in single
+    # precision (it only decides the box; without overrides, whose gradients it does not need).
+    probe_dtype = dtype if overrides else torch.float32
+    probe_physics = physics if overrides else _Physics(optics, None, probe_dtype, device)
+    probe_classes = [rep for rep, members in orbits.items()
+                     if any(c[0] == centre[0] or c[1] == centre[1] for c, _ in members)]
+    q_probe = min(q, q_needed)
+    # Lenslet images are separated by dark gaps: a support is trusted only when a whole period
+    # beyond it (in the probe) is below the threshold, so no farther image can hide behind a gap.
+    gap = (period[0], period[1])
     kernels, supports, window_sums, clamped = [], [], [], []
     for z in depths:
         if kernel_shape is not None:
             support = ((n_t - 1) // 2, (n_s - 1) // 2)
             rep_patterns, rep_window = compute(z, reps, support)
         else:
-            # Probe: two classes give the support; the others' supports differ by up to the
-            # lenslet's half extent (and faint tails reach a little farther, hence the 15 %
-            # margin; the final check below enlarges the window if needed).
             radius = predicted_support_radius_um(nominal, z)
-            for _ in range(_MAX_GROWTHS + 1):
-                probe_box = (math.ceil(radius / dy), math.ceil(radius / dx))
-                probe, _ = compute(z, probe_classes, probe_box)
+            probe_box = (math.ceil(radius / dy) + gap[0], math.ceil(radius / dx) + gap[1])
+            for _ in range(_MAX_GROWTHS + 3):
+                probe, _ = compute(z, probe_classes, probe_box, probe=True)
                 probe_support = _support(probe, support_threshold)
-                if probe_support[0] < probe_box[0] and probe_support[1] < probe_box[1]:
+                if probe_support[0] + gap[0] <= probe_box[0] and probe_support[1] + gap[1] <= probe_box[1]:
                     break
-                radius *= 1.5
-            box = (math.ceil(1.15 * probe_support[0]) + cell_px[0] + 1,
-                   math.ceil(1.15 * probe_support[1]) + cell_px[1] + 1)
+                probe_box = (max(math.ceil(1.5 * probe_box[0]), probe_support[0] + gap[0] + 2),
+                             max(math.ceil(1.5 * probe_box[1]), probe_support[1] + gap[1] + 2))
+            # The other classes and the finer sampling reach at most a few pixels farther.
+            box = tuple(s + max(PROBE_MARGIN_PX, math.ceil(PROBE_MARGIN_REL * s)) for s in probe_support)
             if square:
                 box = (max(box), max(box))
             for attempt in range(_MAX_GROWTHS + 1):
@@ -559,7 +670,7 @@ def simulate_psf(
                     warnings.warn(f"z = {z} µm: the support above the threshold still reaches the "
                                   f"simulated window; the kernel is cut there", stacklevel=2)
                     break
-                box = (math.ceil(box[0] * 1.3), math.ceil(box[1] * 1.3))
+                box = (max(math.ceil(box[0] * 1.15), box[0] + gap[0]), max(math.ceil(box[1] * 1.15), box[1] + gap[1]))
             if square:
                 support = (max(support), max(support))
             rep_patterns = _centre_crop(rep_patterns, support)
