@@ -9,16 +9,24 @@ Two implementations with identical results:
 * :func:`gather_depth_numba` — a compiled loop with ``(n, j)`` outermost, so that for one output
   row pair the source slab ``src[N, :, J, :]`` (``n_x · n_s`` values) stays in cache while its
   output rows are written contiguously (SPEC §7). Parallel over ``(n, j)``. CPU, numpy arrays.
+  While it gathers one slab it prefetches the next one (into L2): the slab is ``n_x`` short rows
+  in different pages, read along diagonals, which no hardware prefetcher follows, so without the
+  hint every new cache line is a demand miss.
 * :func:`gather_depth_torch` — the same gather in torch ops, for any device, any dtype, and for
   autograd (used when the PSF requires grad).
 """
 from __future__ import annotations
+
+import ctypes
+import sys
 
 import numpy as np
 import torch
 
 try:  # numba is a declared dependency; the torch path keeps everything working without it.
     import numba
+    from numba.core import cgutils, types as nb_types
+    from numba.extending import intrinsic
 
     _HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only in broken installs
@@ -30,25 +38,103 @@ NUMBA_DTYPES = (np.float32, np.float64, np.int32, np.int64, np.uint16, np.uint8,
 
 if _HAVE_NUMBA:
 
+    @intrinsic
+    def _prefetch_l2(typingctx, arr, idx):  # pragma: no cover - compiled
+        """``llvm.prefetch`` of ``arr[idx]`` for reading, into L2 (x86 ``prefetcht1``); a hint only, never faults."""
+        if not isinstance(arr, nb_types.Array) or not isinstance(idx, nb_types.Integer):
+            return None
+
+        def codegen(context, builder, signature, args):
+            from llvmlite import ir
+
+            a = context.make_array(signature.args[0])(context, builder, args[0])
+            i = context.cast(builder, args[1], signature.args[1], nb_types.intp)
+            i8p = ir.IntType(8).as_pointer()
+            ptr = builder.bitcast(builder.gep(a.data, [i]), i8p)
+            i32 = ir.IntType(32)
+            opaque = getattr(i8p, "is_opaque", False)
+            fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0" if opaque else "llvm.prefetch.p0i8")
+            # (address, rw = read, locality = 2 -> L2, cache type = data)
+            builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 2), ir.Constant(i32, 1)])
+            return context.get_dummy_value()
+
+        return nb_types.void(arr, idx), codegen
+
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _gather_depth_kernel(src_flat, out, row_off, col_off):  # pragma: no cover - compiled
+    def _gather_depth_kernel(src_flat, out, row_off, col_off, n_x_in, n_s_in, row_stride):  # pragma: no cover - compiled
+        # out[n, m, j, i] = src_flat[row_off[n, j] + col_off[m, i]] (0 where either is -1). For each output
+        # row pair (n, j) the source slab rows row_off[n, j] + M * row_stride + [0, n_s_in) are read; while
+        # slab q is gathered, slab q + 1 is prefetched, n_x_in / n_x of its rows per output row m.
         n_y, n_x, n_t, n_s = out.shape
-        for q in numba.prange(n_y * n_t):
+        o = out.reshape(-1)
+        line = max(1, 64 // src_flat.itemsize)
+        total = n_y * n_t
+        per_m = (n_x_in + n_x - 1) // n_x
+        for q in numba.prange(total):
             n = q // n_t
             j = q - n * n_t
             r = row_off[n, j]
-            if r < 0:
-                for m in range(n_x):
-                    for i in range(n_s):
-                        out[n, m, j, i] = 0
-                continue
+            r_next = -1
+            if q + 1 < total:
+                n_next = (q + 1) // n_t
+                r_next = row_off[n_next, q + 1 - n_next * n_t]
             for m in range(n_x):
+                if r_next >= 0:
+                    for M in range(m * per_m, min(n_x_in, (m + 1) * per_m)):
+                        s0 = r_next + M * row_stride
+                        for k in range(0, n_s_in, line):
+                            _prefetch_l2(src_flat, s0 + k)
+                        _prefetch_l2(src_flat, s0 + n_s_in - 1)
+                base = ((n * n_x + m) * n_t + j) * n_s
+                if r < 0:
+                    for i in range(n_s):
+                        o[base + i] = 0
+                    continue
                 for i in range(n_s):
                     c = col_off[m, i]
-                    if c < 0:
-                        out[n, m, j, i] = 0
-                    else:
-                        out[n, m, j, i] = src_flat[r + c]
+                    # unsigned index: no negative-index wraparound test, so the loop vectorizes to a gather
+                    v = src_flat[np.uint64(r + max(c, 0))]
+                    o[np.uint64(base + i)] = v if c >= 0 else 0
+
+
+_HUGE_PAGE = 2 << 20
+_MADV_HUGEPAGE = 14  # Linux <sys/mman.h>
+_THP_MIN_BYTES = 32 << 20
+
+
+def _madvise():
+    """libc's ``madvise`` through ctypes on Linux, else ``None``."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):  # pragma: no cover - libc without madvise
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_MADVISE = _madvise()
+
+
+def advise_huge_pages(address: int, nbytes: int) -> bool:
+    """Ask Linux to back the untouched buffer ``[address, address + nbytes)`` with transparent huge pages.
+
+    Only the whole 2 MiB pages inside the buffer are advised (``MADV_HUGEPAGE``), so no byte
+    outside it changes, and nothing is allocated now: the first write to each 2 MiB page then
+    takes one page fault instead of 512, which is most of the cost of filling fresh memory
+    (numpy does the same for its own arrays). Buffers under 32 MiB, other systems and kernels
+    with transparent huge pages off are left alone. Returns whether the advice was taken.
+    """
+    if _MADVISE is None or nbytes < _THP_MIN_BYTES:
+        return False
+    start = -(-address // _HUGE_PAGE) * _HUGE_PAGE
+    end = (address + nbytes) // _HUGE_PAGE * _HUGE_PAGE
+    if end <= start:
+        return False
+    return _MADVISE(start, end - start, _MADV_HUGEPAGE) == 0
 
 
 def numba_supports(array: np.ndarray) -> bool:
@@ -62,15 +148,19 @@ def gather_depth_numba(src: np.ndarray, out: np.ndarray, row_off: np.ndarray, co
     Shapes: ``src`` any 4-D ``(n_y, n_x, n_t, n_s)`` PSF depth (flat index used), ``out``
     ``(n_y', n_x', n_t', n_s')``, ``row_off`` ``(n_y', n_t')`` and ``col_off`` ``(n_x', n_s')`` int64.
     """
-    src_flat = np.ascontiguousarray(src).reshape(-1)
+    src_c = np.ascontiguousarray(src)
+    src_flat = src_c.reshape(-1)
     if src_flat.size == 0:
         raise ValueError("empty PSF depth")
+    if src_c.ndim != 4:
+        raise ValueError(f"src must be one 4-D PSF depth (n_y, n_x, n_t, n_s), got shape {src_c.shape}")
+    _, n_x_in, n_t_in, n_s_in = src_c.shape
     # numba's OpenMP layer shares the OpenMP runtime with torch and would leave torch's thread
     # count at numba's (all cores): use torch's count, and put it back afterwards.
     threads = torch.get_num_threads()
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     try:
-        _gather_depth_kernel(src_flat, out, row_off, col_off)
+        _gather_depth_kernel(src_flat, out, row_off, col_off, n_x_in, n_s_in, n_t_in * n_s_in)
     finally:
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)

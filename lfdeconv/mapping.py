@@ -355,6 +355,9 @@ def transpose_psf(
                 depths = [_transpose_depth(H[z], index, offsets, None) for z in range(o.n_z)]
                 return torch.stack(depths, 0)
             out = torch.empty(tuple(o), dtype=H.dtype, device=H.device)
+            # huge pages for the fresh output, as numpy's np.empty already asks: filling Ht then takes
+            # 1/512 of the page faults (a fresh 4 KiB page costs about as much as copying it)
+            _gather.advise_huge_pages(out.data_ptr(), out.numel() * out.element_size())
         else:
             out = np.empty(tuple(o), dtype=H.dtype)
     else:
