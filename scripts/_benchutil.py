@@ -76,3 +76,35 @@ def matmul_rate(n: int = 4096, repeats: int = 3) -> float:
     b = torch.randn(n, n)
     a @ b
     return n**3 / best_time(lambda: a @ b, repeats)
+
+
+class MatmulReference:
+    """A float32 ``n × n`` matmul kept ready, to time next to each measurement on a shared machine.
+
+    ``rate()`` times one product now (multiply–accumulates per second); ``best`` is the fastest
+    seen, the conservative reference for ratios measured in the same run.
+    """
+
+    def __init__(self, n: int = 4096) -> None:
+        self.n = n
+        self.a = torch.randn(n, n)
+        self.b = torch.randn(n, n)
+        self.a @ self.b  # warm-up
+        self.best = 0.0
+
+    def rate(self) -> float:
+        r = self.n**3 / best_time(lambda: self.a @ self.b, 1)
+        self.best = max(self.best, r)
+        return r
+
+
+def interleaved_best(runs: dict, repeats: int) -> dict:
+    """Best wall time of each callable in ``runs`` over ``repeats`` rounds that call them in turn.
+
+    Interleaving makes a slow spell of a shared machine hit every candidate alike.
+    """
+    best = {key: float("inf") for key in runs}
+    for _ in range(repeats):
+        for key, run in runs.items():
+            best[key] = min(best[key], best_time(run, 1))
+    return best

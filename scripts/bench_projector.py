@@ -33,7 +33,7 @@ import time
 import numpy as np
 import torch
 
-from _benchutil import best_time, matmul_rate
+from _benchutil import MatmulReference, best_time, interleaved_best, matmul_rate
 
 import lfdeconv
 from lfdeconv import functional as fn
@@ -100,16 +100,11 @@ def main() -> None:
     print(f"float32 vs float64 forward (s = {voxels[-1]}): max relative error {err:.2e}")
 
 
-def _best(run, repeats: int) -> float:
-    """Best time of at least ``repeats`` calls after one warm-up, and of enough calls to fill about 0.3 s."""
-    first = best_time(run, 1)
-    return min(first, best_time(run, max(repeats, min(30, int(0.3 / max(first, 1e-6))))))
-
-
 def table(args: argparse.Namespace) -> None:
     """Period × image × direction: effective MAC rate / same-run matmul rate, per-tap (before) and auto (now)."""
     gen = torch.Generator().manual_seed(0)
-    rate_mm = matmul_rate()
+    ref = MatmulReference()
+    rate_mm = ref.rate()
     rows = []
     for n in args.periods:
         k = 2 * round(6 * n) + 1
@@ -128,25 +123,30 @@ def table(args: argparse.Namespace) -> None:
                 ("back", "auto"): lambda: fn.back_project(f, P.weight_back, P.period, P.kernel_t, plan=P.plan),
             }
             with torch.no_grad():
-                t = {key: _best(run, args.repeats) for key, run in runs.items()}
+                first = interleaved_best(runs, 1)  # warm-up; small cells repeat to fill about 0.3 s
+                rounds = max(args.repeats, min(30, int(0.3 / max(min(first.values()), 1e-6))))
+                local = [ref.rate()]  # a matmul next to this cell's timings, before and after
+                t = interleaved_best(runs, rounds)
+                local.append(ref.rate())
             for d in ("forward", "back"):
                 C_out, C_in = (n * n, args.nz * n * n) if d == "forward" else (args.nz * n * n, n * n)
                 chosen = fn._choose_strategy(P.weight_forward if d == "forward" else P.weight_back, L * L, False)
-                rows.append((n, k, L, d, macs / t[d, "tap"], macs / t[d, "auto"], chosen, t[d, "auto"]))
+                rows.append((n, k, L, d, macs / t[d, "tap"], macs / t[d, "auto"], chosen, t[d, "auto"], max(local)))
             print(f"  period {n}, {L} lenslets done", flush=True)
         del P, w_old, H
-    rate_mm2 = matmul_rate()
-    rate = max(rate_mm, rate_mm2)
+    rate_mm2 = ref.rate()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.nz} depths, kernel 2·round(6n)+1, "
-          f"13 × 13 taps, float32, best of {args.repeats}")
-    print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} / {rate_mm2 / 1e9:.1f} GMAC/s (before / after; fractions use the faster)")
+          f"13 × 13 taps, float32, best of ≥ {args.repeats} interleaved rounds")
+    print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} at the start, {rate_mm2 / 1e9:.1f} at the end, {ref.best / 1e9:.1f} the "
+          "fastest; each cell's fractions use the faster of the two matmuls timed next to it")
     print(f"target: ≥ {TARGET_FRACTION:g} of the matmul rate (effective MACs n_voxels · n_t · n_s)")
-    print("| period n | kernel | lenslets | image | direction | per-tap (before) | auto (now) | strategy chosen | now s | target met |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for n, k, L, d, r_old, r_new, chosen, t in rows:
+    print("| period n | kernel | lenslets | image | direction | per-tap (before) | auto (now) | strategy chosen | now s | "
+          "matmul next to it GMAC/s | target met |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for n, k, L, d, r_old, r_new, chosen, t, rate in rows:
         frac = r_new / rate
         print(f"| {n} | {k} | {L} | {L * n}² | {d} | {r_old / rate:.2f} | **{frac:.2f}** | {chosen} | {t:.3f} | "
-              f"{'yes' if frac >= TARGET_FRACTION else '**no**'} |")
+              f"{rate / 1e9:.0f} | {'yes' if frac >= TARGET_FRACTION else '**no**'} |")
 
 
 def psf_support(args: argparse.Namespace) -> None:
@@ -164,17 +164,17 @@ def psf_support(args: argparse.Namespace) -> None:
     # per-depth kernel boxes (the union over classes of each depth's nonzeros)
     boxes = []
     for z in range(n_z):
-        lo, hi = torch.aminmax(H[z].reshape(n_y * n_x, n_t * n_s), dim=0)
-        s = ((lo != 0) | (hi != 0)).view(n_t, n_s)
+        flat = H[z].reshape(n_y * n_x, n_t * n_s)
+        s = ((flat.amax(0) != 0) | (flat.amin(0) != 0)).view(n_t, n_s)
         r, c = s.any(1).nonzero(), s.any(0).nonzero()
         boxes.append(int(r.max() - r.min() + 1) * int(c.max() - c.min() + 1) if len(r) else 0)
     eff = Y * X * n_t * n_s * n_z
     eff_depth = Y * X * sum(boxes)
-    rate_mm = matmul_rate()
+    ref = MatmulReference()
+    rate_mm = ref.rate()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; PSF {tuple(H.shape)} ({H.numel() * 4 / 1e9:.2f} GB), "
           f"image {Y} × {X}; projector built in {t_build:.1f} s; weights {(P.weight_forward.numel() + P.weight_back.numel()) * 4 / 1e9:.2f} GB")
-    print(f"matmul 4096² reference before: {rate_mm / 1e9:.1f} GMAC/s")
-    rows = []
+    runs, meta = {}, []
     for d, w, prefix in (("forward", P.weight_forward, plan.forward), ("back", P.weight_back, plan.back)):
         full = fn.TapPrefix.full(w)
         padded, executed = full.macs_per_column() * blocks, prefix.macs_per_column() * blocks
@@ -183,24 +183,24 @@ def psf_support(args: argparse.Namespace) -> None:
         cases = [("padded, per tap (before)", none, "tap", padded), ("per-depth support, per tap", skip, "tap", executed)]
         if d == "back":
             cases.append(("per-depth support, auto (" + fn._choose_strategy(w, blocks, False) + ")", skip, "auto", executed))
-        t_pad = None
         for name, q, strategy, m in cases:
             if d == "forward":
-                run = lambda: fn.forward_project(g, w, P.period, P.shape.kernel, plan=q, strategy=strategy)
+                runs[d, name] = lambda w=w, q=q, s=strategy: fn.forward_project(g, w, P.period, P.shape.kernel, plan=q, strategy=s)
             else:
-                run = lambda: fn.back_project(f, w, P.period, P.kernel_t, plan=q, strategy=strategy)
-            with torch.no_grad():
-                t = best_time(run, args.repeats)
-            t_pad = t if t_pad is None else t_pad
-            rows.append((d, name, m, padded, t, t_pad))
-    rate_mm2 = matmul_rate()
+                runs[d, name] = lambda w=w, q=q, s=strategy: fn.back_project(f, w, P.period, P.kernel_t, plan=q, strategy=s)
+            meta.append((d, name, m, padded))
+    with torch.no_grad():
+        t = interleaved_best(runs, args.repeats)  # the cases in turn, so a slow spell hits them alike
+    rate_mm2 = ref.rate()
     rate = max(rate_mm, rate_mm2)
-    print(f"matmul 4096² reference after: {rate_mm2 / 1e9:.1f} GMAC/s (fractions use the faster of the two)")
+    print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} before, {rate_mm2 / 1e9:.1f} after (fractions use the faster)")
     print("| direction | GEMMs | MACs executed (fraction of padded) | seconds | speed-up over padded | "
           "fraction of matmul (MACs of each depth's own box) |")
     print("|---|---|---|---|---|---|")
-    for d, name, m, padded, t, t_pad in rows:
-        print(f"| {d} | {name} | {m:.3e} ({m / padded:.2f}) | {t:.2f} | {t_pad / t:.2f}× | {eff_depth / t / rate:.2f} |")
+    for d, name, m, padded in meta:
+        t_pad = t[d, "padded, per tap (before)"]
+        print(f"| {d} | {name} | {m:.3e} ({m / padded:.2f}) | {t[d, name]:.2f} | {t_pad / t[d, name]:.2f}× | "
+              f"{eff_depth / t[d, name] / rate:.2f} |")
     print(f"MACs per projection: padded {padded:.3e}, executed {executed:.3e}, effective {eff:.3e} (definition, "
           f"the common {n_t} × {n_s} kernel), {eff_depth:.3e} (each depth's own box)")
     print(f"padded / executed MACs: {plan.forward and (fn.TapPrefix.full(P.weight_forward).macs_per_column() / plan.forward.macs_per_column()):.2f} "
