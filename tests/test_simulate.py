@@ -17,9 +17,16 @@ from lfdeconv.simulate import (
     load_optics,
     minimum_oversampling,
     required_oversampling,
-    simulate_psf,
 )
+from lfdeconv.simulate import simulate_psf as _simulate_psf
 from lfdeconv.simulate.debye import collected_fraction, debye_radial_field, pupil_power_integral
+
+
+def simulate_psf(*args, **kwargs):
+    """The simulator in double precision (these tests check identities to rounding); the
+    float32 default is tested on its own."""
+    kwargs.setdefault("dtype", torch.float64)
+    return _simulate_psf(*args, **kwargs)
 
 
 @pytest.fixture(scope="module")
@@ -492,3 +499,11 @@ def test_window_truncation_is_below_1e_4_of_the_peak(small, monkeypatch):
     assert plain.supports == wide.supports
     assert float((plain.H - wide.H).abs().max()) < 1e-4 * float(wide.H.max())
     assert (plain.truncated_energy > wide.truncated_energy).all()
+
+
+def test_single_precision_is_the_default(small):
+    psf = _simulate_psf(small, [0.0], kernel_shape=(21, 21))
+    assert psf.H.dtype == torch.float32
+    assert _simulate_psf(small, [0.0], kernel_shape=(21, 21), dtype="float64").H.dtype == torch.float64
+    with pytest.raises(ValueError, match="float32"):
+        _simulate_psf(small, [0.0], kernel_shape=(21, 21), dtype="float16")

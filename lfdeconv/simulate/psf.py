@@ -510,7 +510,7 @@ def simulate_psf(
     use_symmetry: bool = True,
     clamp_relative: float | None = None,
     overrides: Mapping[str, torch.Tensor] | None = None,
-    dtype: torch.dtype = torch.float64,
+    dtype: torch.dtype | str = torch.float32,
     device: torch.device | str | None = None,
     max_chunk_elements: int = 1 << 22,
     voxels_per_lenslet: int | tuple[int, int] | None = None,
@@ -533,7 +533,9 @@ def simulate_psf(
         power is reported in ``clamped_energy``.
     overrides : tensors replacing optical parameters (names in :data:`DIFFERENTIABLE_PARAMETERS`)
         so that gradients flow to them; sampling and windows follow their current values.
-    dtype : real dtype of the computation and of ``H`` (``float64`` or ``float32``).
+    dtype : real dtype of the computation and of ``H``: ``float32`` (the default) or ``float64``
+        (or their names). Single precision changes H by under 1e-5 of its peak (README, "PSF
+        simulation speed"; ``scripts/psf_precision.py``), far below the sampling's 1 %.
     device : torch device.
     max_chunk_elements : bound on complex samples held per FFT batch (memory).
     voxels_per_lenslet : ``s`` (or ``(s_y, s_x)``) voxels per lenslet and axis, ``1 ≤ s ≤ N``;
@@ -554,8 +556,10 @@ def simulate_psf(
     depths = [float(z) for z in (depths_um.tolist() if isinstance(depths_um, torch.Tensor) else depths_um)]
     if not depths:
         raise ValueError("depths_um: at least one depth is needed")
+    if isinstance(dtype, str):
+        dtype = {"float32": torch.float32, "float64": torch.float64}.get(dtype.removeprefix("torch."), dtype)
     if dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"dtype: {dtype} must be torch.float32 or torch.float64")
+        raise ValueError(f"dtype: {dtype!r} must be torch.float32 or torch.float64 (or 'float32' / 'float64')")
     physics = _Physics(optics, overrides, dtype, device)
     nominal = physics.nominal
     q_needed = minimum_oversampling(nominal)
