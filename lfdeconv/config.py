@@ -55,12 +55,18 @@ class SimulatedPsfConfig:
 
     optics : a preset name (``small``, ``small_hex``, ``hex``, ``lfm_10x_na03``), a YAML file,
         or an inline mapping of optical parameters.
-    options : extra keyword arguments for ``simulate_psf`` (for example the kernel size).
+    options : extra keyword arguments for ``simulate_psf`` (for example the kernel size; ``dtype``
+        ``float32`` (default) or ``float64`` is the simulation's precision, H is then converted to
+        the run's ``dtype``).
+    cache : read and write the on-disk PSF cache (:mod:`lfdeconv.simulate.cache`; folder
+        ``$LFDECONV_CACHE_DIR``, ``$XDG_CACHE_HOME/lfdeconv/psf`` or ``~/.cache/lfdeconv/psf``),
+        so that a rerun with the same optics, depths and options does not simulate again.
     The depths are ``scene.depths_um``.
     """
 
     optics: str | dict[str, Any] = "small"
     options: dict[str, Any] = field(default_factory=dict)
+    cache: bool = True
 
 
 @dataclass(frozen=True)

@@ -359,7 +359,8 @@ def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _Outpu
 
 def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
     from .schema import ConfigError, to_mapping
-    from .simulate import load_optics, simulate_psf
+    from .simulate import load_optics
+    from .simulate.cache import cached_simulate_psf
 
     source = cfg.psf.simulate.optics if isinstance(cfg.psf.simulate.optics, str) else "inline optics"
     if cfg.data.raw is not None:  # the PSF follows the rectified pixel, pitch / N
@@ -372,17 +373,19 @@ def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
         source += f"; rectified pixel {optics.pixel_um:.4g} µm = pitch / {cfg.data.raw.pixels_per_lenslet}"
     else:
         optics = load_optics(cfg.psf.simulate.optics)
-    _say(f"simulating the PSF ({source}, {len(cfg.scene.depths_um)} depths)...", quiet)
+    _say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
     with timer("simulate PSF"):
-        try:
-            sim = simulate_psf(optics, cfg.scene.depths_um, dtype=dtype, voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
-                               **cfg.psf.simulate.options)
+        try:  # in the simulation's own precision (options.dtype, float32 by default); H follows the run's
+            result = cached_simulate_psf(optics, cfg.scene.depths_um, cache=cfg.psf.simulate.cache,
+                                         voxels_per_lenslet=cfg.scene.voxels_per_lenslet, **cfg.psf.simulate.options)
         except TypeError as exc:
             raise ConfigError(f"psf.simulate.options: {exc}") from exc
         except ValueError as exc:
             if cfg.scene.voxels_per_lenslet is None:
                 raise
             raise ConfigError(f"scene.voxels_per_lenslet: {exc}") from exc
+    sim = result.psf
+    _say(result.describe(), quiet)
     voxel = tuple(float(v) for v in sim.voxel_um)
     meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
     if not sim.voxel_grid.native:

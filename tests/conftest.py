@@ -6,6 +6,13 @@ import pytest
 import torch
 
 
+@pytest.fixture(autouse=True)
+def _psf_cache_in_tmp(tmp_path_factory, monkeypatch) -> None:
+    """Every test (and the processes it starts) caches simulated PSFs in its own temporary folder,
+    never in the user's ~/.cache."""
+    monkeypatch.setenv("LFDECONV_CACHE_DIR", str(tmp_path_factory.mktemp("psf-cache")))
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20211)
