@@ -36,7 +36,7 @@ from .psf import SimulatedPSF, simulate_psf
 
 #: Version of the simulator's physics and numerics; part of every key. Bump it with any change
 #: that alters H (even at rounding level), so entries of an older simulator are never read.
-SIMULATOR_VERSION = "2026.12.16-1"
+SIMULATOR_VERSION = "2026.12.16-2"
 
 #: Arguments of :func:`simulate_psf` that do not change H and are left out of the key.
 _NOT_IN_KEY = ("optics", "depths_um", "device")

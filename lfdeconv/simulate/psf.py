@@ -653,7 +653,9 @@ def simulate_psf(
             rep_patterns, rep_window = compute(z, reps, support)
         else:
             radius = predicted_support_radius_um(nominal, z)
-            probe_box = (math.ceil(radius / dy) + gap[0], math.ceil(radius / dx) + gap[1])
+            # The geometric radius misses the faint diffraction tails by up to ~1.5x off focus (more
+            # near focus): start there, the probe is cheap next to the kernels.
+            probe_box = (math.ceil(1.5 * radius / dy) + gap[0], math.ceil(1.5 * radius / dx) + gap[1])
             for _ in range(_MAX_GROWTHS + 3):
                 probe, _ = compute(z, probe_classes, probe_box, probe=True)
                 probe_support = _support(probe, support_threshold)
