@@ -1,23 +1,37 @@
-"""Time the light-field PSF simulation of the 10x / NA 0.3 preset against a reference of known cost.
+"""Time the light-field PSF simulation against references of known cost, and against pyolaf's H.
 
-7 depths from −150 to 150 µm, 15 × 15 classes. The reference is a float32 4096² matmul (and a
-complex128 1024² FFT) timed in the same process; the script prints the simulation time as a
-multiple of each, which is far more stable than bare seconds on a shared machine.
+7 depths from −150 to 150 µm of the 10x / NA 0.3 preset (15 × 15 classes) by default. Every time is
+printed as a multiple of a float32 4096² matmul (and of a complex128 1024² FFT) timed in the same
+process just before and after it, which is far more stable than bare seconds on a shared machine.
+When pyolaf is importable (it is not a dependency: ``pip install --no-deps --target DIR pyolaf``
+and ``PYTHONPATH=DIR``; it needs numpy, scipy, tqdm, tifffile, scikit-image, matplotlib, pyyaml),
+its H for the same optics, depths and sensor sampling is timed in the same run (the native-plane
+fields, the forward patterns and its clamp and normalisation; not its Ht), and the ratio printed.
+pyolaf samples the field at the pixel pitch (one sample per pixel, aliased for this preset) and
+clamps each pattern at 0.005 of its maximum.
 
-    python scripts/bench_psf.py                       # minimum unaliased and default sampling
-    python scripts/bench_psf.py --oversampling 3 --dtype float32 --threshold 1e-2
+    python scripts/bench_psf.py                       # the default (float32), float64, pyolaf
+    python scripts/bench_psf.py --dtype float32 --repeats 3
+    python scripts/bench_psf.py --oversampling 3 --threshold 1e-2 --no-pyolaf
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import os
+import tempfile
 import time
+import warnings
+from typing import Callable
 
+import numpy as np
 import torch
 
-from lfdeconv.simulate import load_optics, minimum_oversampling, required_oversampling, simulate_psf
+from lfdeconv.simulate import OpticsParams, load_optics, minimum_oversampling, required_oversampling, simulate_psf
 
 
-def best_of(fn, repeats: int) -> float:
+def best_of(fn: Callable[[], object], repeats: int) -> float:
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -27,6 +41,7 @@ def best_of(fn, repeats: int) -> float:
 
 
 def reference_times() -> tuple[float, float]:
+    """(float32 4096² matmul, complex128 1024² FFT), best of a few, in seconds."""
     gen = torch.Generator().manual_seed(0)
     a = torch.randn(4096, 4096, generator=gen)
     b = torch.randn(4096, 4096, generator=gen)
@@ -36,36 +51,107 @@ def reference_times() -> tuple[float, float]:
     return matmul, fft
 
 
+def pyolaf_h(optics: OpticsParams, depths: list[float]) -> Callable[[], object] | str:
+    """A function that builds pyolaf's H for these optics, or the reason it cannot."""
+    try:
+        import yaml
+        from pyolaf import lf
+        from pyolaf.geometry import LFM_computeGeometryParameters, LFM_setCameraParams
+    except ImportError:
+        return "pyolaf not installed"
+    if optics.grid != "square":
+        return "pyolaf supports square lenslet grids only"
+    steps = np.diff(depths)
+    if len(depths) < 2 or not np.allclose(steps, steps[0]):
+        return "pyolaf needs evenly spaced depths"
+    n = optics.period[1]
+    camera = dict(gridType="reg", focus="single", plenoptic=1, uLensMask=1, M=optics.magnification, NA=optics.na,
+                  ftl=optics.tube_lens_f_um, lensPitch=optics.pitch_um, pixelPitch=optics.sensor_pixel_um,
+                  fm=optics.f_microlens_um, mla2sensor=optics.sensor_distance_um, tube2mla=optics.tube_lens_f_um,
+                  n=optics.immersion_index, WaveLength=optics.wavelength_um)
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as fh:
+        yaml.safe_dump(camera, fh)
+        path = fh.name
+
+    def build() -> object:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), \
+                warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cam = LFM_setCameraParams(path, n)
+            deepest = max(depths, key=abs) + cam["offsetFobj"]
+            size = lf.LFM_computePSFsize(deepest, cam)
+            side = int(2 * (size + 4) + 1) * n
+            centres, res, _, _ = LFM_computeGeometryParameters(
+                cam, np.array([]), [depths[0], depths[-1]], float(steps[0]), n, imgSize=[side, side])
+            res["usedLensletCenters"] = lf.LFM_getUsedCenters(size, centres)
+            half = int(max(res["Nnum"][1] * size, 2 * res["Nnum"][1]))
+            res["yspace"] = res["sensorRes"][0] * np.arange(-half, half + 1)
+            res["xspace"] = res["sensorRes"][1] * np.arange(-half, half + 1)
+            res["yMLspace"] = res["sensorRes"][0] * np.arange(-res["Nnum_half"][0] + 1, res["Nnum_half"][0])
+            res["xMLspace"] = res["sensorRes"][1] * np.arange(-res["Nnum_half"][1] + 1, res["Nnum_half"][1])
+            stack = lf.LFM_calcPSFAllDepths(cam, res)
+            mla = lf.LFM_mlaTransmittance(cam, res, lf.LFM_ulensTransmittance(cam, res))
+            H = lf.LFM_computeForwardPatternsWaves(stack, mla, cam, res)
+            return lf.ignoreSmallVals(H, 0.005), 2 * half + 1
+
+    return build
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="lfm_10x_na03")
+    parser.add_argument("--depths", type=float, nargs="*", default=[-150.0, -100.0, -50.0, 0.0, 50.0, 100.0, 150.0])
     parser.add_argument("--oversampling", type=int, nargs="*", default=None,
-                        help="samples per pixel to time (default: the minimum unaliased and the default)")
-    parser.add_argument("--dtype", choices=["float64", "float32"], nargs="*", default=["float64", "float32"])
+                        help="samples per pixel to time (default: the default sampling only)")
+    parser.add_argument("--dtype", choices=["float32", "float64"], nargs="*", default=["float32", "float64"],
+                        help="precisions to time (float32 is the default)")
     parser.add_argument("--threshold", type=float, default=1e-3, help="support threshold")
+    parser.add_argument("--repeats", type=int, default=1, help="best of this many runs per case")
+    parser.add_argument("--no-pyolaf", action="store_true", help="skip pyolaf even when it is installed")
     args = parser.parse_args()
     optics = load_optics(args.preset)
-    depths = [-150.0, -100.0, -50.0, 0.0, 50.0, 100.0, 150.0]
-    qs = args.oversampling or sorted({minimum_oversampling(optics), required_oversampling(optics)})
+    depths = list(args.depths)
+    qs = args.oversampling or [required_oversampling(optics)]
     print(f"preset {args.preset}: period {optics.period}, {len(depths)} depths {depths[0]}..{depths[-1]} µm, "
-          f"torch threads {torch.get_num_threads()}")
+          f"torch threads {torch.get_num_threads()}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
     print(f"oversampling: minimum unaliased {minimum_oversampling(optics)}, default {required_oversampling(optics)}")
     matmul0, fft0 = reference_times()
     print(f"reference: float32 4096² matmul {matmul0:.3f} s ({2 * 4096 ** 3 / matmul0 / 1e9:.1f} GFLOP/s), "
           f"complex128 1024² FFT {fft0 * 1e3:.1f} ms")
+    ours: dict[str, float] = {}
+    psf = None
     for q in qs:
         for name in args.dtype:
             dtype = getattr(torch, name)
-            start = time.perf_counter()
-            psf = simulate_psf(optics, depths, oversampling=q, dtype=dtype, support_threshold=args.threshold)
-            elapsed = time.perf_counter() - start
+            holder = {}
+            elapsed = best_of(lambda: holder.update(psf=simulate_psf(
+                optics, depths, oversampling=q, dtype=dtype, support_threshold=args.threshold)), args.repeats)
+            psf = holder["psf"]
             matmul1, fft1 = reference_times()
-            print(f"q={q} {name} threshold {args.threshold:g}: {elapsed:.2f} s = "
-                  f"{elapsed / ((matmul0 + matmul1) / 2):.1f} matmuls = {elapsed / ((fft0 + fft1) / 2):.0f} FFTs; "
-                  f"H {tuple(psf.H.shape)}, {psf.computed_classes} classes computed, reference drift "
-                  f"{matmul1 / matmul0:.2f}×")
+            in_matmuls = elapsed / ((matmul0 + matmul1) / 2)
+            ours[f"q={q} {name}"] = in_matmuls
+            print(f"q={q} {name} threshold {args.threshold:g}: {elapsed:.2f} s = {in_matmuls:.2f} matmuls = "
+                  f"{elapsed / ((fft0 + fft1) / 2):.0f} FFTs; H {tuple(psf.H.shape)}, {psf.computed_classes} classes "
+                  f"computed, reference drift {matmul1 / matmul0:.2f}×")
             matmul0, fft0 = matmul1, fft1
-    print(psf.summary())
+    build = None if args.no_pyolaf else pyolaf_h(optics, depths)
+    if build is None:
+        print("pyolaf: skipped (--no-pyolaf)")
+    elif isinstance(build, str):
+        print(f"pyolaf: {build}; its H time is not measured here")
+    else:
+        holder = {}
+        elapsed = best_of(lambda: holder.update(out=build()), args.repeats)
+        matmul1, _ = reference_times()
+        in_matmuls = elapsed / ((matmul0 + matmul1) / 2)
+        H, side = holder["out"]
+        print(f"pyolaf H: {elapsed:.2f} s = {in_matmuls:.2f} matmuls; {H.shape[0]}×{H.shape[1]} classes × "
+              f"{H.shape[2]} depths of {side}² px at one sample per pixel (aliased), clamped at 0.005; reference "
+              f"drift {matmul1 / matmul0:.2f}×")
+        for case, value in ours.items():
+            print(f"  lfdeconv {case} / pyolaf = {value / in_matmuls:.2f}")
+    if psf is not None:
+        print(psf.summary())
 
 
 if __name__ == "__main__":
