@@ -339,9 +339,11 @@ def transpose_psf(
     -----
     The transpose is a pure rearrangement: every value of ``Ht`` is a value of ``H`` (or an exact
     zero), so it is exact in every dtype. Transposing twice gives ``H`` back bit for bit for odd
-    kernel sizes. CPU tensors and arrays use a compiled parallel loop that runs near the speed of a
-    memory copy; other devices, dtypes numba lacks, and tensors that require grad use torch ops
-    (differentiable).
+    kernel sizes. CPU tensors and arrays use a compiled parallel loop (:mod:`lfdeconv._gather`:
+    one source slab per output row pair, the next slab prefetched) that takes about 2.5–3.5 × a
+    copy into memory written before; a fresh output is put on transparent huge pages where Linux
+    allows, which takes about 40 % off the cost of its page faults. Other devices, dtypes numba
+    lacks, and tensors that require grad use torch ops (differentiable).
     """
     if not isinstance(H, (torch.Tensor, np.ndarray)):
         raise TypeError(f"H must be a torch.Tensor or numpy.ndarray, got {type(H).__name__}")
