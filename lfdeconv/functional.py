@@ -338,12 +338,14 @@ def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor 
 
 
 #: GEMM strategy rule, from ``scripts/bench_projector.py --table`` and ``--psf`` (one thread): the
-#: im2col GEMM (a row's taps concatenated along the inner dimension) wins where one tap's inner
-#: dimension ``C_in`` is short (below about 200: each per-tap GEMM then reads and writes its whole
-#: output for few multiply–accumulates) or one tap's GEMM is below about 1.2e8 multiply–accumulates;
-#: otherwise the per-tap GEMMs are as fast and copy nothing.
+#: im2col GEMM (a row's taps concatenated along the inner dimension) wins where one tap's GEMM is
+#: below about 1.2e8 multiply–accumulates, or where its inner dimension ``C_in`` is short (below
+#: 100: each per-tap GEMM then reads and writes its whole output for few multiply–accumulates; the
+#: vesicle's 47-depth back projection at 8 pixels per lenslet). Elsewhere (periods 10–19, 40–60
+#: lenslets) both are within the noise of a shared machine or per-tap is ahead (0.83 against 0.75
+#: at period 11, 40 lenslets), and per-tap copies nothing.
 IM2COL_MAX_TAP_MACS = 1.2e8
-IM2COL_MAX_INNER = 200
+IM2COL_MAX_INNER = 100
 #: Elements of im2col scratch (16 MB in float32): the copied columns of a run of taps.
 IM2COL_SCRATCH_ELEMENTS = 1 << 22
 
