@@ -62,10 +62,10 @@ if _HAVE_NUMBA:
         return nb_types.void(arr, idx), codegen
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _gather_depth_kernel(src_flat, out, row_off, col_off, n_x_in, n_s_in, row_stride):  # pragma: no cover - compiled
+    def _gather_depth_kernel(src_flat, out, row_off, col_off, n_x_in, n_s_in, row_stride, prefetch):  # pragma: no cover - compiled
         # out[n, m, j, i] = src_flat[row_off[n, j] + col_off[m, i]] (0 where either is -1). For each output
-        # row pair (n, j) the source slab rows row_off[n, j] + M * row_stride + [0, n_s_in) are read; while
-        # slab q is gathered, slab q + 1 is prefetched, n_x_in / n_x of its rows per output row m.
+        # row pair (n, j) the source slab rows row_off[n, j] + M * row_stride + [0, n_s_in) are read; with
+        # prefetch, while slab q is gathered slab q + 1 is prefetched, n_x_in / n_x of its rows per row m.
         n_y, n_x, n_t, n_s = out.shape
         o = out.reshape(-1)
         line = max(1, 64 // src_flat.itemsize)
@@ -76,7 +76,7 @@ if _HAVE_NUMBA:
             j = q - n * n_t
             r = row_off[n, j]
             r_next = -1
-            if q + 1 < total:
+            if prefetch and q + 1 < total:
                 n_next = (q + 1) // n_t
                 r_next = row_off[n_next, q + 1 - n_next * n_t]
             for m in range(n_x):
@@ -90,12 +90,12 @@ if _HAVE_NUMBA:
                 if r < 0:
                     for i in range(n_s):
                         o[base + i] = 0
-                    continue
-                for i in range(n_s):
-                    c = col_off[m, i]
-                    # unsigned index: no negative-index wraparound test, so the loop vectorizes to a gather
-                    v = src_flat[np.uint64(r + max(c, 0))]
-                    o[np.uint64(base + i)] = v if c >= 0 else 0
+                else:
+                    for i in range(n_s):
+                        c = col_off[m, i]
+                        # unsigned index: no negative-index wraparound test, so the loop vectorizes to a gather
+                        v = src_flat[np.uint64(r + max(c, 0))]
+                        o[np.uint64(base + i)] = v if c >= 0 else 0
 
 
 _HUGE_PAGE = 2 << 20
@@ -142,11 +142,21 @@ def numba_supports(array: np.ndarray) -> bool:
     return _HAVE_NUMBA and array.dtype.type in NUMBA_DTYPES
 
 
-def gather_depth_numba(src: np.ndarray, out: np.ndarray, row_off: np.ndarray, col_off: np.ndarray) -> np.ndarray:
+PREFETCH_MAX_ROWS = 64
+
+
+def gather_depth_numba(
+    src: np.ndarray, out: np.ndarray, row_off: np.ndarray, col_off: np.ndarray, *, prefetch: bool | None = None
+) -> np.ndarray:
     """Compiled gather of one depth. ``src`` is made C-contiguous if it is not; ``out`` must be C-contiguous.
 
     Shapes: ``src`` any 4-D ``(n_y, n_x, n_t, n_s)`` PSF depth (flat index used), ``out``
     ``(n_y', n_x', n_t', n_s')``, ``row_off`` ``(n_y', n_t')`` and ``col_off`` ``(n_x', n_s')`` int64.
+
+    ``prefetch`` (default: when the source slab has at most ``PREFETCH_MAX_ROWS`` = 64 rows,
+    ``n_x ≤ 64``) prefetches the next slab while one is gathered. Measured on R29 (one thread,
+    4 KiB pages): 20 % faster with 55 rows per slab, 10–20 % slower with 95, where each slab's rows
+    already span more pages than the first-level TLB holds. The result is the same either way.
     """
     src_c = np.ascontiguousarray(src)
     src_flat = src_c.reshape(-1)
@@ -160,7 +170,9 @@ def gather_depth_numba(src: np.ndarray, out: np.ndarray, row_off: np.ndarray, co
     threads = torch.get_num_threads()
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     try:
-        _gather_depth_kernel(src_flat, out, row_off, col_off, n_x_in, n_s_in, n_t_in * n_s_in)
+        if prefetch is None:
+            prefetch = n_x_in <= PREFETCH_MAX_ROWS
+        _gather_depth_kernel(src_flat, out, row_off, col_off, n_x_in, n_s_in, n_t_in * n_s_in, bool(prefetch))
     finally:
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)

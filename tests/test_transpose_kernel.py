@@ -47,6 +47,7 @@ def random_tables(rng, in_shape, out_shape, hole_fraction):
         ((4, 2, 3, 5), (2, 9, 4, 40)),  # more output classes than source classes
         ((1, 1, 1, 1), (1, 1, 1, 1)),
         ((1, 3, 2, 70), (2, 1, 3, 3)),  # source rows longer than a cache line, one output class
+        ((2, 70, 2, 5), (2, 66, 3, 4)),  # slabs of more than PREFETCH_MAX_ROWS rows: no prefetch by default
     ],
 )
 @pytest.mark.parametrize("dtype", NUMBA_DTYPES)
@@ -54,9 +55,11 @@ def test_kernel_equals_reference_on_arbitrary_tables(in_shape, out_shape, dtype,
     src = (rng.random(in_shape) * 200).astype(dtype)
     for holes in (0.0, 0.3):
         row, col = random_tables(rng, in_shape, out_shape, holes)
-        out = np.full(out_shape, 7, dtype)  # stale values must all be overwritten
-        _gather.gather_depth_numba(src, out, row, col)
-        np.testing.assert_array_equal(out, reference_gather(src, out_shape, row, col))
+        expected = reference_gather(src, out_shape, row, col)
+        for prefetch in (None, True, False):
+            out = np.full(out_shape, 7, dtype)  # stale values must all be overwritten
+            _gather.gather_depth_numba(src, out, row, col, prefetch=prefetch)
+            np.testing.assert_array_equal(out, expected)
 
 
 def test_kernel_rows_that_are_all_holes_are_zero(rng):
