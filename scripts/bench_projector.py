@@ -203,8 +203,7 @@ def psf_support(args: argparse.Namespace) -> None:
               f"{eff_depth / t[d, name] / rate:.2f} |")
     print(f"MACs per projection: padded {padded:.3e}, executed {executed:.3e}, effective {eff:.3e} (definition, "
           f"the common {n_t} × {n_s} kernel), {eff_depth:.3e} (each depth's own box)")
-    print(f"padded / executed MACs: {plan.forward and (fn.TapPrefix.full(P.weight_forward).macs_per_column() / plan.forward.macs_per_column()):.2f} "
-          f"(forward); depth order {plan.order}")
+    print(f"padded / executed MACs: {padded / executed:.2f}; depth order {plan.order}")
 
 
 if __name__ == "__main__":
