@@ -133,7 +133,7 @@ def table(args: argparse.Namespace) -> None:
                 chosen = fn._choose_strategy(P.weight_forward if d == "forward" else P.weight_back, L * L, False)
                 rows.append((n, k, L, d, macs / t[d, "tap"], macs / t[d, "auto"], chosen, t[d, "auto"], max(local)))
             print(f"  period {n}, {L} lenslets done", flush=True)
-        del P, w_old, H
+        P = w_old = H = None  # free this period's weights before the next is built
     rate_mm2 = ref.rate()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.nz} depths, kernel 2·round(6n)+1, "
           f"13 × 13 taps, float32, best of ≥ {args.repeats} interleaved rounds")

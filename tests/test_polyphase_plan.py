@@ -9,7 +9,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import lfdeconv
 from lfdeconv import LightFieldProjector, transpose_psf
 from lfdeconv import functional as fn
 from lfdeconv.functional import back_project_direct, forward_project_direct
