@@ -73,13 +73,16 @@ def run_case(name, n_z, n_y, n_x, n_k, repeats, max_bytes, paper_s, prefaulted):
     gc.collect()
     peak_ratio = (peak.peak - base) / (2 * size)
     t = interleaved(
-        {"clone": lambda: H.clone(), "np": lambda: H.numpy().copy(), "tr": lambda: lfdeconv.transpose_psf(H)}, repeats
+        {"clone": lambda H=H: H.clone(), "np": lambda H=H: H.numpy().copy(), "tr": lambda H=H: lfdeconv.transpose_psf(H)},
+        repeats,
     )
     pre = "–"
     if prefaulted:
         out = torch.empty_like(H).fill_(0)
         Ht = lfdeconv.transpose_psf(H)
-        tp = interleaved({"copy": lambda: out.copy_(H), "tr": lambda: lfdeconv.transpose_psf(H, out=Ht)}, repeats)
+        tp = interleaved(
+            {"copy": lambda H=H, out=out: out.copy_(H), "tr": lambda H=H, Ht=Ht: lfdeconv.transpose_psf(H, out=Ht)}, repeats
+        )
         pre = f"{tp['copy']:.3f} / {tp['tr']:.3f} (**{tp['tr'] / tp['copy']:.2f}**)"
         del out, Ht
     seconds_11 = t["tr"] * 11 / nz_used
