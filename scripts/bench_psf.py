@@ -40,6 +40,19 @@ def best_of(fn: Callable[[], object], repeats: int) -> float:
     return min(times)
 
 
+def best_of_with_cpu(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """(wall, process CPU) seconds of the fastest of ``repeats`` runs (CPU time sums the threads;
+    on a shared machine it moves less than the wall time)."""
+    best = (float("inf"), float("inf"))
+    for _ in range(repeats):
+        cpu, start = time.process_time(), time.perf_counter()
+        fn()
+        wall = time.perf_counter() - start
+        if wall < best[0]:
+            best = (wall, time.process_time() - cpu)
+    return best
+
+
 def reference_times() -> tuple[float, float]:
     """(float32 4096² matmul, complex128 1024² FFT), best of a few, in seconds."""
     gen = torch.Generator().manual_seed(0)
@@ -124,13 +137,13 @@ def main() -> None:
         for name in args.dtype:
             dtype = getattr(torch, name)
             holder = {}
-            elapsed = best_of(lambda: holder.update(psf=simulate_psf(
+            elapsed, cpu = best_of_with_cpu(lambda: holder.update(psf=simulate_psf(
                 optics, depths, oversampling=q, dtype=dtype, support_threshold=args.threshold)), args.repeats)
             psf = holder["psf"]
             matmul1, fft1 = reference_times()
             in_matmuls = elapsed / ((matmul0 + matmul1) / 2)
             ours[f"q={q} {name}"] = in_matmuls
-            print(f"q={q} {name} threshold {args.threshold:g}: {elapsed:.2f} s = {in_matmuls:.2f} matmuls = "
+            print(f"q={q} {name} threshold {args.threshold:g}: {elapsed:.2f} s (CPU {cpu:.2f} s) = {in_matmuls:.2f} matmuls = "
                   f"{elapsed / ((fft0 + fft1) / 2):.0f} FFTs; H {tuple(psf.H.shape)}, {psf.computed_classes} classes "
                   f"computed, reference drift {matmul1 / matmul0:.2f}×")
             matmul0, fft0 = matmul1, fft1
@@ -141,11 +154,11 @@ def main() -> None:
         print(f"pyolaf: {build}; its H time is not measured here")
     else:
         holder = {}
-        elapsed = best_of(lambda: holder.update(out=build()), args.repeats)
+        elapsed, cpu = best_of_with_cpu(lambda: holder.update(out=build()), args.repeats)
         matmul1, _ = reference_times()
         in_matmuls = elapsed / ((matmul0 + matmul1) / 2)
         H, side = holder["out"]
-        print(f"pyolaf H: {elapsed:.2f} s = {in_matmuls:.2f} matmuls; {H.shape[0]}×{H.shape[1]} classes × "
+        print(f"pyolaf H: {elapsed:.2f} s (CPU {cpu:.2f} s) = {in_matmuls:.2f} matmuls; {H.shape[0]}×{H.shape[1]} classes × "
               f"{H.shape[2]} depths of {side}² px at one sample per pixel (aliased), clamped at 0.005; reference "
               f"drift {matmul1 / matmul0:.2f}×")
         for case, value in ours.items():
