@@ -17,9 +17,6 @@ Two implementations with identical results:
 """
 from __future__ import annotations
 
-import ctypes
-import sys
-
 import numpy as np
 import torch
 
@@ -96,45 +93,6 @@ if _HAVE_NUMBA:
                         # unsigned index: no negative-index wraparound test, so the loop vectorizes to a gather
                         v = src_flat[np.uint64(r + max(c, 0))]
                         o[np.uint64(base + i)] = v if c >= 0 else 0
-
-
-_HUGE_PAGE = 2 << 20
-_MADV_HUGEPAGE = 14  # Linux <sys/mman.h>
-_THP_MIN_BYTES = 32 << 20
-
-
-def _madvise():
-    """libc's ``madvise`` through ctypes on Linux, else ``None``."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        fn = ctypes.CDLL(None, use_errno=True).madvise
-    except (OSError, AttributeError):  # pragma: no cover - libc without madvise
-        return None
-    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-    fn.restype = ctypes.c_int
-    return fn
-
-
-_MADVISE = _madvise()
-
-
-def advise_huge_pages(address: int, nbytes: int) -> bool:
-    """Ask Linux to back the untouched buffer ``[address, address + nbytes)`` with transparent huge pages.
-
-    Only the whole 2 MiB pages inside the buffer are advised (``MADV_HUGEPAGE``), so no byte
-    outside it changes, and nothing is allocated now: the first write to each 2 MiB page then
-    takes one page fault instead of 512, which is most of the cost of filling fresh memory
-    (numpy does the same for its own arrays). Buffers under 32 MiB, other systems and kernels
-    with transparent huge pages off are left alone. Returns whether the advice was taken.
-    """
-    if _MADVISE is None or nbytes < _THP_MIN_BYTES:
-        return False
-    start = -(-address // _HUGE_PAGE) * _HUGE_PAGE
-    end = (address + nbytes) // _HUGE_PAGE * _HUGE_PAGE
-    if end <= start:
-        return False
-    return _MADVISE(start, end - start, _MADV_HUGEPAGE) == 0
 
 
 def numba_supports(array: np.ndarray) -> bool:

@@ -340,10 +340,9 @@ def transpose_psf(
     The transpose is a pure rearrangement: every value of ``Ht`` is a value of ``H`` (or an exact
     zero), so it is exact in every dtype. Transposing twice gives ``H`` back bit for bit for odd
     kernel sizes. CPU tensors and arrays use a compiled parallel loop (:mod:`lfdeconv._gather`:
-    one source slab per output row pair, the next slab prefetched) that takes about 2.5–3.5 × a
-    copy into memory written before; a fresh output is put on transparent huge pages where Linux
-    allows, which takes about 40 % off the cost of its page faults. Other devices, dtypes numba
-    lacks, and tensors that require grad use torch ops (differentiable).
+    one source slab per output row pair, the next slab prefetched) that takes about 2–3 × a torch
+    copy into memory written before; into fresh memory both pay the same page faults. Other
+    devices, dtypes numba lacks, and tensors that require grad use torch ops (differentiable).
     """
     if not isinstance(H, (torch.Tensor, np.ndarray)):
         raise TypeError(f"H must be a torch.Tensor or numpy.ndarray, got {type(H).__name__}")
@@ -356,10 +355,9 @@ def transpose_psf(
                 offsets = None
                 depths = [_transpose_depth(H[z], index, offsets, None) for z in range(o.n_z)]
                 return torch.stack(depths, 0)
+            # plain 4 KiB pages: huge pages (madvise) made later transposes 1.5x faster but the first one
+            # in a process 2x slower on this project's VMs, and a run transposes once
             out = torch.empty(tuple(o), dtype=H.dtype, device=H.device)
-            # huge pages for the fresh output, as numpy's np.empty already asks: filling Ht then takes
-            # 1/512 of the page faults (a fresh 4 KiB page costs about as much as copying it)
-            _gather.advise_huge_pages(out.data_ptr(), out.numel() * out.element_size())
         else:
             out = np.empty(tuple(o), dtype=H.dtype)
     else:

@@ -108,17 +108,8 @@ def test_transpose_equals_the_torch_gather(shape, period, mode, dtype, rng):
     np.testing.assert_array_equal(got_t.numpy(), expected)
 
 
-def test_huge_page_advice_only_inside_large_buffers():
-    assert not _gather.advise_huge_pages(0, 1 << 20)  # under the 32 MiB floor: left alone
-    t = torch.empty(12 << 20, dtype=torch.float32)  # 48 MiB, not yet touched
-    advised = _gather.advise_huge_pages(t.data_ptr(), t.numel() * t.element_size())
-    assert isinstance(advised, bool)
-    t.fill_(3.0)  # the memory is ordinary memory after the advice
-    assert float(t[0]) == 3.0 and float(t[-1]) == 3.0
-
-
-def test_large_transpose_with_huge_page_output_is_exact(gen):
-    """A transpose big enough for the huge-page output (≥ 32 MiB) is still the exact gather, and an involution."""
+def test_large_transpose_is_exact(gen):
+    """A transpose of 39 MB (slabs of 11 rows of 181, prefetched) is the exact gather, and an involution."""
     H = torch.rand((3, 9, 11, 181, 181), generator=gen)  # 3 depths of 13 MB: a 39 MB output
     Ht = transpose_psf(H)
     index = transpose_index(H.shape)
