@@ -349,13 +349,29 @@ IM2COL_MAX_INNER = 100
 #: Elements of im2col scratch (16 MB in float32): the copied columns of a run of taps.
 IM2COL_SCRATCH_ELEMENTS = 1 << 22
 
-STRATEGIES = ("auto", "tap", "im2col")
+#: The forward's rule (``scripts/bench_projector.py --table``): its per-tap GEMMs have only the ``N²``
+#: pixel classes as rows; col2im (:func:`_correlate_col2im`) stacks a run of taps' matrices into
+#: one tall GEMM over the input's columns, and wins below this many MACs per tap GEMM.
+COL2IM_MAX_TAP_MACS = 1.2e8
+
+STRATEGIES = ("auto", "tap", "im2col", "col2im")
 
 
 def _choose_strategy(weight: torch.Tensor, columns: int, track: bool) -> str:
-    """``"im2col"`` where it applies (tap matrices stored transposed, no autograd) and wins, else ``"tap"``."""
+    """The GEMM form for ``weight`` and ``columns`` output (or input) blocks of all frames.
+
+    A weight whose tap matrices are stored transposed (the back weight) takes ``"im2col"`` where
+    it wins; a row-major one (the forward weight) takes ``"col2im"`` where it wins; else, and
+    under autograd, ``"tap"``.
+    """
     T_y, T_x, C_out, C_in = weight.shape
-    if track or not weight.transpose(2, 3).is_contiguous() or columns * C_in > IM2COL_SCRATCH_ELEMENTS:
+    if track:
+        return "tap"
+    if weight.is_contiguous():
+        if C_out * columns > IM2COL_SCRATCH_ELEMENTS:  # one tap's block must fit the scratch
+            return "tap"
+        return "col2im" if C_out * C_in * columns < COL2IM_MAX_TAP_MACS else "tap"
+    if not weight.transpose(2, 3).is_contiguous() or columns * C_in > IM2COL_SCRATCH_ELEMENTS:
         return "tap"
     return "im2col" if C_in < IM2COL_MAX_INNER or C_out * C_in * columns < IM2COL_MAX_TAP_MACS else "tap"
 
@@ -409,6 +425,65 @@ def _correlate_im2col(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix) 
     return out.permute(0, 3, 1, 2)
 
 
+def _tap_sum_applies(out: torch.Tensor) -> bool:
+    """The compiled shifted sum serves CPU float32/float64 tensors outside autograd."""
+    from ._tapsum import tap_sum_supports
+
+    return out.device.type == "cpu" and not out.requires_grad and tap_sum_supports(np.empty(0, dtype=out.numpy().dtype))
+
+
+def _correlate_col2im(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix, offset: tuple[int, int] = (0, 0),
+                      out_blocks: tuple[int, int] | None = None) -> torch.Tensor:
+    """``out[b, :, p] = Σ_t W_t · x[b, :, p + t − offset]`` as one tall GEMM per run of taps (col2im).
+
+    ``x`` ``(B, C_in, A_y, A_x)``, a row-major tap-major ``weight`` ``(T_y, T_x, C_out, C_in)``
+    (contiguous) → ``(B, C_out, O_y, O_x)``; ``out_blocks`` defaults to the 'valid' size
+    ``A − T + 1`` (then, with ``offset = 0``, this is :func:`polyphase_correlate`). A run of ``c``
+    consecutive taps is one GEMM ``Z (c·C_out, B·A) = W (c·C_out, C_in) @ X (C_in, B·A)`` over
+    every input position of every frame; each tap's block of ``Z`` is then added, shifted, to the
+    output (``1/C_in`` of the GEMM's work). Input positions that a tap maps outside the output are
+    multiplied and dropped, as the per-tap form multiplies the zero padding. Scratch ≤
+    :data:`IM2COL_SCRATCH_ELEMENTS` (at least one tap's block). The forward projector's small
+    periods have few output rows per tap (``N²``), which this stacks into one tall matrix.
+    """
+    B, C_in, A_y, A_x = x.shape
+    T_y, T_x, C_out, _ = weight.shape
+    O_y, O_x = (A_y - T_y + 1, A_x - T_x + 1) if out_blocks is None else out_blocks
+    off_y, off_x = offset
+    n_cols = B * A_y * A_x
+    X = x.permute(1, 0, 2, 3).reshape(C_in, n_cols)  # (C_in, B·A_y·A_x), a copy
+    W = weight.view(T_y * T_x * C_out, C_in)
+    T = T_y * T_x
+    out = x.new_zeros((C_out, B, max(O_y, 0), max(O_x, 0)))
+    max_len = max(1, min(T, IM2COL_SCRATCH_ELEMENTS // max(1, C_out * n_cols)))
+    scratch = x.new_empty(max_len * C_out * n_cols)
+    compiled = _tap_sum_applies(out)
+    if compiled:
+        from ._tapsum import tap_sum_numba
+
+        rows_np = np.asarray(prefix.rows, dtype=np.int64)
+        out_np = out.numpy()
+    for t0, t1, c in _tap_runs(prefix.cols, max_len):
+        n = t1 - t0
+        Z = scratch[: n * C_out * n_cols].view(n * C_out, n_cols)
+        torch.mm(W[t0 * C_out : t1 * C_out, :c], X[:c], out=Z)
+        if compiled:  # one compiled pass adds every tap of the run
+            tap_sum_numba(Z.numpy().reshape(n, C_out, B, A_y, A_x), out_np, rows_np, t0, T_x, offset)
+            continue
+        Z5 = Z.view(n, C_out, B, A_y, A_x)
+        for i in range(n):
+            t_y, t_x = divmod(t0 + i, T_x)
+            r = prefix.rows[t0 + i]
+            # input a lands on output p = a + offset − t, kept where 0 ≤ p < O
+            ay0, ay1 = max(0, t_y - off_y), min(A_y, O_y + t_y - off_y)
+            ax0, ax1 = max(0, t_x - off_x), min(A_x, O_x + t_x - off_x)
+            if r == 0 or ay1 <= ay0 or ax1 <= ax0:
+                continue
+            py, px = ay0 + off_y - t_y, ax0 + off_x - t_x
+            out[:r, :, py : py + ay1 - ay0, px : px + ax1 - ax0] += Z5[i, :r, :, ay0:ay1, ax0:ax1]
+    return out.permute(1, 0, 2, 3)
+
+
 def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix | None = None,
                         strategy: str = "auto") -> torch.Tensor:
     """Multichannel 2-D cross-correlation (``conv2d`` semantics, 'valid') as tap GEMMs.
@@ -422,8 +497,10 @@ def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix
     once and every row shift of it is a zero-copy strided view. ``"im2col"`` (a weight whose tap
     matrices are stored transposed, as :func:`polyphase_weight`'s back weight) concatenates runs
     of a row's taps along the inner dimension into one GEMM over every frame's columns, for the
-    small per-tap GEMMs of small periods and small images. ``"auto"`` picks by
-    :func:`_choose_strategy`. Differentiable (autograd always takes the per-tap form).
+    small per-tap GEMMs of small periods and small images. ``"col2im"`` (a contiguous weight, as
+    the forward weight) stacks a run of taps' matrices into one tall GEMM over the input's columns
+    and adds each tap's block, shifted, to the output (:func:`_correlate_col2im`). ``"auto"``
+    picks by :func:`_choose_strategy`. Differentiable (autograd always takes the per-tap form).
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
@@ -440,6 +517,11 @@ def polyphase_correlate(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix
             raise ValueError("strategy='im2col' needs a weight whose tap matrices are stored transposed "
                              "(weight.transpose(2, 3).is_contiguous()); use strategy='tap' or 'auto'")
         return _correlate_im2col(x, weight, prefix)
+    if strategy == "col2im" and not track:
+        if not weight.is_contiguous():
+            raise ValueError("strategy='col2im' needs a contiguous (row-major) tap-major weight, as "
+                             "polyphase_weight's forward weight; use strategy='tap' or 'auto'")
+        return _correlate_col2im(x, weight, prefix)
     out = x.new_zeros((B, C_out, A_y * A_x))
     for t_x in range(T_x):
         used = max(prefix.at(t_y, t_x)[1] for t_y in range(T_y))  # input channels any tap of this column reads
@@ -491,6 +573,14 @@ def _polyphase_apply(
     By, Bx = -(-Y // ty.n), -(-X // tx.n)  # output blocks
     x = F.pad(x, (0, Ax * p_in[1] - V_x, 0, Ay * p_in[0] - V_y))  # zero outside the bounds
     x = space_to_depth(x, p_in)
+    track = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+    if strategy == "auto":
+        strategy = _choose_strategy(weight, B * By * Bx, track)
+    if strategy == "col2im" and not track and weight.is_contiguous():
+        # input block a reaches output block a + d, d = d_max − t: no padded copy of the input
+        y = _correlate_col2im(x, weight, TapPrefix.full(weight) if prefix is None else prefix,
+                              (ty.d_max, tx.d_max), (By, Bx))
+        return depth_to_space(y, (ty.n, tx.n))[:, :, :Y, :X]
     # block b of the output reads input blocks b − d_max … b − d_min; a negative pad crops blocks no output reads
     x = F.pad(x, (tx.d_max, Bx - Ax - tx.d_min, ty.d_max, By - Ay - ty.d_min))
     y = polyphase_correlate(x, weight, prefix, strategy)

@@ -196,10 +196,13 @@ def _random_prefix(gen, T_y, T_x, C_out, C_in) -> fn.TapPrefix:
 
 
 @pytest.mark.parametrize("shape", SHAPES)
-@pytest.mark.parametrize("strategy", ["tap", "im2col", "auto"])
-def test_strategies_equal_conv2d(shape, strategy, gen):
+@pytest.mark.parametrize("strategy", ["tap", "im2col", "col2im", "auto", "col2im-torch"])
+def test_strategies_equal_conv2d(shape, strategy, gen, monkeypatch):
     B, C_in, C_out, T_y, T_x, A_y, A_x = shape
-    w = _weight(gen, T_y, T_x, C_out, C_in, transposed=strategy != "tap")
+    if strategy == "col2im-torch":  # the torch shifted sum, where numba does not serve
+        monkeypatch.setattr(fn, "_tap_sum_applies", lambda out: False)
+        strategy = "col2im"
+    w = _weight(gen, T_y, T_x, C_out, C_in, transposed=strategy in ("im2col", "auto"))
     x = torch.randn((B, C_in, A_y + T_y - 1, A_x + T_x - 1), generator=gen, dtype=torch.float64)
     ref = F.conv2d(x, w.permute(2, 3, 0, 1))
     out = fn.polyphase_correlate(x, w, strategy=strategy)
@@ -207,7 +210,7 @@ def test_strategies_equal_conv2d(shape, strategy, gen):
     assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
     # with a prefix: zero the weight outside it; the skipping path equals conv2d with the zeroed weight
     prefix = _random_prefix(gen, T_y, T_x, C_out, C_in)
-    wz = w.clone() if strategy == "tap" else w.transpose(2, 3).clone().transpose(2, 3)
+    wz = w.clone() if strategy in ("tap", "col2im") else w.transpose(2, 3).clone().transpose(2, 3)
     for t_y in range(T_y):
         for t_x in range(T_x):
             r, c = prefix.at(t_y, t_x)
@@ -252,6 +255,38 @@ def test_im2col_scratch_is_bounded(gen, monkeypatch):
     x = torch.randn((B, C_in, A_y + T_y - 1, A_x + T_x - 1), generator=gen, dtype=torch.float64)
     ref = F.conv2d(x, w.permute(2, 3, 0, 1))
     assert torch.allclose(fn.polyphase_correlate(x, w, strategy="im2col"), ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+
+
+def test_col2im_needs_a_row_major_weight(gen):
+    w = _weight(gen, 2, 2, 3, 4, transposed=True)
+    x = torch.randn((1, 4, 5, 5), generator=gen, dtype=torch.float64)
+    with pytest.raises(ValueError, match="row-major"):
+        fn.polyphase_correlate(x, w, strategy="col2im")
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_col2im_scratch_is_bounded(gen, monkeypatch, compiled):
+    monkeypatch.setattr(fn, "IM2COL_SCRATCH_ELEMENTS", 40)  # forces one tap per GEMM
+    if not compiled:
+        monkeypatch.setattr(fn, "_tap_sum_applies", lambda out: False)
+    B, C_in, C_out, T_y, T_x, A_y, A_x = 2, 5, 3, 3, 4, 4, 3
+    w = _weight(gen, T_y, T_x, C_out, C_in, transposed=False)
+    x = torch.randn((B, C_in, A_y + T_y - 1, A_x + T_x - 1), generator=gen, dtype=torch.float64)
+    ref = F.conv2d(x, w.permute(2, 3, 0, 1))
+    assert torch.allclose(fn.polyphase_correlate(x, w, strategy="col2im"), ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("strategy", ["tap", "col2im"])
+def test_forward_projection_strategies_match_the_definition(strategy, dtype, gen):
+    H = sparse_psf(gen)
+    P = LightFieldProjector(H)
+    g = torch.rand((2, H.shape[0], 13, 10), generator=gen, dtype=torch.float64)
+    ref = forward_project_direct(g[1], H)
+    P32 = P.to(dtype)
+    out = fn.forward_project(g.to(dtype), P32.weight_forward, P32.period, P32.shape.kernel, plan=P32.plan, strategy=strategy)
+    tol = (1e-13 if dtype == torch.float64 else 1e-5) * float(ref.abs().max())
+    assert torch.allclose(out[1].double(), ref, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("strategy", ["tap", "im2col"])
