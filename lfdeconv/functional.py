@@ -349,10 +349,11 @@ IM2COL_MAX_INNER = 100
 #: Elements of im2col scratch (16 MB in float32): the copied columns of a run of taps.
 IM2COL_SCRATCH_ELEMENTS = 1 << 22
 
-#: The forward's rule (``scripts/bench_projector.py --table``): its per-tap GEMMs have only the ``N²``
-#: pixel classes as rows; col2im (:func:`_correlate_col2im`) stacks a run of taps' matrices into
-#: one tall GEMM over the input's columns, and wins below this many MACs per tap GEMM.
-COL2IM_MAX_TAP_MACS = 1.2e8
+#: The forward's rule: its per-tap GEMMs have only the ``N²`` pixel classes as rows; col2im
+#: (:func:`_correlate_col2im`) stacks a run of taps' matrices into one tall GEMM over the input's
+#: columns. It measured faster than the per-tap GEMMs at every period and size tried (5–19 pixels
+#: per lenslet, 10–60 lenslets, the 47-depth vesicle PSF: 0.77–0.90 of their time at the larger
+#: sizes), so it is taken wherever one tap's block fits the scratch.
 
 STRATEGIES = ("auto", "tap", "im2col", "col2im")
 
@@ -368,9 +369,7 @@ def _choose_strategy(weight: torch.Tensor, columns: int, track: bool) -> str:
     if track:
         return "tap"
     if weight.is_contiguous():
-        if C_out * columns > IM2COL_SCRATCH_ELEMENTS:  # one tap's block must fit the scratch
-            return "tap"
-        return "col2im" if C_out * C_in * columns < COL2IM_MAX_TAP_MACS else "tap"
+        return "tap" if C_out * columns > IM2COL_SCRATCH_ELEMENTS else "col2im"  # one tap's block must fit the scratch
     if not weight.transpose(2, 3).is_contiguous() or columns * C_in > IM2COL_SCRATCH_ELEMENTS:
         return "tap"
     return "im2col" if C_in < IM2COL_MAX_INNER or C_out * C_in * columns < IM2COL_MAX_TAP_MACS else "tap"

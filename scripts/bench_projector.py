@@ -181,8 +181,7 @@ def psf_support(args: argparse.Namespace) -> None:
         skip = fn.DepthPlan(plan.order, prefix if d == "forward" else plan.forward, prefix if d == "back" else None)
         none = fn.DepthPlan(plan.order, full, full if d == "back" else None)
         cases = [("padded, per tap (before)", none, "tap", padded), ("per-depth support, per tap", skip, "tap", executed)]
-        if d == "back":
-            cases.append(("per-depth support, auto (" + fn._choose_strategy(w, blocks, False) + ")", skip, "auto", executed))
+        cases.append(("per-depth support, auto (" + fn._choose_strategy(w, blocks, False) + ")", skip, "auto", executed))
         for name, q, strategy, m in cases:
             if d == "forward":
                 runs[d, name] = lambda w=w, q=q, s=strategy: fn.forward_project(g, w, P.period, P.shape.kernel, plan=q, strategy=s)
