@@ -54,7 +54,12 @@ def main() -> None:
     p.add_argument("--periods", type=int, nargs="+", default=[5, 8, 11, 15, 19])
     p.add_argument("--lenslets", type=int, nargs="+", default=[10, 20, 40, 60])
     p.add_argument("--psf", default=None, help="a .npy PSF (n_z, n, n, n_t, n_s): per-depth support MACs and times")
+    p.add_argument("--replot", default=None, metavar="TABLE",
+                   help="draw the figure of a saved --table output (the printed text) instead of measuring")
+    p.add_argument("--figure", default="projector_table.png", help="where --replot writes its figure")
     args = p.parse_args()
+    if args.replot:
+        return replot(args.replot, args.figure)
     if args.table:
         return table(args)
     if args.psf:
@@ -147,6 +152,63 @@ def table(args: argparse.Namespace) -> None:
         frac = r_new / rate
         print(f"| {n} | {k} | {L} | {L * n}² | {d} | {r_old / rate:.2f} | **{frac:.2f}** | {chosen} | {t:.3f} | "
               f"{rate / 1e9:.0f} | {'yes' if frac >= TARGET_FRACTION else '**no**'} |")
+
+
+def replot(table_path: str, figure_path: str) -> None:
+    """Heat maps of a saved ``--table`` output: fraction of the matmul rate by period and image size.
+
+    One panel per direction and path (per-tap before, automatic now); cells at or above the
+    target are outlined (for "now" by the table's own unrounded verdict, for "before" by the
+    printed two decimals). Reads the markdown rows the table mode prints.
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
+
+    cells = {}
+    with open(table_path, encoding="utf-8") as fh:
+        for line in fh:
+            parts = [c.strip().strip("*") for c in line.split("|")[1:-1]]
+            if len(parts) < 7 or not parts[0].isdigit():
+                continue
+            n, lenslets, direction = int(parts[0]), int(parts[2]), parts[4]
+            met_now = parts[10].lower() == "yes" if len(parts) > 10 else float(parts[6]) >= TARGET_FRACTION
+            cells[direction, n, lenslets] = (float(parts[5]), float(parts[6]), met_now)
+    if not cells:
+        raise SystemExit(f"{table_path}: no rows of a --table output found")
+    periods = sorted({k[1] for k in cells})
+    sizes = sorted({k[2] for k in cells})
+    fig = Figure(figsize=(11, 7.2), layout="constrained")
+    axes = fig.subplots(2, 2)
+    image = None
+    for row, direction in enumerate(("forward", "back")):
+        for col, (label, which) in enumerate((("per-tap GEMMs (before)", 0), ("automatic choice (now)", 1))):
+            ax = axes[row, col]
+            grid = np.full((len(periods), len(sizes)), np.nan)
+            for i, n in enumerate(periods):
+                for j, L in enumerate(sizes):
+                    if (direction, n, L) in cells:
+                        grid[i, j] = cells[direction, n, L][which]
+            image = ax.imshow(grid, vmin=0, vmax=1, cmap="viridis", origin="lower", aspect="auto")
+            for i in range(len(periods)):
+                for j in range(len(sizes)):
+                    v = grid[i, j]
+                    if np.isnan(v):
+                        continue
+                    # now: the table's own verdict (unrounded); before: the printed two decimals
+                    met = cells[direction, periods[i], sizes[j]][2] if which else v >= TARGET_FRACTION
+                    ax.text(j, i, f"{v:.2f}", ha="center", va="center", color="black" if v > 0.55 else "white",
+                            fontweight="bold" if met else "normal")
+                    if met:
+                        ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="white", linewidth=2))
+            ax.set_xticks(range(len(sizes)), [str(L) for L in sizes])
+            ax.set_yticks(range(len(periods)), [str(n) for n in periods])
+            ax.set_xlabel("image size (lenslets across)")
+            ax.set_ylabel("period (pixels per lenslet)")
+            ax.set_title(f"{direction}: {label}")
+    fig.colorbar(image, ax=axes, label="effective MAC rate / same-run 4096² matmul rate", shrink=0.8)
+    fig.suptitle(f"Projector GEMM efficiency (outlined, bold: ≥ {TARGET_FRACTION:g}, the target)")
+    fig.savefig(figure_path, dpi=110)
+    print(f"wrote {figure_path}")
 
 
 def psf_support(args: argparse.Namespace) -> None:
