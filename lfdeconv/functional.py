@@ -399,8 +399,10 @@ def _correlate_im2col(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix) 
 
     ``out^T (B·A, C_out) += col (B·A, c·C_in) @ W (c·C_in, C_out)``: ``col`` holds the ``c`` taps'
     shifted input windows side by side (a copy of ``1/C_out`` of the GEMM's work) and ``W`` is a
-    view of the weight, whose tap matrices are stored transposed. Scratch ≤
-    :data:`IM2COL_SCRATCH_ELEMENTS` (at least one tap's window).
+    view of the weight, whose tap matrices are stored transposed. Where every tap's window fits
+    the scratch and the taps' output prefixes differ little, all taps are one GEMM
+    (``K = T_y·T_x·C_in``): small images at small periods, whose per-row GEMMs are too small to
+    keep two cores busy. Scratch ≤ :data:`IM2COL_SCRATCH_ELEMENTS` (at least one tap's window).
     """
     B, C_in, Hp, Wp = x.shape
     T_y, T_x, C_out, _ = weight.shape
@@ -410,6 +412,17 @@ def _correlate_im2col(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix) 
     xc = x.permute(0, 2, 3, 1).contiguous()  # channel-last (B, Hp, Wp, C_in)
     out = x.new_zeros((B, A_y, A_x, C_out))
     o2 = out.view(M, C_out)
+    rows_all = prefix.rows
+    r_max = max(rows_all)
+    if r_max == 0:
+        return out.permute(0, 3, 1, 2)
+    if M * C_in * T_y * T_x <= IM2COL_SCRATCH_ELEMENTS and 8 * sum(rows_all) >= 7 * r_max * len(rows_all):
+        # small problems: every tap in one GEMM (K = T·C_in), when that multiplies ≤ 1/8 more zeros
+        src = xc.as_strided((B, A_y, A_x, T_y, T_x, C_in), (Hp * Wp * C_in, Wp * C_in, C_in, Wp * C_in, C_in, 1),
+                            xc.storage_offset())
+        col = src.contiguous()
+        o2[:, :r_max].addmm_(col.view(M, T_y * T_x * C_in), wT.reshape(T_y * T_x * C_in, C_out)[:, :r_max])
+        return out.permute(0, 3, 1, 2)
     max_len = max(1, min(T_x, IM2COL_SCRATCH_ELEMENTS // max(1, M * C_in)))
     scratch = x.new_empty(M * C_in * max_len)
     strides = (Hp * Wp * C_in, Wp * C_in, C_in, C_in, 1)
