@@ -275,14 +275,18 @@ class DepthPlan:
         return volume.index_select(1, torch.tensor(inverse, device=volume.device))
 
 
-def depth_tap_support(K: torch.Tensor, grid: VoxelGrid | None = None, *, forward: bool = True) -> torch.Tensor:
+def depth_tap_support(K: torch.Tensor, grid: VoxelGrid | None = None, *, forward: bool = True,
+                      flush_below: float = 0.0) -> torch.Tensor:
     """``active[z, t_y, t_x]``: whether depth ``z`` of ``K`` has any nonzero weight at polyphase tap ``(t_y, t_x)``.
 
     ``K`` ``(n_z, c_y, c_x, n_t, n_s)`` is ``H`` (``forward``) or ``Ht``. Per depth, the union
     over classes of the nonzero kernel pixels (one min/max pass over ``K[z]``, no full-size
     temporaries; about one copy of ``K[z]`` in time) is mapped through the two axis index tables: a tap is active where some output
     and input class pair reads a nonzero pixel. Exact up to that union (a superset of the true
-    support, never a subset). Returns a bool tensor ``(n_z, T_y, T_x)`` on the CPU.
+    support, never a subset). ``flush_below > 0``: entries of magnitude below it count as zeros,
+    for weights whose subnormals are set to zero (:class:`~lfdeconv.LightFieldProjector` passes the
+    dtype's smallest normal number), so that such a PSF gets the plan of its flushed self.
+    Returns a bool tensor ``(n_z, T_y, T_x)`` on the CPU.
     """
     n_z, c_y, c_x, n_t, n_s = K.shape
     grid = _native_grid(K) if grid is None else grid
@@ -299,21 +303,27 @@ def depth_tap_support(K: torch.Tensor, grid: VoxelGrid | None = None, *, forward
     active = torch.empty((n_z, ty.n_taps, tx.n_taps), dtype=torch.bool)
     for z in range(n_z):
         flat = Kd[z].reshape(c_y * c_x, n_t * n_s)  # amax and amin: together 3.6x faster than aminmax here
-        support = ((flat.amax(0) != 0) | (flat.amin(0) != 0)).view(n_t, n_s).to("cpu", torch.float64)
+        if flush_below > 0:  # entries below it count as the zeros they become in the weights
+            support = (flat.amax(0) >= flush_below) | (flat.amin(0) <= -flush_below)
+        else:
+            support = (flat.amax(0) != 0) | (flat.amin(0) != 0)
+        support = support.view(n_t, n_s).to("cpu", torch.float64)
         active[z] = (Ry @ support @ Rx.T) > 0
     return active
 
 
-def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor | None = None) -> DepthPlan:
+def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor | None = None, *,
+               flush_below: float = 0.0) -> DepthPlan:
     """The :class:`DepthPlan` of ``H`` (and of its transpose ``Ht`` for a back weight), from their supports.
 
     Depth slots are sorted by the number of taps each depth reaches (descending, stable, so a PSF
     whose depths all reach every tap keeps ``order = 0 … n_z − 1``); a tap's prefix is one more than
-    the highest slot active there. Cost: one min/max pass over ``H`` (and ``Ht``).
+    the highest slot active there. Cost: one min/max pass over ``H`` (and ``Ht``). ``flush_below``:
+    see :func:`depth_tap_support`.
     """
     n_z, c_y, c_x = (int(n) for n in H.shape[:3])
     grid = _native_grid(H) if grid is None else grid
-    active = depth_tap_support(H, grid, forward=True)
+    active = depth_tap_support(H, grid, forward=True, flush_below=flush_below)
     reach = active.flatten(1).sum(1)
     order = sorted(range(n_z), key=lambda z: -int(reach[z]))
     rank = torch.empty(n_z, dtype=torch.int64)
@@ -330,7 +340,7 @@ def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor 
     fwd = TapPrefix(shape, tuple(n_pix * int(v > 0) for v in p), tuple(int(v) * n_vox for v in p))
     back = None
     if Ht is not None:
-        act_b = depth_tap_support(Ht, grid, forward=False)
+        act_b = depth_tap_support(Ht, grid, forward=False, flush_below=flush_below)
         pb = prefix(act_b)
         back = TapPrefix((int(act_b.shape[1]), int(act_b.shape[2])), tuple(int(v) * n_vox for v in pb),
                          tuple(n_pix * int(v > 0) for v in pb))

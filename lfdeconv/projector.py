@@ -16,6 +16,11 @@ Background = Union[None, float, torch.Tensor, np.ndarray]
 Gain = Union[None, float, torch.Tensor, np.ndarray]
 
 
+def _flush_level(H: torch.Tensor) -> float:
+    """The magnitude below which :meth:`LightFieldProjector._flush_subnormal_weights` zeroes weights (0: none)."""
+    return float(torch.finfo(H.dtype).tiny) if H.is_floating_point() else 0.0
+
+
 class LightFieldProjector(nn.Module):
     """Forward and back projection of a light field with PSF ``H`` (SPEC §2–3).
 
@@ -128,7 +133,7 @@ class LightFieldProjector(nn.Module):
         if not self.psf_requires_grad:
             # Cached polyphase weights (derived from H; not saved in the state dict), depths in the
             # plan's order so that each tap multiplies only the depths that reach it.
-            self.plan = fn.depth_plan(H_t, self.grid, Ht if weights == "both" else None)
+            self.plan = fn.depth_plan(H_t, self.grid, Ht if weights == "both" else None, flush_below=_flush_level(H_t))
             self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True, grid=self.grid,
                                                                        depth_order=self.plan.order), persistent=False)
             self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
@@ -150,7 +155,8 @@ class LightFieldProjector(nn.Module):
             validate_psf(self.H)
             with torch.no_grad():
                 Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)
-                self.plan = fn.depth_plan(self.H, self.grid, Ht if self.weights == "both" else None)
+                self.plan = fn.depth_plan(self.H, self.grid, Ht if self.weights == "both" else None,
+                                          flush_below=_flush_level(self.H))
                 self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid,
                                                           depth_order=self.plan.order)
                 if self.weights == "both":

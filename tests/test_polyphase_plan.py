@@ -298,3 +298,17 @@ def test_back_projection_strategies_match_the_definition(strategy, gen):
     out = fn.back_project(f, P.weight_back, P.period, P.kernel_t, plan=P.plan, strategy=strategy)
     assert torch.allclose(out[1], ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
     assert torch.allclose(out[1], P.backproject(f[1]), rtol=0, atol=1e-13 * float(ref.abs().max()))
+
+
+def test_subnormal_entries_count_as_the_zeros_the_projector_makes_them(gen):
+    H = sparse_psf(gen, dtype=torch.float32)
+    tiny = torch.finfo(torch.float32).tiny
+    faint = H.clone()
+    faint[3] = 1e-42  # a depth whose every value is subnormal in float32
+    assert bool((faint[3] > 0).all())
+    assert bool(fn.depth_tap_support(faint)[3].all())  # nonzero: it reaches every tap
+    assert not bool(fn.depth_tap_support(faint, flush_below=tiny)[3].any())  # flushed: it reaches none
+    clean = faint.clone()
+    clean[3] = 0
+    # the projector plans a PSF with subnormals as its flushed self, so both run the same GEMMs
+    assert LightFieldProjector(faint).plan == LightFieldProjector(clean).plan
