@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 __all__ = ["EngineOptions", "FrameEngine", "config_hash", "series_frames", "read_series_frame", "frame_shape", "frame_name",
-           "torch_threads_per_worker", "peak_rss_bytes",
+           "peak_rss_bytes",
            "TIFF_SUFFIXES"]
 
 log = logging.getLogger("lfdeconv.series")
@@ -173,17 +173,6 @@ class EngineOptions:
             raise ConfigError(f"--batch: frames per task, a whole number >= 1, got {self.batch}")
         if self.weights not in ("both", "shared"):
             raise ConfigError(f"--weights: 'both' or 'shared', got {self.weights!r}")
-
-
-def torch_threads_per_worker(workers: int, cores: int | None = None) -> int:
-    """Torch threads for each of ``workers`` workers, so that workers × threads ≤ the cores (at least 1).
-
-    ``cores`` defaults to :func:`lfdeconv.threads.usable_cores` (affinity, cgroup quota, the user's
-    ``LFDECONV_THREADS`` / ``OMP_NUM_THREADS``, the load of other jobs).
-    """
-    from .threads import threads_per_process, usable_cores
-
-    return threads_per_process(workers, usable_cores().count if cores is None else cores)
 
 
 def _run_task(func: Callable[[Any, Any], Any], context: Any, threads: int, items: Any) -> Any:
