@@ -6,9 +6,10 @@ The public API is this one import::
     Ht = lfdeconv.transpose_psf(H)                 # exact transposed PSF, by index mapping
     P = lfdeconv.LightFieldProjector(H)            # f = H g + b and its exact adjoint
 """
-from ._version import __version__
-from .functional import back_project, forward_project, polyphase_weight
-from .mapping import (
+__version__ = "0.1.0"
+
+from lfdeconv.projector.functional import back_project, forward_project, polyphase_weight
+from lfdeconv.transpose.mapping import (
     CompatibilityWarning,
     TransposeIndex,
     prevedel_dropped_mass,
@@ -16,24 +17,26 @@ from .mapping import (
     transpose_psf,
     transpose_psf_by_depth,
 )
-from .projector import LightFieldProjector
-from .reconstruct import (
+from lfdeconv.projector.module import LightFieldProjector
+from lfdeconv.reconstruct import (
     GradientReconstruction,
     NonFiniteError,
     RegularizerConfig,
     RichardsonLucy,
     reconstruct_gradient,
 )
-from .scene import Scene
-from . import config, io, lenslets, simulate  # noqa: E402  (subpackages: lfdeconv.io.read_psf, lfdeconv.config.load_config, ...)
-from .calibrate import FitResult, fit_psf
-from .simulate import PRESETS, OpticsParams, SimulatedPSF, load_optics, simulate_psf
-from .psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
+from lfdeconv.projector.scene import Scene
+from lfdeconv import io, simulate
+from lfdeconv import config
+from lfdeconv import raw  # noqa: E402  (subpackages: lfdeconv.io.read_psf, lfdeconv.config.load_config, ...)
+from lfdeconv.simulate.fit import FitResult, fit_psf
+from lfdeconv.simulate import PRESETS, OpticsParams, SimulatedPSF, load_optics, simulate_psf
+from lfdeconv.core.psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
 
 __all__ = [
     "config",
     "io",
-    "lenslets",
+    "raw",
     "simulate",
     "FitResult",
     "OpticsParams",

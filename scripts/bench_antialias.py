@@ -12,7 +12,7 @@ import torch
 from _benchutil import best_time
 
 from lfdeconv import LightFieldProjector
-from lfdeconv.antialias import DepthLowPass
+from lfdeconv.reconstruct.antialias import DepthLowPass
 
 TARGET = 0.10
 # (depths, pixels per lenslet N, voxels per lenslet s, kernel, image): the vesicle geometry on the

@@ -14,7 +14,7 @@ import torch
 from _benchutil import best_time
 
 import lfdeconv
-from lfdeconv import functional as fn
+from lfdeconv.projector import functional as fn
 from lfdeconv.reconstruct import RichardsonLucy
 
 

@@ -1,4 +1,4 @@
-"""Accuracy and speed of lenslet lattice calibration and rectification (lfdeconv.lenslets).
+"""Accuracy and speed of lenslet lattice calibration and rectification (lfdeconv.raw.lenslets).
 
 1. Calibration: white images rendered with a known non-integer pitch (12.3–20.7 px), angle
    (−2°…2°), offset, vignetting (corners at 50 %), Poisson noise and dead lenslets, square and
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import scipy.fft
 
-from lfdeconv.lenslets import (
+from lfdeconv.raw.lenslets import (
     DEFAULT_ORDER,
     LensletLattice,
     find_lattice,
@@ -167,8 +167,8 @@ def reconstruction_table(rng: np.random.Generator, photons: float, iterations: i
     import torch
 
     from lfdeconv import LightFieldProjector, RichardsonLucy
-    from lfdeconv.metrics import volume_metrics
-    from lfdeconv.phantom import make_phantom
+    from lfdeconv.reconstruct.metrics import volume_metrics
+    from lfdeconv.simulate.phantom import make_phantom
     from lfdeconv.simulate import load_optics, simulate_psf
     from scipy import ndimage
 

@@ -36,7 +36,7 @@ import torch
 from _benchutil import MatmulReference, best_time, interleaved_best, matmul_rate
 
 import lfdeconv
-from lfdeconv import functional as fn
+from lfdeconv.projector import functional as fn
 
 TARGET_FRACTION = 0.60  # effective MAC rate ≥ 60 % of a float32 matmul in the same run
 

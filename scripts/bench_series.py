@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lfdeconv.cli import DEMO_CONFIG
-from lfdeconv.config import config_from_mapping
+from lfdeconv.cli.app import DEMO_CONFIG
+from lfdeconv.config.run_config import config_from_mapping
 from lfdeconv.io import read_image, write_image
-from lfdeconv.runner import execute
-from lfdeconv.series import EngineOptions
+from lfdeconv.pipeline.runner import execute
+from lfdeconv.pipeline.series import EngineOptions
 
 
 def _series(folder: Path, n_frames: int) -> Path:

@@ -16,7 +16,7 @@ over the loads interleave them. ``2p``: 2 threads with ``OMP_WAIT_POLICY=PASSIVE
 The table gives the median time of a projection as a ratio to the median of the first thread
 count (1) on the idle machine, both measured in this run, and the worst of the repeats the same
 way. Under each load it also prints what a run would see when it chooses ``threads: auto``
-(:func:`lfdeconv.threads.usable_cores`): the 1-minute load average (which includes this
+(:func:`lfdeconv.core.resources.usable_cores`): the 1-minute load average (which includes this
 benchmark's own earlier timings), the CPUs busy now, and the cores it would use.
 """
 from __future__ import annotations
@@ -79,7 +79,7 @@ def _label(n: str) -> str:
 
 def _what_auto_sees() -> str:
     """The 1-minute load average, the CPUs busy now and the cores ``threads: auto`` would use, under this load."""
-    from lfdeconv.threads import available_cores, busy_cpus_now, usable_cores
+    from lfdeconv.core.resources import available_cores, busy_cpus_now, usable_cores
 
     load, busy = os.getloadavg()[0], busy_cpus_now()
     cores = available_cores({})

@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lfdeconv.io import read_volume  # noqa: E402
-from lfdeconv.metrics import match_grid, plane_correlations  # noqa: E402
+from lfdeconv.reconstruct.metrics import match_grid, plane_correlations  # noqa: E402
 
 NAPARI_VOXELS_PER_LENSLET = 4
 
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| correlation | " + " | ".join(f"{c:.3f}" for c in corr) + f" | {mip:.3f} |")
     print(f"mean plane correlation {np.mean(corr):.3f}")
     if args.figure:
-        from lfdeconv.figures import comparison_figure
+        from lfdeconv.viz.figures import comparison_figure
 
         vox = info.spacing_um[-1] * (n // NAPARI_VOXELS_PER_LENSLET)
         comparison_figure(args.figure, a, b, depths_um=depths, voxel_um=vox, names=("lfdeconv", "napari-LF"),

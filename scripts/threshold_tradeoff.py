@@ -26,8 +26,8 @@ import numpy as np
 import torch
 
 import lfdeconv
-from lfdeconv.metrics import volume_metrics
-from lfdeconv.phantom import make_phantom
+from lfdeconv.reconstruct.metrics import volume_metrics
+from lfdeconv.simulate.phantom import make_phantom
 from lfdeconv.reconstruct import RichardsonLucy
 from lfdeconv.simulate import simulate_psf
 

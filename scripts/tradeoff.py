@@ -25,12 +25,12 @@ import numpy as np
 import torch
 
 import lfdeconv
-from lfdeconv.figures import tradeoff_figure
-from lfdeconv.metrics import volume_metrics
-from lfdeconv.phantom import make_phantom
+from lfdeconv.viz.figures import tradeoff_figure
+from lfdeconv.reconstruct.metrics import volume_metrics
+from lfdeconv.simulate.phantom import make_phantom
 from lfdeconv.reconstruct import RichardsonLucy
 from lfdeconv.reconstruct.gradient import GradientReconstruction
-from lfdeconv.scene import Scene
+from lfdeconv.projector.scene import Scene
 from lfdeconv.simulate import simulate_psf
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -43,7 +43,7 @@ import yaml
 from lfdeconv import LightFieldProjector
 from lfdeconv.reconstruct.gradient import GradientReconstruction, NonFiniteError, make_optimizer
 from lfdeconv.reconstruct.regularizers import RegularizerConfig
-from lfdeconv.schema import ConfigError, from_mapping, to_mapping
+from lfdeconv.config.schema import ConfigError, from_mapping, to_mapping
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "train_reconstruct.yaml"

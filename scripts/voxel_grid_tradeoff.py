@@ -5,7 +5,7 @@ image of beads plus a thin ring at the native focal plane, Poisson noise) is ima
 one-grid PSF (s = 7). It is then reconstructed with Richardson–Lucy on grids of s ∈ {1, 3, 5, 7}
 voxels per lenslet (PSFs simulated for each grid), with and without the depth-dependent
 anti-aliasing filter. Each coarse volume is compared with the truth on the pixel grid
-(:func:`lfdeconv.voxel_grid.expand_to_pixels`). Reports PSNR/SSIM, the native plane's correlation
+(:func:`lfdeconv.core.voxel_grid.expand_to_pixels`). Reports PSNR/SSIM, the native plane's correlation
 with the truth, seconds per iteration and its ratio to s = 7 in the same run, the simulation time,
 and the memory of ``H`` and of the projector's weights. Seconds per iteration are the fastest
 iteration of each run (robust to other jobs on a shared machine).
@@ -24,12 +24,12 @@ import numpy as np
 import torch
 
 from lfdeconv import LightFieldProjector
-from lfdeconv.antialias import widths_for_optics
-from lfdeconv.metrics import volume_metrics
-from lfdeconv.phantom import make_phantom
+from lfdeconv.reconstruct.antialias import widths_for_optics
+from lfdeconv.reconstruct.metrics import volume_metrics
+from lfdeconv.simulate.phantom import make_phantom
 from lfdeconv.reconstruct import RichardsonLucy
 from lfdeconv.simulate import load_optics, simulate_psf
-from lfdeconv.voxel_grid import expand_to_pixels
+from lfdeconv.core.voxel_grid import expand_to_pixels
 
 ROOT = Path(__file__).resolve().parents[1]
 

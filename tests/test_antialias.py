@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from lfdeconv import LightFieldProjector
-from lfdeconv.antialias import DepthLowPass, lanczos_kernel, sampling_period_um, widths_for_optics
+from lfdeconv.reconstruct.antialias import DepthLowPass, lanczos_kernel, sampling_period_um, widths_for_optics
 from lfdeconv.reconstruct import RichardsonLucy
 from lfdeconv.reconstruct.losses import poisson_nll
 from lfdeconv.simulate import load_optics, simulate_psf

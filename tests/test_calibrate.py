@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lfdeconv.calibrate import fit_psf
+from lfdeconv.simulate.fit import fit_psf
 from lfdeconv.simulate import load_optics, simulate_psf
 
 
@@ -34,7 +34,7 @@ def test_fit_rejects_unknown_parameter_and_wrong_period():
 
 def test_fit_keeps_one_sampling_for_every_evaluation(monkeypatch):
     """With oversampling=None the fit pins the start's default sampling: the loss has no jumps."""
-    import lfdeconv.calibrate as calibrate
+    import lfdeconv.simulate.fit as calibrate
     from lfdeconv.simulate import required_oversampling
 
     optics = load_optics("small")

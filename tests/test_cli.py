@@ -15,8 +15,8 @@ import scipy.io
 import tifffile
 
 import lfdeconv
-from lfdeconv.cli import DEMO_CONFIG, main
-from lfdeconv.config import config_from_mapping, load_config, load_yaml
+from lfdeconv.cli.app import DEMO_CONFIG, main
+from lfdeconv.config.run_config import config_from_mapping, load_config, load_yaml
 from lfdeconv.io import read_psf, read_volume, write_image, write_psf
 
 REPO = Path(__file__).resolve().parents[1]
@@ -297,7 +297,7 @@ def test_no_command_prints_help(capsys):
 
 
 def test_figures_without_truth_and_tradeoff(tmp_path, rng):
-    from lfdeconv import figures
+    from lfdeconv.viz import figures
     from lfdeconv.io import OutputExistsError
 
     H = rng.random((2, 3, 3, 5, 5))
@@ -316,7 +316,7 @@ def test_figures_without_truth_and_tradeoff(tmp_path, rng):
 @pytest.fixture
 def drawn(monkeypatch):
     """The figures each drawing function saves, instead of the PNG files."""
-    from lfdeconv import figures
+    from lfdeconv.viz import figures
 
     figs = []
     monkeypatch.setattr(figures, "_save", lambda fig, path, overwrite: figs.append(fig) or Path(path))
@@ -324,7 +324,7 @@ def drawn(monkeypatch):
 
 
 def test_volume_figure_draws_planes_at_their_recorded_depths(tmp_path, rng, drawn):
-    from lfdeconv import figures
+    from lfdeconv.viz import figures
     from lfdeconv.io import tiff_info, write_volume
 
     vol = np.zeros((3, 8, 10), np.float32)
@@ -340,7 +340,7 @@ def test_volume_figure_draws_planes_at_their_recorded_depths(tmp_path, rng, draw
 
 
 def test_psf_figures_leave_no_empty_slots_and_show_the_widest_depth(tmp_path, rng, drawn):
-    from lfdeconv import figures
+    from lfdeconv.viz import figures
 
     for n_z in (5, 6):
         figures.psf_info_figure(rng.random((n_z, 9, 9)), tmp_path / f"p{n_z}.png", depths_um=list(range(n_z)))
@@ -458,7 +458,7 @@ def test_a_simulated_psf_to_save_is_checked_against_the_free_space_before_recons
                                                                                           monkeypatch):
     import shutil
 
-    from lfdeconv import runner
+    from lfdeconv.pipeline import runner
 
     real = shutil.disk_usage
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1100 << 10))
@@ -558,10 +558,11 @@ def test_a_killed_transpose_leaves_nothing_that_the_next_write_does_not_remove(t
 
 def test_a_psf_too_large_for_memory_is_refused_before_it_is_read(tmp_path, rng, capsys, monkeypatch, psf_file,
                                                                  no_psf_reading):
-    from lfdeconv import runner
+    from lfdeconv.pipeline import runner
 
     cfg = _write_run(tmp_path, rng)
-    monkeypatch.setattr(runner, "_available_memory", lambda: 1000)
+    import lfdeconv.core.resources
+    monkeypatch.setattr(lfdeconv.core.resources, "available_memory", lambda: 1000)
     assert main(["run", str(cfg), "--set", "dtype=float64"]) == 2
     line = _one_line_error(capsys.readouterr().err)
     # 2 depths x 3 x 3 x 7 x 7 in float64
@@ -581,7 +582,7 @@ def test_a_psf_too_large_for_memory_is_refused_before_it_is_read(tmp_path, rng, 
 
 
 def test_os_and_memory_errors_are_user_errors_in_one_line(tmp_path, rng, capsys, monkeypatch):
-    from lfdeconv import runner
+    from lfdeconv.pipeline import runner
 
     cfg = _write_run(tmp_path, rng)
     for exc, text in [(MemoryError("Unable to allocate 17.0 GiB for an array\nwith shape (9, 9)"),
@@ -669,8 +670,8 @@ def test_the_gradient_stop_is_the_relative_change_of_rl(monkeypatch):
 
     import torch
 
-    from lfdeconv import runner
-    from lfdeconv.config import StopConfig
+    from lfdeconv.pipeline import runner
+    from lfdeconv.config.run_config import StopConfig
     from lfdeconv.reconstruct import richardson_lucy
 
     calls = []
@@ -713,22 +714,22 @@ def test_a_negative_background_image_names_its_file(tmp_path, rng, capsys):
 
 
 def test_stale_temporary_files_are_those_of_ended_writers_on_this_machine(tmp_path):
-    from lfdeconv.io.atomic import _HOST, remove_stale_parts
+    from lfdeconv.io.atomic import HOST, remove_stale_parts
 
     ended = subprocess.Popen([sys.executable, "-c", "pass"])
     ended.wait()
     dead, alive = ended.pid, os.getpid()
-    names = {f".v.tif.lfd{_HOST}-{dead}-k2x9.part.tif": False,  # its writer ended: stale
-             f".v.tif.lfd{_HOST}-{alive}-k2x9.part.tif": True,  # this process: still being written
+    names = {f".v.tif.lfd{HOST}-{dead}-k2x9.part.tif": False,  # its writer ended: stale
+             f".v.tif.lfd{HOST}-{alive}-k2x9.part.tif": True,  # this process: still being written
              f".v.tif.lfdotherhost-{dead}-k2x9.part.tif": True,  # another machine's writer: cannot tell
              f".v.tif.k2x9abcd.part.tif": True}  # not named by this lfdeconv
     for name in names:
         (tmp_path / name).write_bytes(b"x")
-    (tmp_path / f".lfdeconv-staging.{_HOST}-{dead}.ab12").mkdir()
-    (tmp_path / f".lfdeconv-staging.{_HOST}-{dead}.ab12" / "volume.tif").write_bytes(b"x")
+    (tmp_path / f".lfdeconv-staging.{HOST}-{dead}.ab12").mkdir()
+    (tmp_path / f".lfdeconv-staging.{HOST}-{dead}.ab12" / "volume.tif").write_bytes(b"x")
     removed = remove_stale_parts(tmp_path)
-    assert sorted(p.name for p in removed) == sorted([f".lfdeconv-staging.{_HOST}-{dead}.ab12",
-                                                      f".v.tif.lfd{_HOST}-{dead}-k2x9.part.tif"])
+    assert sorted(p.name for p in removed) == sorted([f".lfdeconv-staging.{HOST}-{dead}.ab12",
+                                                      f".v.tif.lfd{HOST}-{dead}-k2x9.part.tif"])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(n for n, kept in names.items() if kept)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from lfdeconv.config import (ConfigError, RunConfig, apply_overrides, config_from_mapping, dump_yaml, load_config, load_yaml,
+from lfdeconv.config.run_config import (ConfigError, RunConfig, apply_overrides, config_from_mapping, dump_yaml, load_config, load_yaml,
                              provenance)
 
 REPO = Path(__file__).resolve().parents[1]

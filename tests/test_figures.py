@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import lfdeconv
-from lfdeconv import figures
+from lfdeconv.viz import figures
 from lfdeconv.io import write_image, write_volume, read_image, read_volume
 
 

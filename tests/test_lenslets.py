@@ -1,4 +1,4 @@
-"""Lenslet lattice calibration and rectification (lfdeconv.lenslets)."""
+"""Lenslet lattice calibration and rectification (lfdeconv.raw.lenslets)."""
 from __future__ import annotations
 
 import math
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from lfdeconv.lenslets import (
+from lfdeconv.raw.lenslets import (
     LensletLattice,
     find_lattice,
     plan_rectification,

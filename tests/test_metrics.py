@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lfdeconv.metrics import metrics_summary, volume_metrics
+from lfdeconv.reconstruct.metrics import metrics_summary, volume_metrics
 
 
 def test_nrmse_and_psnr_follow_their_definitions(rng):

@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 
 from lfdeconv import LightFieldProjector, transpose_psf
-from lfdeconv import functional as fn
-from lfdeconv.functional import back_project_direct, forward_project_direct
-from lfdeconv.testing import dot_test
+from lfdeconv.projector import functional as fn
+from lfdeconv.projector.functional import back_project_direct, forward_project_direct
+from lfdeconv.core.adjoint import dot_test
 
 from .conftest import random_psf
 

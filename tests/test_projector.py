@@ -7,8 +7,8 @@ import torch
 
 import lfdeconv
 from lfdeconv import LightFieldProjector, transpose_psf
-from lfdeconv.functional import back_project_direct, forward_project_direct
-from lfdeconv.testing import autograd_adjoint, dot_test
+from lfdeconv.projector.functional import back_project_direct, forward_project_direct
+from lfdeconv.core.adjoint import autograd_adjoint, dot_test
 
 from .conftest import random_psf
 
@@ -54,14 +54,14 @@ def test_backproject_matches_direct_definition_with_Ht(shape, image, gen):
 def _conv2d_forward(P: LightFieldProjector, volume: torch.Tensor) -> torch.Tensor:
     """The plain polyphase forward of SPEC §6 as one ``F.conv2d``, differentiated by autograd itself."""
     n_y, n_x = P.period
-    ty, tx = lfdeconv.functional.axis_taps(n_y, P.shape.n_t), lfdeconv.functional.axis_taps(n_x, P.shape.n_s)
+    ty, tx = lfdeconv.projector.functional.axis_taps(n_y, P.shape.n_t), lfdeconv.projector.functional.axis_taps(n_x, P.shape.n_s)
     Y, X = volume.shape[-2:]
     Ay, Ax = -(-Y // n_y), -(-X // n_x)
     x = torch.nn.functional.pad(volume[None], (0, Ax * n_x - X, 0, Ay * n_y - Y))
-    x = lfdeconv.functional.space_to_depth(x, P.period)
+    x = lfdeconv.projector.functional.space_to_depth(x, P.period)
     x = torch.nn.functional.pad(x, (tx.d_max, -tx.d_min, ty.d_max, -ty.d_min))
     y = torch.nn.functional.conv2d(x, P.weight_forward.permute(2, 3, 0, 1))
-    return lfdeconv.functional.depth_to_space(y, P.period)[0, 0, :Y, :X]
+    return lfdeconv.projector.functional.depth_to_space(y, P.period)[0, 0, :Y, :X]
 
 
 @pytest.mark.parametrize("shape,image", CASES)
@@ -280,13 +280,13 @@ def test_tap_matmul_correlation_equals_conv2d(batch, gen):
     x = torch.randn((batch, 6, 9, 11), generator=gen, dtype=torch.float64)
     w = torch.randn((3, 4, 5, 6), generator=gen, dtype=torch.float64)  # (T_y, T_x, C_out, C_in)
     ref = torch.nn.functional.conv2d(x, w.permute(2, 3, 0, 1))
-    out = lfdeconv.functional.polyphase_correlate(x, w)
+    out = lfdeconv.projector.functional.polyphase_correlate(x, w)
     assert out.shape == ref.shape == (batch, 5, 7, 8)
     assert torch.allclose(out, ref, rtol=1e-13, atol=1e-13)
     # and its gradients (the tracked branch)
     xg, wg = x.clone().requires_grad_(), w.clone().requires_grad_()
     cot = torch.randn(ref.shape, generator=gen, dtype=torch.float64)
-    gx, gw = torch.autograd.grad(lfdeconv.functional.polyphase_correlate(xg, wg), (xg, wg), cot)
+    gx, gw = torch.autograd.grad(lfdeconv.projector.functional.polyphase_correlate(xg, wg), (xg, wg), cot)
     rx, rw = torch.autograd.grad(torch.nn.functional.conv2d(xg, wg.permute(2, 3, 0, 1)), (xg, wg), cot)
     assert torch.allclose(gx, rx, rtol=1e-12, atol=1e-12) and torch.allclose(gw, rw, rtol=1e-12, atol=1e-12)
 
@@ -443,7 +443,7 @@ def test_a_psf_that_becomes_subnormal_in_float32_is_refused_and_kept(gen):
         P.to(torch.float32)
     assert P.dtype == torch.float64 and bool(P.weight_forward.any())
     with pytest.raises(ValueError, match="sees nothing|smallest normal"):
-        lfdeconv.scene.Scene().projector(random_psf((1, 3, 3, 5, 5), gen) * 1e-40, dtype=torch.float32)
+        lfdeconv.projector.scene.Scene().projector(random_psf((1, 3, 3, 5, 5), gen) * 1e-40, dtype=torch.float32)
 
 
 def test_richardson_lucy_with_the_gain_recovers_the_truth(gen):
@@ -484,8 +484,8 @@ def test_richardson_lucy_sensitivity_follows_the_gain(gen):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_compiled_polyphase_weight_equals_the_torch_gather(shape, period, dtype, gen):
     """The compiled gather and the torch gather build the same weights, value for value, both directions."""
-    import lfdeconv.functional as fn
-    from lfdeconv.voxel_grid import voxel_grid
+    import lfdeconv.projector.functional as fn
+    from lfdeconv.core.voxel_grid import voxel_grid
 
     H = torch.rand(shape, generator=gen, dtype=torch.float64).to(dtype)
     grid = None if period is None else voxel_grid(period, shape[1:3])

@@ -11,13 +11,13 @@ import torch
 from scipy import ndimage
 
 import lfdeconv
-from lfdeconv.cli import main
-from lfdeconv.config import ConfigError, config_from_mapping
+from lfdeconv.cli.app import main
+from lfdeconv.config.run_config import ConfigError, config_from_mapping
 from lfdeconv.io import write_image
-from lfdeconv.lenslets import LensletLattice, find_lattice, rectify
-from lfdeconv.metrics import volume_metrics
-from lfdeconv.phantom import make_phantom
-from lfdeconv.rawdata import estimate_background, periodic_white_model, rectified_optics, sensor_gain
+from lfdeconv.raw.lenslets import LensletLattice, find_lattice, rectify
+from lfdeconv.reconstruct.metrics import volume_metrics
+from lfdeconv.simulate.phantom import make_phantom
+from lfdeconv.raw.sensor import estimate_background, periodic_white_model, rectified_optics, sensor_gain
 from lfdeconv.simulate.params import lattice_period
 from lfdeconv.reconstruct import RichardsonLucy
 
@@ -159,7 +159,7 @@ def test_rendered_raw_frame_reconstructs_nearly_as_well_as_the_ideal_rectified_f
     raw_rect = rectify(r["raw"], lattice, n)
     white_rect = rectify(r["white"], lattice, n)
     # where is rectified pixel (0, 0) on the canvas? lenslet (0, 0) of the rectification, in canvas lenslets
-    from lfdeconv.lenslets import plan_rectification
+    from lfdeconv.raw.lenslets import plan_rectification
 
     plan = plan_rectification(r["raw"].shape, lattice, n)
     i0, j0 = plan.first_lenslet
@@ -248,7 +248,7 @@ def _raw_mapping(files, out, **raw):
 def test_run_with_a_raw_frame_writes_the_lattice_and_the_rectified_frame(tmp_path, rendered):
     import yaml
 
-    from lfdeconv.runner import execute
+    from lfdeconv.pipeline.runner import execute
 
     files = _raw_run_files(tmp_path, rendered)
     cfg = config_from_mapping(_raw_mapping(files, tmp_path / "out"))
@@ -341,8 +341,8 @@ def test_cli_calibrate_bad_white_images(tmp_path, capsys, what, message):
 @pytest.mark.slow
 def test_guv_example_runs_and_finds_the_measured_lattice(tmp_path):
     """configs/guv_experimental.yaml from the repository, cut to 3 planes and 3 iterations."""
-    from lfdeconv.config import load_config
-    from lfdeconv.runner import execute
+    from lfdeconv.config.run_config import load_config
+    from lfdeconv.pipeline.runner import execute
 
     cfg = load_config(ROOT / "configs" / "guv_experimental.yaml",
                       ["scene.depths_um=[-1.5,0.5,2.5]", "reconstruction.iterations=3", f"output.dir={tmp_path}",
@@ -358,7 +358,7 @@ def test_guv_example_runs_and_finds_the_measured_lattice(tmp_path):
 
 
 def test_a_dark_frame_is_modelled_as_the_background_not_subtracted(tmp_path, rendered):
-    from lfdeconv.runner import execute
+    from lfdeconv.pipeline.runner import execute
 
     files = _raw_run_files(tmp_path, rendered)
     m = execute(config_from_mapping(_raw_mapping(files, tmp_path / "a", dark=20.0)), quiet=True)
@@ -396,9 +396,9 @@ def test_rectified_shape_before_calibration(tmp_path):
     """Memory and disk checks run before the lattice is measured: exact from a lattice file, bounded from the optics."""
     import dataclasses
 
-    from lfdeconv.config import load_config
-    from lfdeconv.lenslets import plan_rectification
-    from lfdeconv.rawdata import rectified_shape
+    from lfdeconv.config.run_config import load_config
+    from lfdeconv.raw.lenslets import plan_rectification
+    from lfdeconv.raw.sensor import rectified_shape
 
     cfg = load_config(ROOT / "configs" / "guv_experimental.yaml")
     white = lfdeconv.io.read_image(GUV / "Radiometry_GUVExperim1.tif")[0]
@@ -413,7 +413,7 @@ def test_rectified_shape_before_calibration(tmp_path):
 
 
 def test_cli_calibrate_writes_both_outputs_or_neither(tmp_path, rendered, capsys, monkeypatch):
-    from lfdeconv import figures
+    from lfdeconv.viz import figures
 
     files = _raw_run_files(tmp_path, rendered)
     out = tmp_path / "cal" / "lattice.yaml"

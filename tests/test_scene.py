@@ -6,7 +6,7 @@ import torch
 
 import lfdeconv
 from lfdeconv import LightFieldProjector
-from lfdeconv.scene import Scene, crop_kernels, kernel_support, restrict_psf
+from lfdeconv.projector.scene import Scene, crop_kernels, kernel_support, restrict_psf
 
 from .conftest import random_psf
 
@@ -88,7 +88,7 @@ def test_phantom_objects_stay_on_the_scene_depths():
     """make_phantom(depths=...) leaves the other planes empty for every kind, shells included."""
     import numpy as np
 
-    from lfdeconv.phantom import PHANTOM_KINDS, make_phantom
+    from lfdeconv.simulate.phantom import PHANTOM_KINDS, make_phantom
 
     for kind in PHANTOM_KINDS:
         vol = make_phantom(kind, (5, 24, 24), 6, np.random.default_rng(3), depths=[1, -2])
@@ -102,7 +102,7 @@ def test_phantom_objects_stay_on_the_scene_depths():
 def test_volume_metrics_on_planes_too_small_for_an_ssim_window():
     import numpy as np
 
-    from lfdeconv.metrics import volume_metrics
+    from lfdeconv.reconstruct.metrics import volume_metrics
 
     rng = np.random.default_rng(0)
     truth = rng.random((2, 2, 9))

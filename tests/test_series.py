@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lfdeconv.cli import main
+from lfdeconv.cli.app import main
 from lfdeconv.io import read_volume, write_image, write_psf
 from lfdeconv.io.zarr_store import MANIFEST, VolumeSeriesStore
 
@@ -136,7 +136,7 @@ def test_frames_of_different_shapes_are_refused_before_any_work(tmp_path, rng, c
     (tmp_path / "frames").mkdir()
     write_image(tmp_path / "frames" / "a.tif", rng.poisson(20.0, (12, 15)).astype(np.uint16))
     write_image(tmp_path / "frames" / "b.tif", rng.poisson(20.0, (12, 16)).astype(np.uint16))
-    import lfdeconv.runner as runner
+    import lfdeconv.pipeline.runner as runner
 
     monkeypatch.setattr(runner, "_load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
     assert main(["run", str(cfg), "--workers", "0"]) == 2
@@ -222,8 +222,8 @@ def test_series_options_are_checked(tmp_path, rng, capsys):
 
 def test_a_run_too_large_for_memory_is_refused_in_one_line_before_the_psf_is_read(tmp_path, rng, capsys,
                                                                                    monkeypatch):
-    import lfdeconv.runner as runner
-    from lfdeconv.runner import run_memory
+    import lfdeconv.pipeline.runner as runner
+    from lfdeconv.pipeline.runner import run_memory
 
     cfg = _series(tmp_path, rng, n_frames=2)
     threads = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, batch=2)
@@ -231,7 +231,8 @@ def test_a_run_too_large_for_memory_is_refused_in_one_line_before_the_psf_is_rea
     assert procs["copies"] == 3 and procs["total"] == threads["total"] + 2 * (procs["psf"] + procs["weights"])
     shared = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, processes=True, batch=2, shared_weights=True)
     assert shared["kept"] == procs["weights"] // 2 and shared["total"] < procs["total"]
-    monkeypatch.setattr(runner, "_available_memory", lambda: (threads["total"] + procs["total"]) // 2)
+    import lfdeconv.core.resources
+    monkeypatch.setattr(lfdeconv.core.resources, "available_memory", lambda: (threads["total"] + procs["total"]) // 2)
     with monkeypatch.context() as m:
         m.setattr(runner, "_load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
         assert main(["run", str(cfg), "--workers", "2", "--processes", "--batch", "2"]) == 2

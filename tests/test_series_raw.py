@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lfdeconv.config import config_from_mapping
+from lfdeconv.config.run_config import config_from_mapping
 from lfdeconv.io import read_volume, write_image
-from lfdeconv.runner import execute
-from lfdeconv.series import EngineOptions
+from lfdeconv.pipeline.runner import execute
+from lfdeconv.pipeline.series import EngineOptions
 
 from .test_rawdata import _raw_mapping, _raw_run_files, rendered  # noqa: F401  (the module's fixture)
 

@@ -29,7 +29,7 @@ def test_shared_weights_back_project_as_the_exact_ht(shape, image, period, gen):
     assert float((out - ref).abs().max()) <= 1e-13 * float(ref.abs().max())
     # the mission's check: autograd's VJP of the plain polyphase forward (conv2d form) is the back projection
     g = torch.zeros(2, *both.volume_shape(image), dtype=torch.float64, requires_grad=True)
-    lfdeconv.functional.forward_project(g, shared.weight_forward, shared.grid.voxels, shared.shape.kernel,
+    lfdeconv.projector.functional.forward_project(g, shared.weight_forward, shared.grid.voxels, shared.shape.kernel,
                                         grid=None if shared.grid.native else shared.grid,
                                         image_shape=image).backward(f)
     assert float((g.grad - out).abs().max()) <= 1e-13 * float(out.abs().max())

@@ -10,7 +10,7 @@ import torch
 from scipy import integrate, special
 
 from lfdeconv import LightFieldProjector
-from lfdeconv.schema import ConfigError
+from lfdeconv.config.schema import ConfigError
 from lfdeconv.simulate import (
     PRESETS,
     OpticsParams,
@@ -445,7 +445,7 @@ def test_s_equal_to_the_period_is_the_one_grid_psf_bit_for_bit(small):
 
 
 def test_hexagonal_cell_on_a_coarser_grid_mirrors_like_direct_computation(small_hex):
-    from lfdeconv.voxel_grid import hex_voxels
+    from lfdeconv.core.voxel_grid import hex_voxels
 
     assert small_hex.period == (14, 8) and hex_voxels(small_hex.period, 3) == (5, 3)
     fast = simulate_psf(small_hex, [0.0, 3.0], kernel_shape=(25, 25), voxels_per_lenslet=3)

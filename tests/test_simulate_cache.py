@@ -201,7 +201,7 @@ output:
 def test_second_run_does_not_simulate(tmp_path, monkeypatch, capsys, calls):
     import tifffile
 
-    from lfdeconv.cli import main
+    from lfdeconv.cli.app import main
 
     monkeypatch.setenv("LFDECONV_CACHE_DIR", str(tmp_path / "cache"))
     assert main(["run", str(_write_config(tmp_path / "run1.yaml", tmp_path / "out1"))]) == 0

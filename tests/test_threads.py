@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lfdeconv import threads as th
-from lfdeconv.schema import ConfigError
-from lfdeconv.threads import Cores, available_cores, choose_threads, threads_per_process, usable_cores
+from lfdeconv.core import resources as th
+from lfdeconv.config.schema import ConfigError
+from lfdeconv.core.resources import Cores, available_cores, choose_threads, threads_per_process, usable_cores
 
 
 @pytest.mark.parametrize("workers, cores, expected", [(1, 2, 2), (2, 2, 1), (3, 2, 1), (2, 5, 2), (0, 4, 4),
@@ -159,7 +159,7 @@ output: {{dir: {tmp_path / 'out'}{fmt}}}
 
 
 def test_a_run_sets_its_threads_once_and_logs_and_records_why(tmp_path, rng, capsys, monkeypatch, fake_threads):
-    from lfdeconv.cli import main
+    from lfdeconv.cli.app import main
 
     monkeypatch.setattr(th, "usable_cores", lambda: Cores(2, "2 cores available"))
     cfg = _run_config(tmp_path, rng)
@@ -178,8 +178,8 @@ def test_a_run_sets_its_threads_once_and_logs_and_records_why(tmp_path, rng, cap
 
 
 def test_threads_in_the_config_are_checked_naming_the_key(tmp_path, rng, capsys):
-    from lfdeconv.cli import main
-    from lfdeconv.config import load_config
+    from lfdeconv.cli.app import main
+    from lfdeconv.config.run_config import load_config
 
     cfg = _run_config(tmp_path, rng, extra="threads: 0")
     with pytest.raises(ConfigError, match=r"run\.yaml: threads: 'auto' or a whole number of torch threads >= 1"):
@@ -192,7 +192,7 @@ def test_threads_in_the_config_are_checked_naming_the_key(tmp_path, rng, capsys)
 
 
 def test_the_threads_do_not_change_the_config_hash():
-    from lfdeconv.series import config_hash
+    from lfdeconv.pipeline.series import config_hash
 
     base = {"psf": {"file": "psf.npz"}, "seed": 0}
     assert config_hash({**base, "threads": 3}) == config_hash({**base, "threads": "auto"}) == config_hash(base)
@@ -200,7 +200,7 @@ def test_the_threads_do_not_change_the_config_hash():
 
 def test_thread_workers_share_the_cores_and_the_process_sets_its_threads_once(tmp_path, rng, capsys, monkeypatch,
                                                                                fake_threads):
-    from lfdeconv.cli import main
+    from lfdeconv.cli.app import main
 
     pytest.importorskip("zarr")
     pytest.importorskip("distributed")
@@ -218,7 +218,7 @@ def test_thread_workers_share_the_cores_and_the_process_sets_its_threads_once(tm
 
 def test_worker_processes_get_cores_over_workers_threads_each():
     pytest.importorskip("distributed")
-    from lfdeconv.series import EngineOptions, FrameEngine
+    from lfdeconv.pipeline.series import EngineOptions, FrameEngine
 
     def threads_of_the_worker(context, items):
         import torch

@@ -14,7 +14,7 @@ import torch
 import yaml
 
 from lfdeconv.io import read_volume
-from lfdeconv.schema import ConfigError
+from lfdeconv.config.schema import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "train_reconstruct.py"

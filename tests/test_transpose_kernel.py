@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from lfdeconv import CompatibilityWarning, _gather, transpose_index, transpose_psf
+from lfdeconv import CompatibilityWarning, transpose_index, transpose_psf
+from lfdeconv.transpose import gather as _gather
 
 NUMBA_DTYPES = [np.float32, np.float64, np.int32, np.int64, np.uint16, np.uint8, np.int16]
 

@@ -7,11 +7,11 @@ import torch
 
 import lfdeconv
 from lfdeconv import LightFieldProjector, transpose_psf
-from lfdeconv import functional as fn
-from lfdeconv.mapping import transpose_index
+from lfdeconv.projector import functional as fn
+from lfdeconv.transpose.mapping import transpose_index
 from lfdeconv.reconstruct import RichardsonLucy
-from lfdeconv.testing import autograd_adjoint, dot_test
-from lfdeconv.voxel_grid import GridAxis, hex_voxels, voxel_grid
+from lfdeconv.core.adjoint import autograd_adjoint, dot_test
+from lfdeconv.core.voxel_grid import GridAxis, hex_voxels, voxel_grid
 
 from .conftest import random_psf
 
@@ -258,9 +258,9 @@ def test_richardson_lucy_on_a_coarser_grid_lowers_the_nll(gen):
 
 
 def test_a_run_with_voxels_per_lenslet_records_the_voxel_size(tmp_path):
-    from lfdeconv.config import config_from_mapping
+    from lfdeconv.config.run_config import config_from_mapping
     import tifffile
-    from lfdeconv.runner import execute
+    from lfdeconv.pipeline.runner import execute
 
     mapping = {
         "seed": 0, "dtype": "float32",
@@ -275,15 +275,15 @@ def test_a_run_with_voxels_per_lenslet_records_the_voxel_size(tmp_path):
     assert metrics["voxel_um"][1:] == pytest.approx([pixel_um * 7 / 3] * 2)  # 7-pixel lenslets, 3 voxels each
     volume = tifffile.imread(tmp_path / "run" / "volume.tif")
     assert volume.shape == (2, 13, 13)  # 30 px = 4 lenslets + 2 px; o = (1, 3, 5): 4·3 + 1 voxels
-    with pytest.raises(lfdeconv.schema.ConfigError, match="voxels_per_lenslet"):
+    with pytest.raises(lfdeconv.config.schema.ConfigError, match="voxels_per_lenslet"):
         config_from_mapping({**mapping, "scene": {**mapping["scene"], "voxels_per_lenslet": 0}})
     bad = {**mapping, "scene": {**mapping["scene"], "voxels_per_lenslet": 8}, "output": {"dir": str(tmp_path / "bad")}}
-    with pytest.raises(lfdeconv.schema.ConfigError, match="voxels_per_lenslet"):
+    with pytest.raises(lfdeconv.config.schema.ConfigError, match="voxels_per_lenslet"):
         execute(config_from_mapping(bad), quiet=True)
 
 
 def test_expanding_a_coarse_volume_keeps_each_cells_light():
-    from lfdeconv.voxel_grid import expand_to_pixels
+    from lfdeconv.core.voxel_grid import expand_to_pixels
 
     grid = voxel_grid((6, 6), 3)  # cells of 2 × 2 pixels
     v = torch.arange(2 * 6 * 6, dtype=torch.float64).reshape(2, 6, 6)
@@ -298,7 +298,7 @@ def test_expanding_a_coarse_volume_keeps_each_cells_light():
 
 @pytest.mark.parametrize("shape,period", [((2, 3, 3, 11, 9), (7, 7)), ((1, 2, 4, 12, 7), (5, 6)), ((2, 5, 4, 9, 8), (5, 4))])
 def test_white_model_is_the_image_of_a_uniform_volume_on_a_coarser_grid(shape, period, gen):
-    from lfdeconv.rawdata import periodic_white_model
+    from lfdeconv.raw.sensor import periodic_white_model
 
     H = random_psf(shape, gen)
     P = LightFieldProjector(H, lenslet_period=period)
@@ -325,9 +325,9 @@ def test_gradient_reconstruction_on_a_coarser_grid(gen):
 def test_a_saved_coarse_psf_is_read_back_on_its_grid(tmp_path):
     import tifffile
 
-    from lfdeconv.cli import main as cli_main
-    from lfdeconv.config import config_from_mapping
-    from lfdeconv.runner import execute
+    from lfdeconv.cli.app import main as cli_main
+    from lfdeconv.config.run_config import config_from_mapping
+    from lfdeconv.pipeline.runner import execute
 
     first = {
         "seed": 0, "dtype": "float32",

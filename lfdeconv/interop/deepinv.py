@@ -33,7 +33,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the opti
         "lfdeconv.interop.deepinv needs the optional dependency deepinv: pip install 'lfdeconv[deepinv]'"
     ) from exc
 
-from ..projector import LightFieldProjector
+from lfdeconv.projector.module import LightFieldProjector
 
 
 class LightFieldPhysics(_deepinv.physics.LinearPhysics):

@@ -24,23 +24,23 @@ import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
-from .errors import OutputExistsError
+from lfdeconv.io.errors import OutputExistsError
 
 PathLike = str | os.PathLike
 
-_HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:32] or "host"
+HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:32] or "host"
 #: ``.NAME.lfdHOST-PID-RANDOM.part.EXT`` (a temporary file) or ``.lfdeconv-staging.HOST-PID.RANDOM`` (a staging folder).
 _STALE = re.compile(r"^\.(?:.+\.lfd(?P<host>[A-Za-z0-9]*)-(?P<pid>\d+)-[^.]+\.part.*"
                     r"|lfdeconv-staging\.(?P<shost>[A-Za-z0-9]*)-(?P<spid>\d+)\..+)$")
 
 
 def _tag() -> str:
-    return f"{_HOST}-{os.getpid()}"
+    return f"{HOST}-{os.getpid()}"
 
 
-def _process_gone(host: str, pid: int) -> bool:
+def process_gone(host: str, pid: int) -> bool:
     """Whether process ``pid`` of ``host`` has certainly ended (False when it cannot be known)."""
-    if host != _HOST or os.name != "posix":  # another machine sharing the folder, or no kill(pid, 0)
+    if host != HOST or os.name != "posix":  # another machine sharing the folder, or no kill(pid, 0)
         return False
     try:
         os.kill(pid, 0)
@@ -68,7 +68,7 @@ def remove_stale_parts(folder: PathLike) -> list[Path]:
         if not m:
             continue
         host, pid = (m["host"], m["pid"]) if m["pid"] is not None else (m["shost"], m["spid"])
-        if not _process_gone(host, int(pid)):
+        if not process_gone(host, int(pid)):
             continue
         try:
             if entry.is_dir(follow_symlinks=False):

@@ -33,9 +33,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .._version import __version__
-from .atomic import PathLike, atomic_path, check_output
-from .errors import FormatError
+from lfdeconv import __version__
+from lfdeconv.io.atomic import PathLike, atomic_path, check_output
+from lfdeconv.io.errors import FormatError
 
 __all__ = [
     "PSF_AXES", "HT_AXES", "PsfFile", "PsfWriter", "open_psf", "read_psf", "write_psf", "write_matlab",
@@ -48,7 +48,7 @@ KINDS = ("H", "Ht")
 _META_KEY = "lfdeconv_meta"
 _FORMAT_NAME = "lfdeconv-psf"
 _FORMAT_VERSION = 1
-_MAT_V5_LIMIT = 2**31 - 1024  # bytes per variable a v5 MAT-file can hold
+MAT_V5_LIMIT = 2**31 - 1024  # bytes per variable a v5 MAT-file can hold
 
 # MATLAB order (kernel_row, kernel_col, class_row, class_col, z) <-> ours (SPEC §1).
 _FROM_MATLAB = (4, 2, 3, 0, 1)
@@ -424,7 +424,7 @@ def _open_npz(path: Path, kind: str | None, mmap: bool) -> PsfFile:
 def _open_tiff(path: Path, kind: str | None, mmap: bool) -> PsfFile:
     import tifffile
 
-    from .tiff import open_tiff
+    from lfdeconv.io.tiff import open_tiff
 
     with open_tiff(path) as tif:
         series = tif.series[0]
@@ -596,7 +596,7 @@ def _mat73_userblock() -> bytes:
     return head + b"\x00" * 8 + struct.pack("<H", 0x0200) + b"IM"
 
 
-def _matlab_class(dtype: np.dtype) -> bytes:
+def matlab_class(dtype: np.dtype) -> bytes:
     names = {"float32": "single", "float64": "double", "int8": "int8", "int16": "int16", "int32": "int32",
              "int64": "int64", "uint8": "uint8", "uint16": "uint16", "uint32": "uint32", "uint64": "uint64"}
     if np.dtype(dtype).name not in names:
@@ -644,12 +644,12 @@ class PsfWriter:
                 raise ValueError(f"mat_version must be '5', '7.3' or 'auto'; got {mat_version!r}")
             nbytes = int(np.prod(self.shape)) * self.dtype.itemsize
             if mat_version == "auto":
-                mat_version = "5" if nbytes < _MAT_V5_LIMIT else "7.3"
-            elif mat_version == "5" and nbytes >= _MAT_V5_LIMIT:
+                mat_version = "5" if nbytes < MAT_V5_LIMIT else "7.3"
+            elif mat_version == "5" and nbytes >= MAT_V5_LIMIT:
                 raise ValueError(f"{self.path}: {nbytes / 2**30:.1f} GiB does not fit a v5 MAT-file (2 GiB per "
                                  "variable); use mat_version '7.3'")
             self.format = "mat5" if mat_version == "5" else "mat73"
-            _matlab_class(self.dtype)
+            matlab_class(self.dtype)
         self.meta = _meta_record(kind, self.shape, self.dtype, self.depths, metadata)
         self._ca = ca_index
         self._supports: list = []
@@ -689,7 +689,7 @@ class PsfWriter:
             h5_shape = tuple(self.shape[i] for i in _H5_SWAP)
             chunks = (1,) + h5_shape[1:] if int(np.prod(h5_shape[1:])) * self.dtype.itemsize < 2**31 else True
             self._ds = self._h5.create_dataset(self.kind, shape=h5_shape, dtype=self.dtype, chunks=chunks)
-            self._ds.attrs["MATLAB_class"] = np.bytes_(_matlab_class(self.dtype))
+            self._ds.attrs["MATLAB_class"] = np.bytes_(matlab_class(self.dtype))
         else:  # mat5: assembled in memory
             self._buf = np.empty(self.shape, dtype=self.dtype)
 
@@ -830,7 +830,7 @@ def write_matlab(path: PathLike, *, H: Any = None, Ht: Any = None, ca_index: Any
             a = np.asarray(a)
             if a.ndim != 5:
                 raise ValueError(f"{name} must have 5 dimensions; got shape {a.shape}")
-            _matlab_class(a.dtype)
+            matlab_class(a.dtype)
             arrays[name] = a
     if not arrays:
         raise ValueError("give H, Ht or both")
@@ -843,7 +843,7 @@ def write_matlab(path: PathLike, *, H: Any = None, Ht: Any = None, ca_index: Any
         ca = None if ca_index is None else np.asarray(ca_index, dtype=np.float64)
     total = max(a.nbytes for a in arrays.values())
     if version == "auto":
-        version = "5" if total < _MAT_V5_LIMIT else "7.3"
+        version = "5" if total < MAT_V5_LIMIT else "7.3"
     if version not in ("5", "7.3"):
         raise ValueError(f"version must be '5', '7.3' or 'auto'; got {version!r}")
     with atomic_path(path, overwrite) as tmp:
@@ -860,7 +860,7 @@ def write_matlab(path: PathLike, *, H: Any = None, Ht: Any = None, ca_index: Any
             with h5py.File(tmp, "w", userblock_size=512, libver="earliest") as h5:
                 for k, v in arrays.items():
                     d = h5.create_dataset(k, data=np.ascontiguousarray(v.transpose(_H5_SWAP)))
-                    d.attrs["MATLAB_class"] = np.bytes_(_matlab_class(v.dtype))
+                    d.attrs["MATLAB_class"] = np.bytes_(matlab_class(v.dtype))
                 if ca is not None:
                     d = h5.create_dataset("CAindex", data=ca.T)
                     d.attrs["MATLAB_class"] = np.bytes_(b"double")

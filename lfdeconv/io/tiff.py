@@ -17,8 +17,8 @@ from typing import Any, Sequence
 import numpy as np
 import tifffile
 
-from .atomic import PathLike, atomic_path
-from .errors import FormatError
+from lfdeconv.io.atomic import PathLike, atomic_path
+from lfdeconv.io.errors import FormatError
 
 __all__ = ["TiffInfo", "write_volume", "read_volume", "write_image", "read_image", "open_tiff", "tiff_info",
            "image_frames", "read_frame"]

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .atomic import _HOST, _process_gone, make_folder
+from lfdeconv.io.atomic import HOST, process_gone, make_folder
 
 PathLike = str | os.PathLike
 
@@ -62,7 +62,7 @@ class _Journal:
     records: dict[int, dict[str, Any]] = field(default_factory=dict)  # the last record of each frame
 
 
-def _read_journal(path: Path) -> _Journal:
+def read_journal(path: Path) -> _Journal:
     lines = path.read_text(encoding="utf-8").splitlines()
     try:
         header = json.loads(lines[0])
@@ -108,7 +108,7 @@ class VolumeSeriesStore:
         """
         import zarr
 
-        from .errors import OutputExistsError
+        from lfdeconv.io.errors import OutputExistsError
 
         path = Path(path)
         if path.exists():
@@ -146,7 +146,7 @@ class VolumeSeriesStore:
         if not (path / MANIFEST).is_file():
             raise StoreMismatchError(f"{path} is not an lfdeconv series store (no {MANIFEST}); choose another "
                                      "output.dir or drop --resume")
-        journal = _read_journal(path / MANIFEST)
+        journal = read_journal(path / MANIFEST)
         shape = [int(n_frames), *(int(s) for s in volume_shape)]
         if journal.header.get("config_hash") != config_hash:
             raise StoreMismatchError(
@@ -170,12 +170,12 @@ class VolumeSeriesStore:
             host, pid = lock.read_text().split()
         except (OSError, ValueError):
             return
-        if host == _HOST and not _process_gone(host, int(pid)) and int(pid) != os.getpid():
+        if host == HOST and not process_gone(host, int(pid)) and int(pid) != os.getpid():
             raise StoreMismatchError(f"{path} is being written by process {pid} on this machine; wait for it to "
                                      "end or choose another output.dir")
 
     def _take_lock(self) -> None:
-        (self.path / _LOCK).write_text(f"{_HOST} {os.getpid()}\n")
+        (self.path / _LOCK).write_text(f"{HOST} {os.getpid()}\n")
         self._lock_taken = True
 
     def close(self) -> None:

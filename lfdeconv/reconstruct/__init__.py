@@ -1,6 +1,6 @@
 """Reconstruction algorithms: Richardson–Lucy and gradient-based, as nn.Modules."""
-from .data import PreparedImage, prepare_image
-from .gradient import (
+from lfdeconv.reconstruct.data import PreparedImage, prepare_image
+from lfdeconv.reconstruct.gradient import (
     FitHistory,
     GradientReconstruction,
     NonFiniteError,
@@ -8,9 +8,9 @@ from .gradient import (
     make_optimizer,
     reconstruct_gradient,
 )
-from .losses import least_squares, poisson_nll
-from .regularizers import RegularizerConfig, l1_norm, regularization_terms, total_variation
-from .richardson_lucy import (
+from lfdeconv.reconstruct.losses import least_squares, poisson_nll
+from lfdeconv.reconstruct.regularizers import RegularizerConfig, l1_norm, regularization_terms, total_variation
+from lfdeconv.reconstruct.richardson_lucy import (
     RichardsonLucy,
     RLHistory,
     RLResult,
@@ -18,7 +18,7 @@ from .richardson_lucy import (
     biggs_andrews_alpha,
     relative_change,
 )
-from .start import MEAN_FLUX_FLOOR, mean_flux
+from lfdeconv.reconstruct.start import MEAN_FLUX_FLOOR, mean_flux
 
 __all__ = [
     "FitHistory",

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..psf import ArrayLike
+from lfdeconv.core.psf import ArrayLike
 
 
 class NegativeImageError(ValueError):

@@ -57,11 +57,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..projector import LightFieldProjector
-from .data import prepare_image
-from .losses import least_squares, poisson_nll
-from .regularizers import RegularizerConfig, regularization_terms
-from .start import mean_flux
+from lfdeconv.projector.module import LightFieldProjector
+from lfdeconv.reconstruct.data import prepare_image
+from lfdeconv.reconstruct.losses import least_squares, poisson_nll
+from lfdeconv.reconstruct.regularizers import RegularizerConfig, regularization_terms
+from lfdeconv.reconstruct.start import mean_flux
 
 Nonnegativity = Literal["softplus", "exp", "square", "clamp"]
 DataLoss = Literal["poisson", "least_squares"]

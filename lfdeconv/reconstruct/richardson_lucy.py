@@ -33,11 +33,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..antialias import DepthLowPass
-from ..projector import LightFieldProjector
-from .data import prepare_image
-from .losses import poisson_nll
-from .start import mean_flux_level
+from lfdeconv.reconstruct.antialias import DepthLowPass
+from lfdeconv.projector.module import LightFieldProjector
+from lfdeconv.reconstruct.data import prepare_image
+from lfdeconv.reconstruct.losses import poisson_nll
+from lfdeconv.reconstruct.start import mean_flux_level
 
 Callback = Callable[[int, torch.Tensor, dict], Optional[bool]]
 
@@ -185,13 +185,13 @@ class RichardsonLucy(nn.Module):
         Set negative data to 0 instead of raising (reported in the history).
     antialias : bool or DepthLowPass
         Low-pass the estimate after every update with the depth-dependent anti-aliasing filter of
-        Stefanoiu et al. 2019 (:mod:`lfdeconv.antialias`), which removes the lenslet-periodic
+        Stefanoiu et al. 2019 (:mod:`lfdeconv.reconstruct.antialias`), which removes the lenslet-periodic
         artifacts near the native focal plane. ``True`` needs ``antialias_widths``; or pass a
-        :class:`~lfdeconv.antialias.DepthLowPass`. Default off: the filtered iteration is no longer
+        :class:`~lfdeconv.reconstruct.antialias.DepthLowPass`. Default off: the filtered iteration is no longer
         the maximum-likelihood EM step (its NLL may rise slightly; ``history.nll`` reports the NLL of
         the filtered estimates) and it trades resolution where the light field cannot resolve.
     antialias_widths : per depth, the filter width in voxels (one number or ``(rows, columns)``),
-        e.g. :func:`lfdeconv.antialias.widths_for_optics`.
+        e.g. :func:`lfdeconv.reconstruct.antialias.widths_for_optics`.
 
     Shapes
     ------
@@ -246,7 +246,7 @@ class RichardsonLucy(nn.Module):
             if widths is None:
                 raise ValueError(
                     "antialias=True needs antialias_widths (the filter width per depth, in voxels), e.g. "
-                    "lfdeconv.antialias.widths_for_optics(optics, depths_um, voxel_um)"
+                    "lfdeconv.reconstruct.antialias.widths_for_optics(optics, depths_um, voxel_um)"
                 )
             flt = DepthLowPass(widths)
         elif antialias is False or antialias is None:

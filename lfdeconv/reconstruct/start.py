@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from ..projector import LightFieldProjector
+from lfdeconv.projector.module import LightFieldProjector
 
 #: Fraction of the counts ``Σ f`` that the counts above the background are floored at.
 MEAN_FLUX_FLOOR = 0.01

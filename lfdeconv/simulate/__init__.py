@@ -6,8 +6,8 @@ Public API
 :func:`simulate_psf` -> :class:`SimulatedPSF` – the PSF ``H`` in the SPEC layout.
 :func:`required_oversampling`, :func:`minimum_oversampling` – the field sampling chosen / allowed.
 """
-from .params import CONFIG_DIR, PRESETS, OpticsParams, load_optics
-from .psf import (
+from lfdeconv.simulate.params import CONFIG_DIR, PRESETS, OpticsParams, load_optics
+from lfdeconv.simulate.psf import (
     DIFFERENTIABLE_PARAMETERS,
     NYQUIST_FRACTION,
     SimulatedPSF,

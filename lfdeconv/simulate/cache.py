@@ -31,8 +31,8 @@ from typing import Any, Mapping, Sequence, Union
 import numpy as np
 import torch
 
-from .params import OpticsParams, load_optics
-from .psf import SimulatedPSF, simulate_psf
+from lfdeconv.simulate.params import OpticsParams, load_optics
+from lfdeconv.simulate.psf import SimulatedPSF, simulate_psf
 
 #: Version of the simulator's physics and numerics; part of every key. Bump it with any change
 #: that alters H (even at rounding level), so entries of an older simulator are never read.
@@ -162,7 +162,7 @@ def _read(path: Path, key: str, optics: OpticsParams) -> SimulatedPSF:
 
 
 def _write(path: Path, key: str, record: dict, psf: SimulatedPSF) -> None:
-    from ..io.atomic import atomic_path
+    from lfdeconv.io.atomic import atomic_path
 
     arrays = {name: getattr(psf, name).detach().cpu().contiguous().numpy() for name in _ARRAYS}
     meta = {

@@ -26,7 +26,7 @@ def _plain(value: Scalar) -> float:
     return float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
 
 
-def _nearest_offset(position_um: torch.Tensor, origin_um: float, spacing_um: Scalar) -> torch.Tensor:
+def nearest_offset(position_um: torch.Tensor, origin_um: float, spacing_um: Scalar) -> torch.Tensor:
     """Signed offset from the nearest lattice site ``origin + k·spacing`` (1-D)."""
     index = torch.round((position_um.detach() - origin_um) / _plain(spacing_um))
     return position_um - origin_um - index * spacing_um
@@ -56,16 +56,16 @@ def squared_distance_to_lenslet(
     """
     y0, x0 = origin_um
     if grid == "square":
-        dy = _nearest_offset(y_um, y0, pitch_um)
-        dx = _nearest_offset(x_um, x0, pitch_um)
+        dy = nearest_offset(y_um, y0, pitch_um)
+        dx = nearest_offset(x_um, x0, pitch_um)
         return dy[:, :, None] ** 2 + dx[:, None, :] ** 2
     if grid != "hex":
         raise ValueError(f"grid: {grid!r} is not 'square' or 'hex'")
     row_spacing = math.sqrt(3.0) * pitch_um
-    dya = _nearest_offset(y_um, y0, row_spacing)
-    dxa = _nearest_offset(x_um, x0, pitch_um)
-    dyb = _nearest_offset(y_um, y0 + 0.5 * _plain(row_spacing), row_spacing)
-    dxb = _nearest_offset(x_um, x0 + 0.5 * _plain(pitch_um), pitch_um)
+    dya = nearest_offset(y_um, y0, row_spacing)
+    dxa = nearest_offset(x_um, x0, pitch_um)
+    dyb = nearest_offset(y_um, y0 + 0.5 * _plain(row_spacing), row_spacing)
+    dxb = nearest_offset(x_um, x0 + 0.5 * _plain(pitch_um), pitch_um)
     # Keep the sub-lattice B origin differentiable in the pitch as well.
     if isinstance(pitch_um, torch.Tensor):
         dyb = dyb - 0.5 * (row_spacing - _plain(row_spacing))
@@ -108,8 +108,8 @@ def square_microlens_factors(
     Shapes: ``y_um`` (B, N_y) and ``x_um`` (B, N_x) in, (B, N_y) and (B, N_x) complex out.
     """
     scale = (-math.pi) / (wavelength_um * f_microlens_um)
-    dy = _nearest_offset(y_um, origin_um[0], pitch_um)
-    dx = _nearest_offset(x_um, origin_um[1], pitch_um)
+    dy = nearest_offset(y_um, origin_um[0], pitch_um)
+    dx = nearest_offset(x_um, origin_um[1], pitch_um)
     phase_y, phase_x = scale * dy * dy, scale * dx * dx
     return (torch.polar(torch.ones_like(phase_y), phase_y), torch.polar(torch.ones_like(phase_x), phase_x))
 

@@ -26,7 +26,7 @@ from typing import Any, Literal, Mapping, Optional, Union
 
 import yaml
 
-from ..schema import ConfigError, from_mapping
+from lfdeconv.config.schema import ConfigError, from_mapping
 
 #: Relative tolerance for "a whole number of pixels per lenslet".
 WHOLE_PIXEL_RTOL = 1e-6

@@ -32,18 +32,18 @@ from typing import Any, Mapping, Sequence, Union
 import torch
 import torch.nn.functional as F
 
-from .debye import collected_fraction, native_image_field
-from .microlens import (
-    _nearest_offset,
+from lfdeconv.simulate.debye import collected_fraction, native_image_field
+from lfdeconv.simulate.microlens import (
+    nearest_offset,
     lenslet_circumradius_um,
     lenslet_half_extent_um,
     microlens_transmittance,
     square_microlens_factors,
 )
-from .params import OpticsParams, load_optics
-from .propagate import pixel_intensity, transfer_function
-from ..voxel_grid import VoxelGrid, hex_voxels, voxel_grid
-from .symmetry import ClassOp, apply_to_kernel, class_orbits, symmetry_group, voxel_class_orbits
+from lfdeconv.simulate.params import OpticsParams, load_optics
+from lfdeconv.simulate.propagate import pixel_intensity, transfer_function
+from lfdeconv.core.voxel_grid import VoxelGrid, hex_voxels, voxel_grid
+from lfdeconv.simulate.symmetry import ClassOp, apply_to_kernel, class_orbits, symmetry_group, voxel_class_orbits
 
 Scalar = Union[float, torch.Tensor]
 
@@ -443,7 +443,7 @@ def _square_class_patterns(physics: "_Physics", nip: torch.Tensor, classes: Sequ
 
     def factor(index: Sequence[int], rel: torch.Tensor, step: float, centre: float) -> torch.Tensor:
         pos = torch.as_tensor(list(index), dtype=rel.dtype, device=rel.device)[:, None] * step + rel[None, :]
-        d = _nearest_offset(pos, centre, physics.pitch_um)
+        d = nearest_offset(pos, centre, physics.pitch_um)
         phase = scale * d * d
         return torch.polar(torch.ones_like(phase), phase)
 
@@ -541,8 +541,8 @@ def simulate_psf(
     voxels_per_lenslet : ``s`` (or ``(s_y, s_x)``) voxels per lenslet and axis, ``1 ≤ s ≤ N``;
         ``None`` is one voxel per pixel. ``H`` then has ``s_y × s_x`` voxel classes, each imaging a
         point at its voxel's centre with the kernel centred on the anchor pixel
-        (:mod:`lfdeconv.voxel_grid`); only those classes are computed (fewer still by symmetry).
-        On a hexagonal cell one number gives square voxels (:func:`lfdeconv.voxel_grid.hex_voxels`).
+        (:mod:`lfdeconv.core.voxel_grid`); only those classes are computed (fewer still by symmetry).
+        On a hexagonal cell one number gives square voxels (:func:`lfdeconv.core.voxel_grid.hex_voxels`).
 
     Returns
     -------

@@ -106,7 +106,7 @@ def voxel_class_orbits(period: tuple[int, int], voxels: tuple[int, int],
     """:func:`class_orbits` for a grid of ``voxels = (s_y, s_x)`` voxels per ``period``-pixel lenslet.
 
     Voxel class ``m`` is centred at ``(m + ½)·N/s − ½`` pixels and its kernel on the anchor pixel
-    ``o(m) = ⌊(2m + 1)·N/(2s)⌋`` (:mod:`lfdeconv.voxel_grid`). The mirror about the lenslet axis
+    ``o(m) = ⌊(2m + 1)·N/(2s)⌋`` (:mod:`lfdeconv.core.voxel_grid`). The mirror about the lenslet axis
     maps ``m → s − 1 − m`` and the anchors onto each other (``o(s−1−m) = N − 1 − o(m)``) unless the
     centre lies on a pixel edge (``(2m + 1)·N / (2s)`` whole): then the mirrored kernel would sit one
     pixel off, so such classes are not mirrored (they are computed). The half-period shift of even

@@ -7,16 +7,16 @@ flat taps ``t = t0 … t0 + n − 1`` (``t_y, t_x = divmod(t, T_x)``), only for 
 one dtype. Parallel over ``(c, b)``; each output slab stays in cache while every tap adds to it,
 in a fixed order (the result does not depend on the thread count).
 
-:func:`tap_sum_numba` is the compiled loop; :mod:`lfdeconv.functional` falls back to one slice
+:func:`tap_sum_numba` is the compiled loop; :mod:`lfdeconv.projector.functional` falls back to one slice
 addition per tap in torch where numba or the dtype is missing, or the tensors are not on the CPU.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ._gather import _HAVE_NUMBA
+from lfdeconv.transpose.gather import HAVE_NUMBA
 
-if _HAVE_NUMBA:
+if HAVE_NUMBA:
     import numba
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
@@ -45,13 +45,13 @@ if _HAVE_NUMBA:
 
 def tap_sum_supports(array: np.ndarray) -> bool:
     """Whether the compiled shifted sum handles this array's dtype (float32, float64)."""
-    return _HAVE_NUMBA and array.dtype.type in (np.float32, np.float64)
+    return HAVE_NUMBA and array.dtype.type in (np.float32, np.float64)
 
 
 def tap_sum_numba(Z: np.ndarray, out: np.ndarray, rows: np.ndarray, t0: int, T_x: int, offset: tuple[int, int]) -> None:
     """Add the blocks of flat taps ``t0 …`` in ``Z`` ``(n, C_out, B, A_y, A_x)`` into ``out`` ``(C_out, B, O_y, O_x)``, shifted.
 
     ``rows`` ``(T,)`` int64: output channels each tap may fill; ``offset`` is ``(off_y, off_x)``
-    of :func:`lfdeconv.functional._correlate_col2im`.
+    of :func:`lfdeconv.projector.functional._correlate_col2im`.
     """
     _tap_sum_kernel(Z, out, rows, int(t0), int(T_x), int(offset[0]), int(offset[1]))

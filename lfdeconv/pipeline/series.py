@@ -24,7 +24,7 @@ __all__ = ["EngineOptions", "FrameEngine", "config_hash", "series_frames", "read
            "peak_rss_bytes",
            "TIFF_SUFFIXES"]
 
-log = logging.getLogger("lfdeconv.series")
+log = logging.getLogger("lfdeconv.pipeline.series")
 
 TIFF_SUFFIXES = (".tif", ".tiff")
 
@@ -41,7 +41,7 @@ def _zarr_array(path: Path) -> Any:
     """The Zarr array at ``path`` (a group holding one array, or the array itself), opened read-only."""
     import zarr
 
-    from .io.errors import FormatError
+    from lfdeconv.io.errors import FormatError
 
     node = zarr.open(str(path), mode="r")
     if isinstance(node, zarr.Group):
@@ -56,7 +56,7 @@ def _zarr_array(path: Path) -> Any:
 
 
 def _folder_files(path: Path) -> list[Path]:
-    from .io.errors import FormatError
+    from lfdeconv.io.errors import FormatError
 
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith("."))
     if not files:
@@ -72,8 +72,8 @@ def series_frames(path: str | os.PathLike, frames: Sequence[int] | None = None) 
     time series (a 3-D TIFF or Zarr array, or a folder of TIFFs): all of them, or ``frames`` once
     checked (IndexError for frames the source does not hold).
     """
-    from .io import image_frames
-    from .io.tiff import select_frames
+    from lfdeconv.io import image_frames
+    from lfdeconv.io.tiff import select_frames
 
     p = Path(path)
     if _is_zarr(p):
@@ -90,8 +90,8 @@ def series_frames(path: str | os.PathLike, frames: Sequence[int] | None = None) 
 
 def read_series_frame(path: str | os.PathLike, frame: int | None) -> np.ndarray:
     """One image (Y, X) of a data source; ``frame`` as returned by :func:`series_frames`."""
-    from .io import read_frame, read_image
-    from .io.errors import FormatError
+    from lfdeconv.io import read_frame, read_image
+    from lfdeconv.io.errors import FormatError
 
     p = Path(path)
     if _is_zarr(p):
@@ -108,7 +108,7 @@ def read_series_frame(path: str | os.PathLike, frame: int | None) -> np.ndarray:
 
 def frame_shape(path: str | os.PathLike, frame: int | None) -> tuple[int, int]:
     """(Y, X) of one frame, from the headers (a folder's frames may differ: each file is asked)."""
-    from .io import tiff_info
+    from lfdeconv.io import tiff_info
 
     p = Path(path)
     if _is_zarr(p):
@@ -133,7 +133,7 @@ def frame_name(path: str | os.PathLike, frame: int | None) -> str:
 def config_hash(mapping: dict[str, Any]) -> str:
     """SHA-256 (hex) of what decides the volumes of a run: its config mapping without ``output`` and ``threads``.
 
-    ``mapping`` is :func:`lfdeconv.schema.to_mapping` of a run config. Where the outputs go, what
+    ``mapping`` is :func:`lfdeconv.config.schema.to_mapping` of a run config. Where the outputs go, what
     else is written beside them and the torch threads (like ``--workers``) are not part of the
     hash, so a series can be resumed on another machine.
     """
@@ -165,7 +165,7 @@ class EngineOptions:
     weights: str = "both"
 
     def __post_init__(self) -> None:
-        from .schema import ConfigError
+        from lfdeconv.config.schema import ConfigError
 
         if self.workers < 0:
             raise ConfigError(f"--workers: a whole number >= 0 (0: no Dask, in this process), got {self.workers}")
@@ -176,7 +176,7 @@ class EngineOptions:
 
 
 def _run_task(func: Callable[[Any, Any], Any], context: Any, threads: int, items: Any) -> Any:
-    from .threads import set_torch_threads
+    from lfdeconv.core.resources import set_torch_threads
 
     set_torch_threads(threads)  # once per worker process (a thread worker shares its process's)
     return func(context, items)
@@ -194,7 +194,7 @@ class FrameEngine:
     The context is scattered to every worker once (``broadcast``); results come back in the
     order they finish. Torch threads per worker are set so that workers × threads do not exceed
     the cores of this machine (local cluster; ``cores``, default
-    :func:`lfdeconv.threads.usable_cores`), or to ``threads`` where that is a number, and
+    :func:`lfdeconv.core.resources.usable_cores`), or to ``threads`` where that is a number, and
     reported through ``log``.
     """
 
@@ -236,7 +236,7 @@ class FrameEngine:
                 self._log(f"engine: scheduler {opt.scheduler}, {len(workers)} workers, {cores} worker threads, "
                           f"{self.threads} torch thread{'s' * (self.threads != 1)} per task")
             else:
-                from .threads import choose_threads
+                from lfdeconv.core.resources import choose_threads
 
                 choice = choose_threads(self._requested, opt.workers, self._cores)
                 self.threads, self.threads_reason = choice.threads, choice.reason

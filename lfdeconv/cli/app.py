@@ -19,7 +19,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ._version import __version__
+from lfdeconv import __version__
 
 __all__ = ["main", "build_parser"]
 
@@ -27,14 +27,18 @@ EXIT_USER_ERROR = 2
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what `cat` or `grep` return when the reader goes away
 
 
-from .runner import Timer, UserError, _check_whole_read, _format_bytes, _progress, _say, execute  # noqa: F401
+from lfdeconv.core.errors import UserError
+from lfdeconv.core.resources import check_memory, check_whole_read
+from lfdeconv.io.atomic import format_bytes
+from lfdeconv.pipeline.report import Timer, progress, say  # noqa: F401
+from lfdeconv.pipeline.runner import execute
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     import yaml
 
-    from .io.errors import FormatError, OutputExistsError
-    from .schema import ConfigError
+    from lfdeconv.io.errors import FormatError, OutputExistsError
+    from lfdeconv.config.schema import ConfigError
 
     return (UserError, ConfigError, FormatError, OutputExistsError, OSError, MemoryError, ValueError, TypeError,
             FloatingPointError, yaml.YAMLError)
@@ -60,7 +64,7 @@ def _error_message(exc: BaseException, command: str) -> str:
     import yaml
 
     if isinstance(exc, yaml.YAMLError):  # a YAML file read outside the config loader (optics, lattice)
-        from .config import yaml_error_message
+        from lfdeconv.config.run_config import yaml_error_message
 
         mark = getattr(exc, "problem_mark", None)
         source = getattr(mark, "name", None) or "YAML"
@@ -115,15 +119,15 @@ def _transpose_depths(psf: Any, mode: str) -> tuple[Callable[[int], np.ndarray],
 
 def _check_mat_output(dst: Path, psf: Any, mat_version: str) -> None:
     """Refuse a MAT-file output that cannot hold the result, before anything is computed."""
-    from .io.psf_files import _MAT_V5_LIMIT, _matlab_class
+    from lfdeconv.io.psf_files import MAT_V5_LIMIT, matlab_class
 
     try:
-        _matlab_class(psf.dtype)
+        matlab_class(psf.dtype)
     except TypeError as exc:
         raise UserError(f"{dst}: {exc}") from None
     n_z, n_y, n_x, n_t, n_s = psf.shape
     nbytes = n_z * n_y * n_x * (n_t | 1) * (n_s | 1) * psf.dtype.itemsize
-    if mat_version == "5" and nbytes >= _MAT_V5_LIMIT:
+    if mat_version == "5" and nbytes >= MAT_V5_LIMIT:
         raise UserError(f"{dst}: the result takes {nbytes / 2**30:.1f} GiB, more than a v5 MAT-file holds (2 GiB "
                         "per variable); use --mat-version 7.3 (or auto)")
 
@@ -132,29 +136,28 @@ def _check_transpose_resources(psf: Any, dst: Path, by_depth: bool, with_input: 
     """Refuse a transpose whose result cannot fit on disk, or (in memory) whose PSF cannot fit in memory."""
     import torch
 
-    from .io.atomic import check_free_space
-    from .runner import _check_memory
+    from lfdeconv.io.atomic import check_free_space
 
     n_z, n_y, n_x, n_t, n_s = psf.shape
     out_bytes = n_z * n_y * n_x * (n_t | 1) * (n_s | 1) * psf.dtype.itemsize + (psf.nbytes if with_input else 0)
     check_free_space(dst.parent if str(dst.parent) else Path("."), out_bytes, dst.name)
     if not by_depth:
-        _check_memory(psf.nbytes + out_bytes, f"transposing {psf.path} in memory (the PSF and its transpose)",
+        check_memory(psf.nbytes + out_bytes, f"transposing {psf.path} in memory (the PSF and its transpose)",
                       torch.device("cpu"), "add --by-depth to transpose one depth at a time")
 
 
 def cmd_transpose(args: argparse.Namespace) -> int:
     """``lfdeconv transpose PSF_IN -o HT_OUT``."""
     import lfdeconv
-    from .io import PsfWriter, check_output, open_psf, psf_format
-    from .io.atomic import OutputSet
-    from .io.errors import require_file
+    from lfdeconv.io import PsfWriter, check_output, open_psf, psf_format
+    from lfdeconv.io.atomic import OutputSet
+    from lfdeconv.io.errors import require_file
 
     src, dst = Path(args.input), Path(args.output)
     require_file(src)
     check_output(dst, args.overwrite, inputs=[src])
     psf_format(dst)  # an unknown output type is refused before any work
-    _check_whole_read(src, "")
+    check_whole_read(src, "")
     t0 = time.perf_counter()
     # the output is staged beside its final name and appears only when complete (a killed run's
     # staging folder is removed by the next write into that folder)
@@ -163,12 +166,12 @@ def cmd_transpose(args: argparse.Namespace) -> int:
         how = ""
         if args.by_depth:
             how = ", read depth by depth" if psf.format == "mat73" else ", memory-mapped" if psf.memory_mapped else ""
-        _say(f"{src}: {psf.kind} {psf.shape} {psf.dtype} ({psf.format}{how}) -> {out_kind} in {dst}", args.quiet)
+        say(f"{src}: {psf.kind} {psf.shape} {psf.dtype} ({psf.format}{how}) -> {out_kind} in {dst}", args.quiet)
         if args.with_input and (args.by_depth or dst.suffix.lower() != ".mat"):
             raise UserError("--with-input writes a Prevedel-style .mat holding both arrays; it needs a .mat output "
                             "and works without --by-depth")
         if args.by_depth and not psf.memory_mapped:
-            _say(f"note: {psf.format} files cannot be memory-mapped; each depth is read as it is needed"
+            say(f"note: {psf.format} files cannot be memory-mapped; each depth is read as it is needed"
                  if psf.format != "mat5" else "note: MATLAB v5 files are read whole (use v7.3, npz or TIFF for "
                  "PSFs larger than memory)", args.quiet)
         period = psf.metadata.get("extra", {}).get("lenslet_period")
@@ -191,7 +194,7 @@ def cmd_transpose(args: argparse.Namespace) -> int:
                            overwrite=args.overwrite, inputs=[src], mat_version=args.mat_version) as writer:
                 writer.write_depth(0, first)
                 del first
-                for z in _progress(range(1, psf.n_z), args.quiet, "depths", initial=1, total=psf.n_z):
+                for z in progress(range(1, psf.n_z), args.quiet, "depths", initial=1, total=psf.n_z):
                     writer.write_depth(z, depth(z))
         else:
             H = psf.load()
@@ -202,7 +205,7 @@ def cmd_transpose(args: argparse.Namespace) -> int:
                 dropped = [lfdeconv.prevedel_dropped_mass(H), 1.0]
             del caught
             if args.with_input:
-                from .io import write_matlab
+                from lfdeconv.io import write_matlab
 
                 write_matlab(outputs.staged(dst), **{psf.kind: H, out_kind: Ht}, depths_um=psf.depths_um, version=args.mat_version,
                              overwrite=args.overwrite)
@@ -215,9 +218,9 @@ def cmd_transpose(args: argparse.Namespace) -> int:
                     writer.write_depth(z, Ht[z])
         outputs.publish()
     if dropped is not None and dropped[1] > 0:
-        _say(f"warning: mode 'prevedel' reproduces calcHt.m; it is not the exact adjoint and drops "
+        say(f"warning: mode 'prevedel' reproduces calcHt.m; it is not the exact adjoint and drops "
              f"{100 * dropped[0] / dropped[1]:.3g}% of the PSF's mass", args.quiet)
-    _say(f"wrote {dst} in {time.perf_counter() - t0:.2f} s", args.quiet)
+    say(f"wrote {dst} in {time.perf_counter() - t0:.2f} s", args.quiet)
     return 0
 
 
@@ -226,14 +229,14 @@ def cmd_transpose(args: argparse.Namespace) -> int:
 
 
 def _is_psf_tiff(path: Path) -> bool:
-    from .io import tiff_info
+    from lfdeconv.io import tiff_info
 
     meta = tiff_info(path).metadata
     return meta.get("kind") in ("H", "Ht")
 
 
 def _psf_report(path: Path) -> tuple[str, Any]:
-    from .io import kernel_bounding_box, open_psf
+    from lfdeconv.io import kernel_bounding_box, open_psf
 
     lines = []
     with open_psf(path, mmap=True) as psf:
@@ -246,8 +249,8 @@ def _psf_report(path: Path) -> tuple[str, Any]:
         lines.append(f"shape:   {psf.shape}  dtype {psf.dtype}")
         lines.append(f"layout:  ({', '.join(axes)})")
         lines.append(f"period:  {n_y} x {n_x} pixels (classes); kernel {n_t} x {n_s} pixels")
-        lines.append(f"memory:  {_format_bytes(psf.nbytes)}"
-                     + (f" (Ht with odd kernel: {_format_bytes(psf.nbytes / (n_t * n_s) * (n_t | 1) * (n_s | 1))})"
+        lines.append(f"memory:  {format_bytes(psf.nbytes)}"
+                     + (f" (Ht with odd kernel: {format_bytes(psf.nbytes / (n_t * n_s) * (n_t | 1) * (n_s | 1))})"
                         if psf.kind == "H" and (n_t % 2 == 0 or n_s % 2 == 0) else ""))
         if psf.metadata.get("extra", {}).get("transpose_mode"):
             lines.append(f"made by: transpose mode {psf.metadata['extra']['transpose_mode']!r}")
@@ -271,7 +274,7 @@ def _psf_report(path: Path) -> tuple[str, Any]:
 
 
 def _image_report(path: Path) -> tuple[str, Any]:
-    from .io import open_tiff, tiff_info
+    from lfdeconv.io import open_tiff, tiff_info
 
     info = tiff_info(path)
     with open_tiff(path) as tif:
@@ -284,7 +287,7 @@ def _image_report(path: Path) -> tuple[str, Any]:
     lines = [f"file:    {path} (TIFF{', ImageJ' if info.imagej else ''})",
              f"holds:   {kind}",
              f"shape:   {tuple(data.shape)}  dtype {data.dtype}  axes {info.axes}",
-             f"memory:  {_format_bytes(data.nbytes)}"]
+             f"memory:  {format_bytes(data.nbytes)}"]
     if info.spacing_um:
         lines.append(f"spacing: {' x '.join(f'{s:g}' for s in info.spacing_um)} {info.unit or ''} "
                      f"({'dz, dy, dx' if len(info.spacing_um) == 3 else 'dy, dx'})")
@@ -298,7 +301,7 @@ def _image_report(path: Path) -> tuple[str, Any]:
 
 def cmd_info(args: argparse.Namespace) -> int:
     """``lfdeconv info FILE [--plot [PNG]]``."""
-    from .io import psf_format
+    from lfdeconv.io import psf_format
 
     path = Path(args.file)
     if path.is_dir():
@@ -313,7 +316,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         is_psf = True
     plot = None
     if args.plot is not None or args.output is not None:
-        from .io import check_output
+        from lfdeconv.io import check_output
 
         if args.output is not None and args.plot not in (None, "auto"):
             raise ValueError("info: name the picture once, with --plot PNG or with -o PNG")
@@ -323,7 +326,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     text, data = _psf_report(path) if is_psf else _image_report(path)
     print(text)
     if plot is not None:
-        from . import figures
+        from lfdeconv.viz import figures
 
         if is_psf:
             figures.psf_info_figure(data["class_sums"], plot, kind=data["kind"], depths_um=data["depths_um"],
@@ -353,9 +356,9 @@ DEMO_CONFIG: dict[str, Any] = {
 
 def _cmd_run(args: argparse.Namespace) -> int:
     """``lfdeconv run CONFIG [--set KEY=VALUE ...]``."""
-    from .config import load_config
+    from lfdeconv.config.run_config import load_config
 
-    from .series import EngineOptions
+    from lfdeconv.pipeline.series import EngineOptions
 
     cfg = load_config(args.config, args.overrides + _threads_override(args))
     engine = EngineOptions(workers=args.workers, processes=args.processes, scheduler=args.scheduler,
@@ -377,7 +380,7 @@ def _add_threads_option(p: argparse.ArgumentParser) -> None:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     """``lfdeconv demo``: the built-in demo run (no files needed)."""
-    from .config import config_from_mapping
+    from lfdeconv.config.run_config import config_from_mapping
 
     overrides = list(args.overrides) + _threads_override(args)
     if args.out:
@@ -389,9 +392,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``lfdeconv calibrate WHITE [--dark DARK] [--grid square|hex] -o lattice.yaml``."""
-    from . import figures
-    from .io import check_output, read_image
-    from .lenslets import find_lattice
+    from lfdeconv.viz import figures
+    from lfdeconv.io import check_output, read_image
+    from lfdeconv.raw.lenslets import find_lattice
 
     out = Path(args.output)
     if out.suffix.lower() not in (".yaml", ".yml"):
@@ -419,7 +422,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(f"{args.white}: {exc}") from None
     seconds = time.perf_counter() - t0
-    from .io.atomic import OutputSet
+    from lfdeconv.io.atomic import OutputSet
 
     # both files appear, or neither (one output set per folder: the figure's set is published first)
     from contextlib import ExitStack
@@ -435,10 +438,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         figures.lattice_figure(sets[figure].staged(figure), white, lattice, pixel_um=args.pixel_um)
         for s in sorted(set(sets.values()), key=lambda s: s is sets[out]):
             s.publish()
-    _say(f"{lattice.grid} lattice of {lattice.n_lenslets} lenslets ({lattice.n_rejected} rejected): "
+    say(f"{lattice.grid} lattice of {lattice.n_lenslets} lenslets ({lattice.n_rejected} rejected): "
          f"{figures.pitch_text(lattice)}, angle {lattice.angle_deg:+.4f} deg, residual {lattice.residual_px:.4f} px RMS "
          f"({seconds:.2f} s)", args.quiet)
-    _say(f"wrote {out} and {figure}", args.quiet)
+    say(f"wrote {out} and {figure}", args.quiet)
     return 0
 
 

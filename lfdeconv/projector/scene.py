@@ -13,9 +13,9 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from .mapping import TransposeMode
-from .projector import Background, Gain, LightFieldProjector
-from .psf import ArrayLike, pad_kernel_to_odd, validate_psf
+from lfdeconv.transpose.mapping import TransposeMode
+from lfdeconv.projector.module import Background, Gain, LightFieldProjector
+from lfdeconv.core.psf import ArrayLike, pad_kernel_to_odd, validate_psf
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ class Scene:
         Crop kernels to their support above this fraction of each depth's peak.
     lenslet_period : (N_y, N_x), optional
         Pixels per lenslet when the PSF is on a coarser voxel grid (its classes are the voxels per
-        lenslet; :mod:`lfdeconv.voxel_grid`). A region must then start on a lenslet boundary.
+        lenslet; :mod:`lfdeconv.core.voxel_grid`). A region must then start on a lenslet boundary.
     """
 
     depths: Optional[Sequence[int]] = None

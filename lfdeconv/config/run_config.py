@@ -2,7 +2,7 @@
 
 A run config has the sections ``psf``, ``scene``, ``reconstruction``, ``data`` and ``output`` and
 the keys ``dtype``, ``device``, ``seed`` and ``threads``. Each section is a frozen dataclass built with
-:func:`lfdeconv.schema.from_mapping`: unknown keys and wrong types are errors that name the key
+:func:`lfdeconv.config.schema.from_mapping`: unknown keys and wrong types are errors that name the key
 path and the allowed keys or values. Command-line overrides (``--set reconstruction.iterations=50``)
 are applied to the mapping before validation, so they are checked the same way.
 
@@ -25,9 +25,9 @@ from typing import Any, Literal, Mapping, Sequence
 
 import yaml
 
-from ._version import __version__
-from .reconstruct.regularizers import RegularizerConfig
-from .schema import ConfigError, from_mapping, to_mapping
+from lfdeconv import __version__
+from lfdeconv.reconstruct.regularizers import RegularizerConfig
+from lfdeconv.config.schema import ConfigError, from_mapping, to_mapping
 
 __all__ = [
     "ConfigError", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig",
@@ -100,14 +100,14 @@ class SceneConfig:
         so that the crop may start anywhere (light from outside the region is not modelled).
     background : the background ``b`` in image units: a number, an image file (.tif), or ``auto``
         (raw frames only): the camera offset estimated from the frame
-        (:func:`lfdeconv.rawdata.estimate_background`), or the dark frame when ``data.raw.dark`` is given.
+        (:func:`lfdeconv.raw.sensor.estimate_background`), or the dark frame when ``data.raw.dark`` is given.
     voxel_um : lateral voxel size ``[dy, dx]`` in µm, for the TIFF calibration (default: from the
         simulation's optics or the PSF file's metadata; else 1).
     kernel_threshold : crop each depth's kernels to their support above this fraction of the
         depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
     voxels_per_lenslet : ``s``, lateral voxels per lenslet and axis (1 … pixels per lenslet) for a
         simulated PSF; None: one voxel per pixel. The volume's lateral shape follows from the image
-        (:mod:`lfdeconv.voxel_grid`) and the run records the voxel size in µm.
+        (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm.
     """
 
     depths_um: list[float] | None = None
@@ -197,7 +197,7 @@ class SyntheticDataConfig:
     """A phantom imaged through the PSF, for demos and tests (no files needed).
 
     phantom : ``beads`` (Gaussian blobs of random size), ``filaments`` (thin tubes within one
-        plane), ``beads+filaments`` or ``shells`` (hollow spheres); see :mod:`lfdeconv.phantom`.
+        plane), ``beads+filaments`` or ``shells`` (hollow spheres); see :mod:`lfdeconv.simulate.phantom`.
     size : image size ``[Y, X]`` in pixels.
     count : number of beads or shells.
     photons : expected photons at the brightest pixel of the noise-free image.
@@ -223,7 +223,7 @@ class RawDataConfig:
 
     image : the raw frame(s): a TIFF (y, x) or a time series (t, y, x), in camera units.
     white : a white (radiometry) image of the same camera and lenslet array: the lattice is
-        measured from it (:func:`lfdeconv.lenslets.find_lattice`) and, with ``flat``, the pixel
+        measured from it (:func:`lfdeconv.raw.lenslets.find_lattice`) and, with ``flat``, the pixel
         gain. Give ``white``, ``lattice`` or both.
     lattice : a lattice YAML written by ``lfdeconv calibrate`` (used instead of measuring one).
     dark : the camera bias with no light: a TIFF or a number (ADU). It is *modelled*, as the
@@ -233,7 +233,7 @@ class RawDataConfig:
         for the rectified pixel ``pitch_um / N``.
     flat : how the white image's pixel sensitivity enters: ``gain`` (in the model,
         ``f = gain · H g + b``; the default), ``divide`` (the frame is divided by it) or ``none``.
-    order : spline order of the resampling (0–5); None: :data:`lfdeconv.lenslets.DEFAULT_ORDER`.
+    order : spline order of the resampling (0–5); None: :data:`lfdeconv.raw.lenslets.DEFAULT_ORDER`.
     """
 
     image: str
@@ -336,7 +336,7 @@ class RunConfig:
     dtype: Literal["float32", "float64"] = "float32"
     device: str = "cpu"
     seed: int = 0
-    #: torch threads per process: ``auto`` (from the cores, the workers and the load; :mod:`lfdeconv.threads`) or N
+    #: torch threads per process: ``auto`` (from the cores, the workers and the load; :mod:`lfdeconv.core.resources`) or N
     threads: Any = "auto"  # "auto" | int, checked below (one message for every wrong value)
     version: int = CONFIG_VERSION
 

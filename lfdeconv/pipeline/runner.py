@@ -15,52 +15,12 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .io.atomic import format_bytes as _format_bytes
+from lfdeconv.core.errors import UserError
+from lfdeconv.core.resources import check_memory, check_whole_read
+from lfdeconv.io.atomic import format_bytes
+from lfdeconv.pipeline.report import Timer, progress, say
 
 __all__ = ["execute", "Timer", "UserError"]
-
-
-class UserError(Exception):
-    """An error in what the user asked for; printed without a traceback."""
-
-
-def _say(message: str, quiet: bool = False) -> None:
-    if not quiet:
-        print(message, flush=True)
-
-
-class Timer:
-    """Wall-clock times of named steps, in order."""
-
-    def __init__(self) -> None:
-        self.steps: dict[str, float] = {}
-
-    def __call__(self, name: str) -> "_Step":
-        return _Step(self, name)
-
-    def table(self) -> str:
-        width = max((len(k) for k in self.steps), default=4)
-        lines = [f"  {k:<{width}}  {v:8.3f} s" for k, v in self.steps.items()]
-        lines.append(f"  {'total':<{width}}  {sum(self.steps.values()):8.3f} s")
-        return "\n".join(lines)
-
-
-class _Step:
-    def __init__(self, timer: Timer, name: str) -> None:
-        self.timer, self.name = timer, name
-
-    def __enter__(self) -> "_Step":
-        self.t0 = time.perf_counter()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.timer.steps[self.name] = self.timer.steps.get(self.name, 0.0) + time.perf_counter() - self.t0
-
-
-def _progress(iterable: Any, quiet: bool, desc: str, **kw: Any) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(iterable, desc=desc, disable=quiet or not sys.stderr.isatty(), file=sys.stderr, leave=False, **kw)
 
 
 def _torch_device(name: str) -> Any:
@@ -77,7 +37,7 @@ def _torch_device(name: str) -> Any:
 
 def _select_depths(file_depths: tuple[float, ...] | None, wanted: list[float] | None, n_z: int,
                    path: str) -> tuple[list[int], list[float]]:
-    from .schema import ConfigError
+    from lfdeconv.config.schema import ConfigError
 
     if wanted is None:
         return list(range(n_z)), list(file_depths) if file_depths else [float(i) for i in range(n_z)]
@@ -98,8 +58,8 @@ def _select_depths(file_depths: tuple[float, ...] | None, wanted: list[float] | 
 
 def _frames(cfg: Any) -> list[tuple[str, str, int | None]]:
     """(label, file, frame or None) for every image to reconstruct, from the headers only."""
-    from .schema import ConfigError
-    from .series import series_frames
+    from lfdeconv.config.schema import ConfigError
+    from lfdeconv.pipeline.series import series_frames
 
     out = []
     paths = [cfg.data.raw.image] if cfg.data.raw is not None else cfg.data.images
@@ -119,8 +79,8 @@ def _frames(cfg: Any) -> list[tuple[str, str, int | None]]:
 
 def _run_rl(projector: Any, image: Any, rc: Any, clamp_negative: bool, progress: bool) -> tuple[Any, dict]:
     """Richardson–Lucy (plain or accelerated) on one image; returns (volume tensor, summary dict)."""
-    from .reconstruct import RichardsonLucy
-    from .schema import ConfigError
+    from lfdeconv.reconstruct import RichardsonLucy
+    from lfdeconv.config.schema import ConfigError
 
     try:
         rl = RichardsonLucy(projector, max_iter=rc.iterations, rel_tol=rc.stop.rel_change,
@@ -145,7 +105,7 @@ def _gradient_stop(stop: Any, start: Any) -> tuple[Any, dict]:
     """
     import torch
 
-    from .reconstruct.richardson_lucy import relative_change
+    from lfdeconv.reconstruct.richardson_lucy import relative_change
 
     state = {"prev": start.detach().clone(), "t0": time.perf_counter(), "rel": None, "why": "iterations"}
 
@@ -168,8 +128,8 @@ def _gradient_stop(stop: Any, start: Any) -> tuple[Any, dict]:
 
 def _run_gradient(projector: Any, image: Any, rc: Any, clamp_negative: bool, progress: bool) -> tuple[Any, dict]:
     """The gradient method on one image; returns (volume tensor, summary dict)."""
-    from .reconstruct.gradient import GradientReconstruction
-    from .schema import ConfigError
+    from lfdeconv.reconstruct.gradient import GradientReconstruction
+    from lfdeconv.config.schema import ConfigError
 
     try:
         model = GradientReconstruction(projector, image, loss=rc.loss, regularizer=rc.regularizer,
@@ -244,7 +204,7 @@ class _Results:
     truth: np.ndarray | None  # the synthetic ground truth (n_z, Y, X), else None
     volumes: list[np.ndarray] = field(default_factory=list)
     summaries: list[dict[str, Any]] = field(default_factory=list)
-    calibration: Any = None  # data.raw: the lattice and rectification (lfdeconv.rawdata.RawCalibration)
+    calibration: Any = None  # data.raw: the lattice and rectification (lfdeconv.raw.sensor.RawCalibration)
     raw_model: dict[str, Any] = field(default_factory=dict)  # data.raw: background and flat field decided
     flat_divide: "_FlatDivide | None" = None  # data.raw.flat: divide, applied to every rectified frame
 
@@ -271,7 +231,7 @@ def _raw_paths(cfg: Any) -> list[tuple[str, str | None]]:
 
 
 def _background_path(cfg: Any) -> str | None:
-    from .config import BACKGROUND_AUTO
+    from lfdeconv.config.run_config import BACKGROUND_AUTO
 
     bg = cfg.scene.background
     return bg if isinstance(bg, str) and bg != BACKGROUND_AUTO else None
@@ -283,8 +243,8 @@ def _input_paths(cfg: Any) -> list[str]:
 
 def _check_inputs(cfg: Any) -> None:
     """Refuse missing input files and inconsistent data settings before anything is read."""
-    from .io.errors import require_file
-    from .schema import ConfigError
+    from lfdeconv.io.errors import require_file
+    from lfdeconv.config.schema import ConfigError
 
     named = [("psf.file", cfg.psf.file), *(("data.images", p) for p in cfg.data.images),
              ("scene.background", _background_path(cfg)), *_raw_paths(cfg)]
@@ -309,8 +269,8 @@ def _check_options(rc: Any) -> None:
     """Refuse unknown ``reconstruction.options`` keys before any work (the method's class is built late)."""
     import inspect
 
-    from .reconstruct import GradientReconstruction, RichardsonLucy
-    from .schema import ConfigError
+    from lfdeconv.reconstruct import GradientReconstruction, RichardsonLucy
+    from lfdeconv.config.schema import ConfigError
 
     cls = GradientReconstruction if rc.method == "gradient" else RichardsonLucy
     params = inspect.signature(cls.__init__).parameters
@@ -327,7 +287,7 @@ def _check_options(rc: Any) -> None:
 
 def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _OutputPlan:
     """The output files of a run: one volume per frame, the config and metrics, and the extras asked for."""
-    from .schema import ConfigError
+    from lfdeconv.config.schema import ConfigError
 
     out_dir = Path(cfg.output.dir)
     vol_name = Path(cfg.output.volume)
@@ -358,13 +318,13 @@ def _plan_outputs(cfg: Any, frames: list[tuple[str, str, int | None]]) -> _Outpu
 
 
 def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
-    from .schema import ConfigError, to_mapping
-    from .simulate import load_optics
-    from .simulate.cache import cached_simulate_psf
+    from lfdeconv.config.schema import ConfigError, to_mapping
+    from lfdeconv.simulate import load_optics
+    from lfdeconv.simulate.cache import cached_simulate_psf
 
     source = cfg.psf.simulate.optics if isinstance(cfg.psf.simulate.optics, str) else "inline optics"
     if cfg.data.raw is not None:  # the PSF follows the rectified pixel, pitch / N
-        from .rawdata import rectified_optics
+        from lfdeconv.raw.sensor import rectified_optics
 
         optics = rectified_optics(cfg.psf.simulate.optics, cfg.data.raw.pixels_per_lenslet)
         if optics.grid != cfg.data.raw.grid:
@@ -373,7 +333,7 @@ def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
         source += f"; rectified pixel {optics.pixel_um:.4g} µm = pitch / {cfg.data.raw.pixels_per_lenslet}"
     else:
         optics = load_optics(cfg.psf.simulate.optics)
-    _say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
+    say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
     with timer("simulate PSF"):
         try:  # in the simulation's own precision (options.dtype, float32 by default); H follows the run's
             result = cached_simulate_psf(optics, cfg.scene.depths_um, cache=cfg.psf.simulate.cache,
@@ -385,7 +345,7 @@ def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
                 raise
             raise ConfigError(f"scene.voxels_per_lenslet: {exc}") from exc
     sim = result.psf
-    _say(result.describe(), quiet)
+    say(result.describe(), quiet)
     voxel = tuple(float(v) for v in sim.voxel_um)
     meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
     if not sim.voxel_grid.native:
@@ -394,74 +354,16 @@ def _simulated_psf(cfg: Any, dtype: Any, timer: Timer, quiet: bool) -> _Psf:
                 lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
 
 
-def _available_memory() -> int | None:
-    """Bytes of memory this process can still allocate, or None where it cannot be known.
-
-    Linux's ``MemAvailable``, capped by the memory limit of the process's control group (a
-    container), counting the group's file cache as available (the kernel reclaims it).
-    """
-    avail = None
-    try:
-        with open("/proc/meminfo", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    avail = int(line.split()[1]) * 1024
-                    break
-    except (OSError, ValueError, IndexError):
-        pass
-    for folder, limit_name, usage_name in (("/sys/fs/cgroup", "memory.max", "memory.current"),
-                                           ("/sys/fs/cgroup/memory", "memory.limit_in_bytes", "memory.usage_in_bytes")):
-        try:
-            limit = (Path(folder) / limit_name).read_text().strip()
-            usage = int((Path(folder) / usage_name).read_text())
-            stat = dict(line.split() for line in (Path(folder) / "memory.stat").read_text().splitlines())
-        except (OSError, ValueError):
-            continue
-        if limit.isdigit() and int(limit) < 2**60:
-            v1 = limit_name == "memory.limit_in_bytes"  # v1 counts the whole hierarchy under total_*
-            cache = sum(int(stat.get(("total_" if v1 else "") + k, 0)) for k in ("active_file", "inactive_file"))
-            room = max(int(limit) - usage, 0) + min(cache, usage)
-            avail = room if avail is None else min(avail, room)
-        break
-    return avail
-
-
-def _check_memory(nbytes: int, what: str, device: Any, advice: str) -> None:
-    """Refuse ``what`` (``nbytes``) when it cannot fit in the available memory (and on a GPU ``device``)."""
-    import torch
-
-    avail = _available_memory()
-    if avail is not None and nbytes > avail:
-        raise UserError(f"{what} takes {_format_bytes(nbytes)}, but only {_format_bytes(avail)} of memory is "
-                        f"available; {advice}")
-    if device.type == "cuda":
-        free, _ = torch.cuda.mem_get_info(device)
-        if nbytes > free:
-            raise UserError(f"{what} takes {_format_bytes(nbytes)}, but {device} has only {_format_bytes(free)} "
-                            f"free; {advice}")
-
-
-def _check_whole_read(path: str | Path, what: str) -> None:
-    """Refuse a PSF file that is read whole when opened (MATLAB v5) if it cannot fit in memory."""
-    import torch
-
-    from .io import psf_format
-
-    if psf_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
-        _check_memory(Path(path).stat().st_size, f"{what}{path} (a MATLAB v5 file, read whole when opened)",
-                      torch.device("cpu"), "save it as MATLAB v7.3, npz or TIFF, which are read depth by depth")
-
-
 @contextlib.contextmanager
 def _psf_source(cfg: Any) -> Iterator[Any]:
     """The open ``psf.file`` (its header read, its data not yet), or None for a simulated PSF."""
-    from .io import open_psf
+    from lfdeconv.io import open_psf
 
     path = cfg.psf.file
     if path is None:
         yield None
         return
-    _check_whole_read(path, "psf.file: ")
+    check_whole_read(path, "psf.file: ")
     with open_psf(path, mmap=True) as psf:
         if psf.kind != "H":
             raise UserError(f"psf.file: {path} holds {psf.kind}; a run needs H "
@@ -472,7 +374,7 @@ def _psf_source(cfg: Any) -> Iterator[Any]:
 
 def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tuple[int, int]] | None:
     """(Y, X) of every image to reconstruct, after ``scene.roi``, from the headers; None if not known yet."""
-    from .series import frame_shape
+    from lfdeconv.pipeline.series import frame_shape
 
     if cfg.data.synthetic is not None:
         return [tuple(cfg.data.synthetic.size)]
@@ -480,7 +382,7 @@ def _image_sizes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> list[tu
         y0, y1, x0, x1 = cfg.scene.roi
         return [(y1 - y0, x1 - x0)] * len(frames)
     if cfg.data.raw is not None:  # the rectified shape: exact from a lattice file, else bounded from the optics
-        from .rawdata import rectified_shape
+        from lfdeconv.raw.sensor import rectified_shape
 
         optics = cfg.psf.simulate.optics if cfg.psf.simulate is not None else None
         shape = rectified_shape(cfg.data.raw, frame_shape(frames[0][1], frames[0][2]), optics)
@@ -505,7 +407,7 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
     - worker processes hold a projector each, beside the one of the ``lfdeconv run`` process;
     - ``shared_weights``: the projectors keep only the forward weight (``kept``) once built.
     """
-    from .functional import axis_taps
+    from lfdeconv.projector.functional import axis_taps
 
     n_z, n_y, n_x, n_t, n_s = psf_shape
     Y, X = image_shape
@@ -529,17 +431,17 @@ def _check_run_memory(cfg: Any, psf_shape: tuple[int, ...], image_shape: tuple[i
                      workers=(engine.workers if engine and local else 1),
                      processes=bool(engine and local and engine.processes),
                      shared_weights=bool(engine and engine.weights == "shared"))
-    parts = (f"PSF {_format_bytes(est['psf'])} + polyphase weights {_format_bytes(est['kept'])}"
+    parts = (f"PSF {format_bytes(est['psf'])} + polyphase weights {format_bytes(est['kept'])}"
              + (f", x {est['copies']} processes" if est["copies"] > 1 else "")
-             + f", then the larger of the projector's build ({_format_bytes(est['build'])}) and the frames in "
-               f"flight ({_format_bytes(est['frames'])})")
+             + f", then the larger of the projector's build ({format_bytes(est['build'])}) and the frames in "
+               f"flight ({format_bytes(est['frames'])})")
     advice = ("reduce it with fewer depths (scene.depths_um), a region (scene.roi), cropped kernels "
               "(scene.kernel_threshold)" + (", dtype float32" if itemsize > 4 else "")
               + (", --weights shared" if not (engine and engine.weights == "shared") else "")
               + (", a smaller --batch" if engine and engine.batch > 1 else "")
               + (", fewer --workers or threads instead of --processes" if est["copies"] > 1 else
                  ", fewer --workers" if engine and engine.workers > 1 else ""))
-    _check_memory(est["total"], f"this run ({parts})", device, advice)
+    check_memory(est["total"], f"this run ({parts})", device, advice)
 
 
 def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | None]], source: Any,
@@ -552,7 +454,7 @@ def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, i
     """
     import torch
 
-    from .io.atomic import check_free_space
+    from lfdeconv.io.atomic import check_free_space
 
     itemsize = torch.empty((), dtype=dtype).element_size()
     psf_bytes = 0
@@ -562,7 +464,7 @@ def _check_resources(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, i
         psf_bytes = n_z * int(np.prod(source.shape[1:])) * itemsize
         advice = ("model fewer depths (scene.depths_um)" + (", use dtype float32" if itemsize > 4 else "")
                   + " or use a machine with more memory")
-        _check_memory(psf_bytes, f"psf.file: {cfg.psf.file}: the PSF ({n_z} of {source.n_z} depths of "
+        check_memory(psf_bytes, f"psf.file: {cfg.psf.file}: the PSF ({n_z} of {source.n_z} depths of "
                       f"{tuple(source.shape[1:])} in {cfg.dtype})", device, advice)
     else:
         n_z = len(cfg.scene.depths_um)
@@ -603,8 +505,8 @@ def _file_lenslet_period(psf: Any) -> tuple[int, int]:
 
 def _check_raw_period(cfg: Any, period: tuple[int, int], path: str) -> None:
     """A PSF file for a raw frame must have the period that ``data.raw.pixels_per_lenslet`` rectifies to."""
-    from .simulate.params import lattice_period
-    from .schema import ConfigError
+    from lfdeconv.simulate.params import lattice_period
+    from lfdeconv.config.schema import ConfigError
 
     raw = cfg.data.raw
     if raw is None:
@@ -625,7 +527,7 @@ def _load_psf(cfg: Any, source: Any, dtype: Any, timer: Timer, quiet: bool) -> _
     import lfdeconv
 
     if source is not None and cfg.scene.voxels_per_lenslet is not None:
-        from .schema import ConfigError
+        from lfdeconv.config.schema import ConfigError
 
         raise ConfigError("scene.voxels_per_lenslet: applies to a simulated PSF (psf.simulate); a PSF file has its "
                           "own voxel classes")
@@ -641,10 +543,10 @@ def _read_background(cfg: Any, dtype: Any) -> Any:
     """``scene.background``: None, a number, or an image tensor (Y, X) on the CPU (not yet cropped)."""
     import torch
 
-    from .io import read_image
-    from .schema import ConfigError
+    from lfdeconv.io import read_image
+    from lfdeconv.config.schema import ConfigError
 
-    from .config import BACKGROUND_AUTO
+    from lfdeconv.config.run_config import BACKGROUND_AUTO
 
     path = _background_path(cfg)
     if path is not None:
@@ -659,8 +561,8 @@ def _read_background(cfg: Any, dtype: Any) -> Any:
 
 def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer, quiet: bool,
                      weights: str = "both") -> tuple[Any, Any]:
-    """The :class:`~lfdeconv.scene.Scene` and its projector on ``device``; reports the PSF used."""
-    from .scene import Scene
+    """The :class:`~lfdeconv.projector.scene.Scene` and its projector on ``device``; reports the PSF used."""
+    from lfdeconv.projector.scene import Scene
 
     roi = tuple(cfg.scene.roi) if cfg.scene.roi is not None else None
     scene = Scene(depths=psf.index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold,
@@ -670,7 +572,7 @@ def _build_projector(cfg: Any, psf: _Psf, dtype: Any, device: Any, timer: Timer,
         projector = projector.to(device)
     n_z, n_y, n_x, n_t, n_s = projector.H.shape
     grid = "" if projector.grid.native else f" ({n_y} x {n_x} voxels of {psf.voxel[0]:.4g} x {psf.voxel[1]:.4g} µm per lenslet)"
-    _say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {projector.period[0]} x {projector.period[1]} px{grid}, "
+    say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {projector.period[0]} x {projector.period[1]} px{grid}, "
          f"kernel {n_t} x {n_s} px"
          + (f"; kernels cropped at {cfg.scene.kernel_threshold:g} of the peak, dropping at most "
             f"{100 * crop_report.max_dropped_energy:.3g}% of a depth's energy" if crop_report else ""), quiet)
@@ -681,8 +583,8 @@ def _synthetic_data(cfg: Any, psf: _Psf, projector: Any, background: Any, timer:
     """Image a phantom through the projector with Poisson noise: the image and the ground truth."""
     import torch
 
-    from .phantom import make_phantom
-    from .schema import ConfigError
+    from lfdeconv.simulate.phantom import make_phantom
+    from lfdeconv.config.schema import ConfigError
 
     synthetic, dtype, device = cfg.data.synthetic, projector.dtype, projector.device
     Y, X = synthetic.size
@@ -710,8 +612,8 @@ def _synthetic_data(cfg: Any, psf: _Psf, projector: Any, background: Any, timer:
 
 def _read_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any) -> _Results:
     """Read every frame to reconstruct, cropped to ``scene.roi``."""
-    from .schema import ConfigError
-    from .series import read_series_frame as read_frame
+    from lfdeconv.config.schema import ConfigError
+    from lfdeconv.pipeline.series import read_series_frame as read_frame
 
     images = []
     for label, path, frame in frames:
@@ -731,7 +633,7 @@ def _check_image(image: np.ndarray, path: str, frame: int | None, cfg: Any) -> N
     """
     import torch
 
-    from .reconstruct.data import NegativeImageError, prepare_image
+    from lfdeconv.reconstruct.data import NegativeImageError, prepare_image
 
     key = "data.raw.image" if cfg.data.raw is not None else "data.images"
     where = f"{key}: {path}" + (f", frame {frame}" if frame is not None else "")
@@ -748,8 +650,8 @@ def _check_image(image: np.ndarray, path: str, frame: int | None, cfg: Any) -> N
 
 def _rectify(cfg: Any, calibration: Any, scene: Any, img: np.ndarray) -> np.ndarray:
     """A raw frame rectified with the run's one lattice and cropped to ``scene.roi``."""
-    from .rawdata import rectify_frame
-    from .schema import ConfigError
+    from lfdeconv.raw.sensor import rectify_frame
+    from lfdeconv.config.schema import ConfigError
 
     img = rectify_frame(cfg.data.raw, calibration, img)
     try:
@@ -765,17 +667,17 @@ def _raw_data(cfg: Any, frames: list[tuple[str, str, int | None]], scene: Any, t
 
     ``n_frames``: rectify only the first ones (a series rectifies the others frame by frame).
     """
-    from .rawdata import calibrate_raw
-    from .series import read_series_frame as read_frame
+    from lfdeconv.raw.sensor import calibrate_raw
+    from lfdeconv.pipeline.series import read_series_frame as read_frame
 
     raw = cfg.data.raw
     first = read_frame(frames[0][1], frames[0][2])
     with timer("calibrate lattice"):
         calibration = calibrate_raw(raw, first.shape)
     lat = calibration.lattice
-    from .figures import pitch_text
+    from lfdeconv.viz.figures import pitch_text
 
-    _say(f"lenslet lattice {calibration.source}: {pitch_text(lat)}, angle "
+    say(f"lenslet lattice {calibration.source}: {pitch_text(lat)}, angle "
          f"{lat.angle_deg:+.3f} deg, residual {lat.residual_px:.3f} px RMS over {lat.n_lenslets} lenslets; "
          f"rectified to {calibration.plan.output_shape[0]} x {calibration.plan.output_shape[1]} px "
          f"({raw.pixels_per_lenslet} px per lenslet)", quiet)
@@ -795,8 +697,8 @@ def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: 
     """
     import torch
 
-    from .config import BACKGROUND_AUTO
-    from .rawdata import estimate_background, sensor_gain
+    from lfdeconv.config.run_config import BACKGROUND_AUTO
+    from lfdeconv.raw.sensor import estimate_background, sensor_gain
 
     raw = cfg.data.raw
     crop = lambda a: np.asarray(scene.crop_image(a))  # noqa: E731
@@ -825,7 +727,7 @@ def _raw_model(cfg: Any, projector: Any, scene: Any, calibration: Any, results: 
             b = background if np.isscalar(background) or background is None else background.cpu().numpy()
             results.flat_divide = _FlatDivide(gain, 0.0 if b is None else b)
             results.images = [results.flat_divide(img) for img in results.images]
-    _say(f"background: {how}; flat field: {raw.flat}"
+    say(f"background: {how}; flat field: {raw.flat}"
          + (f" (gain {decided['gain_range'][0]:.3g} to {decided['gain_range'][1]:.3g})" if "gain_range" in decided
             else ""), quiet)
     return background, decided
@@ -839,7 +741,7 @@ def _set_background(projector: Any, scene: Any, background: Any, image_shape: tu
     """
     import torch
 
-    from .schema import ConfigError
+    from lfdeconv.config.schema import ConfigError
 
     if isinstance(background, torch.Tensor):
         Y, X = image_shape
@@ -872,14 +774,14 @@ def _reconstruct_frames(cfg: Any, frames: list[tuple[str, str, int | None]], pro
         vol_np = vol.detach().cpu().numpy()
         results.volumes.append(vol_np)
         results.summaries.append(summary)
-        _say(f"reconstructed {label or 'image'} {tuple(image.shape)} -> volume {vol_np.shape}: "
+        say(f"reconstructed {label or 'image'} {tuple(image.shape)} -> volume {vol_np.shape}: "
              f"{summary['iterations']} iterations ({summary['stop_reason']}) in {summary['seconds']:.2f} s", quiet)
 
 
 def _metrics(cfg: Any, psf: _Psf, projector: Any, results: _Results, timer: Timer, quiet: bool) -> dict[str, Any]:
     """The metrics record: versions, shapes, per-frame summaries and, with a ground truth, PSNR/SSIM/NRMSE."""
     import lfdeconv
-    from .metrics import metrics_summary, volume_metrics
+    from lfdeconv.reconstruct.metrics import metrics_summary, volume_metrics
 
     metrics: dict[str, Any] = {"lfdeconv_version": lfdeconv.__version__, "method": cfg.reconstruction.method,
                                "psf_shape": list(projector.H.shape), "depths_um": psf.depths,
@@ -889,14 +791,14 @@ def _metrics(cfg: Any, psf: _Psf, projector: Any, results: _Results, timer: Time
     if results.truth is not None:
         with timer("metrics"):
             metrics.update(volume_metrics(results.truth, results.volumes[0]))
-        _say(f"reconstruction vs ground truth: {metrics_summary(metrics)}", quiet)
+        say(f"reconstruction vs ground truth: {metrics_summary(metrics)}", quiet)
     return metrics
 
 
 def _draw_figure(cfg: Any, path: Path, psf: _Psf, projector: Any, results: _Results, metrics: dict[str, Any],
                  overwrite: bool, timer: Timer) -> None:
     """The summary picture; Hᵀ comes from the projector, so it is the one the reconstruction used."""
-    from . import figures
+    from lfdeconv.viz import figures
 
     H = projector.H.detach()
     with timer("compute Ht"):
@@ -929,14 +831,14 @@ def _write_outputs(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, project
     try:
         _write_staged(cfg, plan, outputs, psf, projector, results, metrics, timer)
     except OSError as exc:
-        from .io import OutputExistsError
+        from lfdeconv.io import OutputExistsError
 
         if isinstance(exc, OutputExistsError):
             raise
         import shutil
 
         try:  # a short write says only "N requested and M written": the free space tells why
-            free = f"; {_format_bytes(shutil.disk_usage(plan.dir).free)} free there"
+            free = f"; {format_bytes(shutil.disk_usage(plan.dir).free)} free there"
         except OSError:
             free = ""
         raise OSError(f"writing the outputs to {plan.dir} failed ({exc.strerror or exc}{free}); none of them was "
@@ -947,8 +849,8 @@ def _write_staged(cfg: Any, plan: _OutputPlan, outputs: Any, psf: _Psf, projecto
                   metrics: dict[str, Any], timer: Timer) -> None:
     import json
 
-    from .config import command_line, dump_yaml, provenance
-    from .io import write_image, write_psf, write_text, write_volume
+    from lfdeconv.config.run_config import command_line, dump_yaml, provenance
+    from lfdeconv.io import write_image, write_psf, write_text, write_volume
 
     files = {key: outputs.staged(p) for key, p in plan.files.items()}
     overwrite = False  # staged files are new; the set is checked against existing outputs when published
@@ -992,12 +894,12 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False, resume: b
     together at the end, so a run that fails leaves none of them. With ``output.format: zarr``
     each volume is written into the store as soon as it is reconstructed (:func:`_execute_series`);
     ``resume`` finishes the frames an earlier run of the same config did not, and ``engine``
-    (:class:`lfdeconv.series.EngineOptions`) says how the frames run. The torch threads are set
-    once, before any work (``cfg.threads``; :mod:`lfdeconv.threads`), logged and recorded in the
+    (:class:`lfdeconv.pipeline.series.EngineOptions`) says how the frames run. The torch threads are set
+    once, before any work (``cfg.threads``; :mod:`lfdeconv.core.resources`), logged and recorded in the
     metrics (``threads``).
     """
-    from .io.atomic import OutputSet
-    from .schema import ConfigError
+    from lfdeconv.io.atomic import OutputSet
+    from lfdeconv.config.schema import ConfigError
 
     overwrite = overwrite or cfg.output.overwrite
     device = _torch_device(cfg.device)
@@ -1016,7 +918,7 @@ def execute(cfg: Any, *, overwrite: bool = False, quiet: bool = False, resume: b
     with OutputSet(plan.paths(), overwrite, _input_paths(cfg)) as outputs:
         metrics = _run(cfg, frames, plan, outputs, device, quiet, engine, _set_run_threads(cfg, engine, quiet))
         outputs.publish()
-    _say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
+    say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
     return metrics
 
 
@@ -1026,7 +928,7 @@ def _checked_psf(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int |
     simulated PSF to save checked against the free space once its size is known."""
     import torch
 
-    from .io.atomic import check_free_space
+    from lfdeconv.io.atomic import check_free_space
 
     dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     with _psf_source(cfg) as source:
@@ -1043,15 +945,15 @@ def _set_run_threads(cfg: Any, engine: Any, quiet: bool) -> tuple[Any, Any]:
 
     The cores are read once (the load average before this run adds to it) and shared with the
     workers of a series. Worker threads of a local cluster share this process's threads, so it
-    gets their count; worker processes get theirs from :class:`~lfdeconv.series.FrameEngine`.
+    gets their count; worker processes get theirs from :class:`~lfdeconv.pipeline.series.FrameEngine`.
     """
-    from .threads import choose_threads, set_torch_threads, usable_cores
+    from lfdeconv.core.resources import choose_threads, set_torch_threads, usable_cores
 
     cores = usable_cores()
     thread_workers = engine.scheduler is None and engine.workers > 0 and not engine.processes
     choice = choose_threads(cfg.threads, engine.workers if thread_workers else 1, cores)
     set_torch_threads(choice.threads)
-    _say(choice.describe(), quiet)
+    say(choice.describe(), quiet)
     return choice, cores
 
 
@@ -1076,7 +978,7 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
     if threads is not None:
         metrics["threads"] = threads[0].to_dict()
     _write_outputs(cfg, plan, outputs, psf, projector, results, metrics, timer)
-    _say("times:\n" + timer.table(), quiet)
+    say("times:\n" + timer.table(), quiet)
     return metrics
 
 
@@ -1085,7 +987,7 @@ def _run(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _OutputPlan,
 
 
 def _default_engine() -> Any:
-    from .series import EngineOptions
+    from lfdeconv.pipeline.series import EngineOptions
 
     return EngineOptions()
 
@@ -1103,8 +1005,8 @@ class _FrameJob:
 
 def _series_image(job: _FrameJob, path: str, frame: int | None) -> np.ndarray:
     """One frame of the series as the reconstruction takes it: read, rectified (raw), cropped, checked."""
-    from .schema import ConfigError
-    from .series import read_series_frame
+    from lfdeconv.config.schema import ConfigError
+    from lfdeconv.pipeline.series import read_series_frame
 
     img = read_series_frame(path, frame)
     if job.calibration is not None:
@@ -1130,7 +1032,7 @@ def _series_task(job: _FrameJob, items: list[tuple[int, str, str, int | None]]) 
     """
     import torch
 
-    from .io.errors import FormatError
+    from lfdeconv.io.errors import FormatError
 
     out, ready = [], []
     t0 = time.perf_counter()
@@ -1157,8 +1059,8 @@ def _series_task(job: _FrameJob, items: list[tuple[int, str, str, int | None]]) 
 
 def _check_series_shapes(cfg: Any, frames: list[tuple[str, str, int | None]]) -> None:
     """Every frame of a series stored as one array must have one shape (read from the headers)."""
-    from .schema import ConfigError
-    from .series import frame_name, frame_shape
+    from lfdeconv.config.schema import ConfigError
+    from lfdeconv.pipeline.series import frame_name, frame_shape
 
     key = "data.raw.image" if cfg.data.raw is not None else "data.images"
     first = None
@@ -1181,9 +1083,9 @@ def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: 
     """Before any work: the store may be created (or resumed), the other outputs written, the folder is writable."""
     import tempfile
 
-    from .io import OutputExistsError, check_output
-    from .io.atomic import make_folder, remove_stale_parts
-    from .io.zarr_store import MANIFEST, StoreMismatchError, _read_journal
+    from lfdeconv.io import OutputExistsError, check_output
+    from lfdeconv.io.atomic import make_folder, remove_stale_parts
+    from lfdeconv.io.zarr_store import MANIFEST, StoreMismatchError, read_journal
 
     store = plan.store
     if store.exists() and not store.is_dir():
@@ -1192,7 +1094,7 @@ def _check_series_outputs(cfg: Any, plan: _OutputPlan, overwrite: bool, resume: 
         if not (store / MANIFEST).is_file():
             raise StoreMismatchError(f"{store} is not an lfdeconv series store (no {MANIFEST}); choose another "
                                      "output.dir")
-        header = _read_journal(store / MANIFEST).header
+        header = read_journal(store / MANIFEST).header
         theirs = header.get("config_hash")
         if theirs != digest:
             raise StoreMismatchError(
@@ -1232,8 +1134,8 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
     """
     import lfdeconv
 
-    from .schema import to_mapping
-    from .series import config_hash
+    from lfdeconv.config.schema import to_mapping
+    from lfdeconv.pipeline.series import config_hash
 
     engine = engine or _default_engine()
     digest = config_hash(to_mapping(cfg))
@@ -1267,8 +1169,8 @@ def _execute_series(cfg: Any, frames: list[tuple[str, str, int | None]], plan: _
         metrics["raw"] = {**job.calibration.provenance(), **decided}
     _write_series_files(cfg, plan, metrics, timer, job)
     failed = [r for r in records if r["status"] == "failed"]
-    _say("times:\n" + timer.table(), quiet)
-    _say(f"wrote {len(records) - len(failed)} of {len(records)} frames to {plan.store}", quiet)
+    say("times:\n" + timer.table(), quiet)
+    say(f"wrote {len(records) - len(failed)} of {len(records)} frames to {plan.store}", quiet)
     if failed:
         raise UserError(f"{len(failed)} of {len(records)} frames failed and are marked failed in "
                         f"{plan.store}/manifest.jsonl; the others are written. First: t={failed[0]['t']}: "
@@ -1282,7 +1184,7 @@ def _open_store(cfg: Any, plan: _OutputPlan, frames: list[tuple[str, str, int | 
     """The store of the series: resumed (same config and shape), or new (replacing an old one with --overwrite)."""
     import lfdeconv
 
-    from .io.zarr_store import VolumeSeriesStore
+    from lfdeconv.io.zarr_store import VolumeSeriesStore
 
     sources = [{"label": label, "file": path, "frame": frame} for label, path, frame in frames]
     if resume and plan.store.exists():
@@ -1305,7 +1207,7 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
     stops the run with an ``OSError`` naming the frame; the frames written before it stay in the
     store.
     """
-    from .series import FrameEngine, batches_of
+    from lfdeconv.pipeline.series import FrameEngine, batches_of
 
     done = set(store.done_frames())
     # batches are aligned to the series (frames t // B together), and one with a frame missing is
@@ -1314,7 +1216,7 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
                if any(t not in done for t in group)]
     todo = [item for batch in batches for item in batch]
     if done:
-        _say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to (re)do", quiet)
+        say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to (re)do", quiet)
 
     def records() -> list[dict[str, Any]]:
         return [store.records().get(t, {"t": t, "status": "missing"}) for t in range(len(frames))]
@@ -1323,17 +1225,17 @@ def _reconstruct_series(cfg: Any, frames: list[tuple[str, str, int | None]], job
         return records(), None
     method = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy",
               "gradient": "gradient"}[cfg.reconstruction.method]
-    with FrameEngine(engine, log=lambda m: _say(m, quiet), threads=cfg.threads, cores=cores) as runner, \
-            _progress(None, quiet, "frames", total=len(todo), unit="frame") as bar, \
+    with FrameEngine(engine, log=lambda m: say(m, quiet), threads=cfg.threads, cores=cores) as runner, \
+            progress(None, quiet, "frames", total=len(todo), unit="frame") as bar, \
             timer(f"reconstruct series ({method})"):
         for _, results in runner.map(_series_task, job, batches):
             for rec in results:
                 _store_frame(store, rec, frames)
                 bar.update(1)
                 if rec["status"] == "failed":
-                    _say(f"frame t={rec['t']} failed: {rec['reason']}", quiet)
+                    say(f"frame t={rec['t']} failed: {rec['reason']}", quiet)
                 elif bar.disable:  # no progress bar (not a terminal): a line per frame
-                    _say(f"frame t={rec['t']} ({frames[rec['t']][0] or 'image'}): {rec['iterations']} iterations "
+                    say(f"frame t={rec['t']} ({frames[rec['t']][0] or 'image'}): {rec['iterations']} iterations "
                          f"({rec['stop_reason']}) in {rec['seconds']:.2f} s", quiet)
     info = {"workers": engine.workers, "processes": engine.processes, "scheduler": engine.scheduler,
             "batch": engine.batch, "weights": engine.weights, "torch_threads": runner.threads,
@@ -1364,8 +1266,8 @@ def _write_series_files(cfg: Any, plan: _OutputPlan, metrics: dict[str, Any], ti
     """The metrics and the resolved config beside the store (each written atomically)."""
     import json
 
-    from .config import command_line, dump_yaml, provenance
-    from .io import write_text
+    from lfdeconv.config.run_config import command_line, dump_yaml, provenance
+    from lfdeconv.io import write_text
 
     metrics["timings_s"] = dict(timer.steps)
     if job.calibration is not None:

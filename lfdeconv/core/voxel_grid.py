@@ -21,7 +21,7 @@ pixel 0, so lenslet ``a`` covers pixels ``a·N … a·N + N − 1`` (the edges `
   ``Ht[z, u_y, u_x]`` is the back projection of one pixel of class ``u`` onto the voxel grid,
   centred on its anchor voxel: ``v[z, v_y, v_x] = Σ f[Y, X] · Ht[z, Y mod N_y, X mod N_x,
   v_y − R_y(Y) + c'_t, v_x − R_x(X) + c'_s]``. ``Ht`` is ``(n_z, N_y, N_x, n_t', n_s')`` with odd
-  kernel sizes in voxels (:func:`lfdeconv.mapping.transpose_index` gives them).
+  kernel sizes in voxels (:func:`lfdeconv.transpose.mapping.transpose_index` gives them).
 * **Volume shape.** The volume holds every voxel whose anchor pixel lies in the image: an image
   of ``Y = q·N + ρ`` pixels (``0 ≤ ρ < N``) has ``q·s + #{m : o(m) < ρ}`` voxels.
   ``N/s`` need not be whole.

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence, Union
 
 import torch
 
-from .simulate import (
+from lfdeconv.simulate import (
     DIFFERENTIABLE_PARAMETERS,
     OpticsParams,
     SimulatedPSF,

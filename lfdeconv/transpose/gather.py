@@ -1,7 +1,7 @@
 """Pure kernels for the separable PSF gather ``out[n, m, j, i] = src[row[n, j] + col[m, i]]``.
 
 ``src`` is one depth of a PSF, ``(n_y, n_x, n_t, n_s)``, read through its flat index; ``row`` and
-``col`` are the two small offset tables of :func:`lfdeconv.mapping.transpose_index` (``-1`` marks
+``col`` are the two small offset tables of :func:`lfdeconv.transpose.mapping.transpose_index` (``-1`` marks
 an output entry that receives zero). No full-size index is ever built.
 
 Two implementations with identical results:
@@ -25,15 +25,15 @@ try:  # numba is a declared dependency; the torch path keeps everything working 
     from numba.core import cgutils, types as nb_types
     from numba.extending import intrinsic
 
-    _HAVE_NUMBA = True
+    HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only in broken installs
     numba = None
-    _HAVE_NUMBA = False
+    HAVE_NUMBA = False
 
 NUMBA_DTYPES = (np.float32, np.float64, np.int32, np.int64, np.uint16, np.uint8, np.int16)
 
 
-if _HAVE_NUMBA:
+if HAVE_NUMBA:
 
     @intrinsic
     def _prefetch_l2(typingctx, arr, idx):  # pragma: no cover - compiled
@@ -97,7 +97,7 @@ if _HAVE_NUMBA:
 
 def numba_supports(array: np.ndarray) -> bool:
     """Whether the compiled kernel handles this array's dtype."""
-    return _HAVE_NUMBA and array.dtype.type in NUMBA_DTYPES
+    return HAVE_NUMBA and array.dtype.type in NUMBA_DTYPES
 
 
 PREFETCH_MAX_ROWS = 64
@@ -147,7 +147,7 @@ def gather_depth_torch(
     """The same gather with torch ops, one output class row at a time (differentiable).
 
     ``src`` is one depth ``(n_y, n_x, n_t, n_s)``; the tables are those of
-    :class:`lfdeconv.mapping.TransposeIndex` (``-1`` = zero). Index tensors stay small
+    :class:`lfdeconv.transpose.mapping.TransposeIndex` (``-1`` = zero). Index tensors stay small
     (``n_t'`` and ``n_x' · n_s'`` entries); peak extra memory is two buffers of one output class
     row, ``n_t' · n_x' · n_s'`` elements.
     """
@@ -170,7 +170,7 @@ def gather_depth_torch(
     return torch.stack(rows, 0)
 
 
-if _HAVE_NUMBA:
+if HAVE_NUMBA:
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
     def _polyphase_kernel(K, out, iy, ix):  # pragma: no cover - compiled

@@ -84,7 +84,7 @@ def lanczos_kernel(width: float, order: int = LANCZOS_ORDER, dtype: torch.dtype 
 
 
 class DepthLowPass(nn.Module):
-    """The per-depth separable low-pass of :mod:`lfdeconv.antialias` on volumes ``(B, n_z, V_y, V_x)``.
+    """The per-depth separable low-pass of :mod:`lfdeconv.reconstruct.antialias` on volumes ``(B, n_z, V_y, V_x)``.
 
     Parameters
     ----------

@@ -7,10 +7,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import functional as fn
-from .mapping import TransposeMode, transpose_psf
-from .psf import PSFShape, validate_psf
-from .voxel_grid import VoxelGrid, voxel_grid
+from lfdeconv.projector import functional as fn
+from lfdeconv.transpose.mapping import TransposeMode, transpose_psf
+from lfdeconv.core.psf import PSFShape, validate_psf
+from lfdeconv.core.voxel_grid import VoxelGrid, voxel_grid
 
 Background = Union[None, float, torch.Tensor, np.ndarray]
 Gain = Union[None, float, torch.Tensor, np.ndarray]
@@ -51,7 +51,7 @@ class LightFieldProjector(nn.Module):
         ``"both"`` (default) caches the forward weight and the back weight built from the exact
         ``Ht`` by the paper's index mapping. ``"shared"`` caches only the forward weight and
         back-projects with its transposes, tap by tap in reversed tap order
-        (:func:`lfdeconv.functional.back_project_shared`, the exact adjoint to rounding): about
+        (:func:`lfdeconv.projector.functional.back_project_shared`, the exact adjoint to rounding): about
         half the weights' memory. Exact transpose mode only.
 
     Operators
@@ -75,17 +75,17 @@ class LightFieldProjector(nn.Module):
     volume ``(n_z, Y, X)`` or ``(B, n_z, Y, X)`` ↔ image ``(Y, X)`` or ``(B, Y, X)``, any ``Y``, ``X``.
     Voxel ``(y, x)`` sits over pixel ``(y, x)``; the lenslet lattice starts at index 0. With
     ``lenslet_period`` the volume is on a coarser grid of ``H``'s ``s_y × s_x`` voxels per lenslet;
-    its lateral shape follows from the image (:meth:`volume_shape`, :mod:`lfdeconv.voxel_grid`).
+    its lateral shape follows from the image (:meth:`volume_shape`, :mod:`lfdeconv.core.voxel_grid`).
 
     Device and dtype follow the module (``.to()``); inputs must match the module's dtype. A move
     is all or nothing: if any tensor cannot be converted (a complex dtype, a float32 conversion
     that leaves no normal PSF value), every tensor stays as it was and the error is raised.
 
-    Per-depth kernel support: each depth's nonzero support is found once (:func:`lfdeconv.functional.depth_plan`,
+    Per-depth kernel support: each depth's nonzero support is found once (:func:`lfdeconv.projector.functional.depth_plan`,
     kept in :attr:`plan`); the cached weights hold the depths in ``plan.order`` (the depths that reach
     most taps first) and each tap's GEMM multiplies only the depths that reach it. Only exact zeros
     are skipped. ``weight_forward`` / ``weight_back`` are therefore in that depth order: pass
-    ``plan=projector.plan`` to :mod:`lfdeconv.functional`'s projections that use them.
+    ``plan=projector.plan`` to :mod:`lfdeconv.projector.functional`'s projections that use them.
 
     Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
     where ``T ≈ n_t / n_y + 1`` taps per axis (SPEC §6; 3.3 × |H| for 15 × 15 classes and 181²
@@ -242,7 +242,7 @@ class LightFieldProjector(nn.Module):
         return self.grid.voxels
 
     def volume_shape(self, image_shape: tuple[int, ...] | torch.Size) -> tuple[int, int, int]:
-        """The volume ``(n_z, V_y, V_x)`` for an image ``(..., Y, X)`` (:mod:`lfdeconv.voxel_grid`)."""
+        """The volume ``(n_z, V_y, V_x)`` for an image ``(..., Y, X)`` (:mod:`lfdeconv.core.voxel_grid`)."""
         return (self.n_z,) + self.grid.volume_shape(tuple(int(n) for n in image_shape[-2:]))
 
     def image_shape(self, volume_shape: tuple[int, ...] | torch.Size) -> tuple[int, int]:
@@ -386,7 +386,7 @@ class LightFieldProjector(nn.Module):
         return fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
 
     def _cached_plan(self) -> fn.DepthPlan | None:
-        """The cached weights' :class:`~lfdeconv.functional.DepthPlan`; ``None`` where the weights are rebuilt per call."""
+        """The cached weights' :class:`~lfdeconv.projector.functional.DepthPlan`; ``None`` where the weights are rebuilt per call."""
         return None if self.psf_requires_grad else self.plan
 
     def _adjoint_pair(self) -> fn.PolyphasePair | None:

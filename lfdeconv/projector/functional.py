@@ -22,14 +22,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .voxel_grid import VoxelGrid, voxel_grid
+from lfdeconv.core.voxel_grid import VoxelGrid, voxel_grid
 
 
 class AxisTaps(NamedTuple):
     """Polyphase tap range of one axis: output period ``n``, kernel size ``k``, taps ``d_min..d_max``.
 
     ``n_in`` is the input period (the kernel's classes) and ``anchors[m]`` the position of input
-    class ``m`` on the output grid within its period (:mod:`lfdeconv.voxel_grid`); ``None`` means
+    class ``m`` on the output grid within its period (:mod:`lfdeconv.core.voxel_grid`); ``None`` means
     one grid, ``n_in = n`` and ``anchors[m] = m``.
     """
 
@@ -104,7 +104,7 @@ def _native_grid(K: torch.Tensor) -> VoxelGrid:
 
 def _compiled_gather_applies(K: torch.Tensor) -> bool:
     """The compiled gather serves CPU tensors of numba's dtypes that need no gradient."""
-    from ._gather import numba_supports
+    from lfdeconv.transpose.gather import numba_supports
 
     return (K.device.type == "cpu" and not K.requires_grad and not K.is_conj() and not K.is_neg()
             and K.dtype in (torch.float32, torch.float64) and numba_supports(np.empty(0, dtype=K.numpy().dtype)))
@@ -113,7 +113,7 @@ def _compiled_gather_applies(K: torch.Tensor) -> bool:
 def _polyphase_weight_compiled(K: torch.Tensor, depth_in_input: bool, iy: torch.Tensor, ix: torch.Tensor,
                                sizes: tuple[int, int, int, int], order: Sequence[int] | None) -> torch.Tensor:
     """:func:`polyphase_weight` by the compiled gather (same values, written once, no temporaries)."""
-    from ._gather import polyphase_gather_numba
+    from lfdeconv.transpose.gather import polyphase_gather_numba
 
     n_z, c_y, c_x, n_t, n_s = K.shape
     T_y, T_x, o_y, o_x = sizes
@@ -449,7 +449,7 @@ def _correlate_im2col(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix) 
 
 def _tap_sum_applies(out: torch.Tensor) -> bool:
     """The compiled shifted sum serves CPU float32/float64 tensors outside autograd."""
-    from ._tapsum import tap_sum_supports
+    from lfdeconv.projector.tapsum import tap_sum_supports
 
     return out.device.type == "cpu" and not out.requires_grad and tap_sum_supports(np.empty(0, dtype=out.numpy().dtype))
 
@@ -481,7 +481,7 @@ def _correlate_col2im(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix, 
     scratch = x.new_empty(max_len * C_out * n_cols)
     compiled = _tap_sum_applies(out)
     if compiled:
-        from ._tapsum import tap_sum_numba
+        from lfdeconv.projector.tapsum import tap_sum_numba
 
         rows_np = np.asarray(prefix.rows, dtype=np.int64)
         out_np = out.numpy()
@@ -854,7 +854,7 @@ def forward_project_direct(
 
     ``volume`` ``(n_z, V_y, V_x)``, ``H`` ``(n_z, s_y, s_x, n_t, n_s)`` → image ``(Y, X)``: voxel
     ``v`` adds ``g[v] · H[v mod s]`` with the kernel centre on its anchor pixel ``P(v)``
-    (:mod:`lfdeconv.voxel_grid`; on one grid ``P(v) = v``).
+    (:mod:`lfdeconv.core.voxel_grid`; on one grid ``P(v) = v``).
     """
     n_z, V_y, V_x = volume.shape
     _, n_y, n_x, n_t, n_s = H.shape

@@ -44,7 +44,7 @@ import yaml
 from scipy import ndimage
 from scipy.signal import windows
 
-from .simulate.params import lattice_period
+from lfdeconv.simulate.params import lattice_period
 
 __all__ = [
     "DEFAULT_ORDER",
@@ -224,7 +224,7 @@ class LensletLattice:
 
         The file is written atomically and an existing one is kept unless ``overwrite``.
         """
-        from .io import write_text
+        from lfdeconv.io import write_text
 
         d = self.to_dict()
         d["pitch_px"] = list(self.pitch_px)  # for the reader; ignored when loading
@@ -825,7 +825,7 @@ def rectified_flat(white: np.ndarray, lattice: LensletLattice, pixels_per_lensle
 
     This is the classic flat field: it holds the optics' own white pattern as well as the sensor's
     response. A reconstruction whose PSF already predicts that pattern needs only the part the
-    model does not know, :func:`lfdeconv.rawdata.sensor_gain` (the white over the model's white),
+    model does not know, :func:`lfdeconv.raw.sensor.sensor_gain` (the white over the model's white),
     which is what ``lfdeconv run`` with ``data.raw.flat`` uses.
     """
     img = _as_image(white, "white image")

@@ -1,4 +1,4 @@
-"""How many cores this process may use, and how many torch threads to give it (one home for both).
+"""The host's resources: the cores this process may use, its torch threads, and the memory it may still take.
 
 A run chooses its torch intra-op threads once, at its start:
 
@@ -29,8 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from lfdeconv.core.errors import UserError
+from lfdeconv.io.atomic import format_bytes
+
 __all__ = ["Cores", "ThreadChoice", "ENV_THREADS", "available_cores", "usable_cores", "threads_per_process",
-           "choose_threads", "set_torch_threads", "busy_cpus_now", "cgroup_cpu_limit"]
+           "choose_threads", "set_torch_threads", "busy_cpus_now", "cgroup_cpu_limit", "available_memory",
+           "check_memory", "check_whole_read"]
 
 #: the environment variable that gives the cores of a run (all its workers together)
 ENV_THREADS = "LFDECONV_THREADS"
@@ -88,7 +92,7 @@ def _env_count(environ: Mapping[str, str], name: str, strict: bool) -> int | Non
     if first.isdigit() and int(first) >= 1:
         return int(first)
     if strict:
-        from .schema import ConfigError
+        from lfdeconv.config.schema import ConfigError
 
         raise ConfigError(f"{name}={raw!r}: expected a whole number of cores >= 1; unset it to choose automatically")
     return None  # someone else's variable, not ours to reject
@@ -246,7 +250,7 @@ def choose_threads(requested: int | str = "auto", workers: int = 1, cores: Cores
     workers = max(1, int(workers))
     if requested != "auto":
         if isinstance(requested, bool) or not isinstance(requested, int) or requested < 1:
-            from .schema import ConfigError
+            from lfdeconv.config.schema import ConfigError
 
             raise ConfigError(f"threads: 'auto' or a whole number >= 1, got {requested!r}")
         return ThreadChoice(requested, workers, cores or available_cores(), requested)
@@ -271,3 +275,61 @@ def set_torch_threads(n: int) -> bool:
         torch.set_num_threads(n)
     _SET[os.getpid()] = n
     return changed
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this process can still allocate, or None where it cannot be known.
+
+    Linux's ``MemAvailable``, capped by the memory limit of the process's control group (a
+    container), counting the group's file cache as available (the kernel reclaims it).
+    """
+    avail = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    for folder, limit_name, usage_name in (("/sys/fs/cgroup", "memory.max", "memory.current"),
+                                           ("/sys/fs/cgroup/memory", "memory.limit_in_bytes", "memory.usage_in_bytes")):
+        try:
+            limit = (Path(folder) / limit_name).read_text().strip()
+            usage = int((Path(folder) / usage_name).read_text())
+            stat = dict(line.split() for line in (Path(folder) / "memory.stat").read_text().splitlines())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 2**60:
+            v1 = limit_name == "memory.limit_in_bytes"  # v1 counts the whole hierarchy under total_*
+            cache = sum(int(stat.get(("total_" if v1 else "") + k, 0)) for k in ("active_file", "inactive_file"))
+            room = max(int(limit) - usage, 0) + min(cache, usage)
+            avail = room if avail is None else min(avail, room)
+        break
+    return avail
+
+
+def check_memory(nbytes: int, what: str, device: Any, advice: str) -> None:
+    """Refuse ``what`` (``nbytes``) when it cannot fit in the available memory (and on a GPU ``device``)."""
+    import torch
+
+    avail = available_memory()
+    if avail is not None and nbytes > avail:
+        raise UserError(f"{what} takes {format_bytes(nbytes)}, but only {format_bytes(avail)} of memory is "
+                        f"available; {advice}")
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        if nbytes > free:
+            raise UserError(f"{what} takes {format_bytes(nbytes)}, but {device} has only {format_bytes(free)} "
+                            f"free; {advice}")
+
+
+def check_whole_read(path: str | Path, what: str) -> None:
+    """Refuse a PSF file that is read whole when opened (MATLAB v5) if it cannot fit in memory."""
+    import torch
+
+    from lfdeconv.io import psf_format
+
+    if psf_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
+        check_memory(Path(path).stat().st_size, f"{what}{path} (a MATLAB v5 file, read whole when opened)",
+                      torch.device("cpu"), "save it as MATLAB v7.3, npz or TIFF, which are read depth by depth")

@@ -10,7 +10,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .io.atomic import PathLike, atomic_path
+from lfdeconv.io.atomic import PathLike, atomic_path
 
 __all__ = ["demo_figure", "psf_info_figure", "image_info_figure", "tradeoff_figure", "class_sum", "mips", "lattice_figure", "comparison_figure"]
 
@@ -380,7 +380,7 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     Parameters
     ----------
     white : ``(Y, X)`` white (radiometry) image the lattice was measured on.
-    lattice : a :class:`lfdeconv.lenslets.LensletLattice`.
+    lattice : a :class:`lfdeconv.raw.lenslets.LensletLattice`.
     pixel_um : camera pixel size in µm (axes in sensor µm); None: axes in pixels.
     zoom_lenslets : the inset shows this many lenslets across, around the lenslet nearest the
         image centre, with the fitted lattice lines, so a misfit of a tenth of a pixel shows.
@@ -433,7 +433,7 @@ def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um:
 
     Parameters
     ----------
-    volume, reference : ``(n_z, Y, X)`` volumes on the same grid (see :func:`lfdeconv.metrics.match_grid`).
+    volume, reference : ``(n_z, Y, X)`` volumes on the same grid (see :func:`lfdeconv.reconstruct.metrics.match_grid`).
     depths_um : depth of each plane (µm). voxel_um : lateral voxel size (µm) of the grid.
     correlations : per-plane correlations to print over the planes.
     n_planes : how many planes to show, evenly spread over the depths.

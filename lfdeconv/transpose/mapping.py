@@ -18,12 +18,12 @@ back-projection tap ``j'``::
 
     w = r(u) + j' − c',   Ht[.., u, .., j', ..] = H[.., w mod s, .., u − (⌊w/s⌋·N + o(w mod s)) + c, ..]
 
-with the anchors ``o`` (voxel → pixel) and ``r`` (pixel → voxel) of :mod:`lfdeconv.voxel_grid`.
+with the anchors ``o`` (voxel → pixel) and ``r`` (pixel → voxel) of :mod:`lfdeconv.core.voxel_grid`.
 It is still separable and still a pure gather; ``Ht`` has ``N`` pixel classes per axis and odd
 kernels measured in voxels. For ``s = N`` it is the formula above.
 
 Even kernel sizes are padded by one zero row/column at the high end first
-(:func:`lfdeconv.psf.pad_kernel_to_odd`), so ``transpose_psf`` returns shape
+(:func:`lfdeconv.core.psf.pad_kernel_to_odd`), so ``transpose_psf`` returns shape
 ``(n_z, n_y, n_x, n_t | 1, n_s | 1)``. The padding is virtual: the tables point at it with ``-1``
 and nothing is copied.
 
@@ -39,9 +39,9 @@ from typing import Iterator, Literal, NamedTuple
 import numpy as np
 import torch
 
-from . import _gather
-from .psf import ArrayLike, PSFShape, psf_shape
-from .voxel_grid import GridAxis, VoxelGrid, voxel_grid
+from lfdeconv.transpose import gather as _gather
+from lfdeconv.core.psf import ArrayLike, PSFShape, psf_shape
+from lfdeconv.core.voxel_grid import GridAxis, VoxelGrid, voxel_grid
 
 TransposeMode = Literal["exact", "prevedel"]
 _MODES = ("exact", "prevedel")
@@ -125,7 +125,7 @@ def _exact_axis(axis: GridAxis, n_kernel: int) -> tuple[np.ndarray, np.ndarray]:
     Pixel class ``u`` and back-projection tap ``j'`` (voxel offset ``δ = j' − c'`` from the pixel's
     anchor voxel ``r(u)``) read the voxel ``w = r(u) + δ`` counted from the pixel's lenslet: class
     ``w mod s`` and kernel tap ``u − P(w) + c``, with ``P(w) = ⌊w/s⌋·N + o(w mod s)`` its anchor pixel
-    and ``c = k // 2`` (see :mod:`lfdeconv.voxel_grid`). ``c'`` is the largest ``|δ|`` any tap of
+    and ``c = k // 2`` (see :mod:`lfdeconv.core.voxel_grid`). ``c'`` is the largest ``|δ|`` any tap of
     ``H`` reaches, so ``k' = 2c' + 1`` is odd and centred. For ``s = N`` this is SPEC §4:
     class ``(u + j' − c) mod N``, tap ``k|1 − 1 − j'``, with the virtual high-end pad of an even
     kernel marked ``-1``.
@@ -180,7 +180,7 @@ def transpose_index(
     ``lenslet_period`` ``(N_y, N_x)`` is the sensor's pixels per lenslet when ``H`` has a coarser
     voxel grid (its class axes are then ``(s_y, s_x)`` voxels per lenslet, ``s ≤ N``); ``None``
     means ``N = s``, the one-grid model. ``Ht`` then has ``N_y × N_x`` pixel classes and kernels
-    measured in voxels (:mod:`lfdeconv.voxel_grid`).
+    measured in voxels (:mod:`lfdeconv.core.voxel_grid`).
     """
     s = psf_shape(shape)
     grid = voxel_grid(lenslet_period if lenslet_period is not None else (s.n_y, s.n_x), (s.n_y, s.n_x))
@@ -314,7 +314,7 @@ def transpose_psf(
     Parameters
     ----------
     H : torch.Tensor or numpy.ndarray, shape ``(n_z, n_y, n_x, n_t, n_s)``
-        The PSF in lfdeconv's layout (see :mod:`lfdeconv.psf`). Any dtype and device.
+        The PSF in lfdeconv's layout (see :mod:`lfdeconv.core.psf`). Any dtype and device.
     mode : {"exact", "prevedel"}
         ``"exact"`` (default): the true adjoint mapping; even kernel sizes are padded at the high
         end, so the result has shape ``(n_z, n_y, n_x, n_t | 1, n_s | 1)``. ``"prevedel"``: the
@@ -328,7 +328,7 @@ def transpose_psf(
         Pixels per lenslet when ``H`` is on a coarser voxel grid: ``H`` is then
         ``(n_z, s_y, s_x, n_t, n_s)`` with ``s ≤ N`` voxels per lenslet and ``Ht`` is
         ``(n_z, N_y, N_x, n_t', n_s')``: one back-projection kernel per pixel class, in voxels,
-        odd and centred on the pixel's anchor voxel (:mod:`lfdeconv.voxel_grid`). ``None`` (or
+        odd and centred on the pixel's anchor voxel (:mod:`lfdeconv.core.voxel_grid`). ``None`` (or
         ``N = s``) is the one-grid model, bit for bit.
 
     Returns
@@ -339,7 +339,7 @@ def transpose_psf(
     -----
     The transpose is a pure rearrangement: every value of ``Ht`` is a value of ``H`` (or an exact
     zero), so it is exact in every dtype. Transposing twice gives ``H`` back bit for bit for odd
-    kernel sizes. CPU tensors and arrays use a compiled parallel loop (:mod:`lfdeconv._gather`:
+    kernel sizes. CPU tensors and arrays use a compiled parallel loop (:mod:`lfdeconv.transpose.gather`:
     one source slab per output row pair, the next slab prefetched) that takes about 2–3 × a torch
     copy into memory written before; into fresh memory both pay the same page faults. Other
     devices, dtypes numba lacks, and tensors that require grad use torch ops (differentiable).

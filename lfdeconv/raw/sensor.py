@@ -1,7 +1,7 @@
 """From a raw light-field camera frame to the data the model needs.
 
 A real frame has a lenslet pitch that is not a whole number of pixels, a small rotation and an
-arbitrary offset (:mod:`lfdeconv.lenslets` measures and removes them). What is left for the
+arbitrary offset (:mod:`lfdeconv.raw.lenslets` measures and removes them). What is left for the
 model is in this module:
 
 * :func:`rectified_optics` — the optics of the *rectified* sensor: the effective pixel is
@@ -44,8 +44,8 @@ def rectified_optics(camera_optics: Any, pixels_per_lenslet: int) -> Any:
     """
     import dataclasses
 
-    from .schema import from_mapping
-    from .simulate.params import OpticsParams, optics_mapping
+    from lfdeconv.config.schema import from_mapping
+    from lfdeconv.simulate.params import OpticsParams, optics_mapping
 
     n = int(pixels_per_lenslet)
     if n != pixels_per_lenslet or n < 2:
@@ -83,7 +83,7 @@ def periodic_white_model(H: Any, lenslet_period: tuple[int, int] | None = None) 
     H : PSF ``(n_z, n_y, n_x, n_t, n_s)`` (tensor or array).
     lenslet_period : ``(N_y, N_x)`` pixels per lenslet when ``H`` is on a coarser voxel grid (its
         classes are then the voxels per lenslet, each anchored at pixel ``o(m)``;
-        :mod:`lfdeconv.voxel_grid`). ``None``: one voxel per pixel.
+        :mod:`lfdeconv.core.voxel_grid`). ``None``: one voxel per pixel.
 
     Returns
     -------
@@ -95,7 +95,7 @@ def periodic_white_model(H: Any, lenslet_period: tuple[int, int] | None = None) 
     H = np.asarray(H)
     if H.ndim != 5:
         raise ValueError(f"H: expected (n_z, n_y, n_x, n_t, n_s), got shape {H.shape}")
-    from .voxel_grid import voxel_grid
+    from lfdeconv.core.voxel_grid import voxel_grid
 
     _, n_y, n_x, n_t, n_s = H.shape
     grid = voxel_grid(lenslet_period if lenslet_period is not None else (n_y, n_x), (n_y, n_x))
@@ -200,7 +200,7 @@ class RawCalibration:
 
 
 def _read_2d(path: str, key: str) -> np.ndarray:
-    from .io import read_image
+    from lfdeconv.io import read_image
 
     arr, _ = read_image(path)
     if arr.ndim != 2:
@@ -216,7 +216,7 @@ def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
     raw : :class:`lfdeconv.config.RawDataConfig` with absolute paths.
     frame_shape : ``(Y, X)`` of the raw frames; the white and dark images must match it.
     """
-    from . import lenslets
+    from lfdeconv.raw import lenslets
 
     order = lenslets.DEFAULT_ORDER if raw.order is None else raw.order
     white = _read_2d(raw.white, "data.raw.white") if raw.white else None
@@ -249,7 +249,7 @@ def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
 
 def rectify_frame(raw: Any, calibration: RawCalibration, frame: np.ndarray) -> np.ndarray:
     """One raw frame ``(Y, X)`` resampled onto the rectified grid (nothing subtracted, nothing divided)."""
-    from . import lenslets
+    from lfdeconv.raw import lenslets
 
     order = lenslets.DEFAULT_ORDER if raw.order is None else raw.order
     return lenslets.rectify(np.asarray(frame), calibration.lattice, raw.pixels_per_lenslet, order=order)
@@ -263,8 +263,8 @@ def rectified_shape(raw: Any, frame_shape: tuple[int, int], camera_optics: Any =
     lenslets (an upper bound: the rectification keeps only whole lenslets inside the frame).
     None when neither is known.
     """
-    from . import lenslets
-    from .simulate.params import lattice_period, optics_mapping
+    from lfdeconv.raw import lenslets
+    from lfdeconv.simulate.params import lattice_period, optics_mapping
 
     n = raw.pixels_per_lenslet
     if raw.lattice:

@@ -1,0 +1,5 @@
+import sys
+
+from lfdeconv.cli.app import main
+
+sys.exit(main())
