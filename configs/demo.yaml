@@ -1,4 +1,5 @@
-# The run `lfdeconv demo` performs (a test keeps this file and the built-in demo equal).
+# The run `lfdeconv demo` performs. lfdeconv reads it from its packaged copy, lfdeconv/config/demo.yaml;
+# configs/demo.yaml is the same file, byte for byte (tests/test_config.py keeps them equal).
 # Simulates a small square-grid light-field PSF (7 x 7 px lenslets), images a bead phantom with
 # Poisson noise, computes the exact Ht, reconstructs with Richardson-Lucy and writes the volume,
 # the ground truth, the image, the PSF, a figure, the metrics and this config (resolved) to
@@ -9,7 +10,7 @@ device: cpu
 psf:
   simulate:
     optics: small            # preset in configs/optics/small.yaml
-  transpose: exact
+  transpose_mode: exact
   save: psf.npz              # keep the PSF: configs/from_files.yaml reads it
 scene:
   depths_um: [-6.0, -3.0, 0.0, 3.0, 6.0]

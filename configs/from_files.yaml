@@ -6,7 +6,7 @@ dtype: float32
 device: cpu
 psf:
   file: ../runs/demo/psf.npz        # .npz, .tif or a Prevedel-style .mat (v5 or v7.3) holding H
-  transpose: exact
+  transpose_mode: exact
 scene:
   depths_um: null                   # all depths the PSF file records
   roi: null                         # e.g. [3, 60, 5, 50], [y0, y1, x0, x1]: any start, the classes are rolled

@@ -10,7 +10,7 @@ device: cpu
 psf:
   simulate:
     optics: optics/guv_60x_na12.yaml   # the camera's optics; the PSF follows the rectified pixel
-  transpose: exact
+  transpose_mode: exact
 scene:
   # 10 planes 1 µm apart, as napari-LF's output_stack-10.tif (their slice order is reversed)
   depths_um: [-4.5, -3.5, -2.5, -1.5, -0.5, 0.5, 1.5, 2.5, 3.5, 4.5]

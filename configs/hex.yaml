@@ -9,7 +9,7 @@ device: cpu
 psf:
   simulate:
     optics: small_hex        # preset in configs/optics/small_hex.yaml
-  transpose: exact
+  transpose_mode: exact
 scene:
   depths_um: [-4.0, 0.0, 4.0]
   background: 1.0

@@ -1,13 +1,17 @@
 """Run configs: validation names the key and the allowed values; overrides; provenance."""
 from __future__ import annotations
 
+import importlib.util
+import sys
+import warnings
 from pathlib import Path
 
 import pytest
 import yaml
 
-from lfdeconv.config.run_config import (ConfigError, RunConfig, apply_overrides, config_from_mapping, dump_yaml, load_config, load_yaml,
-                             provenance)
+from lfdeconv.config import RenamedKeyWarning, SimulatedPSFConfig, SimulatedPsfConfig, demo_mapping
+from lfdeconv.config.run_config import (ConfigError, RunConfig, apply_overrides, config_from_mapping, dump_yaml,
+                                        load_config, load_yaml, provenance)
 
 REPO = Path(__file__).resolve().parents[1]
 MINIMAL = {"psf": {"file": "psf.npz"}, "data": {"images": ["img.tif"]}}
@@ -52,8 +56,10 @@ def test_minimal_config_defaults_and_paths():
         ({"data": {"images": ["a.tif"]}}, r"missing required key psf"),
         ({**MINIMAL, "psf": {}}, r"psf: give exactly one of psf.file .* and psf.simulate"),
         ({**MINIMAL, "psf": {"file": "a.npz", "simulate": {}}}, r"psf: give exactly one of"),
-        ({**MINIMAL, "psf": {"file": "a.npz", "transpose": "fast"}},
-         r"psf.transpose: 'fast' is not allowed; choose one of \['exact', 'prevedel'\]"),
+        ({**MINIMAL, "psf": {"file": "a.npz", "transpose_mode": "fast"}},
+         r"psf.transpose_mode: 'fast' is not allowed; choose one of \['exact', 'prevedel'\]"),
+        ({**MINIMAL, "psf": {"file": "a.npz", "transpose": "exact", "transpose_mode": "exact"}},
+         r"psf.transpose and psf.transpose_mode are one key .*; keep psf.transpose_mode"),
         ({**MINIMAL, "psf": {"simulate": {"optics": "small"}}}, r"scene.depths_um: a simulated PSF needs the depths"),
         ({**MINIMAL, "psf": {"simulate": {"optix": "small"}}}, r"unknown key psf.simulate.optix"),
         ({**MINIMAL, "data": {}}, r"data: give exactly one of data.images .* and data.synthetic"),
@@ -125,11 +131,71 @@ def test_load_config_resolves_relative_to_file(tmp_path):
         load_config(tmp_path / "nope.yaml")
 
 
-@pytest.mark.parametrize("path", [REPO / "configs" / n for n in ("demo.yaml", "from_files.yaml", "hex.yaml")],
-                         ids=lambda p: p.name)
+#: Shipped configs that are not run configs: the file -> the loader that reads it (its own tests run it).
+OTHER_SCHEMAS = {"train_reconstruct.yaml": REPO / "scripts" / "train_reconstruct.py"}
+SHIPPED = sorted((REPO / "configs").glob("*.yaml"))
+
+
+def test_the_shipped_configs_are_found():
+    names = {p.name for p in SHIPPED}
+    assert {"demo.yaml", "from_files.yaml", "guv_experimental.yaml", "hex.yaml", *OTHER_SCHEMAS} <= names
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
 def test_shipped_configs_are_valid(path):
-    c = load_config(path)
-    assert isinstance(c, RunConfig)
+    """Every configs/*.yaml loads with its schema, and none uses a renamed key (a new file is tested too)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RenamedKeyWarning)
+        if path.name in OTHER_SCHEMAS:
+            spec = importlib.util.spec_from_file_location(f"_shipped_{path.stem}", OTHER_SCHEMAS[path.name])
+            script = importlib.util.module_from_spec(spec)
+            sys.modules[spec.name] = script  # its dataclasses resolve their annotations through sys.modules
+            try:
+                spec.loader.exec_module(script)
+                assert script.load_config(path) is not None
+            finally:
+                sys.modules.pop(spec.name, None)
+        else:
+            assert isinstance(load_config(path), RunConfig)
+
+
+def test_the_packaged_demo_is_configs_demo_yaml():
+    """``lfdeconv demo`` reads lfdeconv/config/demo.yaml; configs/demo.yaml is the same file, byte for byte."""
+    import importlib.resources
+
+    packaged = importlib.resources.files("lfdeconv.config").joinpath("demo.yaml").read_bytes()
+    assert packaged == (REPO / "configs" / "demo.yaml").read_bytes()
+    assert demo_mapping() == load_yaml(packaged.decode())
+    assert demo_mapping() is not demo_mapping()  # a fresh mapping each time: callers may change it
+
+
+def test_the_former_key_psf_transpose_still_works_and_names_the_new_key(tmp_path):
+    old = {**MINIMAL, "psf": {"file": "psf.npz", "transpose": "prevedel"}}
+    with pytest.warns(RenamedKeyWarning, match=r"run.yaml: psf.transpose is now psf.transpose_mode"):
+        p = tmp_path / "run.yaml"
+        p.write_text(yaml.safe_dump(old))
+        c = load_config(p)
+    assert c.psf.transpose_mode == "prevedel"
+    with pytest.warns(RenamedKeyWarning, match=r"--set psf.transpose=exact: psf.transpose is now "
+                                               r"psf.transpose_mode; write --set psf.transpose_mode=exact"):
+        c = config_from_mapping(MINIMAL, ["psf.transpose=exact"])
+    assert c.psf.transpose_mode == "exact"
+    with pytest.warns(RenamedKeyWarning):  # the file's old key, then --set with the new one: the --set wins
+        c = config_from_mapping(old, ["psf.transpose_mode=exact"])
+    assert c.psf.transpose_mode == "exact"
+    with pytest.warns(RenamedKeyWarning), pytest.raises(ConfigError, match="psf.transpose_mode: 'fast' is not"):
+        config_from_mapping(MINIMAL, ["psf.transpose=fast"])
+    with pytest.warns(DeprecationWarning, match="transpose_mode"):
+        assert c.psf.transpose == "exact"  # the former attribute, read-only
+    with pytest.raises(AttributeError):
+        c.psf.transpose = "prevedel"
+    assert "transpose" not in provenance(c)["psf"] and provenance(c)["psf"]["transpose_mode"] == "exact"
+
+
+def test_simulated_psf_config_spells_psf_in_capitals():
+    assert SimulatedPsfConfig is SimulatedPSFConfig
+    c = config_from_mapping(demo_mapping())
+    assert isinstance(c.psf.simulate, SimulatedPSFConfig)
 
 
 def test_exponent_floats_without_a_dot_are_numbers(tmp_path):

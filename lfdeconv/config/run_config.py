@@ -1,369 +1,63 @@
 """Run configurations: one YAML file describes a whole reconstruction.
 
 A run config has the sections ``psf``, ``scene``, ``reconstruction``, ``data`` and ``output`` and
-the keys ``dtype``, ``device``, ``seed`` and ``threads``. Each section is a frozen dataclass built with
+the keys ``dtype``, ``device``, ``seed`` and ``threads`` (the dataclasses of
+:mod:`lfdeconv.config.sections`, re-exported here). Each section is built with
 :func:`lfdeconv.config.schema.from_mapping`: unknown keys and wrong types are errors that name the key
 path and the allowed keys or values. Command-line overrides (``--set reconstruction.iterations=50``)
-are applied to the mapping before validation, so they are checked the same way.
+are applied to the mapping before validation, so they are checked the same way. Keys that were
+renamed (:data:`RENAMED_KEYS`, e.g. ``psf.transpose`` -> ``psf.transpose_mode``) are still read, in
+the file and in ``--set``, with a :class:`RenamedKeyWarning` naming the new key.
 
 Relative input paths (``psf.file``, ``data.images``, ``scene.background`` when
 it is a file, ``psf.simulate.optics`` when it is a file) are relative to the config file's
 folder; ``output.dir`` is relative to the working directory. :func:`load_config` returns a config
 with every path made absolute, which is what :func:`provenance` records.
+
+The built-in demo run (``lfdeconv demo``) is the packaged file ``lfdeconv/config/demo.yaml``
+(:func:`demo_mapping`); ``configs/demo.yaml`` in the repository is the same file.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import datetime
-import math
+import importlib.resources
 import os
 import re
 import sys
-from dataclasses import dataclass, field
+import warnings
 from pathlib import Path
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import yaml
 
 from lfdeconv import __version__
-from lfdeconv.reconstruct.regularizers import RegularizerConfig
 from lfdeconv.config.schema import ConfigError, from_mapping, to_mapping
+from lfdeconv.config.sections import (
+    BACKGROUND_AUTO,
+    CONFIG_VERSION,
+    METHODS,
+    DataConfig,
+    OutputConfig,
+    PsfConfig,
+    RawDataConfig,
+    ReconstructionConfig,
+    RunConfig,
+    SceneConfig,
+    SimulatedPSFConfig,
+    SimulatedPsfConfig,
+    StopConfig,
+    SyntheticDataConfig,
+)
 
 __all__ = [
-    "ConfigError", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig",
+    "ConfigError", "SimulatedPSFConfig", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig",
     "ReconstructionConfig", "SyntheticDataConfig", "RawDataConfig", "DataConfig", "OutputConfig", "RunConfig",
     "load_config", "config_from_mapping", "apply_overrides", "parse_override", "provenance", "METHODS",
+    "BACKGROUND_AUTO", "CONFIG_VERSION", "RENAMED_KEYS", "RenamedKeyWarning", "rename_keys", "demo_mapping",
+    "DEMO_CONFIG_FILE",
 ]
-
-CONFIG_VERSION = 1
-#: ``scene.background: auto``: estimate a constant camera offset from the data (raw frames only).
-BACKGROUND_AUTO = "auto"
-METHODS = ("rl", "rl_accelerated", "gradient")
-
-
-def _positive(value: float | int | None, key: str, allow_zero: bool = False) -> None:
-    if value is None:
-        return
-    ok = value >= 0 if allow_zero else value > 0
-    if not ok or (isinstance(value, float) and not math.isfinite(value)):
-        raise ConfigError(f"{key}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
-
-
-@dataclass(frozen=True)
-class SimulatedPsfConfig:
-    """Simulate the PSF with :func:`lfdeconv.simulate.simulate_psf`.
-
-    optics : a preset name (``small``, ``small_hex``, ``hex``, ``lfm_10x_na03``), a YAML file,
-        or an inline mapping of optical parameters.
-    options : extra keyword arguments for ``simulate_psf`` (for example the kernel size; ``dtype``
-        ``float32`` (default) or ``float64`` is the simulation's precision, H is then converted to
-        the run's ``dtype``).
-    cache : read and write the on-disk PSF cache (:mod:`lfdeconv.simulate.cache`; folder
-        ``$LFDECONV_CACHE_DIR``, ``$XDG_CACHE_HOME/lfdeconv/psf`` or ``~/.cache/lfdeconv/psf``),
-        so that a rerun with the same optics, depths and options does not simulate again.
-    The depths are ``scene.depths_um``.
-    """
-
-    optics: str | dict[str, Any] = "small"
-    options: dict[str, Any] = field(default_factory=dict)
-    cache: bool = True
-
-
-@dataclass(frozen=True)
-class PsfConfig:
-    """Where the PSF comes from: exactly one of ``file`` and ``simulate``.
-
-    file : a PSF file (.npz, .tif/.tiff, .mat v5 or v7.3) holding H.
-    simulate : a simulation (see :class:`SimulatedPsfConfig`).
-    transpose : how Hᵀ is computed: ``exact`` (the true adjoint) or ``prevedel`` (calcHt.m's).
-    save : optional file name (under ``output.dir``) to save the PSF used, e.g. ``psf.npz``.
-    """
-
-    file: str | None = None
-    simulate: SimulatedPsfConfig | None = None
-    transpose: Literal["exact", "prevedel"] = "exact"
-    save: str | None = None
-
-    def __post_init__(self) -> None:
-        if (self.file is None) == (self.simulate is None):
-            raise ConfigError("psf: give exactly one of psf.file (a PSF file to load) and psf.simulate "
-                              "(a simulation to run)")
-
-
-@dataclass(frozen=True)
-class SceneConfig:
-    """What is modelled.
-
-    depths_um : depths of the volume planes in µm. Required for a simulated PSF; for a PSF file it
-        labels the depths (if the file records none) or selects a subset of the recorded ones.
-    roi : ``[y0, y1, x0, x1]``, a half-open pixel crop of the images; the PSF's classes are rolled
-        so that the crop may start anywhere (light from outside the region is not modelled).
-    background : the background ``b`` in image units: a number, an image file (.tif), or ``auto``
-        (raw frames only): the camera offset estimated from the frame
-        (:func:`lfdeconv.raw.sensor.estimate_background`), or the dark frame when ``data.raw.dark`` is given.
-    voxel_um : lateral voxel size ``[dy, dx]`` in µm, for the TIFF calibration (default: from the
-        simulation's optics or the PSF file's metadata; else 1).
-    kernel_threshold : crop each depth's kernels to their support above this fraction of the
-        depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
-    voxels_per_lenslet : ``s``, lateral voxels per lenslet and axis (1 … pixels per lenslet) for a
-        simulated PSF; None: one voxel per pixel. The volume's lateral shape follows from the image
-        (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm.
-    """
-
-    depths_um: list[float] | None = None
-    roi: list[int] | None = None
-    background: float | str = 0.0
-    voxel_um: list[float] | None = None
-    kernel_threshold: float | None = None
-    voxels_per_lenslet: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.depths_um is not None:
-            if not self.depths_um:
-                raise ConfigError("scene.depths_um: give at least one depth (µm), or leave it out")
-            if len(set(self.depths_um)) != len(self.depths_um):
-                raise ConfigError(f"scene.depths_um: depths must be distinct, got {self.depths_um}")
-        if self.roi is not None:
-            if len(self.roi) != 4:
-                raise ConfigError(f"scene.roi: expected [y0, y1, x0, x1], got {self.roi}")
-            y0, y1, x0, x1 = self.roi
-            if not (0 <= y0 < y1 and 0 <= x0 < x1):
-                raise ConfigError(f"scene.roi: need 0 <= y0 < y1 and 0 <= x0 < x1, got {self.roi}")
-        if isinstance(self.background, float):
-            _positive(self.background, "scene.background", allow_zero=True)
-        if self.kernel_threshold is not None and not 0 < self.kernel_threshold < 1:
-            raise ConfigError(f"scene.kernel_threshold: a fraction of the peak in (0, 1), got {self.kernel_threshold}")
-        if self.voxels_per_lenslet is not None and (
-            isinstance(self.voxels_per_lenslet, bool) or not isinstance(self.voxels_per_lenslet, int) or self.voxels_per_lenslet < 1
-        ):
-            raise ConfigError(f"scene.voxels_per_lenslet: a whole number ≥ 1 (at most the pixels per lenslet), got {self.voxels_per_lenslet!r}")
-        if self.voxel_um is not None and (len(self.voxel_um) != 2 or min(self.voxel_um) <= 0):
-            raise ConfigError(f"scene.voxel_um: expected [dy, dx] in µm, both > 0, got {self.voxel_um}")
-
-
-@dataclass(frozen=True)
-class StopConfig:
-    """Stopping rules (besides ``reconstruction.iterations``, the maximum).
-
-    rel_change : stop when ``‖g_k − g_{k−1}‖ / ‖g_{k−1}‖`` falls below this.
-    time_limit_s : stop after this many seconds (per frame).
-    """
-
-    rel_change: float | None = None
-    time_limit_s: float | None = None
-
-    def __post_init__(self) -> None:
-        _positive(self.rel_change, "reconstruction.stop.rel_change")
-        _positive(self.time_limit_s, "reconstruction.stop.time_limit_s")
-
-
-@dataclass(frozen=True)
-class ReconstructionConfig:
-    """How the volume is reconstructed.
-
-    method : ``rl`` (Richardson–Lucy), ``rl_accelerated`` (Biggs–Andrews) or ``gradient``.
-    iterations : the most iterations (gradient: optimizer steps) to run.
-    stop : early stopping (:class:`StopConfig`).
-    regularizer : TV and L1 weights for the gradient method
-        (:class:`lfdeconv.reconstruct.regularizers.RegularizerConfig`: ``tv``, ``tv_kind``,
-        ``tv_lateral``, ``tv_axial``, ``tv_smoothing``, ``l1``).
-    loss : data term of the gradient method, ``poisson`` or ``least_squares``.
-    optimizer : the gradient method's optimizer (``adam``, ``lbfgs``, ...).
-    step_size : the gradient method's learning rate (None: the optimizer's default).
-    options : extra keyword arguments for the method's class (``RichardsonLucy`` or
-        ``GradientReconstruction``), passed as they are.
-    """
-
-    method: Literal["rl", "rl_accelerated", "gradient"] = "rl"
-    iterations: int = 30
-    stop: StopConfig = field(default_factory=StopConfig)
-    regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
-    loss: Literal["poisson", "least_squares"] = "poisson"
-    optimizer: str = "adam"
-    step_size: float | None = None
-    options: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.iterations < 1:
-            raise ConfigError(f"reconstruction.iterations: must be at least 1, got {self.iterations}")
-        _positive(self.step_size, "reconstruction.step_size")
-        if self.regularizer.active and self.method != "gradient":
-            raise ConfigError(f"reconstruction.regularizer: TV/L1 weights need method 'gradient' (method is "
-                              f"{self.method!r}); set their weights to 0 or use method 'gradient'")
-
-
-@dataclass(frozen=True)
-class SyntheticDataConfig:
-    """A phantom imaged through the PSF, for demos and tests (no files needed).
-
-    phantom : ``beads`` (Gaussian blobs of random size), ``filaments`` (thin tubes within one
-        plane), ``beads+filaments`` or ``shells`` (hollow spheres); see :mod:`lfdeconv.simulate.phantom`.
-    size : image size ``[Y, X]`` in pixels.
-    count : number of beads or shells.
-    photons : expected photons at the brightest pixel of the noise-free image.
-    noise : ``poisson`` or ``none``.
-    """
-
-    phantom: Literal["beads", "filaments", "beads+filaments", "shells"] = "beads"
-    size: list[int] = field(default_factory=lambda: [63, 63])
-    count: int = 12
-    photons: float = 200.0
-    noise: Literal["poisson", "none"] = "poisson"
-
-    def __post_init__(self) -> None:
-        if len(self.size) != 2 or min(self.size) < 1:
-            raise ConfigError(f"data.synthetic.size: expected [Y, X] with positive sizes, got {self.size}")
-        _positive(self.count, "data.synthetic.count")
-        _positive(self.photons, "data.synthetic.photons")
-
-
-@dataclass(frozen=True)
-class RawDataConfig:
-    """A raw light-field camera frame: calibrated, rectified and reconstructed in one run.
-
-    image : the raw frame(s): a TIFF (y, x) or a time series (t, y, x), in camera units.
-    white : a white (radiometry) image of the same camera and lenslet array: the lattice is
-        measured from it (:func:`lfdeconv.raw.lenslets.find_lattice`) and, with ``flat``, the pixel
-        gain. Give ``white``, ``lattice`` or both.
-    lattice : a lattice YAML written by ``lfdeconv calibrate`` (used instead of measuring one).
-    dark : the camera bias with no light: a TIFF or a number (ADU). It is *modelled*, as the
-        background ``b`` (with ``scene.background: auto`` or 0), never subtracted from the frame.
-    grid : ``square`` or ``hex`` lenslets.
-    pixels_per_lenslet : ``N``, pixels per lenslet pitch after rectification; the PSF is simulated
-        for the rectified pixel ``pitch_um / N``.
-    flat : how the white image's pixel sensitivity enters: ``gain`` (in the model,
-        ``f = gain · H g + b``; the default), ``divide`` (the frame is divided by it) or ``none``.
-    order : spline order of the resampling (0–5); None: :data:`lfdeconv.raw.lenslets.DEFAULT_ORDER`.
-    """
-
-    image: str
-    white: str | None = None
-    lattice: str | None = None
-    dark: float | str | None = None
-    grid: Literal["square", "hex"] = "square"
-    pixels_per_lenslet: int = 15
-    flat: Literal["gain", "divide", "none"] = "gain"
-    order: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.white is None and self.lattice is None:
-            raise ConfigError("data.raw: give data.raw.white (a white image to calibrate from) or data.raw.lattice "
-                              "(a lattice.yaml from `lfdeconv calibrate`)")
-        if self.flat != "none" and self.white is None:
-            raise ConfigError(f"data.raw.flat: {self.flat!r} needs data.raw.white (the white image); set "
-                              "data.raw.flat: none to reconstruct without a flat field")
-        if self.pixels_per_lenslet < 2:
-            raise ConfigError(f"data.raw.pixels_per_lenslet: a whole number >= 2, got {self.pixels_per_lenslet}")
-        if self.order is not None and not 0 <= self.order <= 5:
-            raise ConfigError(f"data.raw.order: a spline order 0..5, got {self.order}")
-        if isinstance(self.dark, float):
-            _positive(self.dark, "data.raw.dark", allow_zero=True)
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    """The measured images: exactly one of ``images`` and ``synthetic``.
-
-    images : TIFF files, each an image (Y, X) or a time series (T, Y, X); every frame is
-        reconstructed on its own. The lattice must start at pixel 0 with a whole number of
-        pixels per lenslet (use ``raw`` for a camera frame).
-    frames : which frames (0-based) of each time series to reconstruct (None: all).
-    clamp_negative : set negative pixels to 0 instead of refusing the data.
-    synthetic : a phantom to image (see :class:`SyntheticDataConfig`).
-    raw : a raw camera frame with its white image or lattice (see :class:`RawDataConfig`).
-    """
-
-    images: list[str] = field(default_factory=list)
-    frames: list[int] | None = None
-    clamp_negative: bool = False
-    synthetic: SyntheticDataConfig | None = None
-    raw: RawDataConfig | None = None
-
-    def __post_init__(self) -> None:
-        given = [bool(self.images), self.synthetic is not None, self.raw is not None]
-        if sum(given) != 1:
-            raise ConfigError("data: give exactly one of data.images (rectified TIFF images), data.raw (a raw camera "
-                              "frame with its white image) and data.synthetic (a phantom)")
-        if self.frames is not None and any(f < 0 for f in self.frames):
-            raise ConfigError(f"data.frames: frame numbers are 0-based and >= 0, got {self.frames}")
-
-
-@dataclass(frozen=True)
-class OutputConfig:
-    """Where results go. File names are relative to ``dir``.
-
-    dir : output folder (relative to the working directory), created if needed.
-    volume : the reconstructed volume, an ImageJ ZYX TIFF (time series: one file per frame,
-        ``_t0000`` etc. before the suffix).
-    metrics : JSON metrics and timings. config : the resolved config with the lfdeconv version.
-    figure : optional PNG summary picture.
-    overwrite : replace existing outputs (otherwise an existing output stops the run first).
-    format : ``tiff`` (one ImageJ TIFF per frame, all published together at the end) or ``zarr``
-        (one OME-Zarr store ``(t, z, y, x)``, named after ``volume`` with the suffix ``.zarr``,
-        each frame written as soon as it is reconstructed, with a manifest; ``lfdeconv run
-        --resume`` finishes an interrupted series).
-    """
-
-    dir: str = "runs/run"
-    volume: str = "volume.tif"
-    metrics: str = "metrics.json"
-    config: str = "config.yaml"
-    figure: str | None = None
-    overwrite: bool = False
-    format: Literal["tiff", "zarr"] = "tiff"
-
-    def __post_init__(self) -> None:
-        for key in ("volume", "metrics", "config", "figure"):
-            name = getattr(self, key)
-            if name is not None and (not name or Path(name).name != name):
-                raise ConfigError(f"output.{key}: a plain file name inside output.dir, got {name!r}")
-        if self.figure is not None and not self.figure.endswith(".png"):
-            raise ConfigError(f"output.figure: must end in .png, got {self.figure!r}")
-        if self.format == "zarr" and self.figure is not None:
-            raise ConfigError("output.figure: a figure is drawn for output.format tiff only; leave it out for zarr "
-                              "(open the store in napari or Fiji)")
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """A complete run. ``version`` is the config format's version (currently 1)."""
-
-    psf: PsfConfig
-    data: DataConfig
-    scene: SceneConfig = field(default_factory=SceneConfig)
-    reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
-    output: OutputConfig = field(default_factory=OutputConfig)
-    dtype: Literal["float32", "float64"] = "float32"
-    device: str = "cpu"
-    seed: int = 0
-    #: torch threads per process: ``auto`` (from the cores, the workers and the load; :mod:`lfdeconv.core.resources`) or N
-    threads: Any = "auto"  # "auto" | int, checked below (one message for every wrong value)
-    version: int = CONFIG_VERSION
-
-    def __post_init__(self) -> None:
-        if self.version != CONFIG_VERSION:
-            raise ConfigError(f"version: this lfdeconv reads config version {CONFIG_VERSION}, got {self.version}")
-        if not (self.threads == "auto" or (isinstance(self.threads, int) and not isinstance(self.threads, bool)
-                                           and self.threads >= 1)):
-            raise ConfigError(f"threads: 'auto' or a whole number of torch threads >= 1, got {self.threads!r}")
-        if not 0 <= self.seed < 2**64:
-            raise ConfigError(f"seed: a whole number from 0 to 2**64 - 1, got {self.seed}")
-        dev = self.device
-        if not (dev in ("cpu", "cuda", "mps", "auto") or (dev.startswith("cuda:") and dev[5:].isdigit())):
-            raise ConfigError(f"device: {dev!r} is not allowed; choose one of ['cpu', 'cuda', 'cuda:N', 'mps', 'auto']")
-        raw = self.data.raw
-        if raw is not None and isinstance(self.scene.background, str) and self.scene.background != BACKGROUND_AUTO:
-            raise ConfigError("scene.background: an image background is in camera pixels, not in the rectified "
-                              "frame's; with data.raw give the camera offset as data.raw.dark (an image is "
-                              "rectified with the lattice), a number, or auto")
-        if raw is not None and raw.dark is not None and self.scene.background not in (0, 0.0, BACKGROUND_AUTO):
-            raise ConfigError(f"scene.background: {self.scene.background!r} and data.raw.dark both give the camera "
-                              "offset; keep one (data.raw.dark is modelled as the background)")
-        if self.scene.background == BACKGROUND_AUTO and self.data.raw is None:
-            raise ConfigError("scene.background: 'auto' estimates the camera offset of a raw frame (data.raw); give "
-                              "a number or a background image for data.images or data.synthetic")
-        if self.psf.simulate is not None and self.scene.depths_um is None:
-            raise ConfigError("scene.depths_um: a simulated PSF needs the depths to model (µm), e.g. [-6, 0, 6]")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,7 +97,55 @@ def yaml_error_message(exc: yaml.YAMLError, source: str, position: bool = True) 
 
 
 # ---------------------------------------------------------------------------------------------
-# overrides
+# renamed keys and overrides
+
+#: Config keys that were renamed, as key paths: former name -> current name (in the same section).
+#: The former name is still read, in a file and in ``--set``, with a :class:`RenamedKeyWarning`.
+RENAMED_KEYS: dict[tuple[str, ...], tuple[str, ...]] = {
+    ("psf", "transpose"): ("psf", "transpose_mode"),
+}
+
+
+class RenamedKeyWarning(FutureWarning):
+    """A config (or ``--set``) uses a key's former name; the message names the current key."""
+
+
+def _dotted(parts: Sequence[str]) -> str:
+    return ".".join(parts)
+
+
+def rename_keys(mapping: Mapping[str, Any], source: str = "config") -> dict[str, Any]:
+    """A deep copy of a run-config mapping with every former key name (:data:`RENAMED_KEYS`) renamed.
+
+    Each renamed key warns (:class:`RenamedKeyWarning`, naming ``source`` and the new key). A
+    section that holds both names is a :class:`ConfigError`.
+    """
+    out = copy.deepcopy(dict(mapping))
+    for old, new in RENAMED_KEYS.items():
+        section: Any = out
+        for part in old[:-1]:
+            section = section.get(part) if isinstance(section, dict) else None
+        if not isinstance(section, dict) or old[-1] not in section:
+            continue
+        if new[-1] in section:
+            raise ConfigError(f"{_dotted(old)} and {_dotted(new)} are one key (the former and the current name); "
+                              f"keep {_dotted(new)}")
+        section[new[-1]] = section.pop(old[-1])
+        warnings.warn(f"{source}: {_dotted(old)} is now {_dotted(new)}; rename the key ({_dotted(old)} is still "
+                      "read, for now)", RenamedKeyWarning, stacklevel=3)
+    return out
+
+
+def _renamed_override(text: str, parts: list[str]) -> list[str]:
+    """The key path of ``--set`` with a former key name replaced by the current one (with a warning)."""
+    for old, new in RENAMED_KEYS.items():
+        if tuple(parts[: len(old)]) == old:
+            renamed = [*new, *parts[len(old):]]
+            value = text.partition("=")[2]
+            warnings.warn(f"--set {text}: {_dotted(old)} is now {_dotted(new)}; write --set "
+                          f"{_dotted(renamed)}={value}", RenamedKeyWarning, stacklevel=4)
+            return renamed
+    return parts
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -422,12 +164,14 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 def apply_overrides(mapping: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
-    """A deep copy of ``mapping`` with each ``KEY=VALUE`` override set (sections are created)."""
-    import copy
+    """A deep copy of ``mapping`` with each ``KEY=VALUE`` override set (sections are created).
 
+    A key's former name (:data:`RENAMED_KEYS`) sets the current key, with a :class:`RenamedKeyWarning`.
+    """
     out = copy.deepcopy(dict(mapping))
     for text in overrides:
         parts, value = parse_override(text)
+        parts = _renamed_override(text, parts)
         node: Any = out
         for depth, part in enumerate(parts[:-1]):
             child = node.get(part)
@@ -473,22 +217,24 @@ def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
     return dataclasses.replace(cfg, psf=psf, data=data, scene=scene, output=output)
 
 
-_OPTIONAL_SECTIONS = {("psf", "simulate"): SimulatedPsfConfig, ("data", "synthetic"): SyntheticDataConfig,
+_OPTIONAL_SECTIONS = {("psf", "simulate"): SimulatedPSFConfig, ("data", "synthetic"): SyntheticDataConfig,
                       ("data", "raw"): RawDataConfig}
 
 
 def config_from_mapping(mapping: Mapping[str, Any] | None, overrides: Sequence[str] = (),
-                        base_dir: str | os.PathLike | None = None) -> RunConfig:
+                        base_dir: str | os.PathLike | None = None, *, source: str = "config") -> RunConfig:
     """Validate a run-config mapping (after ``overrides``) into a :class:`RunConfig`.
 
     Relative input paths are resolved against ``base_dir`` (default: the working directory).
-    Raises :class:`ConfigError` naming the offending key.
+    Raises :class:`ConfigError` naming the offending key. Former key names (:data:`RENAMED_KEYS`)
+    are read as the current ones, with a :class:`RenamedKeyWarning` that names ``source``.
     """
     if mapping is None:
         mapping = {}
     if not isinstance(mapping, Mapping):
         raise ConfigError(f"config: expected a mapping of sections, got {type(mapping).__name__}")
-    mapping = apply_overrides(mapping, overrides)
+    mapping = apply_overrides(rename_keys(mapping, source), overrides)
+    mapping = rename_keys(mapping, "--set")  # a whole section given with --set
     mapping.pop("lfdeconv_version", None)  # provenance files can be run again
     mapping.pop("created", None)
     mapping.pop("provenance", None)
@@ -515,9 +261,22 @@ def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> RunCo
     except yaml.YAMLError as exc:
         raise ConfigError(yaml_error_message(exc, str(path))) from exc
     try:
-        return config_from_mapping(mapping, overrides, base_dir=path.resolve().parent)
+        return config_from_mapping(mapping, overrides, base_dir=path.resolve().parent, source=str(path))
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
+
+
+#: The packaged file (in :mod:`lfdeconv.config`) that holds the built-in demo run.
+DEMO_CONFIG_FILE = "demo.yaml"
+
+
+def demo_mapping() -> dict[str, Any]:
+    """The built-in demo run of ``lfdeconv demo``, read from the packaged ``lfdeconv/config/demo.yaml``.
+
+    A fresh mapping each call (``configs/demo.yaml`` in the repository is the same file).
+    """
+    text = importlib.resources.files("lfdeconv.config").joinpath(DEMO_CONFIG_FILE).read_text(encoding="utf-8")
+    return load_yaml(text)
 
 
 def provenance(cfg: RunConfig, **extra: Any) -> dict[str, Any]:
