@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 from lfdeconv.config.run_config import load_config  # noqa: E402
 from lfdeconv.io import read_volume  # noqa: E402
 from lfdeconv.reconstruct.metrics import match_grid, plane_correlations  # noqa: E402
-from lfdeconv.pipeline.runner import execute  # noqa: E402
+from lfdeconv.pipeline.run import execute  # noqa: E402
 
 CONFIG = ROOT / "configs" / "guv_experimental.yaml"
 NAPARI = ROOT / "examples" / "guv" / "output_stack-10.tif"

@@ -26,8 +26,8 @@ import numpy as np
 from lfdeconv.cli.app import DEMO_CONFIG
 from lfdeconv.config.run_config import config_from_mapping
 from lfdeconv.io import read_image, write_image
-from lfdeconv.pipeline.runner import execute
-from lfdeconv.pipeline.series import EngineOptions
+from lfdeconv.pipeline.run import execute
+from lfdeconv.pipeline.engine import EngineOptions
 
 
 def _series(folder: Path, n_frames: int) -> Path:

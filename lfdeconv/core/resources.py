@@ -34,7 +34,7 @@ from lfdeconv.io.atomic import format_bytes
 
 __all__ = ["Cores", "ThreadChoice", "ENV_THREADS", "available_cores", "usable_cores", "threads_per_process",
            "choose_threads", "set_torch_threads", "busy_cpus_now", "cgroup_cpu_limit", "available_memory",
-           "check_memory", "check_whole_read"]
+           "check_memory", "check_whole_read", "peak_rss_bytes"]
 
 #: the environment variable that gives the cores of a run (all its workers together)
 ENV_THREADS = "LFDECONV_THREADS"
@@ -333,3 +333,26 @@ def check_whole_read(path: str | Path, what: str) -> None:
     if psf_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
         check_memory(Path(path).stat().st_size, f"{what}{path} (a MATLAB v5 file, read whole when opened)",
                       torch.device("cpu"), "save it as MATLAB v7.3, npz or TIFF, which are read depth by depth")
+
+
+def peak_rss_bytes() -> int:
+    """The peak resident memory of this process (bytes), 0 where unknown.
+
+    Linux's ``VmHWM`` (the high-water mark of this process's own memory; ``ru_maxrss`` would
+    carry over the parent's peak into a spawned worker), else ``getrusage`` (macOS).
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import resource
+        import sys
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return int(peak) * (1 if sys.platform == "darwin" else 1024)
+    except (ImportError, OSError):
+        return 0

@@ -1,133 +1,41 @@
-"""Time series: frame sources, the config hash, and the Dask engine that reconstructs frames.
+"""A time series (``output.format: zarr``): the stages of a run over many frames, into an OME-Zarr store.
 
-A series is read frame by frame from a multi-page TIFF ``(t, y, x)``, a folder of TIFF images
-(one frame each, in name order) or a Zarr array ``(t, y, x)``; no more than the frames in flight
-are held in memory. Frames are independent, so they are tasks on a ``dask.distributed`` cluster:
-a :class:`~distributed.LocalCluster` on this machine by default (threads or processes), or an
-existing cluster given by its scheduler address. The reconstruction context (the projector with
-its PSF) is sent to each worker once (scattered) and reused by every frame it runs.
+The model is built once (:func:`lfdeconv.pipeline.model.build_model`, as for one image); then every
+frame is prepared (:class:`~lfdeconv.pipeline.frames.FramePrep`) and reconstructed on the engine
+(:mod:`lfdeconv.pipeline.engine`) and written into the store as soon as it is done, so that no
+more than the frames in flight are held in memory and an interrupted run can be resumed. The
+metrics record and the provenance are those of one image (:mod:`lfdeconv.pipeline.outputs`).
 """
 from __future__ import annotations
 
 import contextlib
 import hashlib
 import json
-import logging
-import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import numpy as np
 
-__all__ = ["EngineOptions", "FrameEngine", "config_hash", "series_frames", "read_series_frame", "frame_shape", "frame_name",
-           "peak_rss_bytes",
-           "TIFF_SUFFIXES"]
+from lfdeconv.config import RunConfig, to_mapping
+from lfdeconv.core.errors import UserError
+from lfdeconv.pipeline.context import METHOD_NAMES, FrameRef, RunContext
+from lfdeconv.pipeline.engine import EngineOptions, FrameEngine, batches_of
+from lfdeconv.pipeline.frames import FramePrep
+from lfdeconv.pipeline.inputs import background_path, check_series_shapes, image_sizes, input_paths
+from lfdeconv.pipeline.model import RunModel, build_model, set_background
+from lfdeconv.pipeline.outputs import run_record, write_lattice, write_metrics, write_provenance
+from lfdeconv.pipeline.report import progress, say
+from lfdeconv.pipeline.solve import SUMMARY_KEYS
 
-log = logging.getLogger("lfdeconv.pipeline.series")
+if TYPE_CHECKING:
+    from lfdeconv.io.zarr_store import VolumeSeriesStore
+    from lfdeconv.projector.module import LightFieldProjector
 
-TIFF_SUFFIXES = (".tif", ".tiff")
+__all__ = ["EngineOptions", "FrameJob", "config_hash", "execute_series", "series_task", "check_series_outputs"]
 
-
-# ---------------------------------------------------------------------------------------------
-# frame sources: a TIFF file, a folder of TIFFs, a Zarr array
-
-
-def _is_zarr(path: Path) -> bool:
-    return path.is_dir() and any((path / m).is_file() for m in (".zarray", ".zgroup", "zarr.json"))
-
-
-def _zarr_array(path: Path) -> Any:
-    """The Zarr array at ``path`` (a group holding one array, or the array itself), opened read-only."""
-    import zarr
-
-    from lfdeconv.io.errors import FormatError
-
-    node = zarr.open(str(path), mode="r")
-    if isinstance(node, zarr.Group):
-        arrays = list(node.array_keys())
-        if len(arrays) != 1:
-            raise FormatError(f"{path}: a Zarr group with arrays {arrays}; give the path of the one array to read "
-                              "(e.g. {path}/0)")
-        node = node[arrays[0]]
-    if node.ndim not in (2, 3):
-        raise FormatError(f"{path}: expected a Zarr array (y, x) or (t, y, x), got shape {node.shape}")
-    return node
-
-
-def _folder_files(path: Path) -> list[Path]:
-    from lfdeconv.io.errors import FormatError
-
-    files = sorted(p for p in path.iterdir() if p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith("."))
-    if not files:
-        raise FormatError(f"{path} is a folder without TIFF images (*.tif, *.tiff) and not a Zarr array; give a "
-                          "folder of frames, a TIFF file or a Zarr array")
-    return files
-
-
-def series_frames(path: str | os.PathLike, frames: Sequence[int] | None = None) -> list[int | None]:
-    """The frames of a data source to reconstruct, from headers alone.
-
-    ``[None]`` for a single image (a 2-D TIFF or Zarr array); else the 0-based frame numbers of a
-    time series (a 3-D TIFF or Zarr array, or a folder of TIFFs): all of them, or ``frames`` once
-    checked (IndexError for frames the source does not hold).
-    """
-    from lfdeconv.io import image_frames
-    from lfdeconv.io.tiff import select_frames
-
-    p = Path(path)
-    if _is_zarr(p):
-        arr = _zarr_array(p)
-        if arr.ndim == 2:
-            if frames is not None:
-                raise IndexError(f"{p} is a single image (y, x) with no frames to select")
-            return [None]
-        return select_frames(int(arr.shape[0]), frames, p)
-    if p.is_dir():
-        return select_frames(len(_folder_files(p)), frames, p)
-    return image_frames(p, frames)
-
-
-def read_series_frame(path: str | os.PathLike, frame: int | None) -> np.ndarray:
-    """One image (Y, X) of a data source; ``frame`` as returned by :func:`series_frames`."""
-    from lfdeconv.io import read_frame, read_image
-    from lfdeconv.io.errors import FormatError
-
-    p = Path(path)
-    if _is_zarr(p):
-        arr = _zarr_array(p)
-        return np.asarray(arr[...] if frame is None else arr[int(frame)])
-    if p.is_dir():
-        f = _folder_files(p)[int(frame)]
-        image = read_image(f)[0]
-        if image.ndim != 2:
-            raise FormatError(f"{f}: a frame of the folder {p} must be one image (y, x), got {image.shape}")
-        return image
-    return read_frame(p, frame)
-
-
-def frame_shape(path: str | os.PathLike, frame: int | None) -> tuple[int, int]:
-    """(Y, X) of one frame, from the headers (a folder's frames may differ: each file is asked)."""
-    from lfdeconv.io import tiff_info
-
-    p = Path(path)
-    if _is_zarr(p):
-        return tuple(int(s) for s in _zarr_array(p).shape[-2:])  # type: ignore[return-value]
-    if p.is_dir():
-        return tuple(int(s) for s in tiff_info(_folder_files(p)[int(frame)]).shape[-2:])  # type: ignore[return-value]
-    return tuple(int(s) for s in tiff_info(p).shape[-2:])  # type: ignore[return-value]
-
-
-def frame_name(path: str | os.PathLike, frame: int | None) -> str:
-    """A frame as a person finds it: ``folder/f0003.tif``, ``series.tif, frame 3`` or ``image.tif``."""
-    p = Path(path)
-    if p.is_dir() and not _is_zarr(p):
-        return str(_folder_files(p)[int(frame)])
-    return str(p) if frame is None else f"{p}, frame {frame}"
-
-
-# ---------------------------------------------------------------------------------------------
-# the config hash
+Record = dict[str, Any]
 
 
 def config_hash(mapping: dict[str, Any]) -> str:
@@ -141,178 +49,207 @@ def config_hash(mapping: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(decisive, sort_keys=True, default=str).encode("utf-8")).hexdigest()
 
 
-# ---------------------------------------------------------------------------------------------
-# the engine
+@dataclass
+class FrameJob:
+    """What a worker needs to reconstruct the frames of a series; sent to each worker once."""
+
+    cfg: RunConfig
+    projector: "LightFieldProjector"
+    prep: FramePrep
+    reconstruct: Callable[..., tuple[Any, dict]]  # the run's reconstruct stage
 
 
-@dataclass(frozen=True)
-class EngineOptions:
-    """How the frames of a series run.
+def series_task(job: FrameJob, items: list[tuple[int, str, str, int | None]]) -> list[Record]:
+    """Reconstruct frames ``(t, label, file, frame)`` of a series; one record per frame.
 
-    workers : workers of the local cluster (0: in this process, without Dask).
-    processes : worker processes instead of threads of this process (local cluster only).
-    scheduler : address of an existing ``dask.distributed`` scheduler (``tcp://host:8786``);
-        ``workers`` and ``processes`` are then the cluster's business.
-    batch : frames per task (reconstructed together as a batch ``(B, Y, X)``).
-    weights : the projector's memory mode (:class:`lfdeconv.LightFieldProjector`): ``"both"``
-        polyphase weights, or the forward one ``"shared"`` both ways (any run, not only a series).
+    A frame the data checks refuse (NaN, negative values, an unreadable page) is returned as
+    ``{"status": "failed", "reason": ...}`` so that the series goes on. Richardson–Lucy
+    reconstructs the other frames of the task together, as one batch ``(B, Y, X)`` (it stops when
+    every frame of the batch has met the stop); the gradient method takes them one by one.
     """
+    import torch
 
-    workers: int = 1
-    processes: bool = False
-    scheduler: str | None = None
-    batch: int = 1
-    weights: str = "both"
+    from lfdeconv.io.errors import FormatError
 
-    def __post_init__(self) -> None:
-        from lfdeconv.config.schema import ConfigError
-
-        if self.workers < 0:
-            raise ConfigError(f"--workers: a whole number >= 0 (0: no Dask, in this process), got {self.workers}")
-        if self.batch < 1:
-            raise ConfigError(f"--batch: frames per task, a whole number >= 1, got {self.batch}")
-        if self.weights not in ("both", "shared"):
-            raise ConfigError(f"--weights: 'both' or 'shared', got {self.weights!r}")
-
-
-def _run_task(func: Callable[[Any, Any], Any], context: Any, threads: int, items: Any) -> Any:
-    from lfdeconv.core.resources import set_torch_threads
-
-    set_torch_threads(threads)  # once per worker process (a thread worker shares its process's)
-    return func(context, items)
-
-
-class FrameEngine:
-    """Runs ``func(context, items)`` for every batch of items, on Dask or in this process.
-
-    ::
-
-        with FrameEngine(options, log=print) as engine:
-            for items, result in engine.map(func, context, batches):
-                ...
-
-    The context is scattered to every worker once (``broadcast``); results come back in the
-    order they finish. Torch threads per worker are set so that workers × threads do not exceed
-    the cores of this machine (local cluster; ``cores``, default
-    :func:`lfdeconv.core.resources.usable_cores`), or to ``threads`` where that is a number, and
-    reported through ``log``.
-    """
-
-    def __init__(self, options: EngineOptions, log: Callable[[str], None] = log.info, *,
-                 threads: int | str = "auto", cores: Any = None) -> None:
-        self.options = options
-        self._log = log
-        self._requested = threads
-        self._cores = cores
-        self._stack = contextlib.ExitStack()
-        self.client: Any = None
-        self.threads = 1
-        self.threads_reason = ""  # why that many (the log line's words)
-        self.peak_rss: dict[str, int] = {}  # worker -> peak resident memory (bytes), once the engine closes
-
-    def __enter__(self) -> "FrameEngine":
-        opt = self.options
-        if opt.scheduler is None and opt.workers == 0:
-            import torch
-
-            self.threads = torch.get_num_threads()
-            self.threads_reason = "this process's torch threads"
-            self._log(f"engine: this process, {self.threads} torch threads")
-            return self
-        from distributed import Client, LocalCluster
-
-        logging.getLogger("distributed").setLevel(logging.ERROR)
+    out, ready = [], []
+    t0 = time.perf_counter()
+    for t, _, path, frame in items:
         try:
-            if opt.scheduler is not None:
-                self.client = self._stack.enter_context(Client(opt.scheduler, timeout="30s"))
-                info = self.client.scheduler_info(n_workers=-1) if _takes_n_workers(self.client) else \
-                    self.client.scheduler_info()
-                workers = info.get("workers", {})
-                cores = sum(int(w.get("nthreads", 1)) for w in workers.values()) or 1
-                # each worker thread runs one frame; cluster workers are sized by their launcher
-                self.threads = 1 if self._requested == "auto" else int(self._requested)
-                self.threads_reason = ("one per task: the cluster's workers are sized by their launcher"
-                                       if self._requested == "auto" else f"threads: {self._requested} in the config")
-                self._log(f"engine: scheduler {opt.scheduler}, {len(workers)} workers, {cores} worker threads, "
-                          f"{self.threads} torch thread{'s' * (self.threads != 1)} per task")
-            else:
-                from lfdeconv.core.resources import choose_threads
-
-                choice = choose_threads(self._requested, opt.workers, self._cores)
-                self.threads, self.threads_reason = choice.threads, choice.reason
-                # worker processes start their thread pools at this size: the nanny's default is 1, and
-                # torch.set_num_threads raising the count later makes small parallel ops (a log over an
-                # image) several hundred times slower
-                env = {k: str(self.threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-                cluster = self._stack.enter_context(LocalCluster(
-                    n_workers=opt.workers, threads_per_worker=1, processes=opt.processes, dashboard_address=":0",
-                    silence_logs=logging.ERROR, **({"env": env} if opt.processes else {})))
-                self.client = self._stack.enter_context(Client(cluster))
-                kind = "worker processes" if opt.processes else "worker threads"
-                self._log(f"engine: local Dask cluster, {opt.workers} {kind} x {self.threads} torch threads each "
-                          f"({choice.reason})")
-        except BaseException:
-            self._stack.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        try:
-            if self.client is None:
-                self.peak_rss = {"this process": peak_rss_bytes()}
-            elif exc[0] is None:
-                self.peak_rss = {str(k): int(v) for k, v in self.client.run(peak_rss_bytes).items()}
-        finally:
-            self._stack.close()
-
-    def map(self, func: Callable[[Any, Any], Any], context: Any, batches: Sequence[Any]) -> Iterator[tuple[Any, Any]]:
-        """Yield ``(items, func(context, items))`` for each batch, as they finish."""
-        if self.client is None:
-            for items in batches:
-                yield items, func(context, items)
-            return
-        from distributed import as_completed
-
-        ctx = self.client.scatter(context, broadcast=True, hash=False)
-        futures = {self.client.submit(_run_task, func, ctx, self.threads, items, pure=False): items
-                   for items in batches}
-        try:
-            for fut in as_completed(futures):
-                yield futures[fut], fut.result()
-        finally:
-            for fut in futures:
-                fut.cancel()
+            ready.append((t, job.prep(path, frame)))
+        except (UserError, FormatError) as exc:
+            out.append({"t": t, "status": "failed", "reason": " ".join(str(exc).split())})
+    batched = job.cfg.reconstruction.method != "gradient"
+    groups = [ready] if batched and ready else [[r] for r in ready]
+    for group in groups:
+        images = torch.from_numpy(np.stack([img for _, img in group])).to(job.projector.device)
+        vols, summary = job.reconstruct(job.projector, images if batched else images[0], job.cfg.reconstruction,
+                                        job.cfg.data.clamp_negative, False)
+        vols = vols.detach().cpu().numpy().astype(np.float32).reshape(len(group), *vols.shape[-3:])
+        seconds = (time.perf_counter() - t0) / len(group)
+        for (t, _), vol in zip(group, vols):
+            out.append({"t": t, "status": "done", "volume": vol, "seconds": seconds, "batch": len(group),
+                        **{k: summary[k] for k in SUMMARY_KEYS if k in summary}})
+        t0 = time.perf_counter()
+    return out
 
 
-def peak_rss_bytes() -> int:
-    """The peak resident memory of this process (bytes), 0 where unknown.
+def check_series_outputs(ctx: RunContext, digest: str) -> None:
+    """Before any work: the store may be created (or resumed), the other outputs written, the folder is writable."""
+    import tempfile
 
-    Linux's ``VmHWM`` (the high-water mark of this process's own memory; ``ru_maxrss`` would
-    carry over the parent's peak into a spawned worker), else ``getrusage`` (macOS).
-    """
+    from lfdeconv.io import OutputExistsError, check_output
+    from lfdeconv.io.atomic import make_folder, remove_stale_parts
+
+    plan, store = ctx.plan, ctx.plan.store
+    if store.exists() and not store.is_dir():
+        raise OutputExistsError(f"output {store} is a file; choose another output.volume or output.dir")
+    if store.exists() and ctx.resume:
+        _check_resumable(store, digest, ctx.engine)
+    elif store.exists() and not ctx.overwrite:
+        raise OutputExistsError(f"output {store} already exists; pass --resume to finish its frames or --overwrite "
+                                "to start again")
+    for p in plan.files.values():
+        check_output(p, ctx.overwrite or ctx.resume, input_paths(ctx.cfg))
+    make_folder(plan.dir)
+    remove_stale_parts(plan.dir)
     try:
-        with open("/proc/self/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
+        with tempfile.TemporaryFile(dir=plan.dir):
+            pass
+    except OSError as exc:
+        cls = PermissionError if isinstance(exc, PermissionError) else OSError
+        raise cls(f"output folder {plan.dir} is not writable ({exc.strerror or exc}); choose a folder you can "
+                  "write to") from exc
+
+
+def _check_resumable(store: Path, digest: str, engine: EngineOptions) -> None:
+    """The store to resume was written by this config, with these weights and this batch."""
+    from lfdeconv.io.zarr_store import MANIFEST, StoreMismatchError, read_journal
+
+    if not (store / MANIFEST).is_file():
+        raise StoreMismatchError(f"{store} is not an lfdeconv series store (no {MANIFEST}); choose another "
+                                 "output.dir")
+    header = read_journal(store / MANIFEST).header
+    theirs = header.get("config_hash")
+    if theirs != digest:
+        raise StoreMismatchError(
+            f"{store} was written by another config (hash {str(theirs)[:12]}, this config {digest[:12]}); "
+            "resume with the config that wrote it, or pass --overwrite (without --resume) to start again")
+    if header.get("weights", "both") != engine.weights:
+        raise StoreMismatchError(f"{store} was written with --weights {header.get('weights', 'both')}; resume with "
+                                 "the same --weights")
+    if header.get("batch", 1) != engine.batch:
+        raise StoreMismatchError(f"{store} was written with --batch {header.get('batch', 1)} (frames reconstructed "
+                                 f"together); resume with --batch {header.get('batch', 1)}, not {engine.batch}")
+
+
+def execute_series(ctx: RunContext) -> dict[str, Any]:
+    """``output.format: zarr``: each volume goes into the store as soon as it is made; see :func:`~lfdeconv.pipeline.run.execute`.
+
+    The steps: check the frames and the outputs, build the model once (as for one image: the PSF,
+    the projector and, for a raw series, the lattice and background from its first frame), open
+    or create the store, reconstruct the frames not yet done on the engine and write each as it
+    finishes, then write the metrics and the resolved config.
+    """
+    cfg, plan = ctx.cfg, ctx.plan
+    digest = config_hash(to_mapping(cfg))
+    check_series_shapes(cfg, ctx.frames)
+    check_series_outputs(ctx, digest)
+    model = build_model(ctx)
+    image_shape = model.first.shape if model.first is not None else image_sizes(cfg, ctx.frames)[0]
+    set_background(model, image_shape, background_path(cfg))
+    job = FrameJob(cfg, model.projector, model.prep, ctx.stages.reconstruct)
+    with _open_store(ctx, model, (model.projector.n_z, *image_shape), digest) as store:
+        records, engine_info = _reconstruct_series(ctx, job, store)
+    metrics = run_record(ctx, model, records, store=str(plan.store), config_hash=digest, engine=engine_info)
+    write_lattice(model.calibration, plan.files.get("lattice"), overwrite=True)
+    write_metrics(ctx, plan.files["metrics"], metrics, overwrite=True)
+    write_provenance(ctx, plan.files["config"], [str(plan.store), *map(str, plan.files.values())],
+                     model.calibration, overwrite=True)
+    failed = [r for r in records if r["status"] == "failed"]
+    say("times:\n" + ctx.timer.table(), ctx.quiet)
+    say(f"wrote {len(records) - len(failed)} of {len(records)} frames to {plan.store}", ctx.quiet)
+    if failed:
+        raise UserError(f"{len(failed)} of {len(records)} frames failed and are marked failed in "
+                        f"{plan.store}/manifest.jsonl; the others are written. First: t={failed[0]['t']}: "
+                        f"{failed[0]['reason']}")
+    return metrics
+
+
+@contextlib.contextmanager
+def _open_store(ctx: RunContext, model: RunModel, shape: tuple[int, ...], digest: str) -> Iterator["VolumeSeriesStore"]:
+    """The store of the series: resumed (same config and shape), or new (replacing an old one with --overwrite)."""
+    import lfdeconv
+
+    from lfdeconv.io.zarr_store import VolumeSeriesStore
+
+    plan, frames, engine = ctx.plan, ctx.frames, ctx.engine
+    sources = [{"label": label, "file": path, "frame": frame} for label, path, frame in frames]
+    if ctx.resume and plan.store.exists():
+        store = VolumeSeriesStore.open_for_resume(plan.store, digest, len(frames), shape)
+    else:
+        store = VolumeSeriesStore.create(plan.store, len(frames), shape, model.psf.voxel_um, digest,
+                                         lfdeconv.__version__, sources, overwrite=True,
+                                         name=Path(ctx.cfg.output.volume).stem,
+                                         extra={"batch": engine.batch, "weights": engine.weights})
+    with store:
+        yield store
+
+
+def _reconstruct_series(ctx: RunContext, job: FrameJob, store: "VolumeSeriesStore") -> tuple[list[Record], Any]:
+    """Reconstruct the frames the store lacks on the engine; write each volume into the store as it comes.
+
+    Returns the manifest record of every frame and what the engine was (workers, threads, peak
+    memory per worker; None when no frame was left to do). A write that fails (a full disk)
+    stops the run with an ``OSError`` naming the frame; the frames written before it stay in the
+    store.
+    """
+    frames, engine, quiet = ctx.frames, ctx.engine, ctx.quiet
+    done = set(store.done_frames())
+    # batches are aligned to the series (frames t // B together), and one with a frame missing is
+    # redone whole, so that every frame is reconstructed in the same batch as in an uninterrupted run
+    batches = [[(t, *frames[t]) for t in group] for group in batches_of(range(len(frames)), engine.batch)
+               if any(t not in done for t in group)]
+    todo = [item for batch in batches for item in batch]
+    if done:
+        say(f"resuming {store.path}: {len(done)} of {len(frames)} frames are done, {len(todo)} to (re)do", quiet)
+
+    def records() -> list[Record]:
+        return [store.records().get(t, {"t": t, "status": "missing"}) for t in range(len(frames))]
+
+    if not todo:
+        return records(), None
+    with FrameEngine(engine, log=lambda m: say(m, quiet), threads=ctx.cfg.threads, cores=ctx.cores) as runner, \
+            progress(None, quiet, "frames", total=len(todo), unit="frame") as bar, \
+            ctx.timer(f"reconstruct series ({METHOD_NAMES[ctx.cfg.reconstruction.method]})"):
+        for _, results in runner.map(series_task, job, batches):
+            for rec in results:
+                _store_frame(store, rec, frames)
+                bar.update(1)
+                if rec["status"] == "failed":
+                    say(f"frame t={rec['t']} failed: {rec['reason']}", quiet)
+                elif bar.disable:  # no progress bar (not a terminal): a line per frame
+                    say(f"frame t={rec['t']} ({frames[rec['t']].label or 'image'}): {rec['iterations']} iterations "
+                        f"({rec['stop_reason']}) in {rec['seconds']:.2f} s", quiet)
+    info = {"workers": engine.workers, "processes": engine.processes, "scheduler": engine.scheduler,
+            "batch": engine.batch, "weights": engine.weights, "torch_threads": runner.threads,
+            "torch_threads_reason": runner.threads_reason,
+            "peak_rss_bytes": runner.peak_rss}
+    return records(), info
+
+
+def _store_frame(store: "VolumeSeriesStore", rec: Record, frames: list[FrameRef]) -> None:
+    """Write one finished frame (or its failure) into the store; a failed write names the frame."""
+    t = rec["t"]
+    _, path, frame = frames[t]
+    info = {"file": path, "frame": frame}
     try:
-        import resource
-        import sys
-
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        return int(peak) * (1 if sys.platform == "darwin" else 1024)
-    except (ImportError, OSError):
-        return 0
-
-
-def _takes_n_workers(client: Any) -> bool:
-    import inspect
-
-    return "n_workers" in inspect.signature(client.scheduler_info).parameters
-
-
-def batches_of(items: Sequence[Any], size: int) -> list[list[Any]]:
-    """``items`` in consecutive lists of ``size`` (the last may be shorter)."""
-    return [list(items[i:i + size]) for i in range(0, len(items), size)]
+        if rec["status"] == "failed":
+            store.mark_failed(t, rec["reason"], **info)
+        else:
+            summary = {k: v for k, v in rec.items() if k not in ("t", "status", "volume")}
+            store.write_frame(t, rec["volume"], **info, **summary)
+    except OSError as exc:
+        done = len(store.done_frames())
+        raise OSError(f"writing frame t={t} ({path}{'' if frame is None else f', frame {frame}'}) to {store.path} "
+                      f"failed ({exc.strerror or exc}); the {done} frames written before it are complete and kept; "
+                      "free some space and run again with --resume") from exc

@@ -1,0 +1,165 @@
+"""Frame preparation, one home for every run: read a frame, rectify a raw one, crop it to ``scene.roi``,
+divide it by the gain (``data.raw.flat: divide``) and refuse what the reconstruction would refuse.
+
+Also the synthetic data of a demo (a phantom imaged through the projector with Poisson noise).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lfdeconv.config import ConfigError, RunConfig
+from lfdeconv.core.errors import UserError
+from lfdeconv.pipeline.context import RunContext, torch_dtype
+from lfdeconv.pipeline.report import say
+
+if TYPE_CHECKING:
+    from lfdeconv.projector.module import LightFieldProjector
+    from lfdeconv.projector.scene import Scene
+    from lfdeconv.raw.sensor import RawPreparation
+    from lfdeconv.pipeline.psf_source import LoadedPSF
+
+__all__ = ["FlatDivide", "FramePrep", "check_image", "rectify", "prepare_lattice", "synthetic_data"]
+
+
+@dataclass
+class FlatDivide:
+    """``data.raw.flat: divide``: a rectified frame over the gain; pixels the model leaves dark keep the background."""
+
+    gain: np.ndarray  # (Y, X)
+    background: Any  # a number or an image (Y, X)
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        g, b = self.gain, self.background
+        return np.where(g > 0, b + (img - b) / np.where(g > 0, g, 1.0), b).astype(img.dtype)
+
+
+@dataclass
+class FramePrep:
+    """A frame as the reconstruction takes it: read, rectified (raw), cropped, divided (flat: divide), checked.
+
+    The same for every frame of a run, in this process or on a worker of a series (it is sent
+    with the projector). ``calibration`` is the run's one lattice (``data.raw``), ``flat_divide``
+    set once the raw model is decided.
+    """
+
+    cfg: RunConfig
+    scene: "Scene"
+    calibration: "RawPreparation | None" = None
+    flat_divide: FlatDivide | None = None
+
+    def __call__(self, path: str, frame: int | None) -> np.ndarray:
+        """The frame ``frame`` of ``path``, ready to reconstruct."""
+        return self.divided(self.rectified(path, frame), path, frame)
+
+    def rectified(self, path: str, frame: int | None, image: np.ndarray | None = None) -> np.ndarray:
+        """The frame (``image`` where already read) rectified (raw) or cropped to ``scene.roi``, and checked."""
+        from lfdeconv.io.frames import read_series_frame
+
+        img = read_series_frame(path, frame) if image is None else image
+        if self.calibration is not None:
+            img = rectify(self.cfg, self.calibration, self.scene, img)
+        else:
+            try:
+                img = np.asarray(self.scene.crop_image(img))
+            except ValueError as exc:
+                raise ConfigError(f"scene.roi: {exc}") from exc
+        check_image(img, path, frame, self.cfg)
+        return img
+
+    def divided(self, img: np.ndarray, path: str, frame: int | None) -> np.ndarray:
+        """A rectified frame over the gain (``data.raw.flat: divide``), checked again; else the frame itself."""
+        if self.flat_divide is None:
+            return img
+        img = self.flat_divide(img)
+        check_image(img, path, frame, self.cfg)
+        return img
+
+
+def check_image(image: np.ndarray, path: str, frame: int | None, cfg: RunConfig) -> None:
+    """Refuse an image the reconstruction would refuse, before any frame is reconstructed.
+
+    The message names the file, the frame and the config key that changes the outcome.
+    """
+    from lfdeconv.reconstruct.data import NegativeImageError, prepare_image
+
+    key = "data.raw.image" if cfg.data.raw is not None else "data.images"
+    where = f"{key}: {path}" + (f", frame {frame}" if frame is not None else "")
+    try:
+        prepare_image(image, dtype=torch_dtype(cfg.dtype), clamp_negative=cfg.data.clamp_negative)
+    except NegativeImageError as exc:
+        raise UserError(f"{where} holds {exc.count} negative value(s) (minimum {exc.minimum:.3g}). Photon data are "
+                        "nonnegative: model the background with scene.background instead of subtracting it, or "
+                        "set data.clamp_negative: true to set negative pixels to 0") from None
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"{where}: {exc}") from None
+
+
+def rectify(cfg: RunConfig, calibration: "RawPreparation", scene: "Scene", img: np.ndarray) -> np.ndarray:
+    """A raw frame rectified with the run's one lattice and cropped to ``scene.roi``."""
+    from lfdeconv.raw.sensor import rectify_frame
+
+    img = rectify_frame(cfg.data.raw, calibration, img)
+    try:
+        return np.asarray(scene.crop_image(img))
+    except ValueError as exc:
+        raise ConfigError(f"scene.roi: {exc} (the region is in pixels of the rectified frame, "
+                          f"{img.shape[0]} x {img.shape[1]})") from exc
+
+
+def prepare_lattice(ctx: RunContext, scene: "Scene") -> tuple["RawPreparation", np.ndarray]:
+    """``data.raw``: the lattice (calibrated on the first frame, or read) and the first frame rectified.
+
+    Returns the preparation and the first frame rectified, cropped and checked (not yet divided).
+    """
+    from lfdeconv.io.frames import read_series_frame
+    from lfdeconv.raw.sensor import prepare_raw
+    from lfdeconv.viz.figures import pitch_text
+
+    raw, first_ref = ctx.cfg.data.raw, ctx.frames[0]
+    first = read_series_frame(first_ref.path, first_ref.frame)
+    with ctx.timer("calibrate lattice"):
+        calibration = prepare_raw(raw, first.shape)
+    lat = calibration.lattice
+    say(f"lenslet lattice {calibration.source}: {pitch_text(lat)}, angle "
+        f"{lat.angle_deg:+.3f} deg, residual {lat.residual_px:.3f} px RMS over {lat.n_lenslets} lenslets; "
+        f"rectified to {calibration.plan.output_shape[0]} x {calibration.plan.output_shape[1]} px "
+        f"({raw.pixels_per_lenslet} px per lenslet)", ctx.quiet)
+    with ctx.timer("rectify"):
+        image = FramePrep(ctx.cfg, scene, calibration).rectified(first_ref.path, first_ref.frame, first)
+    return calibration, image
+
+
+def synthetic_data(ctx: RunContext, psf: "LoadedPSF", projector: "LightFieldProjector",
+                   background: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Image a phantom through the projector with Poisson noise: (the image, the ground truth)."""
+    import torch
+
+    from lfdeconv.simulate.phantom import make_phantom
+
+    cfg = ctx.cfg
+    synthetic, dtype, device = cfg.data.synthetic, projector.dtype, projector.device
+    Y, X = synthetic.size
+    rng = np.random.default_rng(cfg.seed)
+    with ctx.timer("phantom"):
+        g = make_phantom(synthetic.phantom, projector.volume_shape((Y, X)), synthetic.count, rng,
+                         z_scale_px=psf.dz / max(psf.voxel[1], 1e-12) if psf.voxel != (1.0, 1.0) else 4.0)
+    with ctx.timer("project + Poisson noise"):
+        with torch.no_grad():
+            clean = projector.forward_project(torch.from_numpy(g).to(dtype=dtype, device=device), image_shape=(Y, X),
+                                             apply_gain=False)
+        scale = synthetic.photons / float(clean.max())
+        truth = g * scale
+        bg_t = background if background is not None else 0.0
+        if isinstance(bg_t, torch.Tensor) and tuple(bg_t.shape) != (Y, X):
+            raise ConfigError(f"scene.background: the background image is {tuple(bg_t.shape)}, the synthetic "
+                              f"images are {(Y, X)}")
+        mu = (clean * scale + (bg_t.to(device) if isinstance(bg_t, torch.Tensor) else bg_t)).double().clamp_min(0)
+        if synthetic.noise == "poisson":
+            gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
+            image = torch.poisson(mu.cpu(), generator=gen)
+        else:
+            image = mu.cpu()
+    return image.numpy().astype(np.float32), truth

@@ -1,0 +1,166 @@
+"""The model of a run, the same for one image and for a series: the PSF, the scene and its projector,
+the background and, for raw frames, the lattice, the gain and the frame preparation.
+
+:func:`build_model` runs the stages in order: the PSF (:mod:`~lfdeconv.pipeline.psf_source`), the
+background, the projector, and for ``data.raw`` the lattice from the first frame and the raw
+model (background, flat field) decided from it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lfdeconv.config import BACKGROUND_AUTO, ConfigError, RunConfig
+from lfdeconv.pipeline.context import RunContext
+from lfdeconv.pipeline.frames import FlatDivide, FramePrep, prepare_lattice
+from lfdeconv.pipeline.inputs import background_path
+from lfdeconv.pipeline.psf_source import LoadedPSF, checked_psf
+from lfdeconv.pipeline.report import say
+
+if TYPE_CHECKING:
+    import torch
+
+    from lfdeconv.projector.module import LightFieldProjector
+    from lfdeconv.projector.scene import Scene
+    from lfdeconv.raw.sensor import RawPreparation
+
+__all__ = ["RunModel", "build_model", "read_background", "build_projector", "raw_model", "set_background"]
+
+
+@dataclass
+class RunModel:
+    """What :func:`build_model` decided: the PSF, the projector and how every frame is prepared."""
+
+    psf: LoadedPSF
+    scene: "Scene"
+    projector: "LightFieldProjector"
+    prep: FramePrep
+    background: Any  # None, a number or an image tensor (Y, X), not yet in the projector
+    raw_model: dict[str, Any] = field(default_factory=dict)  # data.raw: background and flat field decided
+    first: np.ndarray | None = None  # data.raw: the first frame rectified, cropped, checked (not divided)
+
+    @property
+    def calibration(self) -> "RawPreparation | None":
+        """``data.raw``: the one lattice and rectification of the run."""
+        return self.prep.calibration
+
+
+def build_model(ctx: RunContext) -> RunModel:
+    """The PSF (memory and disk checked first), the background, the projector and, for raw data, the raw model."""
+    cfg = ctx.cfg
+    psf = checked_psf(ctx)
+    background = read_background(cfg, ctx.dtype)
+    scene, projector = build_projector(ctx, psf)
+    model = RunModel(psf, scene, projector, FramePrep(cfg, scene), background)
+    if cfg.data.raw is not None:
+        model.prep.calibration, model.first = prepare_lattice(ctx, scene)
+        model.background, model.raw_model, model.prep.flat_divide = raw_model(
+            cfg, projector, scene, model.prep.calibration, model.first, background, ctx.quiet)
+    return model
+
+
+def read_background(cfg: RunConfig, dtype: "torch.dtype") -> Any:
+    """``scene.background``: None, a number, or an image tensor (Y, X) on the CPU (not yet cropped)."""
+    import torch
+
+    from lfdeconv.io import read_image
+
+    path = background_path(cfg)
+    if path is not None:
+        bg, _ = read_image(path)
+        if bg.ndim != 2:
+            raise ConfigError(f"scene.background: {path} must be one image (y, x), got {bg.shape}")
+        return torch.from_numpy(np.ascontiguousarray(bg, dtype=np.float64)).to(dtype)
+    if cfg.scene.background == BACKGROUND_AUTO:
+        return None  # decided from the raw data (raw_model)
+    return float(cfg.scene.background) if cfg.scene.background else None
+
+
+def build_projector(ctx: RunContext, psf: LoadedPSF) -> tuple["Scene", "LightFieldProjector"]:
+    """The :class:`~lfdeconv.projector.scene.Scene` and its projector on the device; reports the PSF used."""
+    from lfdeconv.projector.scene import Scene
+
+    cfg = ctx.cfg
+    roi = tuple(cfg.scene.roi) if cfg.scene.roi is not None else None
+    scene = Scene(depths=psf.index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold,
+                  lenslet_period=psf.lenslet_period)
+    with ctx.timer("build projector"):
+        projector, crop_report = scene.build_projector(psf.H, dtype=ctx.dtype, transpose_mode=cfg.psf.transpose_mode,
+                                                       weights=ctx.engine.weights)
+        projector = projector.to(ctx.device)
+    n_z, n_y, n_x, n_t, n_s = projector.H.shape
+    grid = "" if projector.grid.native else \
+        f" ({n_y} x {n_x} voxels of {psf.voxel[0]:.4g} x {psf.voxel[1]:.4g} µm per lenslet)"
+    say(f"PSF H {tuple(projector.H.shape)} ({cfg.dtype}), period {projector.period[0]} x {projector.period[1]} px"
+        f"{grid}, kernel {n_t} x {n_s} px"
+        + (f"; kernels cropped at {cfg.scene.kernel_threshold:g} of the peak, dropping at most "
+           f"{100 * crop_report.max_dropped_energy:.3g}% of a depth's energy" if crop_report else ""), ctx.quiet)
+    return scene, projector
+
+
+def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", calibration: "RawPreparation",
+              first: np.ndarray, background: Any, quiet: bool) -> tuple[Any, dict[str, Any], FlatDivide | None]:
+    """The background and gain of a raw recording, from its first rectified frame ``first``.
+
+    Returns the background to model (a number, an image tensor or None), what was decided and,
+    with ``flat: divide``, the division every frame gets (the gain then stays out of the model).
+    """
+    import torch
+
+    from lfdeconv.raw.sensor import estimate_background, sensor_gain
+
+    raw = cfg.data.raw
+    crop = lambda a: np.asarray(scene.crop_image(a))  # noqa: E731
+    dark = calibration.dark
+    if cfg.scene.background == BACKGROUND_AUTO or (dark is not None and not cfg.scene.background):
+        if dark is not None:
+            background = dark if np.isscalar(dark) else torch.from_numpy(crop(dark)).to(projector.dtype)
+            how = f"the dark frame {raw.dark}"
+        else:
+            # from the first frame, as a series store decides it before the other frames are read
+            background = estimate_background(first)
+            how = f"{background:.4g} (0.5th percentile of the first rectified frame)"
+    else:
+        how = "scene.background"
+    decided: dict[str, Any] = {"background": how if not np.isscalar(background) else float(background or 0.0),
+                               "background_from": how, "flat": raw.flat}
+    flat_divide = None
+    if raw.flat != "none":
+        white_offset = dark if dark is not None else (background if np.isscalar(background) else 0.0)
+        gain = sensor_gain(crop(calibration.white), projector.H, background=crop(white_offset)
+                           if isinstance(white_offset, np.ndarray) else float(white_offset or 0.0),
+                           lenslet_period=projector.period)
+        decided["gain_range"] = [float(gain[gain > 0].min()), float(gain.max())]
+        if raw.flat == "gain":
+            projector.set_gain(torch.from_numpy(gain).to(dtype=projector.dtype, device=projector.device))
+        else:  # divide: the frame over the gain; pixels the model leaves dark keep the background
+            b = background if np.isscalar(background) or background is None else background.cpu().numpy()
+            flat_divide = FlatDivide(gain, 0.0 if b is None else b)
+    say(f"background: {how}; flat field: {raw.flat}"
+        + (f" (gain {decided['gain_range'][0]:.3g} to {decided['gain_range'][1]:.3g})" if "gain_range" in decided
+           else ""), quiet)
+    return background, decided, flat_divide
+
+
+def set_background(model: RunModel, image_shape: tuple[int, ...], path: str | None = None) -> None:
+    """Put the model's background into its projector, cropped to ``scene.roi`` and checked against the images.
+
+    ``path`` is the background's file, named in the errors.
+    """
+    import torch
+
+    projector, scene, background = model.projector, model.scene, model.background
+    if isinstance(background, torch.Tensor):
+        Y, X = image_shape
+        if scene.roi is not None and tuple(background.shape) != (Y, X):
+            background = scene.crop_image(background)
+        if tuple(background.shape) != (Y, X):
+            raise ConfigError(f"scene.background: the background image is {tuple(background.shape)} but the images "
+                              f"are {(Y, X)} (after scene.roi)")
+        background = background.to(projector.device)
+    try:
+        projector.set_background(background)
+    except ValueError as exc:
+        raise ConfigError(f"scene.background: {path + ': ' if path else ''}{exc}") from None

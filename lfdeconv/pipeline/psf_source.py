@@ -1,0 +1,184 @@
+"""The PSF of a run: read from ``psf.file`` (only the depths the scene models) or simulated (``psf.simulate``)."""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Iterator
+
+import numpy as np
+
+from lfdeconv.config import ConfigError, RunConfig
+from lfdeconv.core.errors import UserError
+from lfdeconv.core.resources import check_whole_read
+from lfdeconv.pipeline.context import RunContext
+from lfdeconv.pipeline.inputs import select_depths
+from lfdeconv.pipeline.report import say
+
+if TYPE_CHECKING:
+    import torch
+
+    from lfdeconv.io import PsfFile
+
+__all__ = ["LoadedPSF", "open_psf_source", "load_psf", "checked_psf", "simulated_psf", "psf_from_file",
+           "file_lenslet_period", "check_raw_period"]
+
+
+@dataclass
+class LoadedPSF:
+    """The PSF of a run with its depths and calibration."""
+
+    H: "torch.Tensor"  # (n_z, n_y, n_x, n_t, n_s) in the run's dtype, on the CPU
+    depths: list[float]  # µm, one per plane
+    voxel: tuple[float, float]  # lateral voxel size (dy, dx), µm
+    meta: dict[str, Any]  # provenance stored with psf.save
+    index: list[int] | None = None  # depths for the Scene (None: all of H)
+    lenslet_period: tuple[int, int] | None = None  # pixels per lenslet on a coarser voxel grid (None: H's classes)
+
+    @property
+    def dz(self) -> float:
+        """The mean depth step (µm; 1 for one plane)."""
+        return float(np.mean(np.abs(np.diff(self.depths)))) if len(self.depths) > 1 else 1.0
+
+    @property
+    def pixel_um(self) -> tuple[float, float]:
+        """The image pixel (dy, dx) in the sample, µm: the voxel on one grid, voxel · s / N on a coarser one."""
+        if self.lenslet_period is None:
+            return self.voxel
+        s_y, s_x = (int(n) for n in self.H.shape[1:3])
+        return (self.voxel[0] * s_y / self.lenslet_period[0], self.voxel[1] * s_x / self.lenslet_period[1])
+
+    @property
+    def voxel_um(self) -> tuple[float, float, float]:
+        """(dz, dy, dx) in µm, for the volume TIFFs."""
+        return (self.dz or 1.0, self.voxel[0], self.voxel[1])
+
+
+@contextlib.contextmanager
+def open_psf_source(cfg: RunConfig) -> Iterator["PsfFile | None"]:
+    """The open ``psf.file`` (its header read, its data not yet), or None for a simulated PSF."""
+    from lfdeconv.io import open_psf
+
+    path = cfg.psf.file
+    if path is None:
+        yield None
+        return
+    check_whole_read(path, "psf.file: ")
+    with open_psf(path, mmap=True) as psf:
+        if psf.kind != "H":
+            raise UserError(f"psf.file: {path} holds {psf.kind}; a run needs H "
+                            f"(`lfdeconv transpose` turns Ht back into H)")
+        check_raw_period(cfg, file_lenslet_period(psf), path)
+        yield psf
+
+
+def checked_psf(ctx: RunContext) -> LoadedPSF:
+    """The run's PSF: memory and disk checked before the PSF is read or simulated, and a simulated PSF
+    to save checked against the free space once its size is known."""
+    import torch
+
+    from lfdeconv.io.atomic import check_free_space
+    from lfdeconv.pipeline.memory import check_resources
+
+    cfg = ctx.cfg
+    with open_psf_source(cfg) as source:
+        check_resources(ctx, source)
+        torch.manual_seed(cfg.seed)
+        psf = ctx.stages.load_psf(ctx, source)
+    if source is None and cfg.psf.save:
+        check_free_space(ctx.plan.dir, psf.H.numel() * psf.H.element_size(), f"psf.save ({cfg.psf.save})")
+    return psf
+
+
+def load_psf(ctx: RunContext, source: "PsfFile | None") -> LoadedPSF:
+    """Simulate the PSF or read it from the open file ``source`` (only the depths the scene models).
+
+    Checked with ``validate_psf``. The default ``load_psf`` stage of :class:`~lfdeconv.pipeline.context.Stages`.
+    """
+    import lfdeconv
+
+    cfg = ctx.cfg
+    if source is not None and cfg.scene.voxels_per_lenslet is not None:
+        raise ConfigError("scene.voxels_per_lenslet: applies to a simulated PSF (psf.simulate); a PSF file has its "
+                          "own voxel classes")
+    psf = simulated_psf(ctx) if source is None else psf_from_file(ctx, source)
+    if cfg.scene.voxel_um:
+        psf.voxel = tuple(cfg.scene.voxel_um)
+    psf.meta["voxel_um"] = list(psf.voxel)
+    lfdeconv.validate_psf(psf.H)
+    return psf
+
+
+def simulated_psf(ctx: RunContext) -> LoadedPSF:
+    """``psf.simulate``: the wave-optics PSF (from the cache where it holds it), for the rectified pixel of raw data."""
+    from lfdeconv.config import to_mapping
+    from lfdeconv.simulate import load_optics
+    from lfdeconv.simulate.cache import cached_simulate_psf
+
+    cfg, quiet = ctx.cfg, ctx.quiet
+    source = cfg.psf.simulate.optics if isinstance(cfg.psf.simulate.optics, str) else "inline optics"
+    if cfg.data.raw is not None:  # the PSF follows the rectified pixel, pitch / N
+        from lfdeconv.raw.sensor import rectified_optics
+
+        optics = rectified_optics(cfg.psf.simulate.optics, cfg.data.raw.pixels_per_lenslet)
+        if optics.grid != cfg.data.raw.grid:
+            raise ConfigError(f"data.raw.grid: {cfg.data.raw.grid!r} but the optics ({source}) have a "
+                              f"{optics.grid!r} lenslet grid; make them agree")
+        source += f"; rectified pixel {optics.pixel_um:.4g} µm = pitch / {cfg.data.raw.pixels_per_lenslet}"
+    else:
+        optics = load_optics(cfg.psf.simulate.optics)
+    say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
+    with ctx.timer("simulate PSF"):
+        try:  # in the simulation's own precision (options.dtype, float32 by default); H follows the run's
+            result = cached_simulate_psf(optics, cfg.scene.depths_um, cache=cfg.psf.simulate.cache,
+                                         voxels_per_lenslet=cfg.scene.voxels_per_lenslet, **cfg.psf.simulate.options)
+        except TypeError as exc:
+            raise ConfigError(f"psf.simulate.options: {exc}") from exc
+        except ValueError as exc:
+            if cfg.scene.voxels_per_lenslet is None:
+                raise
+            raise ConfigError(f"scene.voxels_per_lenslet: {exc}") from exc
+    sim = result.psf
+    say(result.describe(), quiet)
+    voxel = tuple(float(v) for v in sim.voxel_um)
+    meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
+    if not sim.voxel_grid.native:
+        meta.update(voxels_per_lenslet=list(sim.voxels_per_lenslet), lenslet_period=list(sim.period))
+    return LoadedPSF(sim.H.detach().to(ctx.dtype), [float(d) for d in sim.depths_um], voxel, meta,
+                     lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
+
+
+def psf_from_file(ctx: RunContext, psf: "PsfFile") -> LoadedPSF:
+    """Read the depths the scene models from the open PSF file ``psf``, one at a time, in the run's dtype."""
+    import torch
+
+    cfg = ctx.cfg
+    index, depths = select_depths(psf.depths_um, cfg.scene.depths_um, psf.n_z, cfg.psf.file)
+    with ctx.timer("read PSF"):
+        H = torch.empty((len(index), *psf.shape[1:]), dtype=ctx.dtype)
+        for j, i in enumerate(index):  # no second copy of the PSF in the file's dtype
+            H[j] = torch.from_numpy(psf.depth(i))
+    voxel_meta = psf.metadata.get("extra", {}).get("voxel_um")
+    period = file_lenslet_period(psf)
+    return LoadedPSF(H, depths, tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0)), {},
+                     lenslet_period=None if period == tuple(psf.shape[1:3]) else period)
+
+
+def file_lenslet_period(psf: "PsfFile") -> tuple[int, int]:
+    """Pixels per lenslet of a PSF file: recorded for a coarser voxel grid (``lenslet_period``), else its classes."""
+    period = psf.metadata.get("extra", {}).get("lenslet_period")
+    return tuple(int(n) for n in period) if period is not None else tuple(int(n) for n in psf.shape[1:3])
+
+
+def check_raw_period(cfg: RunConfig, period: tuple[int, int], path: str) -> None:
+    """A PSF file for a raw frame must have the period that ``data.raw.pixels_per_lenslet`` rectifies to."""
+    from lfdeconv.simulate.params import lattice_period
+
+    raw = cfg.data.raw
+    if raw is None:
+        return
+    want = lattice_period(raw.grid, raw.pixels_per_lenslet)
+    if tuple(period) != want:
+        raise ConfigError(f"psf.file: {path} has a lenslet period of {period[0]} x {period[1]} px, but data.raw "
+                          f"rectifies to {want[0]} x {want[1]} px ({raw.grid} grid, pixels_per_lenslet "
+                          f"{raw.pixels_per_lenslet}); set data.raw.pixels_per_lenslet to match the PSF, or use a PSF "
+                          "simulated for the rectified pixel")

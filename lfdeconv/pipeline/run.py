@@ -1,0 +1,144 @@
+"""Executing a run config: what ``lfdeconv run`` and ``demo`` do.
+
+:func:`execute` is the whole pipeline for one validated :class:`lfdeconv.config.RunConfig`; the
+command line (:mod:`lfdeconv.cli`) only parses arguments and reports errors. The stages, in order:
+
+1. plan (:mod:`~lfdeconv.pipeline.inputs`): the frames, the input files and options, the outputs;
+2. the torch threads of this process (:mod:`lfdeconv.core.resources`);
+3. the model (:mod:`~lfdeconv.pipeline.model`): the PSF (:mod:`~lfdeconv.pipeline.psf_source`, after
+   the memory and disk checks of :mod:`~lfdeconv.pipeline.memory`), the projector, the raw model;
+4. the frames (:mod:`~lfdeconv.pipeline.frames`): read, rectified, cropped, checked;
+5. the reconstruction (:mod:`~lfdeconv.pipeline.solve`);
+6. the outputs (:mod:`~lfdeconv.pipeline.outputs`), staged and published together;
+
+or, with ``output.format: zarr``, steps 3 to 6 over many frames (:mod:`~lfdeconv.pipeline.series`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lfdeconv.config import ConfigError, RunConfig
+from lfdeconv.core import resources
+from lfdeconv.pipeline.context import METHOD_NAMES, RunContext, Stages, torch_device
+from lfdeconv.pipeline.engine import EngineOptions
+from lfdeconv.pipeline.frames import synthetic_data
+from lfdeconv.pipeline.inputs import background_path, check_inputs, input_paths, plan_frames, plan_outputs
+from lfdeconv.pipeline.model import RunModel, build_model, set_background
+from lfdeconv.pipeline.outputs import RunResults, run_record, write_outputs
+from lfdeconv.pipeline.report import say
+
+if TYPE_CHECKING:
+    from lfdeconv.io.atomic import OutputSet
+
+__all__ = ["execute", "set_run_threads", "run_images", "reconstruct_images", "measured_images"]
+
+
+def execute(cfg: RunConfig, *, overwrite: bool = False, quiet: bool = False, resume: bool = False,
+            engine: EngineOptions | None = None, stages: Stages | None = None) -> dict[str, Any]:
+    """Run a validated :class:`~lfdeconv.config.RunConfig`; returns the metrics written.
+
+    Every input and output is checked before any work starts: a missing input, an existing output
+    (without ``overwrite``), an output folder that cannot be created or written, too little disk
+    space for the outputs or too little memory for the PSF stops the run at once. With
+    ``output.format: tiff`` the outputs are written to a hidden staging folder and published
+    together at the end, so a run that fails leaves none of them. With ``output.format: zarr``
+    each volume is written into the store as soon as it is reconstructed
+    (:func:`lfdeconv.pipeline.series.execute_series`); ``resume`` finishes the frames an earlier
+    run of the same config did not, and ``engine`` (:class:`lfdeconv.pipeline.engine.EngineOptions`)
+    says how the frames run. The torch threads are set once, before any work (``cfg.threads``;
+    :mod:`lfdeconv.core.resources`), logged and recorded in the metrics (``threads``).
+    ``stages`` replaces stages of the run (:class:`~lfdeconv.pipeline.context.Stages`; tests).
+    """
+    from lfdeconv.io.atomic import OutputSet
+
+    overwrite = overwrite or cfg.output.overwrite
+    device = torch_device(cfg.device)
+    check_inputs(cfg)
+    frames = plan_frames(cfg)
+    plan = plan_outputs(cfg, frames)
+    engine = engine or EngineOptions()
+    if engine.weights == "shared" and cfg.psf.transpose_mode != "exact":
+        raise ConfigError("--weights shared back-projects with the exact Ht; it needs psf.transpose_mode: exact")
+    ctx = RunContext(cfg, device, frames, plan, engine, quiet=quiet, overwrite=overwrite, resume=resume,
+                     stages=stages or Stages())
+    if plan.store is not None:
+        from lfdeconv.pipeline.series import execute_series
+
+        set_run_threads(ctx)
+        return execute_series(ctx)
+    if resume or dataclasses.replace(engine, weights="both") != EngineOptions():
+        raise ConfigError("--resume, --workers, --processes, --scheduler and --batch run a series frame by frame "
+                          "into a store: set output.format: zarr")
+    with OutputSet(plan.paths(), overwrite, input_paths(cfg)) as outputs:
+        set_run_threads(ctx)
+        metrics = run_images(ctx, outputs)
+        outputs.publish()
+    say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
+    return metrics
+
+
+def set_run_threads(ctx: RunContext) -> None:
+    """Set this process's torch threads once, at the start of a run, and log why (``ctx.threads``, ``ctx.cores``).
+
+    The cores are read once (the load average before this run adds to it) and shared with the
+    workers of a series. Worker threads of a local cluster share this process's threads, so it
+    gets their count; worker processes get theirs from :class:`~lfdeconv.pipeline.engine.FrameEngine`.
+    """
+    engine = ctx.engine
+    ctx.cores = resources.usable_cores()
+    thread_workers = engine.scheduler is None and engine.workers > 0 and not engine.processes
+    ctx.threads = resources.choose_threads(ctx.cfg.threads, engine.workers if thread_workers else 1, ctx.cores)
+    resources.set_torch_threads(ctx.threads.threads)
+    say(ctx.threads.describe(), ctx.quiet)
+
+
+def run_images(ctx: RunContext, outputs: "OutputSet") -> dict[str, Any]:
+    """``output.format: tiff``: the work of :func:`execute` once the inputs and outputs are checked; stages every output."""
+    cfg = ctx.cfg
+    model = build_model(ctx)
+    if cfg.data.synthetic:
+        image, truth = synthetic_data(ctx, model.psf, model.projector, model.background)
+        results = RunResults([image], truth)
+    else:
+        results = RunResults(measured_images(ctx, model))
+    set_background(model, results.images[0].shape, background_path(cfg))
+    reconstruct_images(ctx, model, results)
+    metrics = run_record(ctx, model, results.summaries, results)
+    write_outputs(ctx, outputs, model, results, metrics)
+    say("times:\n" + ctx.timer.table(), ctx.quiet)
+    return metrics
+
+
+def measured_images(ctx: RunContext, model: RunModel) -> list[np.ndarray]:
+    """Every frame of the run, prepared as the reconstruction takes it (raw: the first one is already rectified)."""
+    prep = model.prep
+    if model.first is None:
+        return [prep(path, frame) for _, path, frame in ctx.frames]
+    first, *rest = ctx.frames
+    with ctx.timer("rectify"):
+        return [prep.divided(model.first, first.path, first.frame), *(prep(path, frame) for _, path, frame in rest)]
+
+
+def reconstruct_images(ctx: RunContext, model: RunModel, results: RunResults) -> None:
+    """Reconstruct every image on its own; fills ``results.volumes`` and ``results.summaries``."""
+    import torch
+
+    projector, rc = model.projector, ctx.cfg.reconstruction
+    progress = not ctx.quiet and sys.stderr.isatty()
+    for (label, path, frame), image in zip(ctx.frames, results.images):
+        t0 = time.perf_counter()
+        with ctx.timer(f"reconstruct ({METHOD_NAMES[rc.method]})"):
+            vol, summary = ctx.stages.reconstruct(
+                projector, torch.from_numpy(np.ascontiguousarray(image)).to(projector.device), rc,
+                ctx.cfg.data.clamp_negative, progress)
+        summary = {"image": path, "frame": frame, "seconds": time.perf_counter() - t0, **summary}
+        vol_np = vol.detach().cpu().numpy()
+        results.volumes.append(vol_np)
+        results.summaries.append(summary)
+        say(f"reconstructed {label or 'image'} {tuple(image.shape)} -> volume {vol_np.shape}: "
+            f"{summary['iterations']} iterations ({summary['stop_reason']}) in {summary['seconds']:.2f} s", ctx.quiet)
