@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
 
 from lfdeconv.cli.app import main
 from lfdeconv.io import read_volume, write_image, write_psf
 from lfdeconv.io.zarr_store import MANIFEST, VolumeSeriesStore
-
-zarr = pytest.importorskip("zarr")
 
 
 def _series(tmp_path: Path, rng, n_frames: int = 5, size=(12, 15), iterations: int = 3, extra: str = "",
@@ -136,9 +135,18 @@ def test_frames_of_different_shapes_are_refused_before_any_work(tmp_path, rng, c
     (tmp_path / "frames").mkdir()
     write_image(tmp_path / "frames" / "a.tif", rng.poisson(20.0, (12, 15)).astype(np.uint16))
     write_image(tmp_path / "frames" / "b.tif", rng.poisson(20.0, (12, 16)).astype(np.uint16))
-    import lfdeconv.pipeline.runner as runner
+    from lfdeconv.config import ConfigError, load_config
+    from lfdeconv.pipeline.context import Stages
+    from lfdeconv.pipeline.engine import EngineOptions
+    from lfdeconv.pipeline.run import execute
 
-    monkeypatch.setattr(runner, "_load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
+    never = Stages(load_psf=lambda *a, **k: pytest.fail("read the PSF before refusing"))
+    with pytest.raises(ConfigError, match="differ in shape") as exc:
+        execute(load_config(cfg), quiet=True, engine=EngineOptions(workers=0), stages=never)
+    assert "b.tif" in str(exc.value) and "12 x 16" in str(exc.value)
+    import lfdeconv.pipeline.psf_source as psf_source
+
+    monkeypatch.setattr(psf_source, "load_psf", never.load_psf)  # the default stage, through the command line
     assert main(["run", str(cfg), "--workers", "0"]) == 2
     err = capsys.readouterr().err
     assert "differ in shape" in err and "b.tif" in err and "12 x 16" in err
@@ -222,8 +230,8 @@ def test_series_options_are_checked(tmp_path, rng, capsys):
 
 def test_a_run_too_large_for_memory_is_refused_in_one_line_before_the_psf_is_read(tmp_path, rng, capsys,
                                                                                    monkeypatch):
-    import lfdeconv.pipeline.runner as runner
-    from lfdeconv.pipeline.runner import run_memory
+    import lfdeconv.pipeline.psf_source as psf_source
+    from lfdeconv.pipeline.memory import run_memory
 
     cfg = _series(tmp_path, rng, n_frames=2)
     threads = run_memory((2, 3, 3, 7, 7), (12, 15), 4, workers=2, batch=2)
@@ -234,7 +242,7 @@ def test_a_run_too_large_for_memory_is_refused_in_one_line_before_the_psf_is_rea
     import lfdeconv.core.resources
     monkeypatch.setattr(lfdeconv.core.resources, "available_memory", lambda: (threads["total"] + procs["total"]) // 2)
     with monkeypatch.context() as m:
-        m.setattr(runner, "_load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
+        m.setattr(psf_source, "load_psf", lambda *a, **k: pytest.fail("read the PSF before refusing"))
         assert main(["run", str(cfg), "--workers", "2", "--processes", "--batch", "2"]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "this run (PSF" in err and "x 3 processes" in err
@@ -253,7 +261,7 @@ def test_shared_weights_give_the_volumes_of_both_and_are_recorded_for_resume(tmp
     assert "written with --weights shared" in capsys.readouterr().err
     assert main(["run", str(cfg), "--workers", "0", "--weights", "shared", "--set", "psf.transpose=prevedel",
                  "--overwrite"]) == 2
-    assert "psf.transpose: exact" in capsys.readouterr().err
+    assert "psf.transpose_mode: exact" in capsys.readouterr().err
 
 
 def test_scheduler_sends_the_frames_to_an_existing_cluster(tmp_path, rng, capsys):

@@ -3,15 +3,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import zarr
 
 from lfdeconv.config.run_config import config_from_mapping
 from lfdeconv.io import read_volume, write_image
-from lfdeconv.pipeline.runner import execute
-from lfdeconv.pipeline.series import EngineOptions
+from lfdeconv.pipeline.engine import EngineOptions
+from lfdeconv.pipeline.run import execute
 
 from .test_rawdata import _raw_mapping, _raw_run_files, rendered  # noqa: F401  (the module's fixture)
-
-zarr = pytest.importorskip("zarr")
 
 
 @pytest.mark.parametrize("background", [20.0, "auto"])

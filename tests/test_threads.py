@@ -202,8 +202,6 @@ def test_thread_workers_share_the_cores_and_the_process_sets_its_threads_once(tm
                                                                                fake_threads):
     from lfdeconv.cli.app import main
 
-    pytest.importorskip("zarr")
-    pytest.importorskip("distributed")
     monkeypatch.setattr(th, "usable_cores", lambda: Cores(4, "4 cores available"))
     cfg = _run_config(tmp_path, rng, zarr=True)
     assert main(["run", str(cfg), "--workers", "2"]) == 0
@@ -217,8 +215,7 @@ def test_thread_workers_share_the_cores_and_the_process_sets_its_threads_once(tm
 
 
 def test_worker_processes_get_cores_over_workers_threads_each():
-    pytest.importorskip("distributed")
-    from lfdeconv.pipeline.series import EngineOptions, FrameEngine
+    from lfdeconv.pipeline.engine import EngineOptions, FrameEngine
 
     def threads_of_the_worker(context, items):
         import torch
