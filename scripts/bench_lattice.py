@@ -1,4 +1,4 @@
-"""Accuracy and speed of lenslet lattice calibration and rectification (lfdeconv.raw.lenslets).
+"""Accuracy and speed of lenslet lattice calibration and rectification (lfdeconv.raw).
 
 1. Calibration: white images rendered with a known non-integer pitch (12.3–20.7 px), angle
    (−2°…2°), offset, vignetting (corners at 50 %), Poisson noise and dead lenslets, square and
@@ -26,14 +26,10 @@ from pathlib import Path
 import numpy as np
 import scipy.fft
 
-from lfdeconv.raw.lenslets import (
-    DEFAULT_ORDER,
-    LensletLattice,
-    find_lattice,
-    plan_rectification,
-    rectify,
-    render_white_image,
-)
+from lfdeconv.raw.lattice import LensletLattice
+from lfdeconv.raw.lattice_fit import find_lattice
+from lfdeconv.raw.rectification import DEFAULT_ORDER, plan_rectification, rectify
+from lfdeconv.raw.white import render_white_image
 
 GUV = Path(__file__).resolve().parents[1] / "examples" / "guv" / "Radiometry_GUVExperim1.tif"
 

@@ -1,4 +1,4 @@
-"""Lenslet lattice calibration and rectification (lfdeconv.raw.lenslets)."""
+"""Lenslet lattice calibration and rectification (lfdeconv.raw.lattice, lattice_fit, rectification, white)."""
 from __future__ import annotations
 
 import math
@@ -8,14 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from lfdeconv.raw.lenslets import (
-    LensletLattice,
-    find_lattice,
-    plan_rectification,
-    rectified_flat,
-    rectify,
-    render_white_image,
-)
+from lfdeconv.raw.lattice import LensletLattice
+from lfdeconv.raw.lattice_fit import find_lattice
+from lfdeconv.raw.rectification import plan_rectification, rectified_flat, rectify
+from lfdeconv.raw.white import render_white_image
 from lfdeconv.simulate.microlens import squared_distance_to_lenslet
 
 GUV_WHITE = Path(__file__).resolve().parents[1] / "examples" / "guv" / "Radiometry_GUVExperim1.tif"

@@ -14,7 +14,9 @@ import lfdeconv
 from lfdeconv.cli.app import main
 from lfdeconv.config.run_config import ConfigError, config_from_mapping
 from lfdeconv.io import write_image
-from lfdeconv.raw.lenslets import LensletLattice, find_lattice, rectify
+from lfdeconv.raw.lattice import LensletLattice
+from lfdeconv.raw.lattice_fit import find_lattice
+from lfdeconv.raw.rectification import rectify
 from lfdeconv.reconstruct.metrics import volume_metrics
 from lfdeconv.simulate.phantom import make_phantom
 from lfdeconv.raw.sensor import estimate_background, periodic_white_model, rectified_optics, sensor_gain
@@ -159,7 +161,7 @@ def test_rendered_raw_frame_reconstructs_nearly_as_well_as_the_ideal_rectified_f
     raw_rect = rectify(r["raw"], lattice, n)
     white_rect = rectify(r["white"], lattice, n)
     # where is rectified pixel (0, 0) on the canvas? lenslet (0, 0) of the rectification, in canvas lenslets
-    from lfdeconv.raw.lenslets import plan_rectification
+    from lfdeconv.raw.rectification import plan_rectification
 
     plan = plan_rectification(r["raw"].shape, lattice, n)
     i0, j0 = plan.first_lenslet
@@ -397,7 +399,7 @@ def test_rectified_shape_before_calibration(tmp_path):
     import dataclasses
 
     from lfdeconv.config.run_config import load_config
-    from lfdeconv.raw.lenslets import plan_rectification
+    from lfdeconv.raw.rectification import plan_rectification
     from lfdeconv.raw.sensor import rectified_shape
 
     cfg = load_config(ROOT / "configs" / "guv_experimental.yaml")
@@ -431,3 +433,24 @@ def test_cli_calibrate_writes_both_outputs_or_neither(tmp_path, rendered, capsys
     fig = tmp_path / "figs" / "lattice.png"  # a figure in another folder than the lattice
     assert main(["calibrate", str(files["white"]), "-o", str(out), "--figure", str(fig)]) == 0
     assert out.is_file() and fig.is_file()
+
+
+def test_old_raw_names_still_work(tmp_path):
+    """``calibrate_raw`` / ``RawCalibration`` are deprecated names of ``prepare_raw`` / ``RawPreparation``;
+    ``lfdeconv.raw.lenslets`` re-exports the lattice, fit and rectification names from their new homes."""
+    import types
+
+    from lfdeconv.raw import lattice, lattice_fit, lenslets, rectification, sensor, white
+
+    lat = LensletLattice.regular("square", 7.3, 0.5, (3.1, 2.7))
+    lat.to_yaml(tmp_path / "lattice.yaml")
+    raw = types.SimpleNamespace(order=None, white=None, dark=None, lattice=str(tmp_path / "lattice.yaml"),
+                                grid="square", pixels_per_lenslet=5)
+    new = sensor.prepare_raw(raw, (60, 50))
+    with pytest.warns(DeprecationWarning, match="prepare_raw"):
+        old = sensor.calibrate_raw(raw, (60, 50))
+    assert isinstance(old, sensor.RawPreparation) and old.provenance() == new.provenance()
+    with pytest.warns(DeprecationWarning, match="RawPreparation"):
+        assert sensor.RawCalibration is sensor.RawPreparation
+    assert lenslets.LensletLattice is lattice.LensletLattice and lenslets.find_lattice is lattice_fit.find_lattice
+    assert lenslets.rectify is rectification.rectify and lenslets.render_white_image is white.render_white_image

@@ -1,7 +1,7 @@
 """From a raw light-field camera frame to the data the model needs.
 
 A real frame has a lenslet pitch that is not a whole number of pixels, a small rotation and an
-arbitrary offset (:mod:`lfdeconv.raw.lenslets` measures and removes them). What is left for the
+arbitrary offset (:mod:`lfdeconv.raw.lattice_fit` measures them, :mod:`lfdeconv.raw.rectification` removes them). What is left for the
 model is in this module:
 
 * :func:`rectified_optics` — the optics of the *rectified* sensor: the effective pixel is
@@ -18,13 +18,19 @@ Images are ``(y, x)`` numpy arrays, stacks ``(t, y, x)``; intensities are in cam
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-__all__ = ["rectified_optics", "rectified_shape", "periodic_white_model", "sensor_gain", "estimate_background", "RawCalibration",
-           "calibrate_raw", "rectify_frame"]
+if TYPE_CHECKING:
+    from lfdeconv.config import RawDataConfig
+    from lfdeconv.raw.lattice import LensletLattice
+    from lfdeconv.raw.rectification import Rectification
+
+__all__ = ["rectified_optics", "rectified_shape", "periodic_white_model", "sensor_gain", "estimate_background",
+           "RawPreparation", "prepare_raw", "rectify_frame"]
 
 
 def rectified_optics(camera_optics: Any, pixels_per_lenslet: int) -> Any:
@@ -177,17 +183,17 @@ def estimate_background(frames: np.ndarray, percentile: float = 0.5) -> float:
 
 
 @dataclass
-class RawCalibration:
-    """The lattice of a raw recording and everything rectified with it.
+class RawPreparation:
+    """The lattice of a raw recording and everything rectified with it (what :func:`prepare_raw` returns).
 
     lattice : the lenslet lattice in raw pixels. source : where it came from (for the log).
     plan : the rectification (output shape, first lenslet). white : rectified white image (ADU) or None.
     dark : the camera bias, rectified (a number or a ``(Y, X)`` image), or None.
     """
 
-    lattice: Any
+    lattice: "LensletLattice"
     source: str
-    plan: Any
+    plan: "Rectification"
     white: np.ndarray | None
     dark: float | np.ndarray | None
 
@@ -200,6 +206,7 @@ class RawCalibration:
 
 
 def _read_2d(path: str, key: str) -> np.ndarray:
+    """The (y, x) image at ``path`` as float64; a ``ValueError`` naming the config ``key`` if it is not 2-D."""
     from lfdeconv.io import read_image
 
     arr, _ = read_image(path)
@@ -208,7 +215,7 @@ def _read_2d(path: str, key: str) -> np.ndarray:
     return np.asarray(arr, dtype=np.float64)
 
 
-def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
+def prepare_raw(raw: "RawDataConfig", frame_shape: tuple[int, int]) -> RawPreparation:
     """Measure (or read) the lattice of ``data.raw`` and rectify its white and dark images.
 
     Parameters
@@ -216,9 +223,11 @@ def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
     raw : :class:`lfdeconv.config.RawDataConfig` with absolute paths.
     frame_shape : ``(Y, X)`` of the raw frames; the white and dark images must match it.
     """
-    from lfdeconv.raw import lenslets
+    from lfdeconv.raw.lattice import LensletLattice
+    from lfdeconv.raw.lattice_fit import find_lattice
+    from lfdeconv.raw.rectification import DEFAULT_ORDER, plan_rectification, rectify
 
-    order = lenslets.DEFAULT_ORDER if raw.order is None else raw.order
+    order = DEFAULT_ORDER if raw.order is None else raw.order
     white = _read_2d(raw.white, "data.raw.white") if raw.white else None
     dark: float | np.ndarray | None = raw.dark if not isinstance(raw.dark, str) else _read_2d(raw.dark, "data.raw.dark")
     for key, img in (("data.raw.white", white), ("data.raw.dark", dark)):
@@ -227,7 +236,7 @@ def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
                              "use the white and dark images of the same camera crop")
     if raw.lattice:
         try:
-            lattice = lenslets.LensletLattice.from_yaml(raw.lattice)
+            lattice = LensletLattice.from_yaml(raw.lattice)
         except ValueError as exc:
             raise ValueError(f"data.raw.lattice: {exc}") from None
         source = f"read from {raw.lattice}"
@@ -236,26 +245,44 @@ def calibrate_raw(raw: Any, frame_shape: tuple[int, int]) -> RawCalibration:
                              f"{raw.grid!r}")
     else:
         try:
-            lattice = lenslets.find_lattice(white, grid=raw.grid, dark=dark)
+            lattice = find_lattice(white, grid=raw.grid, dark=dark)
         except ValueError as exc:
             raise ValueError(f"data.raw.white: {raw.white}: {exc}") from exc
         source = f"measured on {raw.white}"
     n = raw.pixels_per_lenslet
-    plan = lenslets.plan_rectification(frame_shape, lattice, n)
-    white_r = lenslets.rectify(white, lattice, n, order=order) if white is not None else None
-    dark_r = lenslets.rectify(dark, lattice, n, order=order) if isinstance(dark, np.ndarray) else dark
-    return RawCalibration(lattice, source, plan, white_r, dark_r)
+    plan = plan_rectification(frame_shape, lattice, n)
+    white_r = rectify(white, lattice, n, order=order) if white is not None else None
+    dark_r = rectify(dark, lattice, n, order=order) if isinstance(dark, np.ndarray) else dark
+    return RawPreparation(lattice, source, plan, white_r, dark_r)
 
 
-def rectify_frame(raw: Any, calibration: RawCalibration, frame: np.ndarray) -> np.ndarray:
-    """One raw frame ``(Y, X)`` resampled onto the rectified grid (nothing subtracted, nothing divided)."""
-    from lfdeconv.raw import lenslets
-
-    order = lenslets.DEFAULT_ORDER if raw.order is None else raw.order
-    return lenslets.rectify(np.asarray(frame), calibration.lattice, raw.pixels_per_lenslet, order=order)
+def calibrate_raw(raw: "RawDataConfig", frame_shape: tuple[int, int]) -> RawPreparation:
+    """Deprecated name of :func:`prepare_raw` ("calibrate" now means only finding the lattice)."""
+    warnings.warn("lfdeconv.raw.sensor.calibrate_raw is deprecated; use prepare_raw", DeprecationWarning, stacklevel=2)
+    return prepare_raw(raw, frame_shape)
 
 
-def rectified_shape(raw: Any, frame_shape: tuple[int, int], camera_optics: Any = None) -> tuple[int, int] | None:
+def __getattr__(name: str) -> Any:
+    """``RawCalibration``: the deprecated name of :class:`RawPreparation` (warns)."""
+    if name == "RawCalibration":
+        warnings.warn("lfdeconv.raw.sensor.RawCalibration is deprecated; use RawPreparation", DeprecationWarning,
+                      stacklevel=2)
+        return RawPreparation
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def rectify_frame(raw: "RawDataConfig", preparation: RawPreparation, frame: np.ndarray) -> np.ndarray:
+    """One raw frame ``(Y, X)`` resampled onto the rectified grid (nothing subtracted, nothing divided).
+
+    Returns a ``preparation.plan.output_shape`` float array (ADU, as the frame).
+    """
+    from lfdeconv.raw.rectification import DEFAULT_ORDER, rectify
+
+    order = DEFAULT_ORDER if raw.order is None else raw.order
+    return rectify(np.asarray(frame), preparation.lattice, raw.pixels_per_lenslet, order=order)
+
+
+def rectified_shape(raw: "RawDataConfig", frame_shape: tuple[int, int], camera_optics: Any = None) -> tuple[int, int] | None:
     """The ``(Y, X)`` a raw frame rectifies to, before the lattice is measured (for memory and disk checks).
 
     Exact when ``raw.lattice`` names a lattice file; otherwise estimated from the camera optics'
@@ -263,12 +290,13 @@ def rectified_shape(raw: Any, frame_shape: tuple[int, int], camera_optics: Any =
     lenslets (an upper bound: the rectification keeps only whole lenslets inside the frame).
     None when neither is known.
     """
-    from lfdeconv.raw import lenslets
+    from lfdeconv.raw.lattice import LensletLattice
+    from lfdeconv.raw.rectification import plan_rectification
     from lfdeconv.simulate.params import lattice_period, optics_mapping
 
     n = raw.pixels_per_lenslet
     if raw.lattice:
-        return lenslets.plan_rectification(frame_shape, lenslets.LensletLattice.from_yaml(raw.lattice), n).output_shape
+        return plan_rectification(frame_shape, LensletLattice.from_yaml(raw.lattice), n).output_shape
     if camera_optics is None:
         return None
     m = optics_mapping(camera_optics)
