@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from lfdeconv.io import FormatError, OutputExistsError, PsfWriter, open_psf, read_psf, write_matlab, write_psf
+from lfdeconv.io import FormatError, OutputExistsError, PSFWriter, open_psf, read_psf, write_matlab, write_psf
 
 SHAPE = (2, 3, 2, 5, 7)  # n_z, n_y, n_x, n_t, n_s: every size different where possible
 
@@ -193,16 +193,16 @@ def test_compressed_npz_is_read_without_mmap(tmp_path):
 def test_streaming_writer_is_atomic(tmp_path):
     p = tmp_path / "s.npz"
     with pytest.raises(RuntimeError):
-        with PsfWriter(p, SHAPE, np.float32, "Ht") as w:
+        with PSFWriter(p, SHAPE, np.float32, "Ht") as w:
             w.write_depth(0, np.zeros(SHAPE[1:]))
             raise RuntimeError("interrupted")
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(ValueError, match="only 1 of 2 depths"):
-        with PsfWriter(p, SHAPE, np.float32, "Ht") as w:
+        with PSFWriter(p, SHAPE, np.float32, "Ht") as w:
             w.write_depth(0, np.zeros(SHAPE[1:]))
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(ValueError, match="in order"):
-        with PsfWriter(p, SHAPE, np.float32, "Ht") as w:
+        with PSFWriter(p, SHAPE, np.float32, "Ht") as w:
             w.write_depth(1, np.zeros(SHAPE[1:]))
 
 
@@ -324,3 +324,12 @@ def test_unknown_extension(tmp_path):
     p.write_bytes(b"x")
     with pytest.raises(FormatError, match="unknown PSF file type"):
         read_psf(p)
+
+
+def test_old_class_names_are_the_new_classes():
+    """``PsfFile`` / ``PsfWriter`` (deprecated) are ``PSFFile`` / ``PSFWriter``, at lfdeconv.io and psf_files."""
+    import lfdeconv.io
+    from lfdeconv.io import psf_files
+
+    assert lfdeconv.io.PsfFile is psf_files.PsfFile is lfdeconv.io.PSFFile
+    assert lfdeconv.io.PsfWriter is psf_files.PsfWriter is PSFWriter

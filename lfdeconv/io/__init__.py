@@ -1,14 +1,29 @@
-"""File formats: ImageJ TIFF volumes and images, PSF files (npz, TIFF, MATLAB v5/v7.3), atomic writes."""
+"""File formats: ImageJ TIFF volumes and images, PSF files (npz, TIFF, MATLAB v5/v7.3), atomic writes.
+
+=================================  ==================================================================
+:mod:`lfdeconv.io.psf_meta`        the PSF formats: axes, format record, MATLAB orders, ``CAindex``
+:mod:`lfdeconv.io.psf_files`       reading PSF files: :func:`open_psf`, :class:`PSFFile`, :func:`read_psf`
+:mod:`lfdeconv.io.psf_write`       writing them: :class:`PSFWriter`, :func:`write_psf`, :func:`write_matlab`
+:mod:`lfdeconv.io.psf_memmap`      memory-mapped npz members, releasing a memory map's pages
+:mod:`lfdeconv.io.tiff`            ImageJ TIFF volumes and images
+:mod:`lfdeconv.io.zarr_store`      Zarr stores of a time series
+:mod:`lfdeconv.io.atomic`          atomic writes, output checks
+=================================  ==================================================================
+
+``PsfFile`` and ``PsfWriter`` are the former names of :class:`PSFFile` and :class:`PSFWriter`
+(deprecated aliases, the same classes).
+"""
 from lfdeconv.io.atomic import atomic_path, check_output, write_bytes, write_text
 from lfdeconv.io.errors import FormatError, OutputExistsError
-from lfdeconv.io.psf_files import (HT_AXES, PSF_AXES, PsfFile, PsfWriter, ca_index_from_support, kernel_bounding_box, open_psf,
-                        psf_format, read_psf, write_matlab, write_psf)
+from lfdeconv.io.psf_files import PSFFile, PsfFile, PsfWriter, open_psf, read_psf  # PsfFile, PsfWriter: deprecated aliases
+from lfdeconv.io.psf_meta import HT_AXES, PSF_AXES, ca_index_from_support, kernel_bounding_box, psf_format
+from lfdeconv.io.psf_write import PSFWriter, write_matlab, write_psf
 from lfdeconv.io.tiff import (TiffInfo, image_frames, open_tiff, read_frame, read_image, read_volume, tiff_info, write_image,
                    write_volume)
 
 __all__ = [
     "FormatError", "OutputExistsError", "atomic_path", "check_output", "write_bytes", "write_text",
-    "PSF_AXES", "HT_AXES", "PsfFile", "PsfWriter", "open_psf", "read_psf", "write_psf", "write_matlab",
+    "PSF_AXES", "HT_AXES", "PSFFile", "PSFWriter", "PsfFile", "PsfWriter", "open_psf", "read_psf", "write_psf", "write_matlab",
     "psf_format", "ca_index_from_support", "kernel_bounding_box",
     "TiffInfo", "open_tiff", "tiff_info", "read_volume", "write_volume", "read_image", "write_image",
     "image_frames", "read_frame",

@@ -34,8 +34,12 @@ _STALE = re.compile(r"^\.(?:.+\.lfd(?P<host>[A-Za-z0-9]*)-(?P<pid>\d+)-[^.]+\.pa
                     r"|lfdeconv-staging\.(?P<shost>[A-Za-z0-9]*)-(?P<spid>\d+)\..+)$")
 
 
-def _tag() -> str:
+def writer_tag() -> str:
+    """``HOST-PID`` of this process, as lfdeconv's temporary files and staging folders carry it."""
     return f"{HOST}-{os.getpid()}"
+
+
+_tag = writer_tag  # the former private name (tests/test_cli.py imports it)
 
 
 def process_gone(host: str, pid: int) -> bool:
@@ -119,7 +123,7 @@ def atomic_path(path: PathLike, overwrite: bool = False, inputs: Iterable[PathLi
     folder = path.parent if str(path.parent) else Path(".")
     folder.mkdir(parents=True, exist_ok=True)
     remove_stale_parts(folder)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.lfd{_tag()}-", suffix=".part" + path.suffix, dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.lfd{writer_tag()}-", suffix=".part" + path.suffix, dir=folder)
     os.close(fd)
     tmp_path = Path(tmp)
     os.chmod(tmp_path, 0o666 & ~_umask())
@@ -237,7 +241,7 @@ class OutputSet:
         self._created = make_folder(self.folder)
         remove_stale_parts(self.folder)
         try:
-            self._staging = Path(tempfile.mkdtemp(prefix=f".lfdeconv-staging.{_tag()}.", dir=self.folder))
+            self._staging = Path(tempfile.mkdtemp(prefix=f".lfdeconv-staging.{writer_tag()}.", dir=self.folder))
         except OSError as exc:
             self._remove_created()
             cls = PermissionError if isinstance(exc, PermissionError) else OSError
