@@ -103,6 +103,102 @@ def _scale_bar(ax: Any, span: float, unit: str) -> Any:
     return bar
 
 
+def _volume_panels(fig: Any, grid: Any, panels: Sequence[tuple[str, np.ndarray]], depths: Sequence[float],
+                   voxel_um: tuple[float, float], vmax: float, count_unit: str) -> None:
+    """Per volume ``(name, (n_z, Y, X))``, a column: the MIP along z (µm) above the MIP along y (x, z),
+    on one colour scale ``0 … vmax`` with one colour bar."""
+    n_z, Y, X = panels[-1][1].shape
+    dy, dx = voxel_um
+    extent_xy = _lateral_extent(Y, X, dy, dx)
+    order, z_edges = _depth_edges(depths)
+    x_edges = (np.arange(X + 1) - 0.5) * dx
+    mip_axes = []
+    for col, (name, vol) in enumerate(panels):
+        xy, xz, _ = mips(vol)
+        ax = fig.add_subplot(grid[0, col])
+        im = ax.imshow(xy, cmap="magma", vmin=0, vmax=vmax, extent=extent_xy)
+        ax.set_title(f"{name}: MIP along z")
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("y (µm)")
+        _scale_bar(ax, X * dx, "µm")
+        mip_axes.append(ax)
+        ax = fig.add_subplot(grid[1, col])
+        ax.pcolormesh(x_edges, z_edges, xz[order], cmap="magma", vmin=0, vmax=vmax, rasterized=True)
+        ax.set_ylim(z_edges[-1], z_edges[0])
+        ax.set_title(f"{name}: MIP along y", fontsize=9)
+        ax.set_xlabel("x (µm)")
+        ax.set_ylabel("z (µm)")
+        mip_axes.append(ax)
+    fig.colorbar(im, ax=mip_axes, label=f"{count_unit} per voxel (MIP)", shrink=0.8)
+
+
+def _image_panel(fig: Any, slot: Any, img: np.ndarray, voxel_um: tuple[float, float], image_title: str,
+                 count_unit: str) -> None:
+    """The (Y, X) light-field image on the volumes' lateral grid (µm), with a scale bar and a colour bar."""
+    dy, dx = voxel_um
+    ax = fig.add_subplot(slot)
+    im = ax.imshow(img, cmap="gray", extent=_lateral_extent(img.shape[0], img.shape[1], dy, dx))
+    ax.set_title(image_title)
+    ax.set_xlabel("x (µm)")
+    ax.set_ylabel("y (µm)")
+    _scale_bar(ax, img.shape[1] * dx, "µm")
+    fig.colorbar(im, ax=ax, label=f"{count_unit} per pixel", shrink=0.7)
+
+
+def _transpose_panels(fig: Any, grid: Any, Ht: np.ndarray, z: int, depth_um: float,
+                      classes: tuple[tuple[int, int], tuple[int, int]], psf_unit: str) -> None:
+    """``Ht[z]`` of the central and the corner pixel class: one pixel back-projected into depth ``z``."""
+    ext_t = _kernel_extent(*Ht.shape[-2:])
+    for col, (cls, label) in enumerate(zip(classes, ("central", "corner"))):
+        ax = fig.add_subplot(grid[2, col])
+        im = ax.imshow(Ht[z, cls[0], cls[1]], cmap="inferno", extent=ext_t)
+        ax.set_title(f"Hᵀ, {label} pixel class {cls}:\none pixel back-projected to z = {depth_um:+.1f} µm",
+                     fontsize=9)
+        ax.set_xlabel("x offset (pixels)")
+        ax.set_ylabel("y offset (pixels)")
+        fig.colorbar(im, ax=ax, label=f"Hᵀ ({psf_unit})", shrink=0.8, format="%.2g")  # no offset text
+
+
+def _summed_psf_panel(fig: Any, slot: Any, H: np.ndarray, z: int, depth_um: float, period: tuple[int, int],
+                      psf_unit: str) -> None:
+    """``H[z]`` summed over its voxel classes: the light of one lenslet period (the paper's Fig. 3);
+    the title names the ``period`` (``n_y, n_x``) of the pixel classes."""
+    n_y, n_x = period
+    summed = class_sum(H, z)
+    ax = fig.add_subplot(slot)
+    im = ax.imshow(summed, cmap="viridis", extent=_kernel_extent(*summed.shape))
+    ax.set_title(f"H summed over its {n_y} × {n_x} voxel classes:\nthe light of one lenslet period, "
+                 f"z = {depth_um:+.1f} µm", fontsize=9)
+    ax.set_xlabel("x offset (pixels)")
+    ax.set_ylabel("y offset (pixels)")
+    fig.colorbar(im, ax=ax, label=f"sum of H ({psf_unit})", shrink=0.8, format="%.2g")
+
+
+def _axial_panel(ax: Any, depths: Sequence[float], truth: np.ndarray | None, recon: np.ndarray,
+                 count_unit: str) -> None:
+    """The intensity per plane against depth (µm), of the truth (if any) and the reconstruction."""
+    order = np.argsort(depths)
+    if truth is not None:
+        ax.plot(np.asarray(depths)[order], truth.sum(axis=(1, 2))[order], "o-", label="ground truth")
+    ax.plot(np.asarray(depths)[order], recon.sum(axis=(1, 2))[order], "s--", label="reconstruction")
+    ax.set_xlabel("z (µm)")
+    ax.set_ylabel(f"intensity per plane ({count_unit})")
+    ax.set_title("axial intensity", fontsize=9)
+    ax.legend(fontsize=8)
+
+
+def _convergence_panel(ax: Any, convergence: Sequence[float], label: str) -> None:
+    """A number per iteration against the iteration (log scale when all are positive)."""
+    values = np.asarray(convergence, dtype=np.float64)
+    ax.plot(np.arange(1, values.size + 1), values)
+    if np.all(values > 0):
+        ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(label)
+    ax.set_title("convergence", fontsize=9)
+    ax.grid(alpha=0.3)
+
+
 def demo_figure(
     path: PathLike,
     truth: Any,
@@ -148,83 +244,23 @@ def demo_figure(
     recon = _np(reconstruction)
     truth = None if truth is None else _np(truth)
     H, Ht = _np(H), _np(Ht)
-    n_z, Y, X = recon.shape
-    dy, dx = voxel_um
     depths = [float(d) for d in depths_um]
     z = _widest_depth(H) if depth_index is None else depth_index
     fig = _figure(14, 8.2)
     grid = fig.add_gridspec(3, 4, height_ratios=[3, 1.4, 3])
-    vmax = float(max(recon.max(), truth.max() if truth is not None else 0.0)) or 1.0
-    extent_xy = _lateral_extent(Y, X, dy, dx)
-    order, z_edges = _depth_edges(depths)
-    x_edges = (np.arange(X + 1) - 0.5) * dx
     panels = [("ground truth", truth), ("reconstruction", recon)] if truth is not None else [("reconstruction", recon)]
-    mip_axes = []
-    for col, (name, vol) in enumerate(panels):
-        xy, xz, _ = mips(vol)
-        ax = fig.add_subplot(grid[0, col])
-        im = ax.imshow(xy, cmap="magma", vmin=0, vmax=vmax, extent=extent_xy)
-        ax.set_title(f"{name}: MIP along z")
-        ax.set_xlabel("x (µm)")
-        ax.set_ylabel("y (µm)")
-        _scale_bar(ax, X * dx, "µm")
-        mip_axes.append(ax)
-        ax = fig.add_subplot(grid[1, col])
-        ax.pcolormesh(x_edges, z_edges, xz[order], cmap="magma", vmin=0, vmax=vmax, rasterized=True)
-        ax.set_ylim(z_edges[-1], z_edges[0])
-        ax.set_title(f"{name}: MIP along y", fontsize=9)
-        ax.set_xlabel("x (µm)")
-        ax.set_ylabel("z (µm)")
-        mip_axes.append(ax)
-    fig.colorbar(im, ax=mip_axes, label=f"{count_unit} per voxel (MIP)", shrink=0.8)
+    vmax = float(max(recon.max(), truth.max() if truth is not None else 0.0)) or 1.0
+    _volume_panels(fig, grid, panels, depths, voxel_um, vmax, count_unit)
     if image is not None:
-        img = _np(image)
-        ax = fig.add_subplot(grid[0:2, len(panels)])  # next to the last volume panel
-        im = ax.imshow(img, cmap="gray", extent=_lateral_extent(img.shape[0], img.shape[1], dy, dx))
-        ax.set_title(image_title)
-        ax.set_xlabel("x (µm)")
-        ax.set_ylabel("y (µm)")
-        _scale_bar(ax, img.shape[1] * dx, "µm")
-        fig.colorbar(im, ax=ax, label=f"{count_unit} per pixel", shrink=0.7)
-    n_y, n_x, n_t, n_s = Ht.shape[1:]
-    ext_t = _kernel_extent(n_t, n_s)
+        _image_panel(fig, grid[0:2, len(panels)], _np(image), voxel_um, image_title, count_unit)  # next to the last volume panel
+    n_y, n_x = Ht.shape[1:3]
     centre_cls = (n_y // 2, n_x // 2)
     off_cls = (0, 0) if centre_cls != (0, 0) else (n_y - 1, n_x - 1)
-    for col, (cls, label) in enumerate(((centre_cls, "central"), (off_cls, "corner"))):
-        ax = fig.add_subplot(grid[2, col])
-        im = ax.imshow(Ht[z, cls[0], cls[1]], cmap="inferno", extent=ext_t)
-        ax.set_title(f"Hᵀ, {label} pixel class {cls}:\none pixel back-projected to z = {depths[z]:+.1f} µm",
-                     fontsize=9)
-        ax.set_xlabel("x offset (pixels)")
-        ax.set_ylabel("y offset (pixels)")
-        fig.colorbar(im, ax=ax, label=f"Hᵀ ({psf_unit})", shrink=0.8, format="%.2g")  # no offset text
-    summed = class_sum(H, z)
-    ax = fig.add_subplot(grid[2, 2])
-    im = ax.imshow(summed, cmap="viridis", extent=_kernel_extent(*summed.shape))
-    ax.set_title(f"H summed over its {n_y} × {n_x} voxel classes:\nthe light of one lenslet period, "
-                 f"z = {depths[z]:+.1f} µm", fontsize=9)
-    ax.set_xlabel("x offset (pixels)")
-    ax.set_ylabel("y offset (pixels)")
-    fig.colorbar(im, ax=ax, label=f"sum of H ({psf_unit})", shrink=0.8, format="%.2g")
-    ax = fig.add_subplot(grid[0:2, 3])
-    order = np.argsort(depths)
-    if truth is not None:
-        ax.plot(np.asarray(depths)[order], truth.sum(axis=(1, 2))[order], "o-", label="ground truth")
-    ax.plot(np.asarray(depths)[order], recon.sum(axis=(1, 2))[order], "s--", label="reconstruction")
-    ax.set_xlabel("z (µm)")
-    ax.set_ylabel(f"intensity per plane ({count_unit})")
-    ax.set_title("axial intensity", fontsize=9)
-    ax.legend(fontsize=8)
+    _transpose_panels(fig, grid, Ht, z, depths[z], (centre_cls, off_cls), psf_unit)
+    _summed_psf_panel(fig, grid[2, 2], H, z, depths[z], (n_y, n_x), psf_unit)
+    _axial_panel(fig.add_subplot(grid[0:2, 3]), depths, truth, recon, count_unit)
     if convergence:
-        ax = fig.add_subplot(grid[2, 3])
-        values = np.asarray(convergence, dtype=np.float64)
-        ax.plot(np.arange(1, values.size + 1), values)
-        if np.all(values > 0):
-            ax.set_yscale("log")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(convergence_label)
-        ax.set_title("convergence", fontsize=9)
-        ax.grid(alpha=0.3)
+        _convergence_panel(fig.add_subplot(grid[2, 3]), convergence, convergence_label)
     fig.suptitle(title + (": " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()) if metrics else ""))
     fig.supxlabel(f"A pixel class (row, column) is a pixel's position modulo the {n_y} × {n_x}-pixel lenslet "
                   f"period (a voxel class likewise); {centre_cls} is the class nearest the lenslet's axis, {off_cls} "
@@ -380,7 +416,7 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     Parameters
     ----------
     white : ``(Y, X)`` white (radiometry) image the lattice was measured on.
-    lattice : a :class:`lfdeconv.raw.lenslets.LensletLattice`.
+    lattice : a :class:`lfdeconv.raw.lattice.LensletLattice`.
     pixel_um : camera pixel size in µm (axes in sensor µm); None: axes in pixels.
     zoom_lenslets : the inset shows this many lenslets across, around the lenslet nearest the
         image centre, with the fitted lattice lines, so a misfit of a tenth of a pixel shows.
