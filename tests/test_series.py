@@ -153,6 +153,26 @@ def test_frames_of_different_shapes_are_refused_before_any_work(tmp_path, rng, c
     assert not (tmp_path / "out").exists()
 
 
+def test_the_series_runs_the_reconstruct_stage_it_is_given(tmp_path, rng):
+    from lfdeconv.config import load_config
+    from lfdeconv.pipeline import solve
+    from lfdeconv.pipeline.context import Stages
+    from lfdeconv.pipeline.engine import EngineOptions
+    from lfdeconv.pipeline.run import execute
+
+    calls = []
+
+    def counting(projector, image, *args):
+        calls.append(tuple(image.shape))
+        return solve.reconstruct(projector, image, *args)
+
+    cfg = _series(tmp_path, rng, n_frames=3)
+    metrics = execute(load_config(cfg), quiet=True, engine=EngineOptions(workers=0, batch=2),
+                      stages=Stages(reconstruct=counting))
+    assert calls == [(2, 12, 15), (1, 12, 15)]  # one call per task: RL takes the frames of a batch together
+    assert [r["status"] for r in metrics["frames"]] == ["done"] * 3
+
+
 def test_a_nan_frame_is_marked_failed_and_the_series_goes_on(tmp_path, rng, capsys):
     frames = rng.poisson(20.0, size=(4, 12, 15)).astype(np.float32)
     frames[2, 3, 4] = np.nan
