@@ -1,6 +1,14 @@
 """The forward projector ``f = H g + b`` and its exact adjoint: polyphase taps, weights, GEMM kernels, the module, scenes."""
 from lfdeconv.projector.module import AdjointView, LightFieldProjector
-from lfdeconv.projector.scene import KernelSupport, Scene, crop_kernels, kernel_support, restrict_psf, shift_lattice
+from lfdeconv.projector.scene import (
+    KernelSupport,
+    Scene,
+    ScenedProjector,
+    crop_kernels,
+    kernel_support,
+    restrict_psf,
+    shift_lattice,
+)
 
-__all__ = ["AdjointView", "KernelSupport", "LightFieldProjector", "Scene", "crop_kernels", "kernel_support",
+__all__ = ["AdjointView", "KernelSupport", "LightFieldProjector", "Scene", "ScenedProjector", "crop_kernels", "kernel_support",
            "restrict_psf", "shift_lattice"]

@@ -1,19 +1,28 @@
 """``LightFieldProjector``: the forward model ``f = gain · (H g) + b``, its linear part ``A`` and the exact adjoint, as an ``nn.Module``."""
 from __future__ import annotations
 
+import warnings
 from typing import Union
 
 import numpy as np
 import torch
 from torch import nn
 
-from lfdeconv.projector import functional as fn
+from lfdeconv.projector.autograd import PolyphasePair, back_project_pair, forward_project_pair
+from lfdeconv.projector.plan import DepthPlan, depth_plan
+from lfdeconv.projector.projection import back_project, back_project_shared, forward_project
+from lfdeconv.projector.weights import polyphase_weight
 from lfdeconv.transpose.mapping import TransposeMode, transpose_psf
 from lfdeconv.core.psf import PSFShape, validate_psf
 from lfdeconv.core.voxel_grid import VoxelGrid, voxel_grid
 
 Background = Union[None, float, torch.Tensor, np.ndarray]
 Gain = Union[None, float, torch.Tensor, np.ndarray]
+
+
+def _deprecated(old: str, new: str, owner: str = "LightFieldProjector") -> None:
+    """Warn that ``owner.old`` is a deprecated alias of ``new`` (at the caller of the alias)."""
+    warnings.warn(f"{owner}.{old} is deprecated; use {new}", DeprecationWarning, stacklevel=3)
 
 
 def _flush_level(H: torch.Tensor) -> float:
@@ -51,23 +60,26 @@ class LightFieldProjector(nn.Module):
         ``"both"`` (default) caches the forward weight and the back weight built from the exact
         ``Ht`` by the paper's index mapping. ``"shared"`` caches only the forward weight and
         back-projects with its transposes, tap by tap in reversed tap order
-        (:func:`lfdeconv.projector.functional.back_project_shared`, the exact adjoint to rounding): about
+        (:func:`lfdeconv.projector.projection.back_project_shared`, the exact adjoint to rounding): about
         half the weights' memory. Exact transpose mode only.
 
     Operators
     ---------
-    ========================  =========================================================
-    :meth:`project`           ``H g`` (the PSF alone)
-    :meth:`backproject`       ``Hᵀ f`` with the exact ``Ht`` (SPEC §3)
-    :meth:`A`                 ``gain · (H g)``, the linear part of the model
-    :meth:`A_adjoint`         ``Hᵀ (gain · f)``, its adjoint
-    :meth:`forward`           ``A g + b``, the expected image
-    :meth:`sensitivity`       ``A_adjoint(1)``
-    :meth:`adjoint` / ``.T``  a view with ``A`` and ``A_adjoint`` exchanged
-    ========================  =========================================================
+    ==============================  =========================================================
+    :meth:`forward_project`         ``gain · (H g)``, the linear part of the model
+                                    (``apply_gain=False``: ``H g``, the PSF alone)
+    :meth:`back_project`            ``Hᵀ (gain · f)`` with the exact ``Ht`` (SPEC §3), its adjoint
+    :meth:`forward`                 ``forward_project(g) + b``, the expected image
+    :meth:`sensitivity`             ``back_project(1)``
+    :meth:`adjoint` / ``.T``        a view with the two projections exchanged
+    :meth:`transpose_psf`           ``Ht`` of this projector's PSF
+    ==============================  =========================================================
 
-    With ``transpose_mode="exact"`` and a PSF that does not require grad, ``project`` and
-    ``backproject`` are one autograd pair: the gradient of each is the other, computed by the
+    ``project``, ``backproject`` (the PSF alone), ``A``, ``A_adjoint`` and ``transposed_psf`` are
+    deprecated aliases that emit :class:`DeprecationWarning`.
+
+    With ``transpose_mode="exact"`` and a PSF that does not require grad, ``forward_project`` and
+    ``back_project`` are one autograd pair: the gradient of each is the other, computed by the
     same cached kernels (no activations are kept).
 
     Shapes
@@ -81,11 +93,11 @@ class LightFieldProjector(nn.Module):
     is all or nothing: if any tensor cannot be converted (a complex dtype, a float32 conversion
     that leaves no normal PSF value), every tensor stays as it was and the error is raised.
 
-    Per-depth kernel support: each depth's nonzero support is found once (:func:`lfdeconv.projector.functional.depth_plan`,
+    Per-depth kernel support: each depth's nonzero support is found once (:func:`lfdeconv.projector.plan.depth_plan`,
     kept in :attr:`plan`); the cached weights hold the depths in ``plan.order`` (the depths that reach
     most taps first) and each tap's GEMM multiplies only the depths that reach it. Only exact zeros
     are skipped. ``weight_forward`` / ``weight_back`` are therefore in that depth order: pass
-    ``plan=projector.plan`` to :mod:`lfdeconv.projector.functional`'s projections that use them.
+    ``plan=projector.plan`` to :mod:`lfdeconv.projector.projection`'s functions that use them.
 
     Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
     where ``T ≈ n_t / n_y + 1`` taps per axis (SPEC §6; 3.3 × |H| for 15 × 15 classes and 181²
@@ -127,16 +139,16 @@ class LightFieldProjector(nn.Module):
             # it from its graph (and from the caller's leaf), so no gradient would reach it.
             self.register_buffer("H", H_t)
         self.transpose_mode = transpose_mode
-        Ht = transpose_psf(H_t.detach(), mode=transpose_mode, lenslet_period=self.grid.period)
+        Ht = transpose_psf(H_t.detach(), transpose_mode=transpose_mode, lenslet_period=self.grid.period)
         self.kernel_t: tuple[int, int] = (int(Ht.shape[3]), int(Ht.shape[4]))
-        self.plan: fn.DepthPlan | None = None
+        self.plan: DepthPlan | None = None
         if not self.psf_requires_grad:
             # Cached polyphase weights (derived from H; not saved in the state dict), depths in the
             # plan's order so that each tap multiplies only the depths that reach it.
-            self.plan = fn.depth_plan(H_t, self.grid, Ht if weights == "both" else None, flush_below=_flush_level(H_t))
-            self.register_buffer("weight_forward", fn.polyphase_weight(H_t, depth_in_input=True, grid=self.grid,
+            self.plan = depth_plan(H_t, self.grid, Ht if weights == "both" else None, flush_below=_flush_level(H_t))
+            self.register_buffer("weight_forward", polyphase_weight(H_t, depth_in_input=True, grid=self.grid,
                                                                        depth_order=self.plan.order), persistent=False)
-            self.register_buffer("weight_back", fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
+            self.register_buffer("weight_back", polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
                                                                     depth_order=self.plan.order)
                                  if weights == "both" else None, persistent=False)
         del Ht
@@ -154,13 +166,13 @@ class LightFieldProjector(nn.Module):
         if not self.psf_requires_grad and prefix + "H" in state_dict:
             validate_psf(self.H)
             with torch.no_grad():
-                Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)
-                self.plan = fn.depth_plan(self.H, self.grid, Ht if self.weights == "both" else None,
+                Ht = transpose_psf(self.H, transpose_mode=self.transpose_mode, lenslet_period=self.grid.period)
+                self.plan = depth_plan(self.H, self.grid, Ht if self.weights == "both" else None,
                                           flush_below=_flush_level(self.H))
-                self.weight_forward = fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid,
+                self.weight_forward = polyphase_weight(self.H, depth_in_input=True, grid=self.grid,
                                                           depth_order=self.plan.order)
                 if self.weights == "both":
-                    self.weight_back = fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
+                    self.weight_back = polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
                                                            depth_order=self.plan.order)
             self.flushed_subnormals = self._flush_subnormal_weights()
 
@@ -246,12 +258,12 @@ class LightFieldProjector(nn.Module):
         return (self.n_z,) + self.grid.volume_shape(tuple(int(n) for n in image_shape[-2:]))
 
     def image_shape(self, volume_shape: tuple[int, ...] | torch.Size) -> tuple[int, int]:
-        """The image ``(Y, X)`` that :meth:`project` makes of a volume ``(..., V_y, V_x)``.
+        """The image ``(Y, X)`` that :meth:`forward_project` makes of a volume ``(..., V_y, V_x)``.
 
         On one grid, the volume's shape. On a coarser grid several image sizes share one volume
         size, so: the shape of an image background or gain that fits, else of the last image
         back projected to this volume shape, else the smallest image (``VoxelGrid.image_shape``).
-        Pass ``image_shape=`` to :meth:`project` to choose.
+        Pass ``image_shape=`` to :meth:`forward_project` to choose.
         """
         lateral = tuple(int(n) for n in volume_shape[-2:])
         if self.grid.native:
@@ -342,9 +354,14 @@ class LightFieldProjector(nn.Module):
                     "give a gain of the image's size (or crop both with the same Scene.roi)"
                 )
 
+    def transpose_psf(self) -> torch.Tensor:
+        """``Ht`` ``(n_z, N_y, N_x, n_t', n_s')`` of this projector's PSF (computed on demand; see :func:`lfdeconv.transpose_psf`)."""
+        return transpose_psf(self.H.detach(), transpose_mode=self.transpose_mode, lenslet_period=self.grid.period)
+
     def transposed_psf(self) -> torch.Tensor:
-        """``Ht`` of this projector's PSF (computed on demand; see :func:`lfdeconv.transpose_psf`)."""
-        return transpose_psf(self.H.detach(), mode=self.transpose_mode, lenslet_period=self.grid.period)
+        """Deprecated name of :meth:`transpose_psf`."""
+        _deprecated("transposed_psf()", "transpose_psf()")
+        return self.transpose_psf()
 
     # -- checks --------------------------------------------------------------------------------
     def _check(self, x: torch.Tensor, kind: str) -> tuple[torch.Tensor, bool]:
@@ -377,19 +394,19 @@ class LightFieldProjector(nn.Module):
     def _forward_weight(self) -> torch.Tensor:
         if not self.psf_requires_grad:
             return self.weight_forward
-        return fn.polyphase_weight(self.H, depth_in_input=True, grid=self.grid)
+        return polyphase_weight(self.H, depth_in_input=True, grid=self.grid)
 
     def _back_weight(self) -> torch.Tensor:
         if not self.psf_requires_grad:
             return self.weight_back
-        Ht = transpose_psf(self.H, mode=self.transpose_mode, lenslet_period=self.grid.period)  # torch path: differentiable
-        return fn.polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
+        Ht = transpose_psf(self.H, transpose_mode=self.transpose_mode, lenslet_period=self.grid.period)  # torch path: differentiable
+        return polyphase_weight(Ht, depth_in_input=False, grid=self.grid)
 
-    def _cached_plan(self) -> fn.DepthPlan | None:
-        """The cached weights' :class:`~lfdeconv.projector.functional.DepthPlan`; ``None`` where the weights are rebuilt per call."""
+    def _cached_plan(self) -> DepthPlan | None:
+        """The cached weights' :class:`~lfdeconv.projector.plan.DepthPlan`; ``None`` where the weights are rebuilt per call."""
         return None if self.psf_requires_grad else self.plan
 
-    def _adjoint_pair(self) -> fn.PolyphasePair | None:
+    def _adjoint_pair(self) -> PolyphasePair | None:
         """The cached weights as one autograd pair, or None where autograd must differentiate the kernels.
 
         Not with a PSF that requires grad (its gradient needs the plain graph), and not in
@@ -398,24 +415,21 @@ class LightFieldProjector(nn.Module):
         """
         if self.psf_requires_grad or self.transpose_mode != "exact":
             return None
-        return fn.PolyphasePair(
+        return PolyphasePair(
             self.weight_forward, self.weight_back, self.grid.voxels, self.shape.kernel, self.kernel_t,
             None if self.grid.native else self.grid, self.plan,
         )
 
     # -- operators -----------------------------------------------------------------------------
-    def project(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
-        """``H g`` (the PSF alone, no gain): volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``.
-
-        ``image_shape`` defaults to :meth:`image_shape` (the volume's own shape on one grid).
-        """
+    def _forward_psf(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
+        """``H g`` (the PSF alone, no gain): volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``."""
         v, batched = self._check(volume, "volume")
         shape = self._resolve_image_shape(v, image_shape)
         pair = self._adjoint_pair()
         if pair is not None:
-            out = fn.project_adjoint_pair(v, pair, shape)
+            out = forward_project_pair(v, pair, shape)
         else:
-            out = fn.forward_project(
+            out = forward_project(
                 v, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid, image_shape=shape,
                 plan=self._cached_plan(),
             )
@@ -433,54 +447,84 @@ class LightFieldProjector(nn.Module):
             )
         return shape
 
-    def backproject(self, image: torch.Tensor) -> torch.Tensor:
-        """``Hᵀ f`` with ``Ht`` (SPEC §3), no gain: image ``([B,] Y, X)`` → volume ``([B,] n_z, Y, X)``."""
+    def _back_psf(self, image: torch.Tensor) -> torch.Tensor:
+        """``Hᵀ f`` with ``Ht`` (SPEC §3), no gain: image ``([B,] Y, X)`` → volume ``([B,] n_z, V_y, V_x)``."""
         f, batched = self._check(image, "image")
         lateral = self.grid.volume_shape(tuple(f.shape[-2:]))
         if not self.grid.native:
             self._image_shapes[lateral] = tuple(int(n) for n in f.shape[-2:])
         pair = self._adjoint_pair()
         if pair is not None:
-            out = fn.backproject_adjoint_pair(f, pair, lateral)
+            out = back_project_pair(f, pair, lateral)
         elif self.weights == "shared":  # a PSF that requires grad: autograd through the shared adjoint
-            out = fn.back_project_shared(f, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid,
-                                         volume_shape=lateral, plan=self._cached_plan())
+            out = back_project_shared(f, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid,
+                                      volume_shape=lateral, plan=self._cached_plan())
         else:
-            out = fn.back_project(f, self._back_weight(), self.grid.period, self.kernel_t, grid=self.grid, volume_shape=lateral,
-                                  plan=self._cached_plan())
+            out = back_project(f, self._back_weight(), self.grid.period, self.kernel_t, grid=self.grid, volume_shape=lateral,
+                               plan=self._cached_plan())
         return out if batched else out[0]
 
-    def A(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
-        """The linear part of the model, ``gain · (H g)``: volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``."""
-        out = self.project(volume, image_shape)
-        if self.gain is not None:
+    def forward_project(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None, *,
+                        apply_gain: bool = True) -> torch.Tensor:
+        """The linear part of the model, ``gain · (H g)``: volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``.
+
+        Image in the PSF's units per unit of volume (photons where the volume is). ``image_shape``
+        defaults to :meth:`image_shape` (the volume's own shape on one grid). ``apply_gain=False``:
+        ``H g``, the PSF alone (the same without a gain). No background (:meth:`forward` adds it).
+        """
+        out = self._forward_psf(volume, image_shape)
+        if apply_gain and self.gain is not None:
             self.check_image_shape(out.shape)
             out = out * self.gain
         return out
 
-    def A_adjoint(self, image: torch.Tensor) -> torch.Tensor:
-        """The adjoint of :meth:`A`, ``Hᵀ (gain · f)``: image ``([B,] Y, X)`` → volume ``([B,] n_z, Y, X)``."""
-        if self.gain is not None:
+    def back_project(self, image: torch.Tensor, *, apply_gain: bool = True) -> torch.Tensor:
+        """The adjoint of :meth:`forward_project`, ``Hᵀ (gain · f)``: image ``([B,] Y, X)`` → volume ``([B,] n_z, V_y, V_x)``.
+
+        ``Hᵀ`` by the exact ``Ht`` (SPEC §3) in ``transpose_mode="exact"``. ``apply_gain=False``:
+        ``Hᵀ f``, the PSF alone.
+        """
+        if apply_gain and self.gain is not None:
             self._check(image, "image")
             self.check_image_shape(image.shape)
             image = image * self.gain
-        return self.backproject(image)
+        return self._back_psf(image)
+
+    def project(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
+        """Deprecated: ``forward_project(volume, image_shape, apply_gain=False)``."""
+        _deprecated("project()", "forward_project(..., apply_gain=False)")
+        return self._forward_psf(volume, image_shape)
+
+    def backproject(self, image: torch.Tensor) -> torch.Tensor:
+        """Deprecated: ``back_project(image, apply_gain=False)``."""
+        _deprecated("backproject()", "back_project(..., apply_gain=False)")
+        return self._back_psf(image)
+
+    def A(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
+        """Deprecated name of :meth:`forward_project`."""
+        _deprecated("A()", "forward_project()")
+        return self.forward_project(volume, image_shape)
+
+    def A_adjoint(self, image: torch.Tensor) -> torch.Tensor:
+        """Deprecated name of :meth:`back_project`."""
+        _deprecated("A_adjoint()", "back_project()")
+        return self.back_project(image)
 
     def forward(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
         """The model ``gain · (H g) + b``: volume ``([B,] n_z, V_y, V_x)`` → expected image ``([B,] Y, X)``."""
-        out = self.A(volume, image_shape)
+        out = self.forward_project(volume, image_shape)
         self.check_image_shape(out.shape)
         if self.background is not None:
             out = out + self.background
         return out
 
     def sensitivity(self, shape: tuple[int, int]) -> torch.Tensor:
-        """``A_adjoint(1) = Hᵀ gain`` for an image of ``shape`` ``(Y, X)``: how much each voxel is seen, ``(n_z, V_y, V_x)``."""
+        """``back_project(1) = Hᵀ gain`` for an image of ``shape`` ``(Y, X)``: how much each voxel is seen, ``(n_z, V_y, V_x)``."""
         ones = torch.ones(tuple(shape), dtype=self.dtype, device=self.device)
-        return self.A_adjoint(ones)
+        return self.back_project(ones)
 
     def adjoint(self) -> "AdjointView":
-        """A view of this projector's adjoint: its ``A`` is :meth:`A_adjoint` and vice versa (no copy)."""
+        """A view of this projector's adjoint: its ``forward_project`` is :meth:`back_project` and vice versa (no copy)."""
         return AdjointView(self)
 
     @property
@@ -502,21 +546,34 @@ class LightFieldProjector(nn.Module):
 class AdjointView:
     """The adjoint ``Aᵀ`` of a :class:`LightFieldProjector`, as a view that shares its tensors.
 
-    ``view(image)`` and ``view.A(image)`` are ``P.A_adjoint(image)`` (image ``([B,] Y, X)`` → volume);
-    ``view.A_adjoint(volume)`` is ``P.A(volume)``; ``view.T`` and ``view.adjoint()`` give ``P`` back.
-    The background is not part of a linear operator and has no adjoint.
+    ``view(image)`` and ``view.forward_project(image)`` are ``P.back_project(image)`` (image
+    ``([B,] Y, X)`` → volume); ``view.back_project(volume)`` is ``P.forward_project(volume)``;
+    ``view.T`` and ``view.adjoint()`` give ``P`` back. The background is not part of a linear
+    operator and has no adjoint. ``A`` / ``A_adjoint`` are deprecated names.
     """
 
     def __init__(self, projector: LightFieldProjector) -> None:
         self.projector = projector
 
+    def forward_project(self, image: torch.Tensor) -> torch.Tensor:
+        """``P.back_project(image)``: image ``([B,] Y, X)`` → volume ``([B,] n_z, V_y, V_x)``."""
+        return self.projector.back_project(image)
+
+    def back_project(self, volume: torch.Tensor) -> torch.Tensor:
+        """``P.forward_project(volume)``: volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``."""
+        return self.projector.forward_project(volume)
+
     def A(self, image: torch.Tensor) -> torch.Tensor:
-        return self.projector.A_adjoint(image)
+        """Deprecated name of :meth:`forward_project`."""
+        _deprecated("A()", "forward_project()", "AdjointView")
+        return self.forward_project(image)
 
     def A_adjoint(self, volume: torch.Tensor) -> torch.Tensor:
-        return self.projector.A(volume)
+        """Deprecated name of :meth:`back_project`."""
+        _deprecated("A_adjoint()", "back_project()", "AdjointView")
+        return self.back_project(volume)
 
-    __call__ = A
+    __call__ = forward_project
 
     def adjoint(self) -> LightFieldProjector:
         return self.projector

@@ -7,8 +7,9 @@ PSF and reports what was left out, and :meth:`Scene.projector` builds the restri
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 import torch
@@ -100,6 +101,16 @@ def shift_lattice(H: torch.Tensor, origin: tuple[int, int]) -> torch.Tensor:
     return torch.roll(H, shifts=(-(y0 % n_y), -(x0 % n_x)), dims=(1, 2))
 
 
+class ScenedProjector(NamedTuple):
+    """What :meth:`Scene.build_projector` returns: the scene's projector and the kernel-crop report.
+
+    ``crop`` is ``None`` where the scene crops no kernels (no ``kernel_threshold``).
+    """
+
+    projector: LightFieldProjector
+    crop: Optional[KernelSupport]
+
+
 @dataclass(frozen=True)
 class Scene:
     """What a scene contains, so that only that is modelled.
@@ -136,12 +147,14 @@ class Scene:
         """The PSF restricted to this scene, and the kernel-crop report (``None`` without cropping)."""
         return restrict_psf(H, self)
 
-    def projector(
+    def build_projector(
         self, H: ArrayLike, dtype: torch.dtype | None = None, *, transpose_mode: TransposeMode = "exact",
         weights: str = "both",
-    ) -> tuple[LightFieldProjector, Optional[KernelSupport]]:
-        """A :class:`LightFieldProjector` for this scene, and the kernel-crop report.
+    ) -> ScenedProjector:
+        """A :class:`LightFieldProjector` for this scene, and the kernel-crop report, as a :class:`ScenedProjector`.
 
+        ``H`` ``(n_z, n_y, n_x, n_t, n_s)`` is the whole PSF; the projector's is restricted to the
+        scene's depths, region and kernel support. ``dtype`` converts it (``None``: as given).
         ``transpose_mode`` and ``weights`` are the projector's (:class:`LightFieldProjector`): how
         its ``Ht`` is built and which polyphase weights it keeps.
         """
@@ -154,7 +167,15 @@ class Scene:
             H_s, background=background, gain=gain, transpose_mode=transpose_mode, lenslet_period=self.lenslet_period,
             weights=weights,
         )
-        return P, report
+        return ScenedProjector(P, report)
+
+    def projector(
+        self, H: ArrayLike, dtype: torch.dtype | None = None, *, transpose_mode: TransposeMode = "exact",
+        weights: str = "both",
+    ) -> ScenedProjector:
+        """Deprecated name of :meth:`build_projector`."""
+        warnings.warn("Scene.projector() is deprecated; use Scene.build_projector()", DeprecationWarning, stacklevel=2)
+        return self.build_projector(H, dtype, transpose_mode=transpose_mode, weights=weights)
 
     def _crop_pixels(self, value, name: str):
         """A per-pixel image of the model (background, gain) cut to the region; scalars and None as they are.

@@ -7,7 +7,7 @@ flat taps ``t = t0 … t0 + n − 1`` (``t_y, t_x = divmod(t, T_x)``), only for 
 one dtype. Parallel over ``(c, b)``; each output slab stays in cache while every tap adds to it,
 in a fixed order (the result does not depend on the thread count).
 
-:func:`tap_sum_numba` is the compiled loop; :mod:`lfdeconv.projector.functional` falls back to one slice
+:func:`tap_sum_numba` is the compiled loop; :func:`lfdeconv.projector.correlate.correlate_col2im` falls back to one slice
 addition per tap in torch where numba or the dtype is missing, or the tensors are not on the CPU.
 """
 from __future__ import annotations
@@ -52,6 +52,6 @@ def tap_sum_numba(Z: np.ndarray, out: np.ndarray, rows: np.ndarray, t0: int, T_x
     """Add the blocks of flat taps ``t0 …`` in ``Z`` ``(n, C_out, B, A_y, A_x)`` into ``out`` ``(C_out, B, O_y, O_x)``, shifted.
 
     ``rows`` ``(T,)`` int64: output channels each tap may fill; ``offset`` is ``(off_y, off_x)``
-    of :func:`lfdeconv.projector.functional._correlate_col2im`.
+    of :func:`lfdeconv.projector.correlate.correlate_col2im`.
     """
     _tap_sum_kernel(Z, out, rows, int(t0), int(T_x), int(offset[0]), int(offset[1]))
