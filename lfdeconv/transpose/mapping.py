@@ -27,7 +27,7 @@ Even kernel sizes are padded by one zero row/column at the high end first
 ``(n_z, n_y, n_x, n_t | 1, n_s | 1)``. The padding is virtual: the tables point at it with ``-1``
 and nothing is copied.
 
-``mode="prevedel"`` reproduces, bit for bit, the unpadded literal loops of the paper's
+``transpose_mode="prevedel"`` reproduces, bit for bit, the unpadded literal loops of the paper's
 eqs. (4)–(9) — the ``Ht`` of Prevedel et al.'s ``calcHt.m``. That array has a zero border and is
 **not** the exact adjoint; :func:`prevedel_dropped_mass` says how much of ``H``'s mass it loses.
 """
@@ -48,7 +48,7 @@ _MODES = ("exact", "prevedel")
 
 
 class CompatibilityWarning(UserWarning):
-    """Emitted by ``mode="prevedel"``: the result is not the exact adjoint; it says how much mass is lost.
+    """Emitted by ``transpose_mode="prevedel"``: the result is not the exact adjoint; it says how much mass is lost.
 
     ``dropped_fraction`` holds that fraction of ``sum(H)`` as a number.
     """
@@ -74,6 +74,7 @@ class TransposeIndex(NamedTuple):
         Shapes of ``H`` and ``Ht`` (``out_shape`` has odd kernel sizes in exact mode, and
         ``N_y × N_x`` pixel classes on a coarser voxel grid).
     mode : str
+        The transpose mode that built the index, ``"exact"`` or ``"prevedel"``.
     grid : VoxelGrid
         The lateral grid (voxels and pixels per lenslet).
     """
@@ -171,17 +172,20 @@ def _prevedel_axis(n_class: int, n_kernel: int) -> tuple[np.ndarray, np.ndarray]
 
 def transpose_index(
     shape: tuple[int, ...] | torch.Size,
-    mode: TransposeMode = "exact",
+    transpose_mode: TransposeMode = "exact",
     *,
     lenslet_period: tuple[int, int] | None = None,
+    mode: TransposeMode | None = None,
 ) -> TransposeIndex:
     """The gather index that builds ``Ht`` from a PSF of ``shape`` (two small tables, see :class:`TransposeIndex`).
 
     ``lenslet_period`` ``(N_y, N_x)`` is the sensor's pixels per lenslet when ``H`` has a coarser
     voxel grid (its class axes are then ``(s_y, s_x)`` voxels per lenslet, ``s ≤ N``); ``None``
     means ``N = s``, the one-grid model. ``Ht`` then has ``N_y × N_x`` pixel classes and kernels
-    measured in voxels (:mod:`lfdeconv.core.voxel_grid`).
+    measured in voxels (:mod:`lfdeconv.core.voxel_grid`). ``mode=`` is the deprecated name of
+    ``transpose_mode``.
     """
+    mode = resolve_transpose_mode(transpose_mode, mode, "transpose_index")
     s = psf_shape(shape)
     grid = voxel_grid(lenslet_period if lenslet_period is not None else (s.n_y, s.n_x), (s.n_y, s.n_x))
     if mode == "exact":
@@ -191,19 +195,19 @@ def transpose_index(
     elif mode == "prevedel":
         if not grid.native:
             raise ValueError(
-                f"mode='prevedel' reproduces calcHt.m, which knows only one voxel per pixel; this PSF has "
-                f"{s.n_y} × {s.n_x} voxels per {grid.y.period} × {grid.x.period}-pixel lenslet: use mode='exact'"
+                f"transpose_mode='prevedel' reproduces calcHt.m, which knows only one voxel per pixel; this PSF has "
+                f"{s.n_y} × {s.n_x} voxels per {grid.y.period} × {grid.x.period}-pixel lenslet: use transpose_mode='exact'"
             )
         out = s
         cy, ky = _prevedel_axis(s.n_y, s.n_t)
         cx, kx = _prevedel_axis(s.n_x, s.n_s)
     else:
-        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        raise ValueError(f"transpose_mode must be one of {_MODES}, got {mode!r}")
     return TransposeIndex(cy, ky, cx, kx, s, out, mode, grid)
 
 
 def prevedel_dropped_mass(H: ArrayLike) -> float:
-    """Fraction of ``sum(H)`` that the compatibility mode (``mode="prevedel"``) leaves out of ``Ht``.
+    """Fraction of ``sum(H)`` that the compatibility mode (``transpose_mode="prevedel"``) leaves out of ``Ht``.
 
     The exact mode is a bijection and drops nothing.
     """
@@ -259,29 +263,39 @@ def _transpose_depth(src: ArrayLike, index: TransposeIndex, offsets, out_z: Arra
     return out_z
 
 
+def resolve_transpose_mode(transpose_mode: TransposeMode, mode: TransposeMode | None, caller: str) -> TransposeMode:
+    """``transpose_mode``, or the deprecated keyword ``mode`` where it is given (with a :class:`DeprecationWarning`)."""
+    if mode is None:
+        return transpose_mode
+    warnings.warn(f"{caller}(mode=...) is deprecated; use transpose_mode=...", DeprecationWarning, stacklevel=3)
+    return mode
+
+
 def _check_mode(mode: str, H: ArrayLike) -> None:
     if mode not in _MODES:
-        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        raise ValueError(f"transpose_mode must be one of {_MODES}, got {mode!r}")
     if mode == "prevedel":
         dropped = prevedel_dropped_mass(H)
         message = (
-            f"mode='prevedel' reproduces calcHt.m's unpadded loops; it is not the exact adjoint and "
-            f"drops {100 * dropped:.3g}% of the PSF's mass. Use mode='exact' (the default) for the "
+            f"transpose_mode='prevedel' reproduces calcHt.m's unpadded loops; it is not the exact adjoint and "
+            f"drops {100 * dropped:.3g}% of the PSF's mass. Use transpose_mode='exact' (the default) for the "
             "true transpose."
         )
         warnings.warn(CompatibilityWarning(message, dropped), stacklevel=3)
 
 
 def transpose_psf_by_depth(
-    H: ArrayLike, mode: TransposeMode = "exact", *, lenslet_period: tuple[int, int] | None = None
+    H: ArrayLike, transpose_mode: TransposeMode = "exact", *, lenslet_period: tuple[int, int] | None = None,
+    mode: TransposeMode | None = None,
 ) -> Iterator[tuple[int, ArrayLike]]:
     """Yield ``(z, Ht[z])`` one depth at a time, reading only ``H[z]`` for each.
 
     With a memory-mapped ``H`` (``np.load(..., mmap_mode="r")``, ``tifffile.memmap``) this streams
     a PSF larger than memory: peak memory is one input and one output depth. Each ``Ht[z]`` has
     shape ``(n_y, n_x, n_t | 1, n_s | 1)`` in exact mode (``(N_y, N_x, n_t', n_s')`` with
-    ``lenslet_period``, as in :func:`transpose_psf`).
+    ``lenslet_period``, as in :func:`transpose_psf`). ``mode=`` is the deprecated name of ``transpose_mode``.
     """
+    mode = resolve_transpose_mode(transpose_mode, mode, "transpose_psf_by_depth")
     index = transpose_index(H.shape, mode, lenslet_period=lenslet_period)  # errors now, not at the first next()
     _check_mode(mode, H)
     offsets = index.offsets()
@@ -304,10 +318,11 @@ def _overlaps(a: "np.ndarray | torch.Tensor", b: "np.ndarray | torch.Tensor") ->
 
 def transpose_psf(
     H: ArrayLike,
-    mode: TransposeMode = "exact",
+    transpose_mode: TransposeMode = "exact",
     out: ArrayLike | None = None,
     *,
     lenslet_period: tuple[int, int] | None = None,
+    mode: TransposeMode | None = None,
 ) -> ArrayLike:
     """The transposed PSF ``Ht`` of SPEC §3–4, built by the separable gather index.
 
@@ -315,7 +330,7 @@ def transpose_psf(
     ----------
     H : torch.Tensor or numpy.ndarray, shape ``(n_z, n_y, n_x, n_t, n_s)``
         The PSF in lfdeconv's layout (see :mod:`lfdeconv.core.psf`). Any dtype and device.
-    mode : {"exact", "prevedel"}
+    transpose_mode : {"exact", "prevedel"}
         ``"exact"`` (default): the true adjoint mapping; even kernel sizes are padded at the high
         end, so the result has shape ``(n_z, n_y, n_x, n_t | 1, n_s | 1)``. ``"prevedel"``: the
         paper's unpadded literal loops, bit for bit the ``Ht`` of Prevedel et al.'s ``calcHt.m``
@@ -330,6 +345,7 @@ def transpose_psf(
         ``(n_z, N_y, N_x, n_t', n_s')``: one back-projection kernel per pixel class, in voxels,
         odd and centred on the pixel's anchor voxel (:mod:`lfdeconv.core.voxel_grid`). ``None`` (or
         ``N = s``) is the one-grid model, bit for bit.
+    mode : deprecated name of ``transpose_mode`` (a :class:`DeprecationWarning`).
 
     Returns
     -------
@@ -346,6 +362,7 @@ def transpose_psf(
     """
     if not isinstance(H, (torch.Tensor, np.ndarray)):
         raise TypeError(f"H must be a torch.Tensor or numpy.ndarray, got {type(H).__name__}")
+    mode = resolve_transpose_mode(transpose_mode, mode, "transpose_psf")
     index = transpose_index(H.shape, mode, lenslet_period=lenslet_period)
     _check_mode(mode, H)
     o = index.out_shape
@@ -362,7 +379,7 @@ def transpose_psf(
             out = np.empty(tuple(o), dtype=H.dtype)
     else:
         if tuple(out.shape) != tuple(o):
-            raise ValueError(f"out has shape {tuple(out.shape)}; transpose_psf(mode={mode!r}) needs {tuple(o)}")
+            raise ValueError(f"out has shape {tuple(out.shape)}; transpose_psf(transpose_mode={mode!r}) needs {tuple(o)}")
         same_kind = isinstance(out, torch.Tensor) if isinstance(H, torch.Tensor) else isinstance(out, np.ndarray)
         if not same_kind:
             raise TypeError(f"out must be the same kind as H ({type(H).__name__}), got {type(out).__name__}")
