@@ -82,12 +82,12 @@ class LightFieldPhysics(_deepinv.physics.LinearPhysics):
         """``gain · (H x)`` (``+ b`` with ``add_background``): ``(B, n_z, Y, X)`` → ``(B, 1, Y, X)``."""
         P = self.projector
         volume = self._volume(x, P.n_z)
-        out = P(volume) if add_background else P.A(volume)
+        out = P(volume) if add_background else P.forward_project(volume)
         return out[:, None]
 
     def A_adjoint(self, y: torch.Tensor, **kwargs: Any) -> torch.Tensor:
         """``Hᵀ (gain · y)`` by the exact ``Ht``: ``(B, 1, Y, X)`` → ``(B, n_z, Y, X)``."""
-        return self.projector.A_adjoint(self._image(y))
+        return self.projector.back_project(self._image(y))
 
     def forward(self, x: torch.Tensor, **kwargs: Any) -> torch.Tensor:
         """Simulated data ``sensor(noise(A x + b))``, ``(B, 1, Y, X)``."""

@@ -1,7 +1,7 @@
 """Reconstruction algorithms: Richardson–Lucy and gradient-based, as nn.Modules."""
 from lfdeconv.reconstruct.data import PreparedImage, prepare_image
 from lfdeconv.reconstruct.gradient import (
-    FitHistory,
+    GradientHistory,
     GradientReconstruction,
     NonFiniteError,
     Objective,
@@ -21,7 +21,7 @@ from lfdeconv.reconstruct.richardson_lucy import (
 from lfdeconv.reconstruct.start import MEAN_FLUX_FLOOR, mean_flux
 
 __all__ = [
-    "FitHistory",
+    "GradientHistory",
     "GradientReconstruction",
     "MEAN_FLUX_FLOOR",
     "NonFiniteError",
@@ -44,3 +44,12 @@ __all__ = [
     "relative_change",
     "total_variation",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """Deprecated names: ``FitHistory`` (now :class:`GradientHistory`) warns and forwards."""
+    if name == "FitHistory":
+        from lfdeconv.reconstruct import gradient
+
+        return gradient.__getattr__(name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -50,6 +50,7 @@ with a silent NaN volume.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Literal, NamedTuple, Union
 
@@ -85,7 +86,7 @@ __all__ = [
     "DATA_LOSSES",
     "DEFAULT_LR",
     "NONNEGATIVITY",
-    "FitHistory",
+    "GradientHistory",
     "GradientReconstruction",
     "NonFiniteError",
     "Objective",
@@ -101,10 +102,10 @@ class NonFiniteError(FloatingPointError):
     """The objective, its gradient or the volume became NaN or Inf during a step.
 
     The model has been restored to its volume before that step. ``history`` holds the steps
-    that completed (a :class:`FitHistory` when raised from :meth:`GradientReconstruction.fit`).
+    that completed (a :class:`GradientHistory` when raised from :meth:`GradientReconstruction.fit`).
     """
 
-    def __init__(self, message: str, history: "FitHistory | None" = None) -> None:
+    def __init__(self, message: str, history: "GradientHistory | None" = None) -> None:
         super().__init__(message)
         self.history = history
 
@@ -118,27 +119,50 @@ class Objective(NamedTuple):
 
 
 @dataclass
-class FitHistory:
+class GradientHistory:
     """What :meth:`GradientReconstruction.fit` did, step by step.
 
     ``loss[k]``, ``data_term[k]`` and ``lr[k]`` are the objective, its data part (summed over the
     batch) and the learning rate at the start of step ``k`` (before the update). ``final_loss``
-    is the objective after the last step. ``stopped`` says why the loop ended early, if it did.
+    is the objective after the last step. ``iterations`` is the number of completed steps, and
+    ``stop_reason`` says why the loop ended early ("" where it ran every step).
     ``notes`` records what was done to the data (dtype promotion, clamped pixels).
+    The old names ``steps`` and ``stopped`` (``None`` for "") are deprecated read-only properties.
     """
 
     loss: list[float] = field(default_factory=list)
     data_term: list[float] = field(default_factory=list)
     lr: list[float] = field(default_factory=list)
     final_loss: float | None = None
-    stopped: str | None = None
+    stop_reason: str = ""
     input_dtype: str = ""
     compute_dtype: str = ""
     notes: list[str] = field(default_factory=list)
 
     @property
-    def steps(self) -> int:
+    def iterations(self) -> int:
+        """Completed optimizer steps (``len(loss)``)."""
         return len(self.loss)
+
+    @property
+    def steps(self) -> int:
+        """Deprecated name of :attr:`iterations`."""
+        warnings.warn("GradientHistory.steps is deprecated; use .iterations", DeprecationWarning, stacklevel=2)
+        return self.iterations
+
+    @property
+    def stopped(self) -> str | None:
+        """Deprecated: :attr:`stop_reason`, with ``None`` where the loop did not stop early."""
+        warnings.warn("GradientHistory.stopped is deprecated; use .stop_reason", DeprecationWarning, stacklevel=2)
+        return self.stop_reason or None
+
+
+def __getattr__(name: str) -> object:
+    """Deprecated module names: ``FitHistory`` is :class:`GradientHistory`."""
+    if name == "FitHistory":
+        warnings.warn("FitHistory is deprecated; use GradientHistory", DeprecationWarning, stacklevel=2)
+        return GradientHistory
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # -- pure functions ------------------------------------------------------------------------------
@@ -443,8 +467,8 @@ class GradientReconstruction(nn.Module):
         scheduler: SchedulerFactory | None = None,
         callback: Callback | None = None,
         progress: bool = False,
-    ) -> FitHistory:
-        """Run ``steps`` optimizer steps and return the :class:`FitHistory`.
+    ) -> GradientHistory:
+        """Run ``steps`` optimizer steps and return the :class:`GradientHistory`.
 
         Parameters
         ----------
@@ -468,8 +492,8 @@ class GradientReconstruction(nn.Module):
             raise ValueError(f"steps must be ≥ 0, got {steps}")
         opt = self._build_optimizer(optimizer, lr, optimizer_options or {})
         sched = scheduler(opt) if scheduler is not None else None
-        history = FitHistory(input_dtype=self.input_dtype, compute_dtype=str(self.compute_dtype).replace("torch.", ""),
-                             notes=list(self.notes))
+        history = GradientHistory(input_dtype=self.input_dtype, compute_dtype=str(self.compute_dtype).replace("torch.", ""),
+                                  notes=list(self.notes))
         from tqdm.auto import tqdm
 
         for k in tqdm(range(steps), disable=not progress, desc="gradient reconstruction"):
@@ -477,7 +501,7 @@ class GradientReconstruction(nn.Module):
             try:
                 obj = self.step(opt)
             except NonFiniteError as exc:
-                history.stopped = f"stopped at step {k}: {exc}"
+                history.stop_reason = f"stopped at step {k}: {exc}"
                 exc.history = history
                 raise
             loss = float(obj.total)
@@ -490,7 +514,7 @@ class GradientReconstruction(nn.Module):
                 else:
                     sched.step()
             if callback is not None and callback(k, loss, self):
-                history.stopped = f"callback asked to stop after step {k}"
+                history.stop_reason = f"callback asked to stop after step {k}"
                 break
         with torch.no_grad():
             history.final_loss = float(self.objective().total)
@@ -533,7 +557,7 @@ def reconstruct_gradient(
     lr: float | None = None,
     callback: Callback | None = None,
     **model_options: object,
-) -> tuple[torch.Tensor, FitHistory]:
+) -> tuple[torch.Tensor, GradientHistory]:
     """Build a :class:`GradientReconstruction`, fit it, and return ``(volume, history)``.
 
     ``model_options`` go to :class:`GradientReconstruction` (``loss``, ``nonnegativity``,

@@ -352,7 +352,7 @@ class RichardsonLucy(nn.Module):
 
     def _expected(self, volume: torch.Tensor, data: _ScaledData) -> torch.Tensor:
         """``H g + b`` in the scaled units, ``(B, Y, X)``."""
-        mu = self.projector.A(volume, tuple(data.f_n.shape[-2:]))
+        mu = self.projector.forward_project(volume, tuple(data.f_n.shape[-2:]))
         return mu if data.b_n is None else mu + data.b_n
 
     def _nll(self, mu: torch.Tensor, data: _ScaledData) -> float:
@@ -362,7 +362,7 @@ class RichardsonLucy(nn.Module):
     def _update(self, y: torch.Tensor, mu: torch.Tensor, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
         """One multiplicative RL step from ``y`` with expected image ``mu``: ``y · Hᵀ(f / max(mu, guard)) / Hᵀ1``."""
         ratio = data.f_n / torch.maximum(mu, data.guard)
-        g_new = y * self.projector.A_adjoint(ratio) * sens.inverse
+        g_new = y * self.projector.back_project(ratio) * sens.inverse
         if self.antialias is not None:
             g_new = self.antialias(g_new) * sens.seen  # unseen voxels stay 0
         # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
