@@ -8,7 +8,8 @@ The public API is this one import::
 """
 __version__ = "0.1.0"
 
-from lfdeconv.projector.functional import back_project, forward_project, polyphase_weight
+from lfdeconv.projector.projection import back_project, forward_project
+from lfdeconv.projector.weights import polyphase_weight
 from lfdeconv.transpose.mapping import (
     CompatibilityWarning,
     TransposeIndex,
