@@ -30,7 +30,7 @@ def main() -> None:
         g = torch.rand(P.volume_shape((Y, Y)), generator=gen)
         flt = DepthLowPass([s] * nz)  # the lenslet pitch in voxels: N / (N / s)
         with torch.no_grad():
-            t_p = best_time(lambda: P.project(g, image_shape=(Y, Y)), 3)
+            t_p = best_time(lambda: P.forward_project(g, image_shape=(Y, Y)), 3)
             t_f = best_time(lambda: flt(g), 5)
         ratio = t_f / t_p
         print(f"| {nz} | {N} | {s} | {k} | {Y} | {flt.kernel_y.shape[1]} | {t_p:.4f} | {t_f:.5f} | **{ratio:.3f}** | "

@@ -30,7 +30,7 @@ def main() -> None:
     for name, psf in (("zeros", clean), ("subnormals (flushed by the projector)", subnormal)):
         P = lfdeconv.LightFieldProjector(psf)
         rl = RichardsonLucy(P, max_iter=10)
-        rows.append((name, best_time(lambda: rl(f), 2) / 10, best_time(lambda: P.project(g), 3)))
+        rows.append((name, best_time(lambda: rl(f), 2) / 10, best_time(lambda: P.forward_project(g), 3)))
     raw = fn.polyphase_weight(subnormal, depth_in_input=True)
     t_raw = best_time(lambda: fn.forward_project(g[None], raw, (7, 7), (41, 41)), 3)
     print("| PSF tail | s / RL iteration | s / forward projection |")

@@ -79,16 +79,16 @@ def main() -> None:
         f = torch.rand((args.image, args.image), generator=gen)
         image = (args.image, args.image)
         with torch.no_grad():
-            t_fwd = best_time(lambda: P.project(g, image_shape=image), args.repeats)
-            t_back = best_time(lambda: P.backproject(f), args.repeats)
+            t_fwd = best_time(lambda: P.forward_project(g, image_shape=image), args.repeats)
+            t_back = best_time(lambda: P.back_project(f), args.repeats)
         macs = g.numel() * args.kernel**2  # n_voxels · n_t · n_s
         weights_mb = (P.weight_forward.numel() + P.weight_back.numel()) * 4 / 1e6
         rows.append((s, tuple(vol_shape), t_build, t_fwd, t_back, macs, H.numel() * 4 / 1e6, weights_mb))
         if s == voxels[-1]:
             P64 = lfdeconv.LightFieldProjector(H.double(), lenslet_period=(args.period, args.period))
             with torch.no_grad():
-                ref = P64.project(g.double(), image_shape=image)
-                err = float((P.project(g, image_shape=image).double() - ref).abs().max() / ref.abs().max())
+                ref = P64.forward_project(g.double(), image_shape=image)
+                err = float((P.forward_project(g, image_shape=image).double() - ref).abs().max() / ref.abs().max())
     rate_mm2 = matmul_rate()  # again after, to see drift
     rate_ref = max(rate_mm, rate_mm2)  # the conservative reference: the faster of the two
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.nz} depths, {args.period}-pixel lenslets, "
@@ -135,7 +135,7 @@ def table(args: argparse.Namespace) -> None:
                 local.append(ref.rate())
             for d in ("forward", "back"):
                 C_out, C_in = (n * n, args.nz * n * n) if d == "forward" else (args.nz * n * n, n * n)
-                chosen = fn._choose_strategy(P.weight_forward if d == "forward" else P.weight_back, L * L, False)
+                chosen = fn.choose_strategy(P.weight_forward if d == "forward" else P.weight_back, L * L, False)
                 rows.append((n, k, L, d, macs / t[d, "tap"], macs / t[d, "auto"], chosen, t[d, "auto"], max(local)))
             print(f"  period {n}, {L} lenslets done", flush=True)
         P = w_old = H = None  # free this period's weights before the next is built
@@ -243,7 +243,7 @@ def psf_support(args: argparse.Namespace) -> None:
         skip = fn.DepthPlan(plan.order, prefix if d == "forward" else plan.forward, prefix if d == "back" else None)
         none = fn.DepthPlan(plan.order, full, full if d == "back" else None)
         cases = [("padded, per tap (before)", none, "tap", padded), ("per-depth support, per tap", skip, "tap", executed)]
-        cases.append(("per-depth support, auto (" + fn._choose_strategy(w, blocks, False) + ")", skip, "auto", executed))
+        cases.append(("per-depth support, auto (" + fn.choose_strategy(w, blocks, False) + ")", skip, "auto", executed))
         for name, q, strategy, m in cases:
             if d == "forward":
                 runs[d, name] = lambda w=w, q=q, s=strategy: fn.forward_project(g, w, P.period, P.shape.kernel, plan=q, strategy=s)

@@ -58,11 +58,11 @@ def weights_table(repeats: int = 5) -> None:
         base = None
         for mode in ("both", "shared"):
             P = lfdeconv.LightFieldProjector(H, weights=mode)
-            P.backproject(f)
+            P.back_project(f)
             best = float("inf")
             for _ in range(repeats):
                 t0 = time.perf_counter()
-                P.backproject(f)
+                P.back_project(f)
                 best = min(best, time.perf_counter() - t0)
             base = base or (best, P.nbytes)
             print(f"| {shape} | {image[0]} x {image[1]} | {mode} | {P.nbytes / 2**20:.1f} | {best:.4f} | "

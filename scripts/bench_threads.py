@@ -52,9 +52,9 @@ def _child(threads: int, geometry: str, back: bool) -> None:
     P = lfdeconv.LightFieldProjector(H, lenslet_period=(period, period))
     g = torch.rand(P.volume_shape(image), generator=gen)
     f = torch.rand(image, generator=gen)
-    ops = [("forward", lambda: P.project(g, image_shape=image))]
+    ops = [("forward", lambda: P.forward_project(g, image_shape=image))]
     if back:
-        ops.append(("back", lambda: P.backproject(f)))
+        ops.append(("back", lambda: P.back_project(f)))
     with torch.no_grad():
         for _, op in ops:
             op()  # warm up

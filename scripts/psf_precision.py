@@ -67,7 +67,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     truth = torch.from_numpy(make_phantom("beads+filaments", (n_z, side, side), 12, rng))
     p64, p32 = lfdeconv.LightFieldProjector(h64), lfdeconv.LightFieldProjector(h32)
-    f64, f32 = p64.project(truth), p32.project(truth)
+    f64, f32 = p64.forward_project(truth), p32.forward_project(truth)
     print(f"projection of a {tuple(truth.shape)} phantom: ‖f32 − f64‖ / ‖f64‖ = "
           f"{float((f32 - f64).norm() / f64.norm()):.2e}, max |f32 − f64| / max f64 = "
           f"{float((f32 - f64).abs().max() / f64.max()):.2e}")

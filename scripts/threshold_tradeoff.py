@@ -85,7 +85,7 @@ def main() -> None:
     n_z, n_y = H_ref.shape[0], H_ref.shape[1]
     side = args.lenslets * n_y
     truth = torch.from_numpy(make_phantom("beads+filaments", (n_z, side, side), 12, np.random.default_rng(0))).float()
-    clean = lfdeconv.LightFieldProjector(H_ref).project(truth)
+    clean = lfdeconv.LightFieldProjector(H_ref).forward_project(truth)
     background = 1e-3 * float(clean.max())
     images = {"clean": clean + background}  # noise-free: only the model error shows
     scale = args.photons / float(clean.max())

@@ -110,7 +110,7 @@ def main() -> None:
     Y = X = args.lenslets * n_y
     truth_unit = make_phantom("beads+filaments", (n_z, Y, X), 16, rng, depths=scene_depths)
     P64 = lfdeconv.LightFieldProjector(H, background=args.background)
-    clean = P64.project(torch.from_numpy(truth_unit))
+    clean = P64.forward_project(torch.from_numpy(truth_unit))
     flux = args.photons / float(clean.max())
     truth = truth_unit * flux
     expected = clean * flux + args.background
@@ -127,12 +127,12 @@ def main() -> None:
     results["RL float32"], v = run_rl(P32, f, truth, it, ev); finals["RL float32"] = v.double().numpy()
     results["RL float64"], v = run_rl(P64, f, truth, it, ev); finals["RL float64"] = v.numpy()
     results["RL accelerated float32"], _ = run_rl(P32, f, truth, it, ev, accelerate=True)
-    P_crop, crop = Scene(background=args.background, kernel_threshold=args.crop).projector(H, torch.float32)
+    P_crop, crop = Scene(background=args.background, kernel_threshold=args.crop).build_projector(H, torch.float32)
     results[f"RL float32, kernels cropped at {args.crop:g}"], _ = run_rl(P_crop, f, truth, it, ev)
     notes[f"RL float32, kernels cropped at {args.crop:g}"] = (
         f"kernel {crop.kernel_before} → {crop.kernel_after}, drops ≤ {100 * crop.max_dropped_energy:.2f}% of each depth's energy")
     scene = Scene(depths=scene_depths, background=args.background)
-    P_scene, _ = scene.projector(H, torch.float32)
+    P_scene, _ = scene.build_projector(H, torch.float32)
     embed = lambda vol: scene.embed_volume(torch.from_numpy(vol), n_z, (Y, X)).numpy()
     results["RL float32, scene depths only"], _ = run_rl(P_scene, f, truth, it, ev, embed=embed)
     notes["RL float32, scene depths only"] = f"{len(scene_depths)} of {n_z} depths modelled"
@@ -145,18 +145,18 @@ def main() -> None:
     # -- scaling with what is modelled -----------------------------------------------------------
     scaling = []
     for depth_set in ([3], [2, 3, 4], [1, 2, 3, 4, 5], list(range(n_z))):
-        P_s, _ = Scene(depths=depth_set, background=args.background).projector(H, torch.float32)
+        P_s, _ = Scene(depths=depth_set, background=args.background).build_projector(H, torch.float32)
         rl = RichardsonLucy(P_s, max_iter=10)
         rl(f.float())  # warm-up incl. sensitivity
         t = time.perf_counter(); rl(f.float()); dt = (time.perf_counter() - t) / 10
         scaling.append((len(depth_set), dt, weight_mb(P_s)))
     crops = []
     for thr in (0.0, 1e-3, 1e-2, 3e-2, 1e-1):
-        P_c, rep = Scene(background=args.background, kernel_threshold=thr).projector(H, torch.float32)
+        P_c, rep = Scene(background=args.background, kernel_threshold=thr).build_projector(H, torch.float32)
         rl = RichardsonLucy(P_c, max_iter=it)
         t = time.perf_counter(); vol = rl(f.float()); dt = (time.perf_counter() - t) / it
         m = volume_metrics(truth, vol.double().numpy())
-        model_err = float((P_c.project(torch.from_numpy(truth_unit).float()) - clean.float()).abs().max() / clean.max())
+        model_err = float((P_c.forward_project(torch.from_numpy(truth_unit).float()) - clean.float()).abs().max() / clean.max())
         crops.append((thr, rep.kernel_after, rep.max_dropped_energy, model_err, dt, m["psnr_db"], weight_mb(P_c)))
 
     # -- report ----------------------------------------------------------------------------------

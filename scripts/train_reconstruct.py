@@ -325,7 +325,7 @@ def synthetic_problem(cfg: SyntheticConfig, seed: int, dtype: torch.dtype) -> Pr
     projector = LightFieldProjector(H, background=cfg.background)
     truth = bead_phantom(H.shape[0], cfg.image_shape, cfg.beads, cfg.bead_sigma_px, gen, dtype)
     with torch.no_grad():
-        truth = truth * (cfg.photons / float(projector.project(truth).sum()))
+        truth = truth * (cfg.photons / float(projector.forward_project(truth).sum()))
         expected = projector(truth)
     image = torch.poisson(expected.to(torch.float64), generator=gen).to(dtype)
     return Problem(projector, image, truth, depths, source + f", {cfg.beads} beads, Poisson noise")

@@ -66,7 +66,7 @@ def main() -> None:
     truth[native_z] = np.maximum(truth[native_z], np.exp(-((r - Y / 4) ** 2) / (2 * 1.2**2)))  # a ring at z = 0
     P_true = LightFieldProjector(native.H, background=2.0)
     with torch.no_grad():
-        clean = P_true.project(torch.from_numpy(truth).to(dtype))
+        clean = P_true.forward_project(torch.from_numpy(truth).to(dtype))
     scale = args.photons / float(clean.max())
     truth_ph = truth * scale
     image = torch.poisson((clean * scale + 2.0).double(), generator=torch.Generator().manual_seed(1)).to(dtype)
