@@ -458,11 +458,11 @@ def test_a_simulated_psf_to_save_is_checked_against_the_free_space_before_recons
                                                                                           monkeypatch):
     import shutil
 
-    from lfdeconv.pipeline import runner
+    from lfdeconv.pipeline import solve
 
     real = shutil.disk_usage
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1100 << 10))
-    monkeypatch.setattr(runner, "_reconstruct", lambda *a, **k: pytest.fail("reconstructed before the check"))
+    monkeypatch.setattr(solve, "reconstruct", lambda *a, **k: pytest.fail("reconstructed before the check"))
     argv = ["demo", "--out", str(tmp_path / "d"), "--set", "data.synthetic.size=[21, 21]", "--set",
             "scene.depths_um=[-3, 3]", "--set", "data.synthetic.count=3"]
     assert main(argv) == 2  # the volumes, truth, image and figure fit, the simulated PSF does not
@@ -558,8 +558,6 @@ def test_a_killed_transpose_leaves_nothing_that_the_next_write_does_not_remove(t
 
 def test_a_psf_too_large_for_memory_is_refused_before_it_is_read(tmp_path, rng, capsys, monkeypatch, psf_file,
                                                                  no_psf_reading):
-    from lfdeconv.pipeline import runner
-
     cfg = _write_run(tmp_path, rng)
     import lfdeconv.core.resources
     monkeypatch.setattr(lfdeconv.core.resources, "available_memory", lambda: 1000)
@@ -582,7 +580,7 @@ def test_a_psf_too_large_for_memory_is_refused_before_it_is_read(tmp_path, rng, 
 
 
 def test_os_and_memory_errors_are_user_errors_in_one_line(tmp_path, rng, capsys, monkeypatch):
-    from lfdeconv.pipeline import runner
+    from lfdeconv.pipeline import solve
 
     cfg = _write_run(tmp_path, rng)
     for exc, text in [(MemoryError("Unable to allocate 17.0 GiB for an array\nwith shape (9, 9)"),
@@ -593,7 +591,7 @@ def test_os_and_memory_errors_are_user_errors_in_one_line(tmp_path, rng, capsys,
         def fail(*a, exc=exc, **k):
             raise exc
 
-        monkeypatch.setattr(runner, "_reconstruct", fail)
+        monkeypatch.setattr(solve, "reconstruct", fail)
         assert main(["run", str(cfg)]) == 2
         assert text in _one_line_error(capsys.readouterr().err)
 
@@ -670,8 +668,8 @@ def test_the_gradient_stop_is_the_relative_change_of_rl(monkeypatch):
 
     import torch
 
-    from lfdeconv.pipeline import runner
     from lfdeconv.config.run_config import StopConfig
+    from lfdeconv.pipeline.solve import gradient_stop
     from lfdeconv.reconstruct import richardson_lucy
 
     calls = []
@@ -686,7 +684,7 @@ def test_the_gradient_stop_is_the_relative_change_of_rl(monkeypatch):
             return self.v
 
     zero = torch.zeros(2, 3, 3)
-    callback, state = runner._gradient_stop(StopConfig(rel_change=0.5), zero)
+    callback, state = gradient_stop(StopConfig(rel_change=0.5), zero)
     assert callback(0, 1.0, Model(torch.ones(2, 3, 3))) is False
     assert state["rel"] == math.inf  # moved away from an all-zero volume: infinitely, as in RL
     assert callback(1, 1.0, Model(torch.ones(2, 3, 3))) is True and state["rel"] == 0.0
