@@ -2,6 +2,7 @@
 error paths (message, exit status, no traceback, nothing clobbered) in-process."""
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import os
@@ -15,8 +16,8 @@ import scipy.io
 import tifffile
 
 import lfdeconv
-from lfdeconv.cli.app import DEMO_CONFIG, main
-from lfdeconv.config.run_config import config_from_mapping, load_config, load_yaml
+from lfdeconv.cli.app import main
+from lfdeconv.config.run_config import config_from_mapping, demo_mapping, load_config, load_yaml
 from lfdeconv.io import read_psf, read_volume, write_image, write_psf
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,6 +28,11 @@ def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.run([sys.executable, "-m", "lfdeconv.cli", *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=300)
+
+
+def sub_parsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The commands' parsers of ``lfdeconv``'s parser, by name."""
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
 
 
 def digest(path: Path) -> str:
@@ -86,12 +92,30 @@ def test_transpose_matlab_v73_by_depth_and_back(tmp_path, rng):
 def test_transpose_compatibility_mode_reports_dropped_mass(tmp_path, psf_file, capsys):
     src, H = psf_file
     odd = write_psf(tmp_path / "odd.npz", H[..., :5], "H")
-    assert main(["transpose", str(odd), "-o", str(tmp_path / "p.npz"), "--mode", "prevedel", "--by-depth"]) == 0
+    assert main(["transpose", str(odd), "-o", str(tmp_path / "p.npz"), "--transpose-mode", "prevedel",
+                 "--by-depth"]) == 0
     out = capsys.readouterr().out
     assert "not the exact adjoint" in out and "% of the PSF's mass" in out
     with pytest.warns(lfdeconv.CompatibilityWarning):
-        expected = lfdeconv.transpose_psf(H[..., :5], mode="prevedel")
+        expected = lfdeconv.transpose_psf(H[..., :5], "prevedel")
     np.testing.assert_array_equal(read_psf(tmp_path / "p.npz")[0], expected)
+
+
+def test_transpose_mode_former_option_is_a_hidden_alias(tmp_path, psf_file, capsys):
+    from lfdeconv.cli import build_parser
+
+    src, H = psf_file
+    odd = write_psf(tmp_path / "odd.npz", H[..., :5], "H")
+    assert main(["-q", "transpose", str(odd), "-o", str(tmp_path / "p.npz"), "--mode", "prevedel"]) == 0
+    err = capsys.readouterr().err
+    assert "lfdeconv transpose: warning: --mode is now --transpose-mode; write --transpose-mode prevedel" in err
+    with pytest.warns(lfdeconv.CompatibilityWarning):
+        expected = lfdeconv.transpose_psf(H[..., :5], "prevedel")
+    np.testing.assert_array_equal(read_psf(tmp_path / "p.npz")[0], expected)
+    transpose_help = sub_parsers(build_parser())["transpose"].format_help()
+    assert "--transpose-mode" in transpose_help and "--mode" not in transpose_help
+    args = build_parser().parse_args(["transpose", "a.npz", "-o", "b.npz"])
+    assert args.transpose_mode == "exact"  # the alias leaves the default alone
 
 
 def test_existing_output_is_never_clobbered(tmp_path, psf_file):
@@ -286,9 +310,45 @@ def test_demo_tiny(tmp_path):
 
 
 def test_demo_config_file_matches_the_built_in_demo():
+    import lfdeconv.cli.app
+
     shipped = load_config(REPO / "configs" / "demo.yaml")
-    built_in = config_from_mapping(DEMO_CONFIG, base_dir=REPO / "configs")
+    built_in = config_from_mapping(demo_mapping(), base_dir=REPO / "configs")
     assert shipped == built_in
+    assert lfdeconv.cli.app.DEMO_CONFIG == demo_mapping()  # the former name of the built-in demo mapping
+
+
+def test_each_command_module_registers_its_own_sub_parser():
+    import importlib
+
+    from lfdeconv.cli import build_parser
+    from lfdeconv.cli.app import COMMANDS
+
+    sub = sub_parsers(build_parser())
+    assert list(sub) == ["run", "demo", "transpose", "calibrate", "info"]
+    for name, parser in sub.items():
+        module = importlib.import_module(f"lfdeconv.cli.{name}")
+        assert module in COMMANDS
+        assert parser.get_default("func") is getattr(module, f"cmd_{name}")
+    assert "lenslet lattice" in sub["calibrate"].description  # calibrate finds the lattice, nothing else
+
+
+def test_python_dash_m_lfdeconv_runs_the_command_line(tmp_path):
+    for module in ("lfdeconv", "lfdeconv.cli"):
+        r = subprocess.run([sys.executable, "-m", module, "--help"], cwd=tmp_path, capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 0 and "transpose" in r.stdout, r.stderr
+
+
+def test_the_former_config_key_psf_transpose_warns_in_one_line(tmp_path, capsys):
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("psf: {file: h.npz, transpose: exact}\ndata: {images: [a.tif]}\n")
+    assert main(["run", str(cfg), "--set", "psf.transpose=prevedel", "--set", "reconstruction.iterations=0"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert f"lfdeconv run: warning: {cfg}: psf.transpose is now psf.transpose_mode; rename the key" in err[0]
+    assert err[1] == ("lfdeconv run: warning: --set psf.transpose=prevedel: psf.transpose is now psf.transpose_mode; "
+                      "write --set psf.transpose_mode=prevedel")
+    assert "reconstruction.iterations: must be at least 1" in err[2] and len(err) == 3
 
 
 def test_no_command_prints_help(capsys):
@@ -692,10 +752,10 @@ def test_the_gradient_stop_is_the_relative_change_of_rl(monkeypatch):
 
 
 def test_a_run_computes_ht_once(tmp_path, rng, monkeypatch):
-    import lfdeconv.projector
+    import lfdeconv.projector.module
 
     calls = []
-    for module in (lfdeconv, lfdeconv.projector):
+    for module in (lfdeconv, lfdeconv.projector.module):
         real = module.transpose_psf
         monkeypatch.setattr(module, "transpose_psf", lambda *a, real=real, **k: calls.append(1) or real(*a, **k))
     cfg = _write_run(tmp_path, rng)

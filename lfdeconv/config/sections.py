@@ -103,7 +103,7 @@ class SceneConfig:
     background : the background ``b`` in image units: a number, an image file (.tif), or ``auto``
         (raw frames only): the camera offset estimated from the frame
         (:func:`lfdeconv.raw.sensor.estimate_background`), or the dark frame when ``data.raw.dark`` is given.
-    voxel_um : lateral voxel size ``[dy, dx]`` in µm, for the TIFF calibration (default: from the
+    voxel_um : lateral voxel size ``[dy, dx]`` in µm, recorded as the TIFF's pixel spacing (default: from the
         simulation's optics or the PSF file's metadata; else 1).
     kernel_threshold : crop each depth's kernels to their support above this fraction of the
         depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
@@ -221,7 +221,7 @@ class SyntheticDataConfig:
 
 @dataclass(frozen=True)
 class RawDataConfig:
-    """A raw light-field camera frame: calibrated, rectified and reconstructed in one run.
+    """A raw light-field camera frame: its lenslet lattice found, the frame rectified and reconstructed in one run.
 
     image : the raw frame(s): a TIFF (y, x) or a time series (t, y, x), in camera units.
     white : a white (radiometry) image of the same camera and lenslet array: the lattice is
@@ -249,7 +249,7 @@ class RawDataConfig:
 
     def __post_init__(self) -> None:
         if self.white is None and self.lattice is None:
-            raise ConfigError("data.raw: give data.raw.white (a white image to calibrate from) or data.raw.lattice "
+            raise ConfigError("data.raw: give data.raw.white (a white image to find the lenslet lattice on) or data.raw.lattice "
                               "(a lattice.yaml from `lfdeconv calibrate`)")
         if self.flat != "none" and self.white is None:
             raise ConfigError(f"data.raw.flat: {self.flat!r} needs data.raw.white (the white image); set "

@@ -1,0 +1,105 @@
+"""What the command line does with errors and warnings: one line on stderr, an exit status.
+
+User errors (bad configs, bad files, existing outputs, a full disk, an unwritable folder, too
+little memory) print one line and exit with :data:`EXIT_USER_ERROR`, without a traceback
+(``--debug`` shows it); any other exception is reported as an internal error (status 1). A
+reader that stops reading (``lfdeconv info ... | head``) ends the command quietly with
+:data:`EXIT_BROKEN_PIPE`. A config key or option given by its former name warns in one line.
+"""
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import sys
+import warnings
+from typing import Iterator
+
+from lfdeconv.config.run_config import RenamedKeyWarning
+from lfdeconv.core.errors import UserError
+
+__all__ = ["EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_USER_ERROR", "OS_ADVICE", "error_message",
+           "is_out_of_memory", "renamed_names_warned", "silence_stdout", "user_errors"]
+
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what `cat` or `grep` return when the reader goes away
+
+#: What to do about an OS error, by errno.
+OS_ADVICE = {errno.ENOSPC: "free some space or choose another output folder",
+             errno.EDQUOT: "free some space or choose another output folder",
+             errno.EROFS: "choose a folder you can write to", errno.EACCES: "choose a folder you can write to",
+             errno.EPERM: "choose a folder you can write to"}
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The exception types that are the user's to fix (reported in one line, status 2)."""
+    import yaml
+
+    from lfdeconv.config.schema import ConfigError
+    from lfdeconv.io.errors import FormatError, OutputExistsError
+
+    return (UserError, ConfigError, FormatError, OutputExistsError, OSError, MemoryError, ValueError, TypeError,
+            FloatingPointError, yaml.YAMLError)
+
+
+def is_out_of_memory(exc: BaseException) -> bool:
+    """MemoryError, or torch's allocation failures (CPU or GPU), which are RuntimeErrors."""
+    if isinstance(exc, MemoryError):
+        return True
+    text = str(exc)
+    return isinstance(exc, RuntimeError) and ("out of memory" in text.lower() or "can't allocate memory" in text
+                                              or "not enough memory" in text)
+
+
+def error_message(exc: BaseException, command: str) -> str:
+    """One line saying what went wrong and, where it helps, what to do."""
+    import yaml
+
+    if isinstance(exc, yaml.YAMLError):  # a YAML file read outside the config loader (optics, lattice)
+        from lfdeconv.config.run_config import yaml_error_message
+
+        mark = getattr(exc, "problem_mark", None)
+        source = getattr(mark, "name", None) or "YAML"
+        text = yaml_error_message(exc, source if source not in ("<unicode string>", "<file>") else "YAML")
+    elif is_out_of_memory(exc):
+        advice = ("model fewer depths (scene.depths_um) or a region (scene.roi), crop the kernels "
+                  "(scene.kernel_threshold) or use dtype float32" if command in ("run", "demo")
+                  else "add --by-depth" if command == "transpose" else "use a machine with more memory")
+        text = f"out of memory ({' '.join(str(exc).split()) or type(exc).__name__}); {advice}"
+    elif isinstance(exc, OSError) and exc.strerror and len(exc.args) >= 2:  # raised by the OS, not by lfdeconv
+        where = f"{exc.filename}: " if exc.filename else ""
+        advice = OS_ADVICE.get(exc.errno or -1)
+        text = f"{where}{exc.strerror}" + (f"; {advice}" if advice else "")
+    else:
+        text = str(exc) or type(exc).__name__
+    return "; ".join(part.strip() for part in text.splitlines() if part.strip())
+
+
+def silence_stdout() -> None:
+    """Point stdout at the null device, so that flushing it again (at exit) cannot fail."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+@contextlib.contextmanager
+def renamed_names_warned(command: str) -> Iterator[None]:
+    """Within, a config key given by its former name prints ``lfdeconv COMMAND: warning: ...`` on stderr.
+
+    The :class:`~lfdeconv.config.RenamedKeyWarning` names the new key; other warnings are shown as usual.
+    """
+    with warnings.catch_warnings():
+        shown = warnings.showwarning
+
+        def show(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]
+            if issubclass(category, RenamedKeyWarning):
+                print(f"lfdeconv {command}: warning: {message}", file=sys.stderr)
+            else:
+                shown(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        warnings.simplefilter("always", RenamedKeyWarning)
+        yield
