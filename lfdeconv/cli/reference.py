@@ -35,7 +35,9 @@ def cli_commands() -> list[str]:
 
 
 def _cell(text: str) -> str:
-    return " ".join(str(text).split()).replace("|", "\\|")
+    """Text for a table cell: one line, pipes escaped outside code spans (inside them tables ignore pipes)."""
+    parts = (" ".join(str(text).split())).split("`")
+    return "`".join(part if i % 2 else part.replace("|", "\\|") for i, part in enumerate(parts))
 
 
 def _argument_row(action: argparse.Action) -> str | None:

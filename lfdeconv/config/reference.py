@@ -180,7 +180,9 @@ def rst_to_markdown(text: str) -> str:
 
 
 def _cell(text: str) -> str:
-    return rst_to_markdown(text).replace("|", "\\|").replace("\n", " ")
+    """Text for a table cell: one line, pipes escaped outside code spans (inside them tables ignore pipes)."""
+    parts = (rst_to_markdown(text).replace("\n", " ")).split("`")
+    return "`".join(part if i % 2 else part.replace("|", "\\|") for i, part in enumerate(parts))
 
 
 def config_reference() -> str:
