@@ -277,22 +277,22 @@ def test_symmetry_shortcut_equals_direct_computation(preset):
 
 def test_shared_axis_fft_equals_plain_2d_fft(small, monkeypatch):
     """The square-grid path that shares one FFT axis between classes gives the plain path's H."""
-    from lfdeconv.simulate import psf as psf_module
+    from lfdeconv.simulate import patterns
 
     depths = [-5.0, 0.0, 4.0]
     fast = simulate_psf(small, depths, support_threshold=1e-2)
-    monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", False)
+    monkeypatch.setattr(patterns, "FACTORIZE_SQUARE", False)
     plain = simulate_psf(small, depths, support_threshold=1e-2)
     assert fast.supports == plain.supports
     assert torch.allclose(fast.H, plain.H, rtol=0, atol=1e-13 * float(plain.H.max()))
     # Both groupings (shared along rows and along columns), class order kept.
-    physics = psf_module._Physics(small, None, torch.float64, None)
+    physics = patterns.Physics(small, None, torch.float64, None)
     for classes in ([(0, 0), (0, 3), (0, 5), (2, 3)], [(0, 1), (3, 1), (5, 1), (4, 6)]):
         args = (physics, small, 2.0, classes, (9, 11), (4, 3), 3, torch.float64, None)
-        monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", True)
-        a, power_a = psf_module._class_patterns(*args, {}, 1 << 22)
-        monkeypatch.setattr(psf_module, "_FACTORIZE_SQUARE", False)
-        b, power_b = psf_module._class_patterns(*args, {}, 1 << 22)
+        monkeypatch.setattr(patterns, "FACTORIZE_SQUARE", True)
+        a, power_a = patterns.class_patterns(*args, {}, 1 << 22)
+        monkeypatch.setattr(patterns, "FACTORIZE_SQUARE", False)
+        b, power_b = patterns.class_patterns(*args, {}, 1 << 22)
         assert a.shape == b.shape == (4, 19, 23)
         assert torch.allclose(a, b, rtol=0, atol=1e-13 * float(b.max()))
         assert torch.allclose(power_a, power_b, rtol=1e-12)
@@ -302,12 +302,12 @@ def test_shared_axis_fft_equals_plain_2d_fft(small, monkeypatch):
 def test_window_size_choice_changes_only_the_faint_tails(preset, monkeypatch):
     """The FFT length only adds guard samples beyond kernel + guard: other fast sizes (here any
     7-smooth length) give the same supports, and H within the window-truncation level."""
-    from lfdeconv.simulate import psf as psf_module
+    from lfdeconv.simulate import sampling
 
     depths = [-5.0, 0.0, 6.0]
     dense = simulate_psf(preset, depths, support_threshold=1e-2)
-    monkeypatch.setattr(psf_module, "FFT_PRIMES", (2, 3, 5, 7))
-    monkeypatch.setattr(psf_module, "FFT_MULTIPLE", 1)
+    monkeypatch.setattr(sampling, "FFT_PRIMES", (2, 3, 5, 7))
+    monkeypatch.setattr(sampling, "FFT_MULTIPLE", 1)
     sparse = simulate_psf(preset, depths, support_threshold=1e-2)
     assert dense.supports == sparse.supports
     assert torch.allclose(dense.H, sparse.H, rtol=0, atol=1e-4 * float(sparse.H.max()))
@@ -457,10 +457,10 @@ def test_hexagonal_cell_on_a_coarser_grid_mirrors_like_direct_computation(small_
 
 
 def test_fft_sizes_are_fast_and_never_smaller():
-    from lfdeconv.simulate.psf import _fft_size
+    from lfdeconv.simulate.sampling import fft_size
 
     for n in [1, 7, 8, 9, 97, 250, 1341, 1458, 2047]:
-        size = _fft_size(n)
+        size = fft_size(n)
         assert size >= n and size % 8 == 0 and size < 1.25 * n + 8
         m = size
         for p in (2, 3, 5):
@@ -493,8 +493,8 @@ def test_window_truncation_is_below_1e_4_of_the_peak(small, monkeypatch):
 
     depths = [-3.0, 3.0]
     plain = simulate_psf(small, depths, support_threshold=1e-2)
-    walk = psf_module._guard_um
-    monkeypatch.setattr(psf_module, "_guard_um", lambda optics: walk(optics) + 40 * optics.pixel_size_um[0])
+    walk = psf_module.guard_um
+    monkeypatch.setattr(psf_module, "guard_um", lambda optics: walk(optics) + 40 * optics.pixel_size_um[0])
     wide = simulate_psf(small, depths, support_threshold=1e-2)
     assert plain.supports == wide.supports
     assert float((plain.H - wide.H).abs().max()) < 1e-4 * float(wide.H.max())

@@ -5,16 +5,23 @@ Public API
 :class:`OpticsParams`, :func:`load_optics`, :data:`PRESETS` – validated optical parameters.
 :func:`simulate_psf` -> :class:`SimulatedPSF` – the PSF ``H`` in the SPEC layout.
 :func:`required_oversampling`, :func:`minimum_oversampling` – the field sampling chosen / allowed.
+
+Modules
+-------
+:mod:`.params` optics and presets; :mod:`.sampling` sampling rules and window sizes;
+:mod:`.debye`, :mod:`.microlens`, :mod:`.propagate` the wave optics; :mod:`.patterns` one depth's
+per-class sensor patterns; :mod:`.symmetry` the class symmetries; :mod:`.psf` the assembly
+(:func:`simulate_psf`); :mod:`.cache` the on-disk PSF cache; :mod:`.fit` fitting optics to a
+measured PSF; :mod:`.phantom` test volumes.
 """
 from lfdeconv.simulate.params import CONFIG_DIR, PRESETS, OpticsParams, load_optics
-from lfdeconv.simulate.psf import (
-    DIFFERENTIABLE_PARAMETERS,
+from lfdeconv.simulate.patterns import DIFFERENTIABLE_PARAMETERS
+from lfdeconv.simulate.psf import SimulatedPSF, simulate_psf
+from lfdeconv.simulate.sampling import (
     NYQUIST_FRACTION,
-    SimulatedPSF,
     minimum_oversampling,
     predicted_support_radius_um,
     required_oversampling,
-    simulate_psf,
 )
 
 __all__ = [

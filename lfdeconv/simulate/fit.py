@@ -9,7 +9,6 @@ with L-BFGS over the chosen parameters, each on its own natural scale.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence, Union
 
