@@ -52,7 +52,7 @@ def test_periodic_white_model_is_the_image_of_a_uniform_volume(shape):
     n_z, n_y, n_x, n_t, n_s = shape
     P = lfdeconv.LightFieldProjector(H)
     Y, X = 8 * n_y + 2 * n_t, 8 * n_x + 2 * n_s
-    image = P.project(torch.ones(n_z, Y, X, dtype=torch.float64)).numpy()
+    image = P.forward_project(torch.ones(n_z, Y, X, dtype=torch.float64), apply_gain=False).numpy()
     model = periodic_white_model(H)
     # far from the edges the uniform volume is unbounded as far as any pixel can tell
     ys, xs = slice(n_t, Y - n_t), slice(n_s, X - n_s)
@@ -118,7 +118,7 @@ def rendered():
     inner = make_phantom("beads", (3, 9 * n, 9 * n), 10, rng)
     g[:, 3 * n:12 * n, 3 * n:12 * n] = inner
     P = lfdeconv.LightFieldProjector(H)
-    clean = P.project(torch.from_numpy(g)).numpy()
+    clean = P.forward_project(torch.from_numpy(g), apply_gain=False).numpy()
     yy, xx = np.mgrid[: k * n, : k * n]
     # a sensitivity that falls from the lenslet's axis, as in real white images (symmetric about the
     # axis, so it moves no lenslet's centroid), times a vignetting of the field

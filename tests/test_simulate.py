@@ -177,7 +177,7 @@ def _projected_point(optics: OpticsParams, voxel: tuple[int, int], shape: tuple[
     projector = LightFieldProjector(psf.H)
     volume = torch.zeros(1, *shape, dtype=psf.H.dtype)
     volume[0, voxel[0], voxel[1]] = 1.0
-    return projector.project(volume), psf
+    return projector.forward_project(volume, apply_gain=False), psf
 
 
 @pytest.mark.parametrize("case, voxel", [
