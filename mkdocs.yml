@@ -47,14 +47,14 @@ plugins:
               warn_unknown_params: false
               warn_missing_types: false
             show_source: false
-            show_root_heading: true
+            show_root_heading: false
             show_root_full_path: true
             members_order: source
             show_signature_annotations: true
             separate_signature: true
             filters: ["!^_"]
             show_if_no_docstring: false
-            heading_level: 2
+            heading_level: 3
 
 validation:
   omitted_files: warn
