@@ -58,7 +58,7 @@ def test_poisson_gradient_equals_analytic_backprojection(problem, gen, nonnegati
             "exp": torch.exp(theta), "square": 2 * theta}[nonnegativity]
     g = model.volume().detach()
     assert torch.allclose(g, g0, rtol=1e-14, atol=0)  # the start volume is represented exactly
-    analytic = P.backproject(1 - f / (P.project(g) + 0.5)) / f.sum() * s * dphi
+    analytic = P.back_project(1 - f / (P.forward_project(g) + 0.5)) / f.sum() * s * dphi
     assert torch.allclose(model.latent.grad, analytic, rtol=1e-13, atol=1e-14 * float(analytic.abs().max()))
 
 
@@ -68,7 +68,7 @@ def test_least_squares_gradient_equals_analytic_backprojection(problem, gen):
     model = GradientReconstruction(P, f, loss="least_squares", nonnegativity="clamp", init=g0)
     model.objective().total.backward()
     s = float(mean_flux(P, f))
-    analytic = P.backproject(P(g0) - f) / (0.5 * (f**2).sum()) * s
+    analytic = P.back_project(P(g0) - f) / (0.5 * (f**2).sum()) * s
     assert torch.allclose(model.latent.grad, analytic, rtol=1e-13, atol=1e-14 * float(analytic.abs().max()))
 
 
@@ -118,7 +118,7 @@ def test_optimizers_decrease_the_loss_and_approach_the_truth(noiseless, optimize
     start_error = float((model.volume().detach() - truth).norm())
     history = model.fit(steps, optimizer, lr=lr)
     error = float((model.volume().detach() - truth).norm())
-    assert history.steps == steps and len(history.data_term) == steps and len(history.lr) == steps
+    assert history.iterations == steps and len(history.data_term) == steps and len(history.lr) == steps
     assert history.final_loss < 0.01 * history.loss[0]
     assert error < 0.3 * start_error, (start_error, error)
 
@@ -151,8 +151,8 @@ def test_scheduler_and_callback_drive_the_loop(noiseless):
 
     history = model.fit(50, "adam", lr=0.1, callback=callback,
                         scheduler=lambda opt: torch.optim.lr_scheduler.StepLR(opt, step_size=5, gamma=0.5))
-    assert seen == list(range(10)) and history.steps == 10
-    assert "callback" in history.stopped
+    assert seen == list(range(10)) and history.iterations == 10
+    assert "callback" in history.stop_reason
     assert history.lr[:6] == [0.1] * 5 + [0.05]
 
 
@@ -292,10 +292,10 @@ def test_huge_learning_rate_stops_with_a_message_and_keeps_a_finite_volume(gen):
     with pytest.raises(NonFiniteError, match=r"non-finite .*learning rate 1e\+06.*Lower the learning rate") as info:
         model.fit(10, "adam", lr=1e6)
     history = info.value.history
-    assert history is not None and "stopped at step" in history.stopped
+    assert history is not None and "stopped at step" in history.stop_reason
     g = model.volume().detach()
     assert bool(torch.isfinite(g).all())
-    assert history.steps == 0 and torch.equal(g, start)  # exp overflows on the first update
+    assert history.iterations == 0 and torch.equal(g, start)  # exp overflows on the first update
 
 
 def test_huge_learning_rate_with_sgd_and_lbfgs_also_stops(gen):
@@ -422,7 +422,7 @@ def test_projector_is_used_not_copied_or_saved(problem):
 def test_reconstruct_gradient_convenience(noiseless):
     P, truth, f = noiseless
     volume, history = reconstruct_gradient(P, f, steps=10, optimizer="adam", nonnegativity="square")
-    assert volume.shape == truth.shape and not volume.requires_grad and history.steps == 10
+    assert volume.shape == truth.shape and not volume.requires_grad and history.iterations == 10
 
 
 def test_poisson_nll_gradient_is_finite_where_model_and_data_are_zero(gen):
@@ -446,3 +446,19 @@ def test_poisson_nll_gradient_is_finite_where_model_and_data_are_zero(gen):
     model = GradientReconstruction(P, data, init=truth, nonnegativity="clamp", intensity_floor=0.0)
     model.objective().total.backward()
     assert bool(torch.isfinite(model.latent.grad).all())
+
+
+def test_gradient_history_names_and_deprecated_aliases():
+    import lfdeconv.reconstruct as rec
+    from lfdeconv.reconstruct import GradientHistory
+
+    h = GradientHistory(loss=[3.0, 2.0], stop_reason="callback asked to stop after step 1")
+    assert h.iterations == 2
+    with pytest.warns(DeprecationWarning, match="iterations"):
+        assert h.steps == 2
+    with pytest.warns(DeprecationWarning, match="stop_reason"):
+        assert h.stopped == "callback asked to stop after step 1"
+    with pytest.warns(DeprecationWarning, match="stop_reason"):
+        assert GradientHistory().stopped is None  # "" (ran every step) reads as the old None
+    with pytest.warns(DeprecationWarning, match="GradientHistory"):
+        assert rec.FitHistory is GradientHistory

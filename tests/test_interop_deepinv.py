@@ -26,7 +26,7 @@ def test_deepinv_adjointness_test_passes_and_catches_a_wrong_adjoint(gen):
     assert float(physics.adjointness_test(u, num_samples=4)) < 1e-13
     # the same check fails for the adjoint of the PSF alone (the gain left out): it can fail
     wrong = LightFieldPhysics(P)
-    wrong.A_adjoint = lambda y, **kw: P.backproject(y[:, 0])
+    wrong.A_adjoint = lambda y, **kw: P.back_project(y[:, 0], apply_gain=False)
     assert float(wrong.adjointness_test(u, num_samples=4)) > 1e-2
 
 

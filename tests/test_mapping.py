@@ -145,7 +145,7 @@ def test_paper_literal_loops_with_padding_give_exact_form(shape, rng):
 def test_prevedel_mode_is_the_unpadded_literal_loops(shape, rng):
     H = rng.random(shape)
     with pytest.warns(CompatibilityWarning, match="drops"):
-        compat = transpose_psf(H, mode="prevedel")
+        compat = transpose_psf(H, transpose_mode="prevedel")
     assert compat.shape == H.shape
     np.testing.assert_array_equal(compat, paper_literal(H))
 
@@ -154,7 +154,7 @@ def test_prevedel_mode_differs_and_reports_dropped_mass(rng):
     """On a 45 × 45 kernel with 15 × 15 classes, 16 % of the compatibility Ht is zero where the exact one is not."""
     H = rng.random((1, 15, 15, 45, 45)) + 0.1  # strictly positive: every exact entry is nonzero
     with pytest.warns(CompatibilityWarning) as record:
-        compat = transpose_psf(H, mode="prevedel")
+        compat = transpose_psf(H, transpose_mode="prevedel")
     exact = transpose_psf(H)
     zero_fraction = float(np.mean((compat == 0) & (exact != 0)))
     assert 0.15 < zero_fraction < 0.17
@@ -212,7 +212,7 @@ def test_bad_input_errors():
     with pytest.raises(ValueError, match="empty axis"):
         transpose_psf(np.zeros((1, 0, 3, 5, 5)))
     with pytest.raises(ValueError, match="mode must be one of"):
-        transpose_psf(np.zeros((1, 3, 3, 5, 5)), mode="fast")
+        transpose_psf(np.zeros((1, 3, 3, 5, 5)), transpose_mode="fast")
     with pytest.raises(ValueError, match=r"out has shape .* needs \(1, 3, 3, 5, 5\)"):
         transpose_psf(np.zeros((1, 3, 3, 4, 5)), out=np.zeros((1, 3, 3, 4, 5)))
     with pytest.raises(TypeError, match="must be a torch.Tensor or numpy.ndarray"):
@@ -222,9 +222,34 @@ def test_bad_input_errors():
 
 
 def test_no_warning_in_exact_mode(rng):
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        transpose_psf(rng.random((1, 3, 3, 5, 5)))
+    H = rng.random((1, 3, 3, 5, 5))
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        Ht = transpose_psf(H)
+        depths = dict(transpose_psf_by_depth(H))
+    assert record == []
+    np.testing.assert_array_equal(Ht, direct_transpose(H))  # and it is the definition
+    np.testing.assert_array_equal(np.stack([depths[z] for z in sorted(depths)]), Ht)
+    # the same calls in the compatibility mode do warn (so the record above could have caught one)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        transpose_psf(H, transpose_mode="prevedel")
+        transpose_psf_by_depth(H, transpose_mode="prevedel")
+    assert [type(w.message) for w in record] == [CompatibilityWarning, CompatibilityWarning]
+
+
+def test_mode_keyword_is_a_deprecated_alias_of_transpose_mode(rng):
+    H = rng.random((2, 3, 3, 5, 5))
+    with pytest.warns(DeprecationWarning, match="transpose_mode"), pytest.warns(CompatibilityWarning):
+        old = transpose_psf(H, mode="prevedel")
+    with pytest.warns(CompatibilityWarning):
+        np.testing.assert_array_equal(old, transpose_psf(H, transpose_mode="prevedel"))
+    with pytest.warns(DeprecationWarning, match="transpose_mode"):
+        assert transpose_index(H.shape, mode="exact").out_shape == transpose_index(H.shape).out_shape
+    with pytest.warns(DeprecationWarning, match="transpose_mode"):
+        depths = dict(transpose_psf_by_depth(H, mode="exact"))
+    np.testing.assert_array_equal(depths[1], transpose_psf(H)[1])
+    np.testing.assert_array_equal(transpose_psf(H, "exact"), direct_transpose(H))  # positional, as before
 
 
 def test_non_contiguous_inputs_and_outputs(rng):
@@ -241,7 +266,7 @@ def test_non_contiguous_inputs_and_outputs(rng):
 
 def test_by_depth_checks_its_arguments_at_once():
     with pytest.raises(ValueError, match="mode must be one of"):
-        transpose_psf_by_depth(np.zeros((1, 3, 3, 5, 5)), mode="fast")  # no iteration needed
+        transpose_psf_by_depth(np.zeros((1, 3, 3, 5, 5)), transpose_mode="fast")  # no iteration needed
 
 
 @pytest.mark.parametrize("shape", [(1, 3, 3, 5, 5), (2, 3, 4, 6, 7)])

@@ -10,8 +10,9 @@ import torch
 import torch.nn.functional as F
 
 from lfdeconv import LightFieldProjector, transpose_psf
+from lfdeconv.projector import correlate
 from lfdeconv.projector import functional as fn
-from lfdeconv.projector.functional import back_project_direct, forward_project_direct
+from lfdeconv.projector.direct import back_project_direct, forward_project_direct
 from lfdeconv.core.adjoint import dot_test
 
 from .conftest import random_psf
@@ -38,7 +39,7 @@ def unskipped(P: LightFieldProjector) -> LightFieldProjector:
     with torch.no_grad():
         Q.weight_forward.copy_(fn.polyphase_weight(P.H, True, Q.grid))
         if Q.weight_back is not None:
-            Q.weight_back.copy_(fn.polyphase_weight(Q.transposed_psf(), False, Q.grid))
+            Q.weight_back.copy_(fn.polyphase_weight(Q.transpose_psf(), False, Q.grid))
     return Q
 
 
@@ -82,12 +83,12 @@ def test_sparse_supports_match_the_direct_definitions(image, gen):
     ref_f = forward_project_direct(g, H)
     ref_b = back_project_direct(f, transpose_psf(H))
     tol_f, tol_b = 1e-13 * float(ref_f.abs().max()), 1e-13 * float(ref_b.abs().max())
-    assert torch.allclose(P.project(g), ref_f, rtol=0, atol=tol_f)
-    assert torch.allclose(P.backproject(f), ref_b, rtol=0, atol=tol_b)
-    assert float((P.backproject(f)[2]).abs().max()) == 0.0  # the empty depth sees nothing
+    assert torch.allclose(P.forward_project(g), ref_f, rtol=0, atol=tol_f)
+    assert torch.allclose(P.back_project(f), ref_b, rtol=0, atol=tol_b)
+    assert float((P.back_project(f)[2]).abs().max()) == 0.0  # the empty depth sees nothing
     Q = unskipped(P)
-    assert torch.allclose(P.project(g), Q.project(g), rtol=0, atol=tol_f)
-    assert torch.allclose(P.backproject(f), Q.backproject(f), rtol=0, atol=tol_b)
+    assert torch.allclose(P.forward_project(g), Q.forward_project(g), rtol=0, atol=tol_f)
+    assert torch.allclose(P.back_project(f), Q.back_project(f), rtol=0, atol=tol_b)
 
 
 def test_sparse_supports_dot_test_batched_and_shared(gen):
@@ -96,11 +97,11 @@ def test_sparse_supports_dot_test_batched_and_shared(gen):
         P = LightFieldProjector(H, weights=weights)
         x = torch.randn((3, 6, 17, 14), generator=gen, dtype=torch.float64)
         y = torch.randn((3, 17, 14), generator=gen, dtype=torch.float64)
-        assert dot_test(P.project, P.backproject, x, y) < 1e-14
-        batched = P.project(x)
+        assert dot_test(P.forward_project, P.back_project, x, y) < 1e-14
+        batched = P.forward_project(x)
         for b in range(3):
-            assert torch.allclose(batched[b], P.project(x[b]), rtol=0, atol=1e-13 * float(batched.abs().max()))
-        back = P.backproject(y)
+            assert torch.allclose(batched[b], P.forward_project(x[b]), rtol=0, atol=1e-13 * float(batched.abs().max()))
+        back = P.back_project(y)
         ref = back_project_direct(y[1], transpose_psf(H))
         assert torch.allclose(back[1], ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
 
@@ -113,14 +114,14 @@ def test_sparse_supports_on_a_coarser_voxel_grid(gen):
     g = torch.rand(P.volume_shape(image), generator=gen, dtype=torch.float64)
     f = torch.rand(image, generator=gen, dtype=torch.float64)
     ref_f = forward_project_direct(g, H, grid=P.grid, image_shape=image)
-    ref_b = back_project_direct(f, P.transposed_psf(), grid=P.grid)
-    assert torch.allclose(P.project(g, image), ref_f, rtol=0, atol=1e-13 * float(ref_f.abs().max()))
-    assert torch.allclose(P.backproject(f), ref_b, rtol=0, atol=1e-13 * float(ref_b.abs().max()))
+    ref_b = back_project_direct(f, P.transpose_psf(), grid=P.grid)
+    assert torch.allclose(P.forward_project(g, image), ref_f, rtol=0, atol=1e-13 * float(ref_f.abs().max()))
+    assert torch.allclose(P.back_project(f), ref_b, rtol=0, atol=1e-13 * float(ref_b.abs().max()))
     x = torch.randn((2, *P.volume_shape(image)), generator=gen, dtype=torch.float64)
     y = torch.randn((2, *image), generator=gen, dtype=torch.float64)
-    assert dot_test(lambda v: P.project(v, image), P.backproject, x, y) < 1e-14
+    assert dot_test(lambda v: P.forward_project(v, image), P.back_project, x, y) < 1e-14
     S = LightFieldProjector(H, lenslet_period=(5, 5), weights="shared")
-    assert torch.allclose(S.backproject(f), ref_b, rtol=0, atol=1e-13 * float(ref_b.abs().max()))
+    assert torch.allclose(S.back_project(f), ref_b, rtol=0, atol=1e-13 * float(ref_b.abs().max()))
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
@@ -129,9 +130,9 @@ def test_autograd_pair_with_a_plan_passes_gradcheck(gen):
     assert not P.plan.identity
     v = torch.rand((6, 7, 8), generator=gen, dtype=torch.float64, requires_grad=True)
     f = torch.rand((7, 8), generator=gen, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(P.project, (v,))
-    assert torch.autograd.gradgradcheck(P.project, (v,))
-    assert torch.autograd.gradcheck(P.backproject, (f,))
+    assert torch.autograd.gradcheck(P.forward_project, (v,))
+    assert torch.autograd.gradgradcheck(P.forward_project, (v,))
+    assert torch.autograd.gradcheck(P.back_project, (f,))
 
 
 def test_a_psf_that_requires_grad_gets_the_same_projection(gen):
@@ -140,7 +141,7 @@ def test_a_psf_that_requires_grad_gets_the_same_projection(gen):
     G = LightFieldProjector(H.clone().requires_grad_())
     assert G.plan is None
     v = torch.rand((6, 10, 9), generator=gen, dtype=torch.float64)
-    assert torch.allclose(G.project(v), P.project(v), rtol=0, atol=1e-13 * float(P.project(v).abs().max()))
+    assert torch.allclose(G.forward_project(v), P.forward_project(v), rtol=0, atol=1e-13 * float(P.forward_project(v).abs().max()))
 
 
 def test_state_dict_and_moves_keep_the_plan_right(gen):
@@ -151,10 +152,10 @@ def test_state_dict_and_moves_keep_the_plan_right(gen):
     assert P.plan == LightFieldProjector(B).plan and not P.plan.identity
     g = torch.rand((6, 12, 12), generator=gen, dtype=torch.float64)
     ref = forward_project_direct(g, B)
-    assert torch.allclose(P.project(g), ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+    assert torch.allclose(P.forward_project(g), ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
     P32 = LightFieldProjector(B).to(torch.float32)
     assert P32.plan == P.plan
-    out = P32.project(g.float()).double()
+    out = P32.forward_project(g.float()).double()
     assert float((out - ref).abs().max()) <= 1e-5 * float(ref.abs().max())
 
 
@@ -173,9 +174,9 @@ def test_depth_order_must_be_a_permutation(gen):
 
 
 def test_tap_runs_fuse_only_near_equal_prefixes():
-    assert fn._tap_runs([0, 4, 4, 4, 0, 8, 8, 1], 8) == [(1, 4, 4), (5, 7, 8), (7, 8, 1)]
-    assert fn._tap_runs([4, 4, 4, 4], 2) == [(0, 2, 4), (2, 4, 4)]
-    assert fn._tap_runs([0, 0], 3) == []
+    assert correlate.tap_runs([0, 4, 4, 4, 0, 8, 8, 1], 8) == [(1, 4, 4), (5, 7, 8), (7, 8, 1)]
+    assert correlate.tap_runs([4, 4, 4, 4], 2) == [(0, 2, 4), (2, 4, 4)]
+    assert correlate.tap_runs([0, 0], 3) == []
 
 
 # ---- strategies --------------------------------------------------------------------------------------
@@ -200,7 +201,7 @@ def _random_prefix(gen, T_y, T_x, C_out, C_in) -> fn.TapPrefix:
 def test_strategies_equal_conv2d(shape, strategy, gen, monkeypatch):
     B, C_in, C_out, T_y, T_x, A_y, A_x = shape
     if strategy == "col2im-torch":  # the torch shifted sum, where numba does not serve
-        monkeypatch.setattr(fn, "_tap_sum_applies", lambda out: False)
+        monkeypatch.setattr(correlate, "tap_sum_applies", lambda out: False)
         strategy = "col2im"
     w = _weight(gen, T_y, T_x, C_out, C_in, transposed=strategy in ("im2col", "auto"))
     x = torch.randn((B, C_in, A_y + T_y - 1, A_x + T_x - 1), generator=gen, dtype=torch.float64)
@@ -248,13 +249,65 @@ def test_im2col_needs_the_transposed_layout_and_a_known_strategy(gen):
         fn.polyphase_correlate(x, w, strategy="fast")
 
 
-def test_im2col_scratch_is_bounded(gen, monkeypatch):
-    monkeypatch.setattr(fn, "IM2COL_SCRATCH_ELEMENTS", 64)  # forces one tap per GEMM
+def _spy_scratch_and_gemms(monkeypatch, gemm: str) -> tuple[list[int], list[tuple[int, int]]]:
+    """Record every scratch allocation (elements) and every GEMM's matrix shape of the im2col/col2im kernels.
+
+    Scratch goes through the public seam :func:`correlate.scratch_buffer`; the GEMMs are
+    ``Tensor.addmm_`` (im2col: the ``(M, K)`` columns) or ``torch.mm`` (col2im: the ``(rows, C_in)`` weights).
+    """
+    scratch: list[int] = []
+    gemms: list[tuple[int, int]] = []
+    real_scratch = correlate.scratch_buffer
+    monkeypatch.setattr(correlate, "scratch_buffer",
+                        lambda like, n: scratch.append(int(n)) or real_scratch(like, n))
+    if gemm == "addmm_":
+        real = torch.Tensor.addmm_
+        monkeypatch.setattr(torch.Tensor, "addmm_",
+                            lambda self, a, b, **k: gemms.append(tuple(a.shape)) or real(self, a, b, **k))
+    else:
+        real = torch.mm
+        monkeypatch.setattr(torch, "mm", lambda a, b, **k: gemms.append(tuple(a.shape)) or real(a, b, **k))
+    return scratch, gemms
+
+
+@pytest.mark.parametrize("taps_per_gemm", [0, 1, 2, 3])
+def test_im2col_scratch_is_bounded(gen, monkeypatch, taps_per_gemm):
     B, C_in, C_out, T_y, T_x, A_y, A_x = 2, 5, 3, 3, 4, 4, 3
+    window = B * A_y * A_x * C_in  # one tap's copied input window, 120 elements
+    bound = max(1, taps_per_gemm) * window + window // 2 if taps_per_gemm else window // 2  # 0: below one window
+    monkeypatch.setattr(correlate, "IM2COL_SCRATCH_ELEMENTS", bound)
     w = _weight(gen, T_y, T_x, C_out, C_in, transposed=True)
     x = torch.randn((B, C_in, A_y + T_y - 1, A_x + T_x - 1), generator=gen, dtype=torch.float64)
     ref = F.conv2d(x, w.permute(2, 3, 0, 1))
-    assert torch.allclose(fn.polyphase_correlate(x, w, strategy="im2col"), ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+    scratch, gemms = _spy_scratch_and_gemms(monkeypatch, "addmm_")
+    out = fn.polyphase_correlate(x, w, strategy="im2col")
+    assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+    # the bound is honoured: one scratch, never above the bound (or one tap's window, the least that works)
+    assert len(scratch) == 1 and scratch[0] <= max(bound, window)
+    k = max(1, taps_per_gemm)  # taps the bound lets one GEMM take
+    assert all(K % C_in == 0 and K // C_in <= k for _, K in gemms), gemms
+    assert len(gemms) == T_y * -(-T_x // k)  # each tap row in runs of k taps
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("taps_per_gemm", [0, 1, 2, 5])
+def test_col2im_scratch_is_bounded(gen, monkeypatch, compiled, taps_per_gemm):
+    if not compiled:
+        monkeypatch.setattr(correlate, "tap_sum_applies", lambda out: False)
+    B, C_in, C_out, T_y, T_x, A_y, A_x = 2, 5, 3, 3, 4, 4, 3
+    block = C_out * B * (A_y + T_y - 1) * (A_x + T_x - 1)  # one tap's block of the GEMM's result, 216 elements
+    bound = taps_per_gemm * block + block // 2 if taps_per_gemm else block // 2
+    monkeypatch.setattr(correlate, "IM2COL_SCRATCH_ELEMENTS", bound)
+    w = _weight(gen, T_y, T_x, C_out, C_in, transposed=False)
+    x = torch.randn((B, C_in, A_y + T_y - 1, A_x + T_x - 1), generator=gen, dtype=torch.float64)
+    ref = F.conv2d(x, w.permute(2, 3, 0, 1))
+    scratch, gemms = _spy_scratch_and_gemms(monkeypatch, "mm")
+    out = fn.polyphase_correlate(x, w, strategy="col2im")
+    assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
+    assert len(scratch) == 1 and scratch[0] <= max(bound, block)
+    k = max(1, taps_per_gemm)
+    assert all(rows % C_out == 0 and rows // C_out <= k for rows, _ in gemms), gemms
+    assert len(gemms) == -(-T_y * T_x // k)  # the flat taps in runs of k
 
 
 def test_col2im_needs_a_row_major_weight(gen):
@@ -262,18 +315,6 @@ def test_col2im_needs_a_row_major_weight(gen):
     x = torch.randn((1, 4, 5, 5), generator=gen, dtype=torch.float64)
     with pytest.raises(ValueError, match="row-major"):
         fn.polyphase_correlate(x, w, strategy="col2im")
-
-
-@pytest.mark.parametrize("compiled", [True, False])
-def test_col2im_scratch_is_bounded(gen, monkeypatch, compiled):
-    monkeypatch.setattr(fn, "IM2COL_SCRATCH_ELEMENTS", 40)  # forces one tap per GEMM
-    if not compiled:
-        monkeypatch.setattr(fn, "_tap_sum_applies", lambda out: False)
-    B, C_in, C_out, T_y, T_x, A_y, A_x = 2, 5, 3, 3, 4, 4, 3
-    w = _weight(gen, T_y, T_x, C_out, C_in, transposed=False)
-    x = torch.randn((B, C_in, A_y + T_y - 1, A_x + T_x - 1), generator=gen, dtype=torch.float64)
-    ref = F.conv2d(x, w.permute(2, 3, 0, 1))
-    assert torch.allclose(fn.polyphase_correlate(x, w, strategy="col2im"), ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -297,7 +338,7 @@ def test_back_projection_strategies_match_the_definition(strategy, gen):
     ref = back_project_direct(f[1], transpose_psf(H))
     out = fn.back_project(f, P.weight_back, P.period, P.kernel_t, plan=P.plan, strategy=strategy)
     assert torch.allclose(out[1], ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
-    assert torch.allclose(out[1], P.backproject(f[1]), rtol=0, atol=1e-13 * float(ref.abs().max()))
+    assert torch.allclose(out[1], P.back_project(f[1]), rtol=0, atol=1e-13 * float(ref.abs().max()))
 
 
 def test_subnormal_entries_count_as_the_zeros_the_projector_makes_them(gen):

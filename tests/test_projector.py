@@ -1,13 +1,17 @@
 """The projector: forward against the definition, back projection against autograd, dot tests, errors."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
 
 import lfdeconv
 from lfdeconv import LightFieldProjector, transpose_psf
-from lfdeconv.projector.functional import back_project_direct, forward_project_direct
+from lfdeconv.projector.correlate import depth_to_space, polyphase_correlate, space_to_depth
+from lfdeconv.projector.direct import back_project_direct, forward_project_direct
+from lfdeconv.projector.taps import axis_taps
 from lfdeconv.core.adjoint import autograd_adjoint, dot_test
 
 from .conftest import random_psf
@@ -46,7 +50,7 @@ def test_backproject_matches_direct_definition_with_Ht(shape, image, gen):
     f = torch.rand(image, generator=gen, dtype=torch.float64)
     P = LightFieldProjector(H)
     ref = back_project_direct(f, transpose_psf(H))
-    out = P.backproject(f)
+    out = P.back_project(f)
     assert out.shape == (shape[0], *image)
     assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
 
@@ -54,14 +58,14 @@ def test_backproject_matches_direct_definition_with_Ht(shape, image, gen):
 def _conv2d_forward(P: LightFieldProjector, volume: torch.Tensor) -> torch.Tensor:
     """The plain polyphase forward of SPEC §6 as one ``F.conv2d``, differentiated by autograd itself."""
     n_y, n_x = P.period
-    ty, tx = lfdeconv.projector.functional.axis_taps(n_y, P.shape.n_t), lfdeconv.projector.functional.axis_taps(n_x, P.shape.n_s)
+    ty, tx = axis_taps(n_y, P.shape.n_t), axis_taps(n_x, P.shape.n_s)
     Y, X = volume.shape[-2:]
     Ay, Ax = -(-Y // n_y), -(-X // n_x)
     x = torch.nn.functional.pad(volume[None], (0, Ax * n_x - X, 0, Ay * n_y - Y))
-    x = lfdeconv.projector.functional.space_to_depth(x, P.period)
+    x = space_to_depth(x, P.period)
     x = torch.nn.functional.pad(x, (tx.d_max, -tx.d_min, ty.d_max, -ty.d_min))
     y = torch.nn.functional.conv2d(x, P.weight_forward.permute(2, 3, 0, 1))
-    return lfdeconv.projector.functional.depth_to_space(y, P.period)[0, 0, :Y, :X]
+    return depth_to_space(y, P.period)[0, 0, :Y, :X]
 
 
 @pytest.mark.parametrize("shape,image", CASES)
@@ -71,10 +75,10 @@ def test_backproject_equals_autograd_vjp(shape, image, gen):
     P = LightFieldProjector(H)
     g = torch.rand((shape[0], *image), generator=gen, dtype=torch.float64)
     f = torch.randn(image, generator=gen, dtype=torch.float64)
-    ours = P.backproject(f)
+    ours = P.back_project(f)
     plain_loop = lambda v: lfdeconv.forward_project(v[None], P.weight_forward, P.period, P.shape.kernel)[0]
     for plain in (_conv2d_forward, lambda _, v: plain_loop(v)):
-        assert torch.allclose(plain(P, g), P.project(g), rtol=1e-13, atol=1e-13 * float(P.project(g).abs().max()))
+        assert torch.allclose(plain(P, g), P.forward_project(g), rtol=1e-13, atol=1e-13 * float(P.forward_project(g).abs().max()))
         vjp = autograd_adjoint(lambda v: plain(P, v), g, f)
         assert float((ours - vjp).abs().max()) < 1e-12 * float(vjp.abs().max())
 
@@ -85,8 +89,8 @@ def test_project_and_backproject_are_one_autograd_pair(shape, image, gen):
     P = LightFieldProjector(random_psf(shape, gen))
     g = torch.rand((shape[0], *image), generator=gen, dtype=torch.float64)
     f = torch.randn(image, generator=gen, dtype=torch.float64)
-    assert torch.equal(autograd_adjoint(P.project, g, f), P.backproject(f))
-    assert torch.equal(autograd_adjoint(P.backproject, f, g), P.project(g))
+    assert torch.equal(autograd_adjoint(P.forward_project, g, f), P.back_project(f))
+    assert torch.equal(autograd_adjoint(P.back_project, f, g), P.forward_project(g))
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # inside torch.func.jvp
@@ -94,13 +98,13 @@ def test_autograd_pair_passes_gradcheck_twice(gen):
     P = LightFieldProjector(random_psf((2, 3, 2, 5, 3), gen))
     gr = torch.rand((2, 4, 5), generator=gen, dtype=torch.float64, requires_grad=True)
     fr = torch.rand((4, 5), generator=gen, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(P.project, (gr,))
-    assert torch.autograd.gradcheck(P.backproject, (fr,))
-    assert torch.autograd.gradgradcheck(lambda v: P.project(v) ** 2, (gr,))
+    assert torch.autograd.gradcheck(P.forward_project, (gr,))
+    assert torch.autograd.gradcheck(P.back_project, (fr,))
+    assert torch.autograd.gradgradcheck(lambda v: P.forward_project(v) ** 2, (gr,))
     # forward mode: the JVP of a linear operator is the operator
     g, f = gr.detach(), fr.detach()
-    assert torch.equal(torch.func.jvp(P.project, (g,), (2 * g,))[1], P.project(2 * g))
-    assert torch.equal(torch.func.jvp(P.backproject, (f,), (f,))[1], P.backproject(f))
+    assert torch.equal(torch.func.jvp(P.forward_project, (g,), (2 * g,))[1], P.forward_project(2 * g))
+    assert torch.equal(torch.func.jvp(P.back_project, (f,), (f,))[1], P.back_project(f))
 
 
 def test_autograd_pair_saves_no_activations(gen):
@@ -109,10 +113,10 @@ def test_autograd_pair_saves_no_activations(gen):
     g = torch.rand((2, 12, 12), generator=gen, dtype=torch.float64, requires_grad=True)
     saved = []
     with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
-        loss = P.project(g).sum() + P.backproject(P.project(g)).sum()
+        loss = P.forward_project(g).sum() + P.back_project(P.forward_project(g)).sum()
     assert saved == []
     loss.backward()
-    expected = P.backproject(torch.ones((12, 12), dtype=torch.float64)) + P.backproject(P.project(torch.ones_like(g)))
+    expected = P.back_project(torch.ones((12, 12), dtype=torch.float64)) + P.back_project(P.forward_project(torch.ones_like(g)))
     assert torch.allclose(g.grad, expected, rtol=1e-13)
 
 
@@ -123,9 +127,9 @@ def test_prevedel_mode_still_differentiates_to_the_true_adjoint(gen):
         P = LightFieldProjector(H, transpose_mode="prevedel")
     g = torch.rand((1, 20, 20), generator=gen, dtype=torch.float64)
     f = torch.randn((20, 20), generator=gen, dtype=torch.float64)
-    exact = LightFieldProjector(H).backproject(f)
-    assert torch.allclose(autograd_adjoint(P.project, g, f), exact, rtol=1e-12, atol=1e-12)
-    assert not torch.allclose(P.backproject(f), exact)
+    exact = LightFieldProjector(H).back_project(f)
+    assert torch.allclose(autograd_adjoint(P.forward_project, g, f), exact, rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(P.back_project(f), exact)
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-14), (torch.float32, 1e-6)])
@@ -138,7 +142,7 @@ def test_dot_test(shape, image, dtype, tol, seed):
         draw = torch.randn if data == "gaussian" else torch.rand
         g = draw((shape[0], *image), generator=gen, dtype=dtype)
         f = draw(image, generator=gen, dtype=dtype)
-        err = dot_test(P.project, P.backproject, g, f)
+        err = dot_test(P.forward_project, P.back_project, g, f)
         assert err <= tol, f"{data}: {err}"
 
 
@@ -149,13 +153,13 @@ def test_dot_test_catches_a_wrong_adjoint(gen):
         P_compat = LightFieldProjector(H, transpose_mode="prevedel")
     g = torch.randn((1, 20, 20), generator=gen, dtype=torch.float64)
     f = torch.randn((20, 20), generator=gen, dtype=torch.float64)
-    assert dot_test(P_compat.project, P_compat.backproject, g, f) > 1e-2
+    assert dot_test(P_compat.forward_project, P_compat.back_project, g, f) > 1e-2
     naive_Ht = H.flip(-1, -2)  # the classic trap: flip each class's kernel, keep the classes
     w = lfdeconv.polyphase_weight(naive_Ht, depth_in_input=False)
     P = LightFieldProjector(H)
     naive_back = lambda y: lfdeconv.back_project(y[None], w, P.period, (15, 15))[0]
-    assert dot_test(P.project, naive_back, g, f) > 1e-2
-    assert dot_test(P.project, P.backproject, g, f) < 1e-14
+    assert dot_test(P.forward_project, naive_back, g, f) > 1e-2
+    assert dot_test(P.forward_project, P.back_project, g, f) < 1e-14
 
 
 def test_batched_equals_unbatched(gen):
@@ -166,10 +170,10 @@ def test_batched_equals_unbatched(gen):
     assert out.shape == (3, 10, 11)
     for b in range(3):
         assert torch.equal(out[b], P(g[b]))
-    back = P.backproject(out)
+    back = P.back_project(out)
     assert back.shape == (3, 2, 10, 11)
     for b in range(3):
-        assert torch.allclose(back[b], P.backproject(out[b]), rtol=1e-14, atol=0)
+        assert torch.allclose(back[b], P.back_project(out[b]), rtol=1e-14, atol=0)
 
 
 def test_background_stays_in_the_model(gen):
@@ -178,7 +182,7 @@ def test_background_stays_in_the_model(gen):
     b_img = torch.rand((6, 6), generator=gen, dtype=torch.float64)
     assert torch.allclose(LightFieldProjector(H, background=2.0)(g), LightFieldProjector(H)(g) + 2.0)
     P = LightFieldProjector(H, background=b_img)
-    assert torch.allclose(P(g), P.project(g) + b_img)
+    assert torch.allclose(P(g), P.forward_project(g) + b_img)
     with pytest.raises(ValueError, match="background image has shape"):
         P(torch.rand((1, 7, 6), dtype=torch.float64))
 
@@ -188,14 +192,14 @@ def test_gradcheck_volume_and_psf(gen):
     P = LightFieldProjector(H)
     g = torch.rand((2, 4, 5), generator=gen, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda v: P(v), (g,))
-    assert torch.autograd.gradcheck(lambda v: P.backproject(v), (torch.rand((4, 5), generator=gen, dtype=torch.float64, requires_grad=True),))
+    assert torch.autograd.gradcheck(lambda v: P.back_project(v), (torch.rand((4, 5), generator=gen, dtype=torch.float64, requires_grad=True),))
     # gradient with respect to the PSF, through forward and through Ht in the back projection
     g0 = g.detach()
     f0 = torch.rand((4, 5), generator=gen, dtype=torch.float64)
 
     def via_psf(h):
         Q = LightFieldProjector(h)
-        return Q(g0).sum() + (Q.backproject(f0) ** 2).sum()
+        return Q(g0).sum() + (Q.back_project(f0) ** 2).sum()
 
     assert torch.autograd.gradcheck(via_psf, (H,))
 
@@ -219,7 +223,7 @@ def test_loading_a_state_dict_rebuilds_the_weights(gen):
     g = torch.rand((2, 7, 8), generator=gen, dtype=torch.float64)
     f = torch.rand((7, 8), generator=gen, dtype=torch.float64)
     assert torch.equal(P.H, H2)
-    assert torch.equal(P(g), reference(g)) and torch.equal(P.backproject(f), reference.backproject(f))
+    assert torch.equal(P(g), reference(g)) and torch.equal(P.back_project(f), reference.back_project(f))
     # a float32 projector loading a float64 state dict keeps its dtype
     P32 = LightFieldProjector(H1.float())
     P32.load_state_dict(reference.state_dict())
@@ -238,7 +242,7 @@ def test_sensitivity_is_backprojection_of_ones(gen):
     H = random_psf((2, 3, 3, 5, 5), gen)
     P = LightFieldProjector(H)
     s = P.sensitivity((9, 9))
-    assert torch.allclose(s, P.backproject(torch.ones((9, 9), dtype=torch.float64)))
+    assert torch.allclose(s, P.back_project(torch.ones((9, 9), dtype=torch.float64)))
     # interior voxels see the whole kernel: sensitivity = kernel sum of their class
     assert torch.allclose(s[:, 4, 4], H[:, 1, 1].sum(dim=(-1, -2)))
 
@@ -251,7 +255,7 @@ def test_bad_input_errors(gen):
     with pytest.raises(ValueError, match="volume has 3 depths but the PSF has n_z=2"):
         P(torch.zeros((3, 6, 6), dtype=torch.float64))
     with pytest.raises(ValueError, match=r"image must be \(Y, X\) or \(B, Y, X\); got 4-D"):
-        P.backproject(torch.zeros((1, 1, 6, 6), dtype=torch.float64))
+        P.back_project(torch.zeros((1, 1, 6, 6), dtype=torch.float64))
     with pytest.raises(TypeError, match="has dtype torch.int64"):
         P(torch.zeros((2, 6, 6), dtype=torch.int64))
     with pytest.raises(TypeError, match="projector is torch.float64"):
@@ -280,13 +284,13 @@ def test_tap_matmul_correlation_equals_conv2d(batch, gen):
     x = torch.randn((batch, 6, 9, 11), generator=gen, dtype=torch.float64)
     w = torch.randn((3, 4, 5, 6), generator=gen, dtype=torch.float64)  # (T_y, T_x, C_out, C_in)
     ref = torch.nn.functional.conv2d(x, w.permute(2, 3, 0, 1))
-    out = lfdeconv.projector.functional.polyphase_correlate(x, w)
+    out = polyphase_correlate(x, w)
     assert out.shape == ref.shape == (batch, 5, 7, 8)
     assert torch.allclose(out, ref, rtol=1e-13, atol=1e-13)
     # and its gradients (the tracked branch)
     xg, wg = x.clone().requires_grad_(), w.clone().requires_grad_()
     cot = torch.randn(ref.shape, generator=gen, dtype=torch.float64)
-    gx, gw = torch.autograd.grad(lfdeconv.projector.functional.polyphase_correlate(xg, wg), (xg, wg), cot)
+    gx, gw = torch.autograd.grad(polyphase_correlate(xg, wg), (xg, wg), cot)
     rx, rw = torch.autograd.grad(torch.nn.functional.conv2d(xg, wg.permute(2, 3, 0, 1)), (xg, wg), cot)
     assert torch.allclose(gx, rx, rtol=1e-12, atol=1e-12) and torch.allclose(gw, rw, rtol=1e-12, atol=1e-12)
 
@@ -305,7 +309,7 @@ def test_gradient_reaches_a_psf_that_requires_grad_without_being_a_parameter(gen
     f = torch.rand((4, 5), generator=gen, dtype=torch.float64)
 
     def loss(P):
-        return P(g).sum() + (P.backproject(f) ** 2).sum()
+        return P(g).sum() + (P.back_project(f) ** 2).sum()
 
     reference = torch.nn.Parameter(2.0 * raw.detach())
     loss(LightFieldProjector(reference)).backward()
@@ -334,25 +338,27 @@ def test_gain_is_part_of_the_linear_operator(gain_shape, gen):
     plain = LightFieldProjector(H)
     g = torch.rand((2, 11, 9), generator=gen, dtype=torch.float64)
     f = torch.randn((11, 9), generator=gen, dtype=torch.float64)
-    assert torch.equal(P.project(g), plain.project(g)) and torch.equal(P.backproject(f), plain.backproject(f))
-    assert torch.allclose(P.A(g), gain * plain.project(g), rtol=1e-15, atol=0)
-    assert torch.allclose(P(g), gain * plain.project(g) + 0.7, rtol=1e-15, atol=0)
-    assert torch.allclose(P.A_adjoint(f), plain.backproject(gain * f), rtol=1e-15, atol=0)
+    assert torch.equal(P.forward_project(g, apply_gain=False), plain.forward_project(g))
+    assert torch.equal(P.back_project(f, apply_gain=False), plain.back_project(f))
+    assert torch.allclose(P.forward_project(g), gain * plain.forward_project(g), rtol=1e-15, atol=0)
+    assert torch.allclose(P(g), gain * plain.forward_project(g) + 0.7, rtol=1e-15, atol=0)
+    assert torch.allclose(P.back_project(f), plain.back_project(gain * f), rtol=1e-15, atol=0)
     ones = torch.ones((11, 9), dtype=torch.float64)
-    assert torch.allclose(P.sensitivity((11, 9)), plain.backproject(gain * ones), rtol=1e-15, atol=0)
-    assert dot_test(P.A, P.A_adjoint, g, f) < 1e-14
-    assert torch.allclose(autograd_adjoint(P.A, g, f), P.A_adjoint(f), rtol=1e-14, atol=0)
-    assert torch.allclose(autograd_adjoint(P.A_adjoint, f, g), P.A(g), rtol=1e-14, atol=0)
+    assert torch.allclose(P.sensitivity((11, 9)), plain.back_project(gain * ones), rtol=1e-15, atol=0)
+    assert dot_test(P.forward_project, P.back_project, g, f) < 1e-14
+    assert torch.allclose(autograd_adjoint(P.forward_project, g, f), P.back_project(f), rtol=1e-14, atol=0)
+    assert torch.allclose(autograd_adjoint(P.back_project, f, g), P.forward_project(g), rtol=1e-14, atol=0)
     batch = torch.stack([g, 2 * g])
-    assert torch.allclose(P.A(batch)[1], P.A(2 * g), rtol=1e-14, atol=0)
+    assert torch.allclose(P.forward_project(batch)[1], P.forward_project(2 * g), rtol=1e-14, atol=0)
 
 
 def test_gain_dot_test_catches_a_missing_gain(gen):
     P = LightFieldProjector(random_psf((2, 3, 3, 7, 7), gen), gain=_gain((12, 12), gen))
     g = torch.randn((2, 12, 12), generator=gen, dtype=torch.float64)
     f = torch.randn((12, 12), generator=gen, dtype=torch.float64)
-    assert dot_test(P.A, P.backproject, g, f) > 1e-4  # Hᵀ alone is not the adjoint of gain·H (1e10 × the exact error)
-    assert dot_test(P.A, P.A_adjoint, g, f) < 1e-14
+    no_gain = functools.partial(P.back_project, apply_gain=False)
+    assert dot_test(P.forward_project, no_gain, g, f) > 1e-4  # Hᵀ alone is not the adjoint of gain·H (1e10 × the exact error)
+    assert dot_test(P.forward_project, P.back_project, g, f) < 1e-14
 
 
 def test_gain_errors_and_moves(gen):
@@ -372,7 +378,7 @@ def test_gain_errors_and_moves(gen):
     with pytest.raises(ValueError, match=r"gain has shape \(6, 6\) but the image is \(7, 6\)"):
         P(torch.rand((1, 7, 6), dtype=torch.float64))
     with pytest.raises(ValueError, match=r"gain has shape \(6, 6\) but the image is \(6, 5\)"):
-        P.A_adjoint(torch.rand((6, 5), dtype=torch.float64))
+        P.back_project(torch.rand((6, 5), dtype=torch.float64))
     P32 = P.to(torch.float32)
     assert P32.gain.dtype == torch.float32
     assert "gain=(6, 6)" in repr(P)
@@ -388,10 +394,31 @@ def test_adjoint_view_and_conventional_names(gen):
     g = torch.rand((2, 7, 8), generator=gen, dtype=torch.float64)
     f = torch.rand((7, 8), generator=gen, dtype=torch.float64)
     for view in (P.T, P.adjoint()):
-        assert torch.equal(view(f), P.A_adjoint(f)) and torch.equal(view.A(f), P.A_adjoint(f))
-        assert torch.equal(view.A_adjoint(g), P.A(g))
+        assert torch.equal(view(f), P.back_project(f)) and torch.equal(view.forward_project(f), P.back_project(f))
+        assert torch.equal(view.back_project(g), P.forward_project(g))
         assert view.T is P and view.adjoint() is P
-    assert dot_test(P.T.A_adjoint, P.T.A, g, f) < 1e-14
+    assert dot_test(P.T.back_project, P.T.forward_project, g, f) < 1e-14
+
+
+def test_old_operator_names_are_deprecated_aliases(gen):
+    """``project``/``backproject`` (no gain), ``A``/``A_adjoint`` and ``transposed_psf`` warn and give the same tensors."""
+    P = LightFieldProjector(random_psf((2, 3, 3, 5, 5), gen), gain=_gain((7, 8), gen))
+    g = torch.rand((2, 7, 8), generator=gen, dtype=torch.float64)
+    f = torch.rand((7, 8), generator=gen, dtype=torch.float64)
+    cases = [
+        (lambda: P.project(g), P.forward_project(g, apply_gain=False), "forward_project"),
+        (lambda: P.backproject(f), P.back_project(f, apply_gain=False), "back_project"),
+        (lambda: P.A(g), P.forward_project(g), "forward_project"),
+        (lambda: P.A_adjoint(f), P.back_project(f), "back_project"),
+        (lambda: P.T.A(f), P.T.forward_project(f), "forward_project"),
+        (lambda: P.T.A_adjoint(g), P.T.back_project(g), "back_project"),
+        (lambda: P.transposed_psf(), P.transpose_psf(), "transpose_psf"),
+    ]
+    for old, new, name in cases:
+        with pytest.warns(DeprecationWarning, match=name):
+            out = old()
+        assert torch.equal(out, new)
+    assert not torch.equal(P.forward_project(g), P.forward_project(g, apply_gain=False))  # the gain is applied
 
 
 @pytest.mark.filterwarnings("ignore:Complex modules")
@@ -443,7 +470,7 @@ def test_a_psf_that_becomes_subnormal_in_float32_is_refused_and_kept(gen):
         P.to(torch.float32)
     assert P.dtype == torch.float64 and bool(P.weight_forward.any())
     with pytest.raises(ValueError, match="sees nothing|smallest normal"):
-        lfdeconv.projector.scene.Scene().projector(random_psf((1, 3, 3, 5, 5), gen) * 1e-40, dtype=torch.float32)
+        lfdeconv.projector.scene.Scene().build_projector(random_psf((1, 3, 3, 5, 5), gen) * 1e-40, dtype=torch.float32)
 
 
 def test_richardson_lucy_with_the_gain_recovers_the_truth(gen):
@@ -484,17 +511,32 @@ def test_richardson_lucy_sensitivity_follows_the_gain(gen):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_compiled_polyphase_weight_equals_the_torch_gather(shape, period, dtype, gen):
     """The compiled gather and the torch gather build the same weights, value for value, both directions."""
-    import lfdeconv.projector.functional as fn
+    import lfdeconv.projector.weights as fn
     from lfdeconv.core.voxel_grid import voxel_grid
 
     H = torch.rand(shape, generator=gen, dtype=torch.float64).to(dtype)
     grid = None if period is None else voxel_grid(period, shape[1:3])
     Ht = lfdeconv.transpose_psf(H, lenslet_period=None if grid is None else grid.period)
-    assert fn._compiled_gather_applies(H)
+    assert fn.compiled_gather_applies(H)
     for K, forward in ((H, True), (Ht, False)):
         compiled = fn.polyphase_weight(K, forward, grid)
         H_grad = K.clone().requires_grad_(True)  # a tensor that needs a gradient takes the torch path
-        assert not fn._compiled_gather_applies(H_grad)
+        assert not fn.compiled_gather_applies(H_grad)
         reference = fn.polyphase_weight(H_grad, forward, grid)
         assert compiled.shape == reference.shape and compiled.dtype == dtype
         assert torch.equal(compiled, reference.detach())
+
+
+def test_adjoint_pair_functions_and_their_deprecated_names(gen):
+    from lfdeconv.projector import functional as fn
+
+    P = LightFieldProjector(random_psf((2, 3, 3, 5, 5), gen))
+    pair = P._adjoint_pair()
+    g = torch.rand((1, 2, 7, 8), generator=gen, dtype=torch.float64)
+    f = torch.rand((1, 7, 8), generator=gen, dtype=torch.float64)
+    fwd, back = fn.forward_project_pair(g, pair), fn.back_project_pair(f, pair)
+    assert torch.equal(fwd[0], P.forward_project(g[0])) and torch.equal(back[0], P.back_project(f[0]))
+    with pytest.warns(DeprecationWarning, match="forward_project_pair"):
+        assert torch.equal(fn.project_adjoint_pair(g, pair), fwd)
+    with pytest.warns(DeprecationWarning, match="back_project_pair"):
+        assert torch.equal(fn.backproject_adjoint_pair(f, pair), back)

@@ -43,10 +43,10 @@ def test_update_matches_the_formula(gen):
     """One iteration is g · Hᵀ(f / (H g + b)) / Hᵀ1 from the mean-flux start."""
     P, _, f = problem(gen, background=0.7)
     g1 = RichardsonLucy(P, max_iter=1)(f)
-    sens = P.backproject(torch.ones_like(f))
+    sens = P.back_project(torch.ones_like(f))
     c = (f.sum() - 0.7 * f.numel()) / sens.sum()
     g0 = torch.full_like(sens, float(c))
-    expected = g0 * P.backproject(f / P(g0)) / sens
+    expected = g0 * P.back_project(f / P(g0)) / sens
     assert torch.allclose(g1, expected, rtol=1e-12, atol=0)
 
 
@@ -342,7 +342,7 @@ def test_denominator_guard_where_the_model_is_zero_but_counts_were_recorded(gen)
     assert bool((P(g0)[unseen] == 0).all()) and bool((P(g0)[~unseen] > 0).all())
     f = torch.poisson(P(g0) * 100, generator=gen)
     f[unseen] = 7.0  # counts where the model is 0 (hot or stray-light pixels)
-    assert bool(torch.isnan(P.backproject(f / P(g0))).any())  # the unguarded ratio
+    assert bool(torch.isnan(P.back_project(f / P(g0))).any())  # the unguarded ratio
     rl = RichardsonLucy(P, max_iter=20)
     vol = rl(f, init=g0)
     assert bool(torch.isfinite(vol).all()) and bool((vol >= 0).all())
@@ -382,7 +382,7 @@ def _biggs_andrews_reference(A, b, f, x0, iterations):
 def test_biggs_andrews_acceleration_matches_the_paper(gen):
     P, _, f = problem(gen, shape=(2, 3, 3, 5, 5), image=(9, 9), photons=200.0, background=0.5)
     n_z, (Y, X) = P.n_z, f.shape
-    columns = P.project(torch.eye(n_z * Y * X, dtype=torch.float64).view(-1, n_z, Y, X))  # H e_j
+    columns = P.forward_project(torch.eye(n_z * Y * X, dtype=torch.float64).view(-1, n_z, Y, X))  # H e_j
     A = columns.reshape(n_z * Y * X, Y * X).T.numpy()
     f_np = f.flatten().numpy()
     x0 = np.full(n_z * Y * X, (f_np.sum() - 0.5 * f_np.size) / A.sum())  # the mean-flux start

@@ -19,10 +19,10 @@ def test_region_of_interest_is_exact_for_a_volume_inside_it(gen):
     vol = torch.zeros((2, 24, 30), dtype=torch.float64)
     vol[:, roi[0] : roi[1], roi[2] : roi[3]] = torch.rand((2, 14, 15), generator=gen, dtype=torch.float64)
     scene = Scene(roi=roi)
-    P, _ = scene.projector(H)
+    P, _ = scene.build_projector(H)
     inside = P(scene.crop_image(vol))
     assert torch.allclose(inside, full(vol)[roi[0] : roi[1], roi[2] : roi[3]], rtol=1e-13, atol=1e-13)
-    back = scene.embed_volume(P.backproject(inside), 2, (24, 30))
+    back = scene.embed_volume(P.back_project(inside), 2, (24, 30))
     assert back.shape == (2, 24, 30) and bool((back[:, :5] == 0).all())
 
 
@@ -31,7 +31,7 @@ def test_depth_subset_equals_full_model_with_empty_depths(gen):
     vol = torch.zeros((5, 12, 12), dtype=torch.float64)
     vol[[1, 3]] = torch.rand((2, 12, 12), generator=gen, dtype=torch.float64)
     scene = Scene(depths=[1, 3])
-    P, _ = scene.projector(H)
+    P, _ = scene.build_projector(H)
     assert P.n_z == 2
     assert torch.allclose(P(vol[[1, 3]]), LightFieldProjector(H)(vol), rtol=1e-13, atol=1e-14)
     # the projector's memory follows the modelled depths
@@ -124,14 +124,14 @@ def test_scene_projector_uses_the_transpose_mode(gen):
     """The mode reaches the projector: its back projection is the prevedel Ht, not the exact one."""
     H = random_psf((2, 3, 3, 9, 9), gen)
     f = torch.rand((12, 12), generator=gen, dtype=torch.float64)
-    exact, _ = Scene().projector(H)
+    exact, _ = Scene().build_projector(H)
     with pytest.warns(lfdeconv.CompatibilityWarning):
-        compat, _ = Scene(roi=(0, 12, 0, 12)).projector(H, transpose_mode="prevedel")
+        compat, _ = Scene(roi=(0, 12, 0, 12)).build_projector(H, transpose_mode="prevedel")
     assert exact.transpose_mode == "exact" and compat.transpose_mode == "prevedel"
-    assert not torch.allclose(compat.backproject(f), exact.backproject(f))
+    assert not torch.allclose(compat.back_project(f), exact.back_project(f))
     with pytest.warns(lfdeconv.CompatibilityWarning):
         reference = LightFieldProjector(H, transpose_mode="prevedel")
-    assert torch.equal(compat.backproject(f), reference.backproject(f))
+    assert torch.equal(compat.back_project(f), reference.back_project(f))
 
 
 @pytest.mark.parametrize("which", ["background", "gain"])
@@ -144,18 +144,29 @@ def test_per_pixel_images_are_cropped_with_the_region(which, gen):
     vol[:, roi[0] : roi[1], roi[2] : roi[3]] = torch.rand((2, 14, 15), generator=gen, dtype=torch.float64)
     full = LightFieldProjector(H, **{which: full_image})
     scene = Scene(roi=roi, **{which: full_image})
-    P, _ = scene.projector(H)
+    P, _ = scene.build_projector(H)
     expected = full(vol)[roi[0] : roi[1], roi[2] : roi[3]]
     assert torch.allclose(P(scene.crop_image(vol)), expected, rtol=1e-13, atol=1e-13)
     region_sized = full_image[roi[0] : roi[1], roi[2] : roi[3]]
-    P2, _ = Scene(roi=roi, **{which: region_sized}).projector(H)
+    P2, _ = Scene(roi=roi, **{which: region_sized}).build_projector(H)
     assert torch.equal(getattr(P2, which), region_sized)
     with pytest.raises(ValueError, match=f"scene.{which} has shape \\(10, 10\\)"):
-        Scene(roi=roi, **{which: full_image[:10, :10]}).projector(H)
+        Scene(roi=roi, **{which: full_image[:10, :10]}).build_projector(H)
 
 
 def test_a_broadcastable_gain_keeps_its_size_one_axis(gen):
     H = random_psf((1, 3, 3, 5, 5), gen)
     column_gain = 0.5 + torch.rand((1, 30), generator=gen, dtype=torch.float64)
-    P, _ = Scene(roi=(2, 12, 4, 20), gain=column_gain).projector(H)
+    P, _ = Scene(roi=(2, 12, 4, 20), gain=column_gain).build_projector(H)
     assert torch.equal(P.gain, column_gain[:, 4:20])
+
+
+def test_build_projector_returns_a_named_pair_and_projector_is_a_deprecated_alias(gen):
+    H = random_psf((2, 3, 3, 9, 9), gen)
+    scene = Scene(kernel_threshold=1e-3)
+    built = scene.build_projector(H)
+    assert built.projector is built[0] and built.crop is built[1] and built.crop is not None
+    with pytest.warns(DeprecationWarning, match="build_projector"):
+        old, crop = scene.projector(H)
+    g = torch.rand((2, 9, 9), generator=gen, dtype=torch.float64)
+    assert torch.equal(old(g), built.projector(g)) and crop == built.crop

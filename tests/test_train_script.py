@@ -141,4 +141,4 @@ def test_synthetic_problem_is_seeded_and_nonnegative(script_module):
     assert torch.equal(a.image, b.image) and torch.equal(a.projector.H, b.projector.H)
     assert not torch.equal(a.image, c.image)
     assert a.image.shape == (12, 13) and float(a.projector.H.min()) >= 0 and float(a.truth.min()) >= 0
-    assert float(a.projector.project(a.truth).sum()) == pytest.approx(cfg.photons)
+    assert float(a.projector.forward_project(a.truth).sum()) == pytest.approx(cfg.photons)

@@ -139,7 +139,7 @@ def test_native_grid_is_the_one_grid_transpose_and_tables_stay_small(gen):
 
 def test_prevedel_mode_refuses_a_coarser_grid(gen):
     with pytest.raises(ValueError, match="exact"):
-        transpose_psf(random_psf((1, 3, 3, 9, 9), gen), mode="prevedel", lenslet_period=(7, 7))
+        transpose_psf(random_psf((1, 3, 3, 9, 9), gen), transpose_mode="prevedel", lenslet_period=(7, 7))
 
 
 def test_voxels_more_than_pixels_are_refused(gen):
@@ -162,7 +162,7 @@ def test_projector_matches_the_definitions(shape, period, image, gen):
     ref = fn.forward_project_direct(g, H, grid=grid, image_shape=image)
     assert out.shape == image
     assert torch.allclose(out, ref, rtol=0, atol=1e-13 * float(ref.abs().max()))
-    back = P.backproject(f)
+    back = P.back_project(f)
     assert back.shape == V
     ref_b = fn.back_project_direct(f, transpose_psf(H, lenslet_period=period), grid=grid, volume_shape=V[1:])
     assert torch.allclose(back, ref_b, rtol=0, atol=1e-13 * float(ref_b.abs().max()))
@@ -177,11 +177,11 @@ def test_backprojection_is_autograds_vjp_elementwise(shape, period, image, gen):
     # autograd of the definition itself, not of the polyphase kernels
     direct = lambda v: fn.forward_project_direct(v, H, grid=_grid(period, shape), image_shape=image)
     ref = autograd_adjoint(direct, torch.zeros(V, dtype=torch.float64), f)
-    back = P.backproject(f)
+    back = P.back_project(f)
     assert torch.allclose(back, ref, rtol=0, atol=1e-12 * float(ref.abs().max()))
     # and the projector's own autograd pair: its gradient is the back projection
     g = torch.rand(V, generator=gen, dtype=torch.float64, requires_grad=True)
-    (grad,) = torch.autograd.grad(P.project(g, image_shape=image), g, f)
+    (grad,) = torch.autograd.grad(P.forward_project(g, image_shape=image), g, f)
     assert torch.equal(grad, back)
 
 
@@ -197,7 +197,7 @@ def test_dot_test(shape, period, image, dtype, bar):
             (torch.randn(V, generator=gen, dtype=dtype), torch.randn(image, generator=gen, dtype=dtype)),
             (torch.rand(V, generator=gen, dtype=dtype), torch.rand(image, generator=gen, dtype=dtype)),
         ):
-            err = dot_test(lambda v: P.project(v, image_shape=image), P.backproject, g, f)
+            err = dot_test(lambda v: P.forward_project(v, image_shape=image), P.back_project, g, f)
             assert err < bar, (seed, err)
 
 
@@ -209,7 +209,7 @@ def test_dot_test_catches_the_one_grid_transpose_on_a_coarser_grid(gen):
     back = lambda f: fn.back_project(f[None], wrong, (3, 3), (11, 11))[0]
     g = torch.rand(P.volume_shape((15, 15)), generator=gen, dtype=torch.float64)
     f = torch.rand(15, 15, generator=gen, dtype=torch.float64)
-    assert dot_test(lambda v: P.project(v, image_shape=(15, 15)), lambda f: back(f)[:, :6, :6], g, f) > 1e-3
+    assert dot_test(lambda v: P.forward_project(v, image_shape=(15, 15)), lambda f: back(f)[:, :6, :6], g, f) > 1e-3
 
 
 def test_native_grid_projector_is_bit_for_bit_the_one_grid_projector(gen):
@@ -218,7 +218,7 @@ def test_native_grid_projector_is_bit_for_bit_the_one_grid_projector(gen):
     f = torch.rand(13, 11, generator=gen)
     P0, P1 = LightFieldProjector(H), LightFieldProjector(H, lenslet_period=(5, 4))
     assert torch.equal(P0.weight_forward, P1.weight_forward) and torch.equal(P0.weight_back, P1.weight_back)
-    assert torch.equal(P0(g), P1(g)) and torch.equal(P0.backproject(f), P1.backproject(f))
+    assert torch.equal(P0(g), P1(g)) and torch.equal(P0.back_project(f), P1.back_project(f))
     assert P1.volume_shape((13, 11)) == (2, 13, 11)
 
 
@@ -234,7 +234,7 @@ def test_image_shape_follows_a_background_or_the_last_back_projection(gen):
     P = LightFieldProjector(H, lenslet_period=(7, 7))
     g = torch.rand(P.volume_shape((19, 19)), generator=gen, dtype=torch.float64)  # 8 voxels: o = (1, 3, 5)
     assert P(g).shape == (18, 18)  # the smallest image with 8 voxels: P(7) + 1 = 2·7 + o(1) + 1
-    P.backproject(torch.ones(19, 19, dtype=torch.float64))
+    P.back_project(torch.ones(19, 19, dtype=torch.float64))
     assert P(g).shape == (19, 19)
     Pb = LightFieldProjector(H, background=torch.ones(19, 19, dtype=torch.float64), lenslet_period=(7, 7))
     assert Pb(g).shape == (19, 19)
