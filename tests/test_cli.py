@@ -97,7 +97,7 @@ def test_transpose_compatibility_mode_reports_dropped_mass(tmp_path, psf_file, c
     out = capsys.readouterr().out
     assert "not the exact adjoint" in out and "% of the PSF's mass" in out
     with pytest.warns(lfdeconv.CompatibilityWarning):
-        expected = lfdeconv.transpose_psf(H[..., :5], "prevedel")
+        expected = lfdeconv.transpose_psf(H[..., :5], transpose_mode="prevedel")
     np.testing.assert_array_equal(read_psf(tmp_path / "p.npz")[0], expected)
 
 
@@ -110,7 +110,7 @@ def test_transpose_mode_former_option_is_a_hidden_alias(tmp_path, psf_file, caps
     err = capsys.readouterr().err
     assert "lfdeconv transpose: warning: --mode is now --transpose-mode; write --transpose-mode prevedel" in err
     with pytest.warns(lfdeconv.CompatibilityWarning):
-        expected = lfdeconv.transpose_psf(H[..., :5], "prevedel")
+        expected = lfdeconv.transpose_psf(H[..., :5], transpose_mode="prevedel")
     np.testing.assert_array_equal(read_psf(tmp_path / "p.npz")[0], expected)
     transpose_help = sub_parsers(build_parser())["transpose"].format_help()
     assert "--transpose-mode" in transpose_help and "--mode" not in transpose_help

@@ -40,7 +40,7 @@ def _transpose_depths(psf: PSFFile, transpose_mode: TransposeMode) -> tuple[Call
         d = psf.depth(z)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", lfdeconv.CompatibilityWarning)
-            out = lfdeconv.transpose_psf(d[None], transpose_mode)[0]
+            out = lfdeconv.transpose_psf(d[None], transpose_mode=transpose_mode)[0]
         if transpose_mode == "prevedel":  # the warning carries the fraction this depth dropped
             total = float(d.sum(dtype=np.float64))
             fraction = next(w.message.dropped_fraction for w in caught if issubclass(w.category, lfdeconv.CompatibilityWarning))
@@ -133,7 +133,7 @@ def _write_in_memory(args: argparse.Namespace, psf: PSFFile, staged: Path, out_k
     H = psf.load()
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always", lfdeconv.CompatibilityWarning)
-        Ht = lfdeconv.transpose_psf(H, args.transpose_mode)
+        Ht = lfdeconv.transpose_psf(H, transpose_mode=args.transpose_mode)
     dropped = [lfdeconv.prevedel_dropped_mass(H), 1.0] if args.transpose_mode == "prevedel" else None
     if args.with_input:
         write_matlab(staged, **{psf.kind: H, out_kind: Ht}, depths_um=psf.depths_um, version=args.mat_version,
