@@ -35,10 +35,10 @@ def test_layout_and_background(gen):
     physics = LightFieldPhysics(P)
     x = torch.rand((2, 3, 11, 13), generator=gen, dtype=torch.float64)
     y = torch.rand((2, 1, 11, 13), generator=gen, dtype=torch.float64)
-    assert torch.equal(physics.A(x), P.A(x)[:, None])
+    assert torch.equal(physics.A(x), P.forward_project(x)[:, None])
     assert torch.equal(physics.A(x, add_background=True), P(x)[:, None])
     assert torch.equal(physics(x), P(x)[:, None])  # no noise model: the expected image
-    assert torch.equal(physics.A_adjoint(y), P.A_adjoint(y[:, 0]))
+    assert torch.equal(physics.A_adjoint(y), P.back_project(y[:, 0]))
     assert physics.background is P.background
     with pytest.raises(ValueError, match=r"\(B, n_z=3, Y, X\)"):
         physics.A(x[:, :2])
