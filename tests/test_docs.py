@@ -89,6 +89,10 @@ def test_config_reference_names_every_key_with_a_description() -> None:
     undocumented = [k.path for k in config_keys() if not k.doc.strip()]
     assert not undocumented, f"document these config keys in their dataclass's docstring: {undocumented}"
     assert "| `reconstruction.iterations` | int | `30` |" in page
+    import lfdeconv.config as config
+
+    for old, new in getattr(config, "RENAMED_KEYS", {}).items():  # former names users may still write
+        assert f"| `{'.'.join(old)}` | `{'.'.join(new)}` |" in page
 
 
 def test_cli_reference_names_every_command_and_option() -> None:

@@ -216,4 +216,19 @@ def config_reference() -> str:
         for key in members:
             lines.append(f"| `{key.path}` | {_cell(key.type)} | `{_cell(key.default)}` | {_cell(key.doc)} |")
         lines.append("")
+    lines += _renamed_keys()
     return "\n".join(lines)
+
+
+def _renamed_keys() -> list[str]:
+    """A section listing the former key names that are still read (``lfdeconv.config.RENAMED_KEYS``)."""
+    import lfdeconv.config as config
+
+    renamed = getattr(config, "RENAMED_KEYS", {})
+    if not renamed:
+        return []
+    lines = ["## Renamed keys", "",
+             "These former names are still read, in a file and in `--set`, with a warning that names the "
+             "current key. Write the current one.", "", "| former key | current key |", "|---|---|"]
+    lines += [f"| `{'.'.join(old)}` | `{'.'.join(new)}` |" for old, new in renamed.items()]
+    return lines + [""]
