@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lfdeconv.cli.app import DEMO_CONFIG
+from lfdeconv.config import demo_mapping
 from lfdeconv.config.run_config import config_from_mapping
 from lfdeconv.io import read_image, write_image
 from lfdeconv.pipeline.run import execute
@@ -32,7 +32,7 @@ from lfdeconv.pipeline.engine import EngineOptions
 
 def _series(folder: Path, n_frames: int) -> Path:
     """The demo's PSF and a (T, Y, X) series from its image; returns the PSF path."""
-    cfg = config_from_mapping(DEMO_CONFIG, [f"output.dir={folder / 'demo'}", "output.figure=null"], base_dir=folder)
+    cfg = config_from_mapping(demo_mapping(), [f"output.dir={folder / 'demo'}", "output.figure=null"], base_dir=folder)
     execute(cfg, quiet=True)
     image, _ = read_image(folder / "demo" / "image.tif")
     rng = np.random.default_rng(0)

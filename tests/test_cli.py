@@ -379,7 +379,7 @@ def drawn(monkeypatch):
     from lfdeconv.viz import figures
 
     figs = []
-    monkeypatch.setattr(figures, "_save", lambda fig, path, overwrite: figs.append(fig) or Path(path))
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path, overwrite: figs.append(fig) or Path(path))
     return figs
 
 
@@ -454,12 +454,12 @@ def _one_line_error(err: str) -> str:
 def no_psf_reading(monkeypatch):
     """Fail the test if a PSF's data (not its header) is read or a PSF simulated."""
     import lfdeconv.simulate
-    from lfdeconv.io.psf_files import PsfFile
+    from lfdeconv.io.psf_files import PSFFile
 
     def must_not_run(*a, **k):
         raise AssertionError("work started before the run was checked")
 
-    monkeypatch.setattr(PsfFile, "depth", must_not_run)
+    monkeypatch.setattr(PSFFile, "depth", must_not_run)
     monkeypatch.setattr(lfdeconv.simulate, "simulate_psf", must_not_run)
 
 
@@ -588,19 +588,19 @@ def test_output_set_publishes_all_or_nothing(tmp_path, monkeypatch):
 
 
 def test_a_killed_transpose_leaves_nothing_that_the_next_write_does_not_remove(tmp_path, psf_file):
-    from lfdeconv.io.atomic import _tag
+    from lfdeconv.io.atomic import writer_tag
 
     src, _ = psf_file
     killer = (
         "import os, signal, sys\n"
         "from lfdeconv.cli import main\n"
-        "from lfdeconv.io import PsfWriter\n"
-        "real = PsfWriter.write_depth\n"
+        "from lfdeconv.io import PSFWriter\n"
+        "real = PSFWriter.write_depth\n"
         "def write_depth(self, z, a):\n"
         "    real(self, z, a)\n"
         "    if z == 1:\n"
         "        os.kill(os.getpid(), signal.SIGKILL)\n"
-        "PsfWriter.write_depth = write_depth\n"
+        "PSFWriter.write_depth = write_depth\n"
         "sys.exit(main(['transpose', sys.argv[1], '-o', sys.argv[2], '--by-depth']))\n"
     )
     env = dict(os.environ)
@@ -610,7 +610,7 @@ def test_a_killed_transpose_leaves_nothing_that_the_next_write_does_not_remove(t
     assert r.returncode == -9, r.stderr
     left = [p for p in tmp_path.iterdir() if p.name.startswith(".")]
     assert left and not (tmp_path / "ht.tif").exists()  # the killed writer's staged, partial file
-    alive = tmp_path / f".other.npz.lfd{_tag()}-abc123.part.npz"  # a writer that still runs (this process)
+    alive = tmp_path / f".other.npz.lfd{writer_tag()}-abc123.part.npz"  # a writer that still runs (this process)
     alive.write_bytes(b"in progress")
     assert main(["-q", "transpose", str(src), "-o", str(tmp_path / "ht.npz")]) == 0
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [alive.name]
@@ -634,7 +634,7 @@ def test_a_psf_too_large_for_memory_is_refused_before_it_is_read(tmp_path, rng, 
     scipy.io.savemat(mat, {"H": np.ones((5, 5, 2, 2, 3))})
     import lfdeconv.io.psf_files
 
-    monkeypatch.setattr(lfdeconv.io.psf_files, "_open_mat5", lambda *a: pytest.fail("opened the v5 file"))
+    monkeypatch.setattr(lfdeconv.io.psf_files, "open_mat5", lambda *a: pytest.fail("opened the v5 file"))
     assert main(["run", str(cfg), "--set", f"psf.file={mat}"]) == 2
     assert "a MATLAB v5 file, read whole when opened" in _one_line_error(capsys.readouterr().err)
 
@@ -794,11 +794,11 @@ def test_stale_temporary_files_are_those_of_ended_writers_on_this_machine(tmp_pa
 def test_transpose_checks_its_output_folder_and_space_before_reading(tmp_path, psf_file, capsys, monkeypatch):
     import shutil
 
-    from lfdeconv.io.psf_files import PsfFile
+    from lfdeconv.io.psf_files import PSFFile
 
     src, _ = psf_file
-    monkeypatch.setattr(PsfFile, "depth", lambda *a: pytest.fail("read before the output was checked"))
-    monkeypatch.setattr(PsfFile, "load", lambda *a: pytest.fail("read before the output was checked"))
+    monkeypatch.setattr(PSFFile, "depth", lambda *a: pytest.fail("read before the output was checked"))
+    monkeypatch.setattr(PSFFile, "load", lambda *a: pytest.fail("read before the output was checked"))
     (tmp_path / "afile").write_text("x")
     assert main(["transpose", str(src), "-o", str(tmp_path / "afile" / "ht.npz")]) == 2
     assert "afile is a file" in _one_line_error(capsys.readouterr().err)

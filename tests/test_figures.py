@@ -18,13 +18,13 @@ from lfdeconv.io import write_image, write_volume, read_image, read_volume
 def drawn(monkeypatch):
     """The Figures the figure functions draw, in order (they are still saved)."""
     saved = []
-    save = figures._save
+    save = figures.save_figure
 
     def keep(fig, path, overwrite):
         saved.append(fig)
         return save(fig, path, overwrite)
 
-    monkeypatch.setattr(figures, "_save", keep)
+    monkeypatch.setattr(figures, "save_figure", keep)
     return saved
 
 

@@ -250,7 +250,7 @@ def _raw_mapping(files, out, **raw):
 def test_run_with_a_raw_frame_writes_the_lattice_and_the_rectified_frame(tmp_path, rendered):
     import yaml
 
-    from lfdeconv.pipeline.runner import execute
+    from lfdeconv.pipeline import execute
 
     files = _raw_run_files(tmp_path, rendered)
     cfg = config_from_mapping(_raw_mapping(files, tmp_path / "out"))
@@ -344,7 +344,7 @@ def test_cli_calibrate_bad_white_images(tmp_path, capsys, what, message):
 def test_guv_example_runs_and_finds_the_measured_lattice(tmp_path):
     """configs/guv_experimental.yaml from the repository, cut to 3 planes and 3 iterations."""
     from lfdeconv.config.run_config import load_config
-    from lfdeconv.pipeline.runner import execute
+    from lfdeconv.pipeline import execute
 
     cfg = load_config(ROOT / "configs" / "guv_experimental.yaml",
                       ["scene.depths_um=[-1.5,0.5,2.5]", "reconstruction.iterations=3", f"output.dir={tmp_path}",
@@ -360,7 +360,7 @@ def test_guv_example_runs_and_finds_the_measured_lattice(tmp_path):
 
 
 def test_a_dark_frame_is_modelled_as_the_background_not_subtracted(tmp_path, rendered):
-    from lfdeconv.pipeline.runner import execute
+    from lfdeconv.pipeline import execute
 
     files = _raw_run_files(tmp_path, rendered)
     m = execute(config_from_mapping(_raw_mapping(files, tmp_path / "a", dark=20.0)), quiet=True)
@@ -436,11 +436,10 @@ def test_cli_calibrate_writes_both_outputs_or_neither(tmp_path, rendered, capsys
 
 
 def test_old_raw_names_still_work(tmp_path):
-    """``calibrate_raw`` / ``RawCalibration`` are deprecated names of ``prepare_raw`` / ``RawPreparation``;
-    ``lfdeconv.raw.lenslets`` re-exports the lattice, fit and rectification names from their new homes."""
+    """``calibrate_raw`` / ``RawCalibration`` are deprecated names of ``prepare_raw`` / ``RawPreparation``."""
     import types
 
-    from lfdeconv.raw import lattice, lattice_fit, lenslets, rectification, sensor, white
+    from lfdeconv.raw import sensor
 
     lat = LensletLattice.regular("square", 7.3, 0.5, (3.1, 2.7))
     lat.to_yaml(tmp_path / "lattice.yaml")
@@ -452,5 +451,3 @@ def test_old_raw_names_still_work(tmp_path):
     assert isinstance(old, sensor.RawPreparation) and old.provenance() == new.provenance()
     with pytest.warns(DeprecationWarning, match="RawPreparation"):
         assert sensor.RawCalibration is sensor.RawPreparation
-    assert lenslets.LensletLattice is lattice.LensletLattice and lenslets.find_lattice is lattice_fit.find_lattice
-    assert lenslets.rectify is rectification.rectify and lenslets.render_white_image is white.render_white_image

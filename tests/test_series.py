@@ -279,7 +279,7 @@ def test_shared_weights_give_the_volumes_of_both_and_are_recorded_for_resume(tmp
     capsys.readouterr()
     assert main(["run", str(cfg), "--workers", "0", "--resume"]) == 2
     assert "written with --weights shared" in capsys.readouterr().err
-    assert main(["run", str(cfg), "--workers", "0", "--weights", "shared", "--set", "psf.transpose=prevedel",
+    assert main(["run", str(cfg), "--workers", "0", "--weights", "shared", "--set", "psf.transpose_mode=prevedel",
                  "--overwrite"]) == 2
     assert "psf.transpose_mode: exact" in capsys.readouterr().err
 

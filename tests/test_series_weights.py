@@ -23,8 +23,8 @@ def _pair(shape, period, gen):
 def test_shared_weights_back_project_as_the_exact_ht(shape, image, period, gen):
     both, shared = _pair(shape, period, gen)
     f = torch.rand(2, *image, generator=gen, dtype=torch.float64)
-    ref = both.backproject(f)
-    out = shared.backproject(f)
+    ref = both.back_project(f, apply_gain=False)
+    out = shared.back_project(f, apply_gain=False)
     assert out.shape == ref.shape
     assert float((out - ref).abs().max()) <= 1e-13 * float(ref.abs().max())
     # the mission's check: autograd's VJP of the plain polyphase forward (conv2d form) is the back projection
@@ -35,7 +35,7 @@ def test_shared_weights_back_project_as_the_exact_ht(shape, image, period, gen):
     assert float((g.grad - out).abs().max()) <= 1e-13 * float(out.abs().max())
     # the normalized dot test
     v = torch.randn(2, *both.volume_shape(image), generator=gen, dtype=torch.float64)
-    Pg, Bf = shared.project(v, image), out
+    Pg, Bf = shared.forward_project(v, image, apply_gain=False), out
     lhs, rhs = float((Pg * f).sum()), float((v * Bf).sum())
     assert abs(lhs - rhs) <= 1e-14 * (float(Pg.norm() * f.norm()) + float(v.norm() * Bf.norm()))
 
@@ -45,12 +45,12 @@ def test_shared_weights_hold_half_the_weights_and_reconstruct_the_same(gen):
     assert shared.weight_back is None
     w = both.weight_forward.numel() * both.weight_forward.element_size()
     assert both.nbytes - shared.nbytes == both.weight_back.numel() * both.weight_back.element_size() == w
-    image = both.project(torch.rand(3, 20, 25, generator=gen, dtype=torch.float64)) + 0.5
+    image = both.forward_project(torch.rand(3, 20, 25, generator=gen, dtype=torch.float64), apply_gain=False) + 0.5
     a = RichardsonLucy(both, max_iter=10)(image)
     b = RichardsonLucy(shared, max_iter=10)(image)
     torch.testing.assert_close(b, a, rtol=1e-12, atol=0)
     f32 = shared.to(torch.float32)  # a move keeps the mode
-    assert f32.weight_back is None and f32.backproject(image.float()).dtype == torch.float32
+    assert f32.weight_back is None and f32.back_project(image.float(), apply_gain=False).dtype == torch.float32
 
 
 def test_weights_mode_errors():
@@ -72,11 +72,11 @@ def test_shared_weights_are_one_autograd_pair_that_saves_nothing(period, gen):
     f = torch.rand(2, *image, generator=gen, dtype=torch.float64, requires_grad=True)
     saved = []
     with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
-        loss = shared.project(g, image).sum() + shared.backproject(f).sum()
+        loss = shared.forward_project(g, image, apply_gain=False).sum() + shared.back_project(f, apply_gain=False).sum()
     assert saved == []
     loss.backward()
     ones_f, ones_g = torch.ones_like(f), torch.ones_like(g)
-    assert torch.equal(g.grad, shared.backproject(ones_f))
-    assert torch.equal(f.grad, shared.project(ones_g, image))
-    ref = both.backproject(ones_f)
+    assert torch.equal(g.grad, shared.back_project(ones_f, apply_gain=False))
+    assert torch.equal(f.grad, shared.forward_project(ones_g, image, apply_gain=False))
+    ref = both.back_project(ones_f, apply_gain=False)
     assert float((g.grad - ref).abs().max()) <= 1e-13 * float(ref.abs().max())

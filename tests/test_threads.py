@@ -74,9 +74,9 @@ def test_the_load_of_other_jobs_leaves_fewer_cores(cores, load, busy, online, ex
 
 def test_the_cpus_busy_now_come_from_two_readings_of_proc_stat(monkeypatch):
     readings = iter([(100, 1000), (150, 1100)])
-    monkeypatch.setattr(th, "_cpu_times", lambda: next(readings))
+    monkeypatch.setattr(th, "cpu_times", lambda: next(readings))
     assert th.busy_cpus_now(0.0, online=2) == pytest.approx(1.0)
-    monkeypatch.setattr(th, "_cpu_times", lambda: None)
+    monkeypatch.setattr(th, "cpu_times", lambda: None)
     assert th.busy_cpus_now(0.0, online=2) is None
     assert usable_cores(Cores(2, "2 cores available"), load=1.5, online=2).count == 1  # unknown now: the average
     monkeypatch.undo()

@@ -260,7 +260,7 @@ def test_richardson_lucy_on_a_coarser_grid_lowers_the_nll(gen):
 def test_a_run_with_voxels_per_lenslet_records_the_voxel_size(tmp_path):
     from lfdeconv.config.run_config import config_from_mapping
     import tifffile
-    from lfdeconv.pipeline.runner import execute
+    from lfdeconv.pipeline import execute
 
     mapping = {
         "seed": 0, "dtype": "float32",
@@ -327,7 +327,7 @@ def test_a_saved_coarse_psf_is_read_back_on_its_grid(tmp_path):
 
     from lfdeconv.cli.app import main as cli_main
     from lfdeconv.config.run_config import config_from_mapping
-    from lfdeconv.pipeline.runner import execute
+    from lfdeconv.pipeline import execute
 
     first = {
         "seed": 0, "dtype": "float32",

@@ -59,7 +59,8 @@ def _result_bytes(psf: PSFFile) -> int:
 
 def _check_mat_output(dst: Path, psf: PSFFile, mat_version: str) -> None:
     """Refuse a MAT-file output that cannot hold the result, before anything is computed."""
-    from lfdeconv.io.psf_files import MAT_V5_LIMIT, matlab_class
+    from lfdeconv.io.psf_meta import MAT_V5_LIMIT
+    from lfdeconv.io.psf_write import matlab_class
 
     try:
         matlab_class(psf.dtype)

@@ -225,7 +225,7 @@ class RawDataConfig:
 
     image : the raw frame(s): a TIFF (y, x) or a time series (t, y, x), in camera units.
     white : a white (radiometry) image of the same camera and lenslet array: the lattice is
-        measured from it (:func:`lfdeconv.raw.lenslets.find_lattice`) and, with ``flat``, the pixel
+        measured from it (:func:`lfdeconv.raw.find_lattice`) and, with ``flat``, the pixel
         gain. Give ``white``, ``lattice`` or both.
     lattice : a lattice YAML written by ``lfdeconv calibrate`` (used instead of measuring one).
     dark : the camera bias with no light: a TIFF or a number (ADU). It is *modelled*, as the
@@ -235,7 +235,7 @@ class RawDataConfig:
         for the rectified pixel ``pitch_um / N``.
     flat : how the white image's pixel sensitivity enters: ``gain`` (in the model,
         ``f = gain · H g + b``; the default), ``divide`` (the frame is divided by it) or ``none``.
-    order : spline order of the resampling (0–5); None: :data:`lfdeconv.raw.lenslets.DEFAULT_ORDER`.
+    order : spline order of the resampling (0–5); None: :data:`lfdeconv.raw.rectification.DEFAULT_ORDER`.
     """
 
     image: str

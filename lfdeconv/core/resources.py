@@ -180,7 +180,7 @@ def available_cores(environ: Mapping[str, str] | None = None, *, affinity: int |
     return Cores(cpus, f"{cpus} core{'s' * (cpus != 1)} available")
 
 
-def _cpu_times() -> tuple[int, int] | None:
+def cpu_times() -> tuple[int, int] | None:
     """(busy, total) jiffies of all CPUs from ``/proc/stat``; None where there is none."""
     text = _read(Path("/proc/stat"))
     if not text or not text.startswith("cpu "):
@@ -194,11 +194,11 @@ def busy_cpus_now(interval: float = 0.2, online: int | None = None) -> float | N
     """CPUs busy over the next ``interval`` seconds (while this process sleeps), from ``/proc/stat``."""
     import time
 
-    first = _cpu_times()
+    first = cpu_times()
     if first is None:
         return None
     time.sleep(interval)
-    second = _cpu_times()
+    second = cpu_times()
     if second is None or second[1] <= first[1]:
         return None
     online = (os.cpu_count() or 1) if online is None else online

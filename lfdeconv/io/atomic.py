@@ -39,7 +39,6 @@ def writer_tag() -> str:
     return f"{HOST}-{os.getpid()}"
 
 
-_tag = writer_tag  # the former private name (tests/test_cli.py imports it)
 
 
 def process_gone(host: str, pid: int) -> bool:

@@ -265,7 +265,7 @@ def _choose_mat_variable(names: Iterable[str], kind: str | None, path: Path) -> 
                       "A Prevedel-style PSF file holds H (and usually Ht and CAindex).")
 
 
-def _open_mat5(path: Path, kind: str | None) -> PSFFile:
+def open_mat5(path: Path, kind: str | None) -> PSFFile:
     import scipy.io
 
     try:
@@ -345,7 +345,7 @@ def open_psf(path: PathLike, kind: str | None = None, mmap: bool = True) -> PSFF
     if fmt == "tiff":
         return _open_tiff(path, kind, mmap)
     if fmt == "mat5":
-        return _open_mat5(path, kind)
+        return open_mat5(path, kind)
     return _open_mat73(path, kind)
 
 

@@ -13,3 +13,6 @@
 - :mod:`~lfdeconv.pipeline.engine`: where the frames of a series run (Dask or this process);
 - :mod:`~lfdeconv.pipeline.report`: the log, progress bars and step timings.
 """
+from lfdeconv.pipeline.run import execute
+
+__all__ = ["execute"]

@@ -14,7 +14,7 @@ from lfdeconv.pipeline.inputs import image_sizes, select_depths
 if TYPE_CHECKING:
     import torch
 
-    from lfdeconv.io import PsfFile
+    from lfdeconv.io import PSFFile
     from lfdeconv.pipeline.engine import EngineOptions
 
 __all__ = ["run_memory", "check_run_memory", "check_resources"]
@@ -36,7 +36,7 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
     - worker processes hold a projector each, beside the one of the ``lfdeconv run`` process;
     - ``shared_weights``: the projectors keep only the forward weight (``kept``) once built.
     """
-    from lfdeconv.projector.functional import axis_taps
+    from lfdeconv.projector.taps import axis_taps
 
     n_z, n_y, n_x, n_t, n_s = psf_shape
     Y, X = image_shape
@@ -73,7 +73,7 @@ def check_run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], i
     check_memory(est["total"], f"this run ({parts})", device, advice)
 
 
-def check_resources(ctx: RunContext, source: "PsfFile | None") -> None:
+def check_resources(ctx: RunContext, source: "PSFFile | None") -> None:
     """Refuse a PSF that cannot fit in memory and outputs that cannot fit on disk, before reading the PSF.
 
     The PSF is counted in the run's dtype for the depths the scene models (a simulated PSF is

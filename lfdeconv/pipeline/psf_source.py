@@ -17,7 +17,7 @@ from lfdeconv.pipeline.report import say
 if TYPE_CHECKING:
     import torch
 
-    from lfdeconv.io import PsfFile
+    from lfdeconv.io import PSFFile
 
 __all__ = ["LoadedPSF", "open_psf_source", "load_psf", "checked_psf", "simulated_psf", "psf_from_file",
            "file_lenslet_period", "check_raw_period"]
@@ -54,7 +54,7 @@ class LoadedPSF:
 
 
 @contextlib.contextmanager
-def open_psf_source(cfg: RunConfig) -> Iterator["PsfFile | None"]:
+def open_psf_source(cfg: RunConfig) -> Iterator["PSFFile | None"]:
     """The open ``psf.file`` (its header read, its data not yet), or None for a simulated PSF."""
     from lfdeconv.io import open_psf
 
@@ -89,7 +89,7 @@ def checked_psf(ctx: RunContext) -> LoadedPSF:
     return psf
 
 
-def load_psf(ctx: RunContext, source: "PsfFile | None") -> LoadedPSF:
+def load_psf(ctx: RunContext, source: "PSFFile | None") -> LoadedPSF:
     """Simulate the PSF or read it from the open file ``source`` (only the depths the scene models).
 
     Checked with ``validate_psf``. The default ``load_psf`` stage of :class:`~lfdeconv.pipeline.context.Stages`.
@@ -147,7 +147,7 @@ def simulated_psf(ctx: RunContext) -> LoadedPSF:
                      lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
 
 
-def psf_from_file(ctx: RunContext, psf: "PsfFile") -> LoadedPSF:
+def psf_from_file(ctx: RunContext, psf: "PSFFile") -> LoadedPSF:
     """Read the depths the scene models from the open PSF file ``psf``, one at a time, in the run's dtype."""
     import torch
 
@@ -163,7 +163,7 @@ def psf_from_file(ctx: RunContext, psf: "PsfFile") -> LoadedPSF:
                      lenslet_period=None if period == tuple(psf.shape[1:3]) else period)
 
 
-def file_lenslet_period(psf: "PsfFile") -> tuple[int, int]:
+def file_lenslet_period(psf: "PSFFile") -> tuple[int, int]:
     """Pixels per lenslet of a PSF file: recorded for a coarser voxel grid (``lenslet_period``), else its classes."""
     period = psf.metadata.get("extra", {}).get("lenslet_period")
     return tuple(int(n) for n in period) if period is not None else tuple(int(n) for n in psf.shape[1:3])

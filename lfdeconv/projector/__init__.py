@@ -1,4 +1,5 @@
 """The forward projector ``f = H g + b`` and its exact adjoint: polyphase taps, weights, GEMM kernels, the module, scenes."""
+from lfdeconv.projector import functional
 from lfdeconv.projector.module import AdjointView, LightFieldProjector
 from lfdeconv.projector.scene import (
     KernelSupport,
@@ -10,5 +11,5 @@ from lfdeconv.projector.scene import (
     shift_lattice,
 )
 
-__all__ = ["AdjointView", "KernelSupport", "LightFieldProjector", "Scene", "ScenedProjector", "crop_kernels", "kernel_support",
+__all__ = ["functional", "AdjointView", "KernelSupport", "LightFieldProjector", "Scene", "ScenedProjector", "crop_kernels", "kernel_support",
            "restrict_psf", "shift_lattice"]

@@ -3,13 +3,13 @@
 =====================================  ==============================================================
 :mod:`lfdeconv.raw.lattice`            :class:`LensletLattice`: the lattice model, its geometry, YAML
 :mod:`lfdeconv.raw.lattice_fit`        :func:`find_lattice`: the lattice of a white image
-:mod:`lfdeconv.raw.rectification`            :func:`plan_rectification`, :func:`rectify`, :func:`rectified_flat`
+:mod:`lfdeconv.raw.rectification`      :func:`plan_rectification`, :func:`rectify`, :func:`rectified_flat`
 :mod:`lfdeconv.raw.white`              :func:`render_white_image`: synthetic white images
 :mod:`lfdeconv.raw.sensor`             sensor gain, background, :func:`prepare_raw`, :func:`rectify_frame`
 :mod:`lfdeconv.raw.images`             input checks shared by the fit and the rectification
 =====================================  ==============================================================
 """
-from lfdeconv.raw import images, lattice, lattice_fit, lenslets, rectification, sensor, white
+from lfdeconv.raw import images, lattice, lattice_fit, rectification, sensor, white
 from lfdeconv.raw.lattice import LensletLattice
 from lfdeconv.raw.lattice_fit import find_lattice
 from lfdeconv.raw.rectification import DEFAULT_ORDER, Rectification, plan_rectification, rectified_flat, rectify
@@ -19,5 +19,5 @@ from lfdeconv.raw.white import render_white_image
 __all__ = [
     "DEFAULT_ORDER", "LensletLattice", "RawPreparation", "Rectification", "find_lattice", "plan_rectification",
     "prepare_raw", "rectified_flat", "rectify", "rectify_frame", "render_white_image",
-    "images", "lattice", "lattice_fit", "lenslets", "rectification", "sensor", "white",
+    "images", "lattice", "lattice_fit", "rectification", "sensor", "white",
 ]

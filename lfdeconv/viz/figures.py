@@ -21,7 +21,8 @@ def _figure(width: float, height: float) -> Any:
     return Figure(figsize=(width, height), dpi=110, layout="constrained")
 
 
-def _save(fig: Any, path: PathLike, overwrite: bool) -> Path:
+def save_figure(fig: Any, path: PathLike, overwrite: bool) -> Path:
+    """Write ``fig`` as a PNG to ``path`` atomically (refusing an existing file unless ``overwrite``); returns the path."""
     with atomic_path(path, overwrite) as tmp:
         fig.savefig(tmp, format="png")
     return Path(path)
@@ -265,7 +266,7 @@ def demo_figure(
     fig.supxlabel(f"A pixel class (row, column) is a pixel's position modulo the {n_y} × {n_x}-pixel lenslet "
                   f"period (a voxel class likewise); {centre_cls} is the class nearest the lenslet's axis, {off_cls} "
                   "a corner. Kernel offsets are in camera pixels from the voxel or pixel.", fontsize=8)
-    return _save(fig, path, overwrite)
+    return save_figure(fig, path, overwrite)
 
 
 def psf_info_figure(
@@ -299,7 +300,7 @@ def psf_info_figure(
         ax.set_ylabel("y offset (pixels)")
         fig.colorbar(im, ax=ax, label=f"sum of {kind} (PSF units)", shrink=0.8)
     fig.suptitle(f"{title}: {kind} summed over all {classes} (the light of one lenslet period)")
-    return _save(fig, path, overwrite)
+    return save_figure(fig, path, overwrite)
 
 
 def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: str = "",
@@ -356,7 +357,7 @@ def image_info_figure(array: Any, path: PathLike, *, info: Any = None, title: st
         if a.ndim == 3:
             ax.set_title(f"frame 0 of {a.shape[0]}", fontsize=9)
     fig.suptitle(title)
-    return _save(fig, path, overwrite)
+    return save_figure(fig, path, overwrite)
 
 
 #: (colour, line style, marker) per curve: colour-blind-safe colours (Okabe–Ito), and styles and
@@ -398,7 +399,7 @@ def tradeoff_figure(
     fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=min(4, max(1, len(curves))),
                fontsize=8, frameon=False)
     fig.suptitle(title)
-    return _save(fig, path, overwrite)
+    return save_figure(fig, path, overwrite)
 
 
 def pitch_text(lattice: Any) -> str:
@@ -459,7 +460,7 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
         ax.set_ylabel(f"y ({unit})")
     fig.suptitle(title or f"lenslet lattice ({lattice.grid}): {pitch_text(lattice)}, angle "
                  f"{lattice.angle_deg:+.3f}°, residual {lattice.residual_px:.3f} px RMS")
-    return _save(fig, path, overwrite)
+    return save_figure(fig, path, overwrite)
 
 
 def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um: Sequence[float], voxel_um: float,
@@ -507,4 +508,4 @@ def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um:
             ax.set_ylabel("y (µm)")
         fig.colorbar(im, ax=axes[row, -1], shrink=0.85, label=f"{name} (own units)")
     fig.suptitle(f"{names[0]} against {names[1]} on the same {voxel_um:.3g} µm grid (each row scaled to its 99.9th percentile)")
-    return _save(fig, path, overwrite)
+    return save_figure(fig, path, overwrite)
