@@ -14,7 +14,7 @@ import numpy as np
 
 from lfdeconv.config import BACKGROUND_AUTO, ConfigError, RunConfig
 from lfdeconv.pipeline.context import RunContext
-from lfdeconv.pipeline.frames import FlatDivide, FramePrep, prepare_lattice
+from lfdeconv.pipeline.prepare import FlatDivide, FramePrep, prepare_lattice
 from lfdeconv.pipeline.inputs import background_path
 from lfdeconv.pipeline.psf_source import LoadedPSF, checked_psf
 from lfdeconv.pipeline.report import say

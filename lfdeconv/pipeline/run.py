@@ -7,7 +7,7 @@ command line (:mod:`lfdeconv.cli`) only parses arguments and reports errors. The
 2. the torch threads of this process (:mod:`lfdeconv.core.resources`);
 3. the model (:mod:`~lfdeconv.pipeline.model`): the PSF (:mod:`~lfdeconv.pipeline.psf_source`, after
    the memory and disk checks of :mod:`~lfdeconv.pipeline.memory`), the projector, the raw model;
-4. the frames (:mod:`~lfdeconv.pipeline.frames`): read, rectified, cropped, checked;
+4. the frames (:mod:`~lfdeconv.pipeline.prepare`): read, rectified, cropped, checked;
 5. the reconstruction (:mod:`~lfdeconv.pipeline.solve`);
 6. the outputs (:mod:`~lfdeconv.pipeline.outputs`), staged and published together;
 
@@ -26,7 +26,7 @@ from lfdeconv.config import ConfigError, RunConfig
 from lfdeconv.core import resources
 from lfdeconv.pipeline.context import METHOD_NAMES, RunContext, Stages, torch_device
 from lfdeconv.pipeline.engine import EngineOptions
-from lfdeconv.pipeline.frames import synthetic_data
+from lfdeconv.pipeline.prepare import synthetic_data
 from lfdeconv.pipeline.inputs import background_path, check_inputs, input_paths, plan_frames, plan_outputs
 from lfdeconv.pipeline.model import RunModel, build_model, set_background
 from lfdeconv.pipeline.outputs import RunResults, run_record, write_outputs

@@ -1,7 +1,7 @@
 """A time series (``output.format: zarr``): the stages of a run over many frames, into an OME-Zarr store.
 
 The model is built once (:func:`lfdeconv.pipeline.model.build_model`, as for one image); then every
-frame is prepared (:class:`~lfdeconv.pipeline.frames.FramePrep`) and reconstructed on the engine
+frame is prepared (:class:`~lfdeconv.pipeline.prepare.FramePrep`) and reconstructed on the engine
 (:mod:`lfdeconv.pipeline.engine`) and written into the store as soon as it is done, so that no
 more than the frames in flight are held in memory and an interrupted run can be resumed. The
 metrics record and the provenance are those of one image (:mod:`lfdeconv.pipeline.outputs`).
@@ -22,7 +22,7 @@ from lfdeconv.config import RunConfig, to_mapping
 from lfdeconv.core.errors import UserError
 from lfdeconv.pipeline.context import METHOD_NAMES, FrameRef, RunContext
 from lfdeconv.pipeline.engine import EngineOptions, FrameEngine, batches_of
-from lfdeconv.pipeline.frames import FramePrep
+from lfdeconv.pipeline.prepare import FramePrep
 from lfdeconv.pipeline.inputs import background_path, check_series_shapes, image_sizes, input_paths
 from lfdeconv.pipeline.model import RunModel, build_model, set_background
 from lfdeconv.pipeline.outputs import run_record, write_lattice, write_metrics, write_provenance
