@@ -160,7 +160,12 @@ def _resolves(name: str) -> bool:
 
 
 def test_named_modules_and_objects_exist() -> None:
+    from lfdeconv.cli.reference import cli_reference
+    from lfdeconv.config.reference import config_reference
+
     texts = {page: page.read_text(encoding="utf-8") for page in PAGES}
+    texts[Path("reference/config.md")] = config_reference()  # the generated pages quote docstrings
+    texts[Path("reference/cli.md")] = cli_reference()
     paths = {(page.name, p) for page, text in texts.items() for p in PATH.findall(text)}
     missing = sorted(f"{p} ({where})" for where, p in paths if not (ROOT / p).exists())
     assert not missing, "the docs name files that are not there: " + ", ".join(missing)
