@@ -5,8 +5,12 @@
 Prints the seconds of H.clone(), transpose_psf(H) and LightFieldProjector(H) (Hᵀ plus both polyphase
 weights; weights="shared" keeps the forward weight only), and their ratios. About 15 s, 1.5 GB.
 """
-import time, torch, sys, subprocess
+import time
+
+import torch
+
 import lfdeconv
+
 torch.manual_seed(0)
 H = torch.rand(7, 15, 15, 173, 173)
 def best(f, n=3):

@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from lfdeconv.config.run_config import load_config  # noqa: E402
+from lfdeconv.config import load_config  # noqa: E402
 from lfdeconv.io import read_volume  # noqa: E402
 from lfdeconv.reconstruct.metrics import match_grid, plane_correlations  # noqa: E402
 from lfdeconv.pipeline.run import execute  # noqa: E402

@@ -1,6 +1,6 @@
 """Benchmark the polyphase conv2d projector against a float32 matmul timed in the same run.
 
-Geometry (SPEC §6): 7 depths, 15 × 15 classes, 181 × 181 kernels, a 495 × 495 image, random
+Geometry (docs/theory.md#the-polyphase-projector): 7 depths, 15 × 15 classes, 181 × 181 kernels, a 495 × 495 image, random
 PSF values. Reports seconds, effective GMAC/s (``n_voxels · n_t · n_s`` multiply–accumulates per
 projection, the operation count of the definition) and that rate as a fraction of the matmul
 rate. Also checks on a crop that the float32 projection agrees with float64.

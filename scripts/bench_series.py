@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from lfdeconv.config import demo_mapping
-from lfdeconv.config.run_config import config_from_mapping
+from lfdeconv.config import config_from_mapping
 from lfdeconv.io import read_image, write_image
 from lfdeconv.pipeline.run import execute
 from lfdeconv.pipeline.engine import EngineOptions

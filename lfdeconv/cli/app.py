@@ -86,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def __getattr__(name: str) -> Any:
     """``DEMO_CONFIG``, the former built-in demo mapping: now the packaged demo.yaml (a fresh copy each time)."""
     if name == "DEMO_CONFIG":
-        from lfdeconv.config.run_config import demo_mapping
+        from lfdeconv.config import demo_mapping
 
         return demo_mapping()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -17,7 +17,7 @@ __all__ = ["cmd_demo", "register"]
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Run the packaged demo config, with ``--set``, ``--threads`` and ``--out`` applied."""
-    from lfdeconv.config.run_config import config_from_mapping, demo_mapping
+    from lfdeconv.config import config_from_mapping, demo_mapping
     from lfdeconv.pipeline.run import execute
 
     overrides = list(args.overrides) + threads_override(args)

@@ -15,7 +15,7 @@ import sys
 import warnings
 from typing import Iterator
 
-from lfdeconv.config.run_config import RenamedKeyWarning
+from lfdeconv.config import RenamedKeyWarning
 from lfdeconv.core.errors import UserError
 
 __all__ = ["EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_USER_ERROR", "OS_ADVICE", "error_message",
@@ -57,7 +57,7 @@ def error_message(exc: BaseException, command: str) -> str:
     import yaml
 
     if isinstance(exc, yaml.YAMLError):  # a YAML file read outside the config loader (optics, lattice)
-        from lfdeconv.config.run_config import yaml_error_message
+        from lfdeconv.config import yaml_error_message
 
         mark = getattr(exc, "problem_mark", None)
         source = getattr(mark, "name", None) or "YAML"

@@ -5,7 +5,7 @@
 each command's description, then a table of its positional arguments and options with their
 metavar, default, choices and help. Options whose help is suppressed (kept only as aliases of old
 spellings) are left out. The documentation site writes this page at build time (``docs/hooks.py``)
-and ``tests/test_docs.py`` checks that it names every command.
+and ``tests/docs/test_docs.py`` checks that it names every command.
 """
 from __future__ import annotations
 

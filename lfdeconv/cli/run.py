@@ -11,7 +11,7 @@ __all__ = ["cmd_run", "register"]
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Load the config (with ``--set`` and ``--threads``) and run it (:func:`lfdeconv.pipeline.run.execute`)."""
-    from lfdeconv.config.run_config import load_config
+    from lfdeconv.config import load_config
     from lfdeconv.pipeline.run import execute
     from lfdeconv.pipeline.series import EngineOptions
 

@@ -10,7 +10,7 @@ read from where the dataclasses document their fields:
 - a ``#:`` comment on the lines just above the field.
 
 The documentation site writes this page at build time (``docs/hooks.py``), so the reference
-cannot drift from the code; ``tests/test_docs.py`` checks that it names every key.
+cannot drift from the code; ``tests/docs/test_docs.py`` checks that it names every key.
 """
 from __future__ import annotations
 

@@ -34,29 +34,12 @@ import yaml
 
 from lfdeconv import __version__
 from lfdeconv.config.schema import ConfigError, from_mapping, to_mapping
-from lfdeconv.config.sections import (
-    BACKGROUND_AUTO,
-    CONFIG_VERSION,
-    METHODS,
-    DataConfig,
-    OutputConfig,
-    PsfConfig,
-    RawDataConfig,
-    ReconstructionConfig,
-    RunConfig,
-    SceneConfig,
-    SimulatedPSFConfig,
-    SimulatedPsfConfig,
-    StopConfig,
-    SyntheticDataConfig,
-)
+from lfdeconv.config.sections import BACKGROUND_AUTO, RawDataConfig, RunConfig, SimulatedPSFConfig, SyntheticDataConfig
 
 __all__ = [
-    "ConfigError", "SimulatedPSFConfig", "SimulatedPsfConfig", "PsfConfig", "SceneConfig", "StopConfig",
-    "ReconstructionConfig", "SyntheticDataConfig", "RawDataConfig", "DataConfig", "OutputConfig", "RunConfig",
-    "load_config", "config_from_mapping", "apply_overrides", "parse_override", "provenance", "METHODS",
-    "BACKGROUND_AUTO", "CONFIG_VERSION", "RENAMED_KEYS", "RenamedKeyWarning", "rename_keys", "demo_mapping",
-    "DEMO_CONFIG_FILE",
+    "load_config", "config_from_mapping", "apply_overrides", "parse_override", "provenance", "RENAMED_KEYS",
+    "RenamedKeyWarning", "rename_keys", "demo_mapping", "DEMO_CONFIG_FILE", "load_yaml", "yaml_error_message",
+    "dump_yaml", "command_line",
 ]
 
 

@@ -13,7 +13,7 @@ LinearMap = Callable[[torch.Tensor], torch.Tensor]
 
 
 def dot_test(forward: LinearMap, adjoint: LinearMap, x: torch.Tensor, y: torch.Tensor) -> float:
-    """Normalized dot-test error ``|⟨A x, y⟩ − ⟨x, Aᵀ y⟩| / (‖A x‖‖y‖ + ‖x‖‖Aᵀ y‖)`` (SPEC §5).
+    """Normalized dot-test error ``|⟨A x, y⟩ − ⟨x, Aᵀ y⟩| / (‖A x‖‖y‖ + ‖x‖‖Aᵀ y‖)`` (docs/theory.md#adjointness-and-how-it-is-verified).
 
     Inner products and norms are accumulated in float64 whatever the operators' dtype. About
     1e-16 in float64 and 1e-7 in float32 for an exact adjoint; an adjoint that is off by a

@@ -1,6 +1,6 @@
 """PSF layout and validation: the one home for what a light-field PSF array must look like.
 
-Layout (SPEC §1): ``H`` and ``Ht`` are 5-D arrays ``(n_z, n_y, n_x, n_t, n_s)``:
+Layout (docs/theory.md#layout): ``H`` and ``Ht`` are 5-D arrays ``(n_z, n_y, n_x, n_t, n_s)``:
 
 ====  ==========================================================================
 axis  meaning
@@ -77,7 +77,7 @@ def pad_kernel_to_odd(H: ArrayLike) -> ArrayLike:
     """Pad an even kernel size with one zero row/column at the *high*-index end.
 
     This keeps the forward model unchanged (the centre ``n // 2`` does not move) and makes the
-    size odd, which the exact transpose needs (SPEC §4). Padding at the low end would shift the
+    size odd, which the exact transpose needs (docs/theory.md#the-index-mapping-h-ht). Padding at the low end would shift the
     centre and change the model. Odd sizes are returned as they are (no copy).
     """
     s = psf_shape(H.shape)

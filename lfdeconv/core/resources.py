@@ -12,7 +12,7 @@ A run chooses its torch intra-op threads once, at its start:
    alone would count a run that just ended, the moment alone a passing burst. It leaves
    ``round(online CPUs - load)`` cores free (at least 1), and no more of them are used. On this
    project's 2-core machine a projection on 2 torch threads ran up to 15x slower (median; 74x
-   worst) under other jobs than idle, 1 thread 3-7x (``scripts/bench_threads.py``; the README
+   worst) under other jobs than idle, 1 thread 3-7x (``scripts/bench_threads.py``; docs/benchmarks.md
    has the table).
 4. The cores are shared among the workers of a local Dask cluster: ``cores // workers`` each
    (at least 1).

@@ -27,7 +27,7 @@ pixel 0, so lenslet ``a`` covers pixels ``a·N … a·N + N − 1`` (the edges `
   ``N/s`` need not be whole.
 
 With ``s = N``: ``o(m) = r(m) = m``, so voxel ``v`` sits over pixel ``v``, the volume has the
-image's shape and everything is the one-grid model of SPEC §1–3, bit for bit.
+image's shape and everything is the one-grid model of docs/theory.md#layout to #back-projection-with-ht, bit for bit.
 
 Hexagonal arrays use the rectangular period ``N_y × N_x`` of their representative cell (two lenslet
 rows; see :mod:`lfdeconv.simulate`); the grid has ``s_y × s_x`` voxels per cell with the same rules

@@ -1,7 +1,7 @@
 """PSF file formats and layout: the axes, the format record, MATLAB's axis orders, ``CAindex``.
 
 In memory a PSF ``H`` or a transposed PSF ``Ht`` is a 5-D array ``(n_z, n_y, n_x, n_t, n_s)``
-(depth, class row, class column, kernel row, kernel column; SPEC §1). On disk:
+(depth, class row, class column, kernel row, kernel column; docs/theory.md#layout). On disk:
 
 - **npz** (uncompressed, so it can be memory-mapped): the array under the name ``H`` or ``Ht``,
   ``depths_um`` when known, and ``lfdeconv_meta``, a JSON text recording the axes, the shape and
@@ -47,7 +47,7 @@ FORMAT_NAME = "lfdeconv-psf"
 FORMAT_VERSION = 1
 MAT_V5_LIMIT = 2**31 - 1024  # bytes per variable a v5 MAT-file can hold
 
-# MATLAB order (kernel_row, kernel_col, class_row, class_col, z) <-> ours (SPEC §1).
+# MATLAB order (kernel_row, kernel_col, class_row, class_col, z) <-> ours (docs/theory.md#layout).
 FROM_MATLAB = (4, 2, 3, 0, 1)
 TO_MATLAB = (3, 4, 1, 2, 0)
 # h5py reverses all axes: (z, class_col, class_row, kernel_col, kernel_row) <-> ours.

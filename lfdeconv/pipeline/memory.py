@@ -28,7 +28,7 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
     the ``(Y, X)`` of a frame. Returns the parts and their ``total``:
 
     - ``psf``: ``H``; ``weights``: the forward and back polyphase weights,
-      ``2 · T_y T_x · n_z (n_y n_x)²`` entries (SPEC §6 taps ``T``); ``build``: what building the
+      ``2 · T_y T_x · n_z (n_y n_x)²`` entries (docs/theory.md#the-polyphase-projector taps ``T``); ``build``: what building the
       projector adds for a moment (a copy of ``Hᵀ`` and of a zero-padded PSF, about 2 |H|);
     - ``frames``: about 10 volumes ``(n_z, Y, X)`` per frame in flight (the estimate, the ratio's
       back projection, the sensitivity, acceleration and convolution buffers), ``batch`` frames

@@ -1,4 +1,4 @@
-"""The definitions of SPEC §2–3 as explicit sums over voxels and pixels (slow references for tests)."""
+"""The definitions of docs/theory.md#the-forward-model to #back-projection-with-ht as explicit sums over voxels and pixels (slow references for tests)."""
 from __future__ import annotations
 
 import torch
@@ -17,7 +17,7 @@ def _direct_anchors(grid: VoxelGrid | None, n_classes: tuple[int, int], forward:
 def forward_project_direct(
     volume: torch.Tensor, H: torch.Tensor, *, grid: VoxelGrid | None = None, image_shape: tuple[int, int] | None = None
 ) -> torch.Tensor:
-    """The definition of SPEC §2 as an explicit sum over voxels (slow; a reference for tests).
+    """The definition of docs/theory.md#the-forward-model as an explicit sum over voxels (slow; a reference for tests).
 
     ``volume`` ``(n_z, V_y, V_x)``, ``H`` ``(n_z, s_y, s_x, n_t, n_s)`` → image ``(Y, X)``: voxel
     ``v`` adds ``g[v] · H[v mod s]`` with the kernel centre on its anchor pixel ``P(v)``
@@ -42,7 +42,7 @@ def forward_project_direct(
 def back_project_direct(
     image: torch.Tensor, Ht: torch.Tensor, *, grid: VoxelGrid | None = None, volume_shape: tuple[int, int] | None = None
 ) -> torch.Tensor:
-    """The definition of SPEC §3 as an explicit sum over pixels (slow; a reference for tests).
+    """The definition of docs/theory.md#back-projection-with-ht as an explicit sum over pixels (slow; a reference for tests).
 
     ``image`` ``(Y, X)``, ``Ht`` ``(n_z, N_y, N_x, n_t', n_s')`` → volume ``(n_z, V_y, V_x)``: pixel
     ``q`` adds ``f[q] · Ht[q mod N]`` with the kernel centre on its anchor voxel ``R(q)``.

@@ -3,7 +3,7 @@
 ``from lfdeconv.projector import functional as fn`` keeps working; each name lives in one module:
 
 ========================  ====================================================================
-:mod:`~lfdeconv.projector.taps`        ``AxisTaps``, ``axis_taps``, ``grid_taps`` (SPEC §6 tap ranges)
+:mod:`~lfdeconv.projector.taps`        ``AxisTaps``, ``axis_taps``, ``grid_taps`` (docs/theory.md#the-polyphase-projector tap ranges)
 :mod:`~lfdeconv.projector.weights`     ``polyphase_weight`` (the tap-major conv weight of ``H`` or ``Ht``)
 :mod:`~lfdeconv.projector.plan`        ``TapPrefix``, ``DepthPlan``, ``depth_plan``, ``depth_tap_support``
 :mod:`~lfdeconv.projector.correlate`   ``polyphase_correlate`` and its adjoint, ``space_to_depth``, ...

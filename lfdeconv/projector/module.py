@@ -31,7 +31,7 @@ def _flush_level(H: torch.Tensor) -> float:
 
 
 class LightFieldProjector(nn.Module):
-    """Forward and back projection of a light field with PSF ``H`` (SPEC §2–3).
+    """Forward and back projection of a light field with PSF ``H`` (docs/theory.md#the-forward-model to #back-projection-with-ht).
 
     Parameters
     ----------
@@ -68,7 +68,7 @@ class LightFieldProjector(nn.Module):
     ==============================  =========================================================
     :meth:`forward_project`         ``gain · (H g)``, the linear part of the model
                                     (``apply_gain=False``: ``H g``, the PSF alone)
-    :meth:`back_project`            ``Hᵀ (gain · f)`` with the exact ``Ht`` (SPEC §3), its adjoint
+    :meth:`back_project`            ``Hᵀ (gain · f)`` with the exact ``Ht`` (docs/theory.md#back-projection-with-ht), its adjoint
     :meth:`forward`                 ``forward_project(g) + b``, the expected image
     :meth:`sensitivity`             ``back_project(1)``
     :meth:`adjoint` / ``.T``        a view with the two projections exchanged
@@ -100,7 +100,7 @@ class LightFieldProjector(nn.Module):
     ``plan=projector.plan`` to :mod:`lfdeconv.projector.projection`'s functions that use them.
 
     Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
-    where ``T ≈ n_t / n_y + 1`` taps per axis (SPEC §6; 3.3 × |H| for 15 × 15 classes and 181²
+    where ``T ≈ n_t / n_y + 1`` taps per axis (docs/theory.md#the-polyphase-projector; 3.3 × |H| for 15 × 15 classes and 181²
     kernels). Construction briefly adds one copy of ``Ht`` and of a zero-padded ``H``. See
     :attr:`nbytes`.
     """
@@ -448,7 +448,7 @@ class LightFieldProjector(nn.Module):
         return shape
 
     def _back_psf(self, image: torch.Tensor) -> torch.Tensor:
-        """``Hᵀ f`` with ``Ht`` (SPEC §3), no gain: image ``([B,] Y, X)`` → volume ``([B,] n_z, V_y, V_x)``."""
+        """``Hᵀ f`` with ``Ht`` (docs/theory.md#back-projection-with-ht), no gain: image ``([B,] Y, X)`` → volume ``([B,] n_z, V_y, V_x)``."""
         f, batched = self._check(image, "image")
         lateral = self.grid.volume_shape(tuple(f.shape[-2:]))
         if not self.grid.native:
@@ -481,7 +481,7 @@ class LightFieldProjector(nn.Module):
     def back_project(self, image: torch.Tensor, *, apply_gain: bool = True) -> torch.Tensor:
         """The adjoint of :meth:`forward_project`, ``Hᵀ (gain · f)``: image ``([B,] Y, X)`` → volume ``([B,] n_z, V_y, V_x)``.
 
-        ``Hᵀ`` by the exact ``Ht`` (SPEC §3) in ``transpose_mode="exact"``. ``apply_gain=False``:
+        ``Hᵀ`` by the exact ``Ht`` (docs/theory.md#back-projection-with-ht) in ``transpose_mode="exact"``. ``apply_gain=False``:
         ``Hᵀ f``, the PSF alone.
         """
         if apply_gain and self.gain is not None:

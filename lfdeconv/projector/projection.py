@@ -1,11 +1,11 @@
 """The public pure-tensor projections: :func:`forward_project`, :func:`back_project`, :func:`back_project_shared`.
 
-The forward model of SPEC §2 (0-based, ``c_t = n_t // 2``, ``c_s = n_s // 2``)::
+The forward model of docs/theory.md#the-forward-model (0-based, ``c_t = n_t // 2``, ``c_s = n_s // 2``)::
 
     f[Y, X] = Σ_{z,y,x} g[z, y, x] · K[z, y mod n_y, x mod n_x, Y − y + c_t, X − x + c_s]
 
-is, after a space-to-depth of the volume (classes become channels), one ``conv2d`` (SPEC §6);
-the back projection of SPEC §3 with ``Ht`` has the same structure with image and volume
+is, after a space-to-depth of the volume (classes become channels), one ``conv2d`` (docs/theory.md#the-polyphase-projector);
+the back projection of docs/theory.md#back-projection-with-ht with ``Ht`` has the same structure with image and volume
 exchanged. All functions here are differentiable and device-agnostic; the weights come from
 :func:`lfdeconv.projector.weights.polyphase_weight`.
 """
@@ -75,7 +75,7 @@ def forward_project(
     plan: DepthPlan | None = None,
     strategy: str = "auto",
 ) -> torch.Tensor:
-    """SPEC §2 without background: ``volume`` ``(B, n_z, V_y, V_x)`` → image ``(B, Y, X)``.
+    """docs/theory.md#the-forward-model without background: ``volume`` ``(B, n_z, V_y, V_x)`` → image ``(B, Y, X)``.
 
     ``weight`` is ``polyphase_weight(H, depth_in_input=True, grid=grid)``; ``period`` is ``H``'s
     classes (voxels per lenslet) and ``kernel`` its ``(n_t, n_s)``. ``image_shape`` defaults to the
@@ -103,7 +103,7 @@ def back_project(
     plan: DepthPlan | None = None,
     strategy: str = "auto",
 ) -> torch.Tensor:
-    """SPEC §3: ``image`` ``(B, Y, X)`` → volume ``(B, n_z, V_y, V_x)``.
+    """docs/theory.md#back-projection-with-ht: ``image`` ``(B, Y, X)`` → volume ``(B, n_z, V_y, V_x)``.
 
     ``weight`` is ``polyphase_weight(Ht, depth_in_input=False, grid=grid)``; ``period`` is ``Ht``'s
     classes (pixels per lenslet) and ``kernel`` its ``(n_t', n_s')``. ``volume_shape`` defaults to
@@ -129,7 +129,7 @@ def back_project_shared(
     volume_shape: tuple[int, int] | None = None,
     plan: DepthPlan | None = None,
 ) -> torch.Tensor:
-    """SPEC §3 with the *forward* weight: the exact adjoint of :func:`forward_project`.
+    """docs/theory.md#back-projection-with-ht with the *forward* weight: the exact adjoint of :func:`forward_project`.
 
     ``image`` ``(B, Y, X)`` → volume ``(B, n_z, V_y, V_x)``. ``weight_forward``, ``period`` and
     ``kernel`` are those of :func:`forward_project` (``H``'s). Each step of the forward is undone

@@ -1,4 +1,4 @@
-"""Polyphase taps: which kernel index joins an input class and an output class at each tap (SPEC §6).
+"""Polyphase taps: which kernel index joins an input class and an output class at each tap (docs/theory.md#the-polyphase-projector).
 
 Per axis with period ``n``, kernel size ``k`` and centre ``c``: voxel ``p = a·n + m`` and
 pixel ``q = b·n + u`` interact through tap ``d = b − a`` with kernel index ``d·n + u − m + c``, for
@@ -42,11 +42,11 @@ class AxisTaps(NamedTuple):
 
 
 def axis_taps(period: int, kernel_size: int, *, n_in: int | None = None, anchors: tuple[int, ...] | None = None) -> AxisTaps:
-    """Tap range of one axis (SPEC §6), for input classes at ``anchors`` on an output grid of ``period``.
+    """Tap range of one axis (docs/theory.md#the-polyphase-projector), for input classes at ``anchors`` on an output grid of ``period``.
 
     Input ``p = a·n_in + m`` and output ``q = b·n + u`` interact through tap ``d = b − a`` at kernel
     index ``d·n + u − anchors[m] + c``; ``d_min = −⌊(n − 1 + c − min anchors)/n⌋`` and
-    ``d_max = ⌊(k − 1 + max anchors − c)/n⌋``. Without ``anchors`` (one grid) these are SPEC §6.
+    ``d_max = ⌊(k − 1 + max anchors − c)/n⌋``. Without ``anchors`` (one grid) these are docs/theory.md#the-polyphase-projector.
     """
     c = kernel_size // 2
     if anchors is None:

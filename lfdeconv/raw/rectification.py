@@ -1,4 +1,4 @@
-"""Rectification: resampling a raw frame onto the project's grid (SPEC §1).
+"""Rectification: resampling a raw frame onto the project's grid (docs/theory.md#layout).
 
 The result is axis aligned, exactly ``N`` pixels per lenslet period, the lattice starting at
 index 0, and each lenslet's axis at ``(N − 1)/2`` in its period, where :mod:`lfdeconv.simulate`

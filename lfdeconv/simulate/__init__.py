@@ -3,7 +3,7 @@
 Public API
 ----------
 :class:`OpticsParams`, :func:`load_optics`, :data:`PRESETS` – validated optical parameters.
-:func:`simulate_psf` -> :class:`SimulatedPSF` – the PSF ``H`` in the SPEC layout.
+:func:`simulate_psf` -> :class:`SimulatedPSF` – the PSF ``H`` in the layout of docs/theory.md#layout.
 :func:`required_oversampling`, :func:`minimum_oversampling` – the field sampling chosen / allowed.
 
 Modules

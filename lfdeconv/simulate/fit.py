@@ -75,7 +75,7 @@ def fit_psf(
 
     Parameters
     ----------
-    measured : (n_z, n_y, n_x, n_t, n_s) PSF in the SPEC layout (odd kernel sizes), or a
+    measured : (n_z, n_y, n_x, n_t, n_s) PSF in the layout of docs/theory.md#layout (odd kernel sizes), or a
         :class:`SimulatedPSF` (its depths are used when ``depths_um`` is ``None``).
     params0 : starting optics (fixed parameters keep these values); the period must match ``measured``.
     depths_um : (n_z,) nominal depths of the measured slices (µm, object space).

@@ -6,7 +6,7 @@ grid, a hexagonal Voronoi cell on a hexagonal grid) and receives the thin-lens p
 meet where their phases agree, so the mask has no piston steps.
 
 Lattice positions are in µm in the sensor / NIP plane, measured from the centre of pixel (0, 0).
-The lattice starts at pixel 0 (SPEC §1): the *origin lenslet*'s cell spans pixels ``0 … n − 1``,
+The lattice starts at pixel 0 (docs/theory.md#layout): the *origin lenslet*'s cell spans pixels ``0 … n − 1``,
 so its centre is at ``((n_y − 1)/2, (n_x − 1)/2)`` pixels (a pixel centre for odd periods, a pixel
 edge for even ones). A square lattice repeats with the pitch along both axes. A hexagonal lattice
 has rows along x: two rectangular sub-lattices of spacing ``(√3·pitch, pitch)``, the second

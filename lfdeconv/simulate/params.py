@@ -180,7 +180,7 @@ class OpticsParams:
     def lenslet_axis_px(self) -> tuple[float, float]:
         """Position of the origin lenslet's axis in the period cell, in pixels: ``((n_y − 1)/2, (n_x − 1)/2)``.
 
-        The lattice starts at pixel 0 (SPEC §1): the origin lenslet's cell spans pixels
+        The lattice starts at pixel 0 (docs/theory.md#layout): the origin lenslet's cell spans pixels
         ``0 … n − 1`` along each axis, so its axis is the centre of that cell. That is the centre of
         pixel ``n // 2`` for an odd period and the edge between pixels ``n/2 − 1`` and ``n/2`` for an
         even one. On a hexagonal grid the second lenslet of the rectangle sits at

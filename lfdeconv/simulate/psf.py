@@ -1,4 +1,4 @@
-"""Wave-optics light-field PSF (Broxton et al. 2013) in the SPEC layout, computing only what is asked.
+"""Wave-optics light-field PSF (Broxton et al. 2013) in the layout of docs/theory.md#layout, computing only what is asked.
 
 Chain, per requested depth:
 
@@ -62,7 +62,7 @@ class SimulatedPSF:
 
     Attributes
     ----------
-    H : (n_z, n_y, n_x, n_t, n_s) tensor, SPEC layout; power per pixel in units of emitted power.
+    H : (n_z, n_y, n_x, n_t, n_s) tensor, the layout of docs/theory.md#layout; power per pixel in units of emitted power.
     depths_um : the requested depths (object space, µm), one per ``H[z]``.
     supports : per depth, the ``(rows, cols)`` of its cropped kernel (odd), centred in ``(n_t, n_s)``.
     collected_fraction : (n_z, n_y, n_x) sum of each pattern (after cropping).
@@ -411,7 +411,7 @@ def simulate_psf(
     overrides : tensors replacing optical parameters (names in :data:`DIFFERENTIABLE_PARAMETERS`)
         so that gradients flow to them; sampling and windows follow their current values.
     dtype : real dtype of the computation and of ``H``: ``float32`` (the default) or ``float64``
-        (or their names). Single precision changes H by under 1e-5 of its peak (README, "PSF
+        (or their names). Single precision changes H by under 1e-5 of its peak (docs/benchmarks.md, "PSF
         simulation speed"; ``scripts/psf_precision.py``), far below the sampling's 1 %.
     device : torch device.
     max_chunk_elements : bound on complex samples held per FFT batch (memory).

@@ -8,7 +8,7 @@ Two implementations with identical results:
 
 * :func:`gather_depth_numba` — a compiled loop with ``(n, j)`` outermost, so that for one output
   row pair the source slab ``src[N, :, J, :]`` (``n_x · n_s`` values) stays in cache while its
-  output rows are written contiguously (SPEC §7). Parallel over ``(n, j)``. CPU, numpy arrays.
+  output rows are written contiguously (docs/theory.md#why-a-gather-and-how-fast). Parallel over ``(n, j)``. CPU, numpy arrays.
   While it gathers one slab it prefetches the next one (into L2): the slab is ``n_x`` short rows
   in different pages, read along diagonals, which no hardware prefetcher follows, so without the
   hint every new cache line is a demand miss.

@@ -1,4 +1,4 @@
-"""The index mapping between ``H`` and ``Ht`` and the transpose built from it (SPEC §4).
+"""The index mapping between ``H`` and ``Ht`` and the transpose built from it (docs/theory.md#the-index-mapping-h-ht).
 
 The exact mapping (0-based, odd kernel sizes, ``c_t = n_t // 2``, ``c_s = n_s // 2``)::
 
@@ -10,7 +10,7 @@ column pair ``(m', i')`` alone decides ``(M, I)``. The gather index is therefore
 tables, ``(n_y, n_t)`` and ``(n_x, n_s)``, never a full-size tensor. The mapping is a bijection
 and an involution: transposing ``Ht`` gives back ``H`` bit for bit. It is exact for every shape
 (any ``n_x``, ``n_y``, odd or even; ``n_s < n_x``; non-square) — it is what makes the back
-projection of SPEC §3 the exact adjoint of the forward projection of SPEC §2.
+projection of docs/theory.md#back-projection-with-ht the exact adjoint of the forward projection of docs/theory.md#the-forward-model.
 
 On a coarser voxel grid (``s`` voxels per ``N``-pixel lenslet, ``transpose_psf(H,
 lenslet_period=(N_y, N_x))``) the same derivation gives, per axis, for pixel class ``u`` and
@@ -127,7 +127,7 @@ def _exact_axis(axis: GridAxis, n_kernel: int) -> tuple[np.ndarray, np.ndarray]:
     anchor voxel ``r(u)``) read the voxel ``w = r(u) + δ`` counted from the pixel's lenslet: class
     ``w mod s`` and kernel tap ``u − P(w) + c``, with ``P(w) = ⌊w/s⌋·N + o(w mod s)`` its anchor pixel
     and ``c = k // 2`` (see :mod:`lfdeconv.core.voxel_grid`). ``c'`` is the largest ``|δ|`` any tap of
-    ``H`` reaches, so ``k' = 2c' + 1`` is odd and centred. For ``s = N`` this is SPEC §4:
+    ``H`` reaches, so ``k' = 2c' + 1`` is odd and centred. For ``s = N`` this is docs/theory.md#the-index-mapping-h-ht:
     class ``(u + j' − c) mod N``, tap ``k|1 − 1 − j'``, with the virtual high-end pad of an even
     kernel marked ``-1``.
     """
@@ -324,7 +324,7 @@ def transpose_psf(
     lenslet_period: tuple[int, int] | None = None,
     mode: TransposeMode | None = None,
 ) -> ArrayLike:
-    """The transposed PSF ``Ht`` of SPEC §3–4, built by the separable gather index.
+    """The transposed PSF ``Ht`` of docs/theory.md#back-projection-with-ht to #the-index-mapping-h-ht, built by the separable gather index.
 
     Parameters
     ----------

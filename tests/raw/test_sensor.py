@@ -1,0 +1,454 @@
+"""From a raw camera frame to the volume: rectified optics, the white-image model, the sensor gain,
+the background estimate, ``data.raw`` runs and ``lfdeconv calibrate``."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy import ndimage
+
+import lfdeconv
+from lfdeconv.cli.app import main
+from lfdeconv.config import ConfigError, config_from_mapping
+from lfdeconv.io import write_image
+from lfdeconv.raw.lattice import LensletLattice
+from lfdeconv.raw.lattice_fit import find_lattice
+from lfdeconv.raw.rectification import rectify
+from lfdeconv.reconstruct.metrics import volume_metrics
+from lfdeconv.simulate.phantom import make_phantom
+from lfdeconv.raw.sensor import estimate_background, periodic_white_model, rectified_optics, sensor_gain
+from lfdeconv.simulate.params import lattice_period
+from lfdeconv.reconstruct import RichardsonLucy
+
+ROOT = Path(__file__).resolve().parents[2]
+GUV = ROOT / "examples" / "guv"
+
+
+# ---------------------------------------------------------------------------------------------
+# pure pieces
+
+
+def test_rectified_optics_follow_the_rectified_pixel():
+    camera = {"magnification": 60.0, "na": 1.2, "immersion_index": 1.35, "wavelength_um": 0.593,
+              "pitch_um": 100.0, "f_microlens_um": 2500.0, "pixel_um": 6.5}  # 15.38 px: not whole
+    with pytest.raises(ConfigError, match="whole number"):
+        lfdeconv.simulate.load_optics(camera)
+    optics = rectified_optics(camera, 8)
+    assert optics.pixel_um == pytest.approx(12.5) and optics.relay_magnification == 1.0
+    assert optics.period == (8, 8)
+    assert optics.voxel_pitch_um == pytest.approx((12.5 / 60, 12.5 / 60))
+    assert rectified_optics({**camera, "grid": "hex"}, 8).period == lattice_period("hex", 8) == (14, 8)
+    with pytest.raises(ValueError, match="pixels_per_lenslet"):
+        rectified_optics(camera, 1)
+
+
+@pytest.mark.parametrize("shape", [(2, 5, 4, 9, 12), (1, 3, 3, 3, 3), (3, 6, 6, 21, 7)])
+def test_periodic_white_model_is_the_image_of_a_uniform_volume(shape):
+    g = torch.Generator().manual_seed(1)
+    H = torch.rand(*shape, generator=g, dtype=torch.float64)
+    n_z, n_y, n_x, n_t, n_s = shape
+    P = lfdeconv.LightFieldProjector(H)
+    Y, X = 8 * n_y + 2 * n_t, 8 * n_x + 2 * n_s
+    image = P.forward_project(torch.ones(n_z, Y, X, dtype=torch.float64), apply_gain=False).numpy()
+    model = periodic_white_model(H)
+    # far from the edges the uniform volume is unbounded as far as any pixel can tell
+    ys, xs = slice(n_t, Y - n_t), slice(n_s, X - n_s)
+    tiled = np.tile(model, (Y // n_y + 1, X // n_x + 1))[:Y, :X]
+    np.testing.assert_allclose(image[ys, xs], tiled[ys, xs], rtol=1e-12)
+    assert model.sum() == pytest.approx(float(H.sum()) * 1.0, rel=1e-12)  # every voxel's light lands once
+
+
+def test_sensor_gain_recovers_a_known_gain():
+    rng = np.random.default_rng(3)
+    H = torch.rand(2, 5, 5, 11, 11, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    model = np.tile(periodic_white_model(H), (8, 9))
+    yy, xx = np.mgrid[: model.shape[0], : model.shape[1]]
+    true_gain = (1 - 0.3 * ((yy - 20) ** 2 + (xx - 22) ** 2) / 900) * (1 + 0.2 * rng.standard_normal(model.shape) ** 2)
+    white = 50.0 + 1e3 * true_gain * model
+    gain = sensor_gain(white, H, background=50.0)
+    assert gain.mean() == pytest.approx(1.0)
+    np.testing.assert_allclose(gain, true_gain / true_gain.mean(), rtol=1e-10)
+    with pytest.raises(ValueError, match="no signal"):
+        sensor_gain(np.full(model.shape, 10.0), H, background=50.0)
+    with pytest.raises(ValueError, match="one rectified image"):
+        sensor_gain(white[None], H)
+
+
+def test_estimate_background():
+    rng = np.random.default_rng(0)
+    frame = rng.poisson(40.0, size=(64, 64)).astype(float)
+    frame[10:50, 10:50] += 500
+    b = estimate_background(frame)
+    assert 20 < b < 40  # a low percentile of the offset + noise, not of the signal
+    assert estimate_background(np.stack([frame, frame])) == pytest.approx(b, abs=1.0)
+    with pytest.raises(ValueError, match="percentile"):
+        estimate_background(frame, 60)
+    with pytest.raises(ValueError, match="no finite"):
+        estimate_background(np.full((3, 3), np.nan))
+
+
+# ---------------------------------------------------------------------------------------------
+# a raw frame rendered through a PSF at a non-integer pitch, rotated: calibrate, rectify, reconstruct
+
+
+def _render_camera(rect: np.ndarray, lattice: LensletLattice, n: int, shape: tuple[int, int]) -> np.ndarray:
+    """Sample a rectified-grid image ``rect`` (lattice at index 0, ``n`` px per lenslet) at every
+    pixel of a camera whose lenslets lie on ``lattice``: the camera's view of the same light field."""
+    inv = np.linalg.inv(lattice.basis)  # (y, x) -> lattice coordinates (i along a1, j along a2)
+    yy, xx = np.mgrid[: shape[0], : shape[1]].astype(np.float64)
+    ij = (np.stack([yy.ravel(), xx.ravel()], axis=1) - np.asarray(lattice.origin_px)) @ inv.T
+    c = (n - 1) / 2
+    rows, cols = ij[:, 1] * n + c, ij[:, 0] * n + c
+    out = ndimage.map_coordinates(rect, [rows, cols], order=3, mode="constant", cval=0.0)
+    return np.clip(out, 0.0, None).reshape(shape)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """A bead phantom on 3 depths seen through the `small` optics (7 px lenslets), and a camera
+    with 9.37 px lenslets at 0.7° and an arbitrary offset, with a known per-pixel gain."""
+    n, k = 7, 15  # px per lenslet, lenslets across the canvas
+    sim = lfdeconv.simulate_psf("small", [-3.0, 0.0, 3.0], support_threshold=1e-2, dtype=torch.float64)
+    H = sim.H
+    rng = np.random.default_rng(0)
+    g = np.zeros((3, k * n, k * n))
+    inner = make_phantom("beads", (3, 9 * n, 9 * n), 10, rng)
+    g[:, 3 * n:12 * n, 3 * n:12 * n] = inner
+    P = lfdeconv.LightFieldProjector(H)
+    clean = P.forward_project(torch.from_numpy(g), apply_gain=False).numpy()
+    yy, xx = np.mgrid[: k * n, : k * n]
+    # a sensitivity that falls from the lenslet's axis, as in real white images (symmetric about the
+    # axis, so it moves no lenslet's centroid), times a vignetting of the field
+    u = np.arange(n) - (n - 1) / 2
+    pix = np.tile(1.2 - 0.5 * (u[:, None] ** 2 + u[None, :] ** 2) / (2 * ((n - 1) / 2) ** 2), (k, k))
+    gain = pix * (1 - 0.25 * ((yy - 52) ** 2 + (xx - 52) ** 2) / 52 ** 2)
+    scale = 400.0 / clean.max()
+    b = 20.0
+    white_rect = np.tile(periodic_white_model(H), (k, k)) * gain
+    pitch, angle = 9.37, math.radians(0.7)
+    a1 = pitch * np.array([math.sin(angle), math.cos(angle)])
+    a2 = pitch * np.array([math.cos(angle), -math.sin(angle)])
+    origin = np.array([-1.6 * pitch, -1.4 * pitch])  # canvas lenslet (0, 0) lies outside the frame
+    truth_lattice = LensletLattice(grid="square", origin_px=tuple(origin), vectors_px=(tuple(a1), tuple(a2)),
+                                   residual_px=0.0, n_lenslets=0, n_rejected=0)
+    shape = (int(12 * pitch), int(12 * pitch))
+    area = (n / pitch) ** 2  # a camera pixel collects this fraction of a rectified pixel's light
+    cam_mean = b + area * scale * _render_camera(gain * clean, truth_lattice, n, shape)
+    cam_white = 30.0 + 2e4 * _render_camera(white_rect / white_rect.max(), truth_lattice, n, shape)
+    raw = rng.poisson(cam_mean).astype(np.float64)
+    white = rng.poisson(cam_white).astype(np.float64)
+    ideal = rng.poisson(b + area * scale * gain * clean).astype(np.float64)
+    return dict(H=H, g=g * scale, n=n, raw=raw, white=white, ideal=ideal, gain=gain, b=b,
+                lattice=truth_lattice, P=P)
+
+
+def _reconstruct(H, image, gain, b, iterations=40):
+    P = lfdeconv.LightFieldProjector(H, background=b, gain=torch.from_numpy(gain))
+    return RichardsonLucy(P, max_iter=iterations)(torch.from_numpy(image)).numpy()
+
+
+def test_rendered_raw_frame_reconstructs_nearly_as_well_as_the_ideal_rectified_frame(rendered):
+    r = rendered
+    n, H = r["n"], r["H"]
+    lattice = find_lattice(r["white"], dark=30.0)
+    # the calibration is good to a small fraction of a pixel over the whole frame
+    err = lattice.centers(r["raw"].shape)[:, None, :] - r["lattice"].centers(r["raw"].shape)[None, :, :]
+    nearest = np.sqrt((err ** 2).sum(-1)).min(axis=1)
+    assert np.sqrt(np.mean(nearest ** 2)) < 0.05
+    raw_rect = rectify(r["raw"], lattice, n)
+    white_rect = rectify(r["white"], lattice, n)
+    # where is rectified pixel (0, 0) on the canvas? lenslet (0, 0) of the rectification, in canvas lenslets
+    from lfdeconv.raw.rectification import plan_rectification
+
+    plan = plan_rectification(r["raw"].shape, lattice, n)
+    i0, j0 = plan.first_lenslet
+    cam = np.asarray(lattice.origin_px) + lattice.basis @ np.array([i0, j0], dtype=float)
+    ci, cj = np.linalg.solve(r["lattice"].basis, cam - np.asarray(r["lattice"].origin_px))
+    assert abs(ci - round(ci)) < 0.05 and abs(cj - round(cj)) < 0.05
+    oy, ox = round(cj) * n, round(ci) * n
+    Y, X = raw_rect.shape
+    assert oy <= 3 * n and ox <= 3 * n and oy + Y >= 12 * n and ox + X >= 12 * n  # the phantom is inside
+    gain_est = sensor_gain(white_rect, H, background=30.0)
+    est_raw = _reconstruct(H, raw_rect, gain_est, r["b"])
+    ideal = r["ideal"][oy:oy + Y, ox:ox + X]
+    gain_true = r["gain"][oy:oy + Y, ox:ox + X]
+    est_ideal = _reconstruct(H, ideal, gain_true, r["b"])
+    truth = r["g"][:, oy:oy + Y, ox:ox + X]
+    area = (n / 9.37) ** 2
+    m_raw = volume_metrics(truth, est_raw / area)
+    m_ideal = volume_metrics(truth, est_ideal / area)
+    m_flat = volume_metrics(truth, np.full_like(truth, truth.mean()))
+    est_nogain = _reconstruct(H, raw_rect, np.ones_like(gain_est), r["b"])
+    m_nogain = volume_metrics(truth, est_nogain / area)
+    for name, m in (("raw pipeline", m_raw), ("ideal rectified frame", m_ideal), ("raw, gain ignored", m_nogain),
+                    ("flat volume", m_flat)):
+        print(f"{name}: PSNR {m['psnr_db']:.2f} dB, NRMSE {m['nrmse']:.3f}")
+    assert m_ideal["psnr_db"] > m_flat["psnr_db"] + 3 and m_ideal["nrmse"] < 0.8 * m_flat["nrmse"]
+    # calibrated, rectified and gain-corrected, the camera frame is nearly as good as the ideal one
+    assert m_raw["psnr_db"] > m_ideal["psnr_db"] - 1.0 and m_raw["nrmse"] < 1.1 * m_ideal["nrmse"]
+    # and ignoring the sensor gain is measurably worse: the gain model earns its place
+    assert m_nogain["nrmse"] > m_raw["nrmse"] + 0.005
+
+
+def test_rectification_records_no_value_the_camera_did_not_see():
+    """Cubic splines ring next to a hot pixel; the rectified frame stays within the recorded range."""
+    rng = np.random.default_rng(2)
+    raw = 20.0 + rng.poisson(3.0, size=(120, 120)).astype(float)
+    raw[rng.integers(0, 120, 300), rng.integers(0, 120, 300)] = 4000.0  # hot pixels and sharp beads
+    lattice = LensletLattice.regular("square", 9.37, 0.7, (60.0, 60.0))
+    unclipped = ndimage.affine_transform(raw, np.eye(2) * 0.77, order=3)  # what a bare spline does
+    assert unclipped.min() < 0  # the overshoot is real
+    out = rectify(raw, lattice, 7, order=3)
+    assert out.min() >= raw.min() and out.max() <= raw.max()
+    stack = rectify(np.stack([raw, raw + 1]), lattice, 7, order=3)
+    np.testing.assert_array_equal(stack[0], out)
+
+
+def test_a_malformed_lattice_file_names_itself(tmp_path):
+    good = LensletLattice.regular("square", 9.37, 0.7, (60.0, 60.0))
+    path = tmp_path / "lattice.yaml"
+    good.to_yaml(path)
+    assert LensletLattice.from_yaml(path) == good
+    for text, message in (("grid: square\norigin_px: 5\nvectors_px: [[0, 9], [9, 0]]\n", "origin_px: \\[y, x\\]"),
+                          ("grid: square\norigin_px: [1, 2]\nvectors_px: [[0, 9], [9, 0]]\nresidual_px: abc\n",
+                           "plain numbers"),
+                          ("grid: [square\n", "not valid YAML")):
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message) as info:
+            LensletLattice.from_yaml(path)
+        assert str(path) in str(info.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# runs with data.raw and the calibrate command
+
+
+def raw_run_files(tmp_path: Path, rendered) -> dict[str, Path]:
+    files = {"raw": tmp_path / "raw.tif", "white": tmp_path / "white.tif"}
+    write_image(files["raw"], rendered["raw"].astype(np.float32))
+    write_image(files["white"], rendered["white"].astype(np.float32))
+    optics = tmp_path / "camera.yaml"
+    # the camera: 9.37 px per 45.5 µm lenslet -> pixel 4.856 µm, not a whole number of pixels per lenslet
+    optics.write_text("magnification: 20.0\nna: 0.5\nimmersion_index: 1.33\nwavelength_um: 0.525\n"
+                      "pitch_um: 45.5\nf_microlens_um: 910.0\npixel_um: 4.856\n")
+    files["optics"] = optics
+    return files
+
+
+def raw_mapping(files, out, **raw):
+    return {"psf": {"simulate": {"optics": str(files["optics"]), "options": {"support_threshold": 1e-2}}},
+            "scene": {"depths_um": [-3.0, 0.0, 3.0], "background": "auto"},
+            "reconstruction": {"iterations": 5},
+            "data": {"raw": {"image": str(files["raw"]), "white": str(files["white"]), "pixels_per_lenslet": 7,
+                             **raw}},
+            "output": {"dir": str(out)}}
+
+
+def test_run_with_a_raw_frame_writes_the_lattice_and_the_rectified_frame(tmp_path, rendered):
+    import yaml
+
+    from lfdeconv.pipeline import execute
+
+    files = raw_run_files(tmp_path, rendered)
+    cfg = config_from_mapping(raw_mapping(files, tmp_path / "out"))
+    metrics = execute(cfg, quiet=True)
+    out = tmp_path / "out"
+    lat = LensletLattice.from_yaml(out / "lattice.yaml")
+    assert np.allclose(lat.pitch_px, 9.37, atol=0.01)
+    assert metrics["raw"]["pitch_px"] == pytest.approx(list(lat.pitch_px))
+    assert metrics["voxel_um"][1:] == pytest.approx([6.5 / 20, 6.5 / 20])  # the rectified pixel, in the sample
+    prov = yaml.safe_load((out / "config.yaml").read_text())
+    assert prov["provenance"]["lattice"] == lat.to_dict()
+    vol, info = lfdeconv.io.read_volume(out / "volume.tif")
+    rect, _ = lfdeconv.io.read_image(out / "rectified.tif")
+    assert vol.shape[1:] == rect.shape and rect.shape[0] % 7 == 0
+    # the saved lattice runs again instead of a calibration, with the same result
+    m2 = config_from_mapping(raw_mapping(files, tmp_path / "out2", lattice=str(out / "lattice.yaml")))
+    execute(m2, quiet=True)
+    vol2, _ = lfdeconv.io.read_volume(tmp_path / "out2" / "volume.tif")
+    np.testing.assert_array_equal(vol, vol2)
+
+
+def test_raw_config_errors(tmp_path, rendered):
+    files = raw_run_files(tmp_path, rendered)
+    with pytest.raises(ConfigError, match="data.raw.white .* or data.raw.lattice"):
+        config_from_mapping(raw_mapping(files, tmp_path, white=None, flat="none"))
+    with pytest.raises(ConfigError, match="data.raw.flat: 'gain' needs data.raw.white"):
+        config_from_mapping(raw_mapping(files, tmp_path, white=None, lattice="x.yaml"))
+    with pytest.raises(ConfigError, match="'auto' estimates the camera offset of a raw frame"):
+        config_from_mapping({"psf": {"simulate": {"optics": "small"}}, "scene": {"depths_um": [0.0], "background": "auto"},
+                             "data": {"synthetic": {}}})
+    with pytest.raises(ConfigError, match="exactly one of data.images"):
+        config_from_mapping({**raw_mapping(files, tmp_path), "data": {"images": ["a.tif"],
+                                                                        "raw": {"image": "b.tif", "white": "w.tif"}}})
+
+
+def test_cli_run_raw_mismatched_optics(tmp_path, rendered, capsys):
+    import yaml
+
+    files = raw_run_files(tmp_path, rendered)
+    mapping = raw_mapping(files, tmp_path / "o")
+    mapping["data"]["raw"]["grid"] = "hex"
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(mapping))
+    assert main(["run", str(cfg)]) == 2
+    assert "data.raw.grid: 'hex' but the optics" in capsys.readouterr().err
+    # a PSF file whose period is not the rectified one
+    psf = tmp_path / "psf.npz"
+    lfdeconv.io.write_psf(psf, rendered["H"].numpy(), "H", depths_um=[-3.0, 0.0, 3.0])
+    mapping = raw_mapping(files, tmp_path / "o2", pixels_per_lenslet=8)
+    mapping["psf"] = {"file": str(psf)}
+    cfg.write_text(yaml.safe_dump(mapping))
+    assert main(["run", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "lenslet period of 7 x 7 px, but data.raw rectifies to 8 x 8 px" in err
+    assert not (tmp_path / "o2").exists() or not any((tmp_path / "o2").iterdir())
+
+
+def test_cli_calibrate_writes_lattice_and_figure(tmp_path, rendered, capsys):
+    files = raw_run_files(tmp_path, rendered)
+    out = tmp_path / "cal" / "lattice.yaml"
+    assert main(["calibrate", str(files["white"]), "--dark", "30", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    lat = LensletLattice.from_yaml(out)
+    assert "square lattice of" in text and "residual" in text and f"wrote {out}" in text
+    assert np.allclose(lat.pitch_px, 9.37, atol=0.01)
+    assert (tmp_path / "cal" / "lattice.png").stat().st_size > 10_000
+    # never overwrite without --overwrite
+    assert main(["calibrate", str(files["white"]), "-o", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("what,message", [
+    ("zeros", "every pixel is 0"),
+    ("noise", "no lenslet lattice visible"),
+])
+def test_cli_calibrate_bad_white_images(tmp_path, capsys, what, message):
+    rng = np.random.default_rng(0)
+    img = np.zeros((96, 96)) if what == "zeros" else rng.poisson(100.0, (96, 96)).astype(float)
+    path = tmp_path / f"{what}.tif"
+    write_image(path, img.astype(np.float32))
+    assert main(["calibrate", str(path), "-o", str(tmp_path / "l.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and message in err.lower()
+    assert not (tmp_path / "l.yaml").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# the real vesicle data
+
+
+@pytest.mark.slow
+def test_guv_example_runs_and_finds_the_measured_lattice(tmp_path):
+    """configs/guv_experimental.yaml from the repository, cut to 3 planes and 3 iterations."""
+    from lfdeconv.config import load_config
+    from lfdeconv.pipeline import execute
+
+    cfg = load_config(ROOT / "configs" / "guv_experimental.yaml",
+                      ["scene.depths_um=[-1.5,0.5,2.5]", "reconstruction.iterations=3", f"output.dir={tmp_path}",
+                       "output.figure=null"])
+    metrics = execute(cfg, quiet=True)
+    raw = metrics["raw"]
+    # 28 x 28 lenslets, 15.388 px along x and 15.410 px along y, rotated by about 0.11°
+    assert raw["pitch_px"] == pytest.approx([15.388, 15.410], abs=0.01)
+    assert abs(abs(raw["angle_deg"]) - 0.115) < 0.02
+    assert raw["rectified_shape"] == [224, 224]
+    vol, _ = lfdeconv.io.read_volume(tmp_path / "volume.tif")
+    assert vol.shape == (3, 224, 224) and np.isfinite(vol).all() and vol.max() > 0
+
+
+def test_a_dark_frame_is_modelled_as_the_background_not_subtracted(tmp_path, rendered):
+    from lfdeconv.pipeline import execute
+
+    files = raw_run_files(tmp_path, rendered)
+    m = execute(config_from_mapping(raw_mapping(files, tmp_path / "a", dark=20.0)), quiet=True)
+    assert m["raw"]["background"] == 20.0 and "dark frame" in m["raw"]["background_from"]
+    dark = tmp_path / "dark.tif"
+    write_image(dark, np.full(rendered["raw"].shape, 20.0, dtype=np.float32))
+    m2 = execute(config_from_mapping(raw_mapping(files, tmp_path / "b", dark=str(dark))), quiet=True)
+    assert "dark frame" in m2["raw"]["background_from"]
+    # a constant dark image is the same model as the number: the same volume
+    va, _ = lfdeconv.io.read_volume(tmp_path / "a" / "volume.tif")
+    vb, _ = lfdeconv.io.read_volume(tmp_path / "b" / "volume.tif")
+    np.testing.assert_allclose(va, vb, rtol=1e-4, atol=1e-4 * va.max())
+    # the rectified frame is written as recorded: nothing was subtracted
+    rect, _ = lfdeconv.io.read_image(tmp_path / "a" / "rectified.tif")
+    assert rect.min() >= 0 and np.percentile(rect, 1) > 5  # the 20-count offset is still there
+    # with scene.background left at its default (0) the dark frame is still the modelled offset
+    mapping = raw_mapping(files, tmp_path / "d", dark=20.0)
+    del mapping["scene"]["background"]
+    m3 = execute(config_from_mapping(mapping), quiet=True)
+    assert m3["raw"]["background"] == 20.0
+    vd, _ = lfdeconv.io.read_volume(tmp_path / "d" / "volume.tif")
+    np.testing.assert_array_equal(vd, va)
+    # an offset given twice, or a background image in camera pixels, is refused before any work
+    with pytest.raises(ConfigError, match="both give the camera offset"):
+        config_from_mapping({**mapping, "scene": {"depths_um": [0.0], "background": 5.0}})
+    with pytest.raises(ConfigError, match="an image background is in camera pixels"):
+        config_from_mapping({**mapping, "scene": {"depths_um": [0.0], "background": str(dark)}})
+    bad = tmp_path / "dark_small.tif"
+    write_image(bad, np.zeros((10, 10), dtype=np.float32))
+    with pytest.raises(ValueError, match="data.raw.dark: the image is"):
+        execute(config_from_mapping(raw_mapping(files, tmp_path / "c", dark=str(bad))), quiet=True)
+
+
+def test_rectified_shape_before_calibration(tmp_path):
+    """Memory and disk checks run before the lattice is measured: exact from a lattice file, bounded from the optics."""
+    import dataclasses
+
+    from lfdeconv.config import load_config
+    from lfdeconv.raw.rectification import plan_rectification
+    from lfdeconv.raw.sensor import rectified_shape
+
+    cfg = load_config(ROOT / "configs" / "guv_experimental.yaml")
+    white = lfdeconv.io.read_image(GUV / "Radiometry_GUVExperim1.tif")[0]
+    lattice = find_lattice(white)
+    actual = plan_rectification(white.shape, lattice, 8).output_shape
+    bound = rectified_shape(cfg.data.raw, white.shape, cfg.psf.simulate.optics)
+    assert bound[0] >= actual[0] and bound[1] >= actual[1] and bound[0] <= actual[0] + 16
+    path = tmp_path / "lattice.yaml"
+    lattice.to_yaml(path)
+    assert rectified_shape(dataclasses.replace(cfg.data.raw, lattice=str(path)), white.shape) == actual
+    assert rectified_shape(cfg.data.raw, white.shape) is None  # neither a lattice nor optics: unknown
+
+
+def test_cli_calibrate_writes_both_outputs_or_neither(tmp_path, rendered, capsys, monkeypatch):
+    from lfdeconv.viz import figures
+
+    files = raw_run_files(tmp_path, rendered)
+    out = tmp_path / "cal" / "lattice.yaml"
+
+    def no_space(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(figures, "lattice_figure", no_space)
+    assert main(["calibrate", str(files["white"]), "-o", str(out)]) == 2
+    assert "No space left" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "cal" / "lattice.png").exists()
+    assert main(["calibrate", str(files["white"]), "-o", str(out), "--figure", str(tmp_path / "f.jpg")]) == 2
+    assert "PNG" in capsys.readouterr().err
+    monkeypatch.undo()
+    fig = tmp_path / "figs" / "lattice.png"  # a figure in another folder than the lattice
+    assert main(["calibrate", str(files["white"]), "-o", str(out), "--figure", str(fig)]) == 0
+    assert out.is_file() and fig.is_file()
+
+
+def test_old_raw_names_still_work(tmp_path):
+    """``calibrate_raw`` / ``RawCalibration`` are deprecated names of ``prepare_raw`` / ``RawPreparation``."""
+    import types
+
+    from lfdeconv.raw import sensor
+
+    lat = LensletLattice.regular("square", 7.3, 0.5, (3.1, 2.7))
+    lat.to_yaml(tmp_path / "lattice.yaml")
+    raw = types.SimpleNamespace(order=None, white=None, dark=None, lattice=str(tmp_path / "lattice.yaml"),
+                                grid="square", pixels_per_lenslet=5)
+    new = sensor.prepare_raw(raw, (60, 50))
+    with pytest.warns(DeprecationWarning, match="prepare_raw"):
+        old = sensor.calibrate_raw(raw, (60, 50))
+    assert isinstance(old, sensor.RawPreparation) and old.provenance() == new.provenance()
+    with pytest.warns(DeprecationWarning, match="RawPreparation"):
+        assert sensor.RawCalibration is sensor.RawPreparation
