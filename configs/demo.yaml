@@ -1,5 +1,5 @@
 # The run `lfdeconv demo` performs. lfdeconv reads it from its packaged copy, lfdeconv/config/demo.yaml;
-# configs/demo.yaml is the same file, byte for byte (tests/test_config.py keeps them equal).
+# configs/demo.yaml is the same file, byte for byte (tests/config/test_config.py keeps them equal).
 # Simulates a small square-grid light-field PSF (7 x 7 px lenslets), images a bead phantom with
 # Poisson noise, computes the exact Ht, reconstructs with Richardson-Lucy and writes the volume,
 # the ground truth, the image, the PSF, a figure, the metrics and this config (resolved) to

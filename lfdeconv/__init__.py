@@ -68,3 +68,13 @@ __all__ = [
     "transpose_psf_by_depth",
     "validate_psf",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """``lfdeconv.lenslets``, the former module of the lattice and the rectification: now :mod:`lfdeconv.raw`."""
+    if name == "lenslets":
+        import warnings
+
+        warnings.warn("lfdeconv.lenslets is now lfdeconv.raw", DeprecationWarning, stacklevel=2)
+        return raw
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from lfdeconv.cli.options import SubParsers, add_overwrite_option
-from lfdeconv.io.atomic import format_bytes
+from lfdeconv.core.resources import format_bytes
 
 __all__ = ["cmd_info", "register"]
 

@@ -17,7 +17,8 @@ import numpy as np
 
 from lfdeconv.cli.options import RenamedOption, SubParsers, add_overwrite_option
 from lfdeconv.core.errors import UserError
-from lfdeconv.core.resources import check_memory, check_whole_read
+from lfdeconv.core.resources import check_memory
+from lfdeconv.io.psf_files import check_whole_read
 from lfdeconv.pipeline.report import progress, say
 
 if TYPE_CHECKING:
@@ -170,7 +171,7 @@ def cmd_transpose(args: argparse.Namespace) -> int:
         dropped = write(args, psf, outputs.staged(dst), out_kind, meta, src)
         outputs.publish()
     if dropped is not None and dropped[1] > 0:
-        say(f"warning: mode 'prevedel' reproduces calcHt.m; it is not the exact adjoint and drops "
+        say(f"warning: transpose_mode 'prevedel' reproduces calcHt.m; it is not the exact adjoint and drops "
             f"{100 * dropped[0] / dropped[1]:.3g}% of the PSF's mass", args.quiet)
     say(f"wrote {dst} in {time.perf_counter() - t0:.2f} s", args.quiet)
     return 0

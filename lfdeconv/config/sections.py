@@ -1,6 +1,6 @@
 """The sections of a run config: frozen dataclasses whose docstrings document every key.
 
-:class:`RunConfig` is the whole run; its sections are :class:`PsfConfig` (with
+:class:`RunConfig` is the whole run; its sections are :class:`PSFConfig` (with
 :class:`SimulatedPSFConfig`), :class:`SceneConfig`, :class:`ReconstructionConfig` (with
 :class:`StopConfig`), :class:`DataConfig` (with :class:`SyntheticDataConfig` and
 :class:`RawDataConfig`) and :class:`OutputConfig`. Each is built from a mapping by
@@ -21,7 +21,7 @@ from lfdeconv.reconstruct.regularizers import RegularizerConfig
 from lfdeconv.transpose.mapping import TransposeMode
 
 __all__ = [
-    "BACKGROUND_AUTO", "CONFIG_VERSION", "METHODS", "SimulatedPSFConfig", "SimulatedPsfConfig", "PsfConfig",
+    "BACKGROUND_AUTO", "CONFIG_VERSION", "METHODS", "SimulatedPSFConfig", "SimulatedPsfConfig", "PSFConfig", "PsfConfig",
     "SceneConfig", "StopConfig", "ReconstructionConfig", "SyntheticDataConfig", "RawDataConfig", "DataConfig",
     "OutputConfig", "RunConfig",
 ]
@@ -65,7 +65,7 @@ SimulatedPsfConfig = SimulatedPSFConfig
 
 
 @dataclass(frozen=True)
-class PsfConfig:
+class PSFConfig:
     """Where the PSF comes from: exactly one of ``file`` and ``simulate``.
 
     file : a PSF file (.npz, .tif/.tiff, .mat v5 or v7.3) holding H.
@@ -88,7 +88,7 @@ class PsfConfig:
     @property
     def transpose(self) -> TransposeMode:
         """Deprecated: the former name of :attr:`transpose_mode` (read-only)."""
-        warnings.warn("PsfConfig.transpose is now PsfConfig.transpose_mode", DeprecationWarning, stacklevel=2)
+        warnings.warn("psf.transpose is now psf.transpose_mode (PSFConfig.transpose_mode)", DeprecationWarning, stacklevel=2)
         return self.transpose_mode
 
 
@@ -339,7 +339,7 @@ class RunConfig:
     version : the config format's version (currently 1).
     """
 
-    psf: PsfConfig
+    psf: PSFConfig
     data: DataConfig
     scene: SceneConfig = field(default_factory=SceneConfig)
     reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
@@ -376,3 +376,6 @@ class RunConfig:
         if self.psf.simulate is not None and self.scene.depths_um is None:
             raise ConfigError("scene.depths_um: a simulated PSF needs the depths to model (µm), e.g. [-6, 0, 6]")
 
+
+#: The former name of :class:`PSFConfig` (class names spell PSF in capitals).
+PsfConfig = PSFConfig

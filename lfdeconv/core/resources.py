@@ -30,11 +30,10 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from lfdeconv.core.errors import UserError
-from lfdeconv.io.atomic import format_bytes
 
 __all__ = ["Cores", "ThreadChoice", "ENV_THREADS", "available_cores", "usable_cores", "threads_per_process",
            "choose_threads", "set_torch_threads", "busy_cpus_now", "cgroup_cpu_limit", "available_memory",
-           "check_memory", "check_whole_read", "peak_rss_bytes"]
+           "check_memory", "format_bytes", "peak_rss_bytes"]
 
 #: the environment variable that gives the cores of a run (all its workers together)
 ENV_THREADS = "LFDECONV_THREADS"
@@ -277,6 +276,15 @@ def set_torch_threads(n: int) -> bool:
     return changed
 
 
+def format_bytes(n: float) -> str:
+    """``n`` bytes in binary units, e.g. ``"1.50 GiB"``."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
+        n /= 1024
+    return f"{n:.2f} TiB"
+
+
 def available_memory() -> int | None:
     """Bytes of memory this process can still allocate, or None where it cannot be known.
 
@@ -322,17 +330,6 @@ def check_memory(nbytes: int, what: str, device: Any, advice: str) -> None:
         if nbytes > free:
             raise UserError(f"{what} takes {format_bytes(nbytes)}, but {device} has only {format_bytes(free)} "
                             f"free; {advice}")
-
-
-def check_whole_read(path: str | Path, what: str) -> None:
-    """Refuse a PSF file that is read whole when opened (MATLAB v5) if it cannot fit in memory."""
-    import torch
-
-    from lfdeconv.io import psf_format
-
-    if psf_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
-        check_memory(Path(path).stat().st_size, f"{what}{path} (a MATLAB v5 file, read whole when opened)",
-                      torch.device("cpu"), "save it as MATLAB v7.3, npz or TIFF, which are read depth by depth")
 
 
 def peak_rss_bytes() -> int:

@@ -24,6 +24,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
+from lfdeconv.core.resources import format_bytes
 from lfdeconv.io.errors import OutputExistsError
 
 PathLike = str | os.PathLike
@@ -149,15 +150,6 @@ def write_bytes(path: PathLike, data: bytes, overwrite: bool = False) -> Path:
 def write_text(path: PathLike, text: str, overwrite: bool = False) -> Path:
     """Write UTF-8 ``text`` to ``path`` atomically; returns the path."""
     return write_bytes(path, text.encode("utf-8"), overwrite)
-
-
-def format_bytes(n: float) -> str:
-    """``n`` bytes in binary units, e.g. ``"1.50 GiB"``."""
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if n < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
-        n /= 1024
-    return f"{n:.2f} TiB"
 
 
 def make_folder(folder: PathLike) -> list[Path]:

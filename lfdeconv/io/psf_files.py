@@ -14,20 +14,14 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from lfdeconv.core.resources import check_memory
 from lfdeconv.io.atomic import PathLike
 from lfdeconv.io.errors import FormatError
 from lfdeconv.io.psf_memmap import npz_header, npz_member_memmap, release_pages
-from lfdeconv.io.psf_meta import (FORMAT_NAME, FROM_MATLAB, H5_SWAP, HT_AXES, KINDS, MAT_V5_LIMIT, META_KEY, PSF_AXES,
-                                  ca_index_from_support, check_kind, honour_ca, kernel_bounding_box, pad_to_5d,
+from lfdeconv.io.psf_meta import (FORMAT_NAME, FROM_MATLAB, H5_SWAP, KINDS, META_KEY, check_kind, honour_ca, pad_to_5d,
                                   parse_ca_index, psf_axes, psf_format)
-from lfdeconv.io.psf_write import PSFWriter, matlab_class, write_matlab, write_psf
 
-__all__ = [
-    "PSFFile", "open_psf", "read_psf", "validate_meta", "recorded_depths",
-    # re-exported from psf_meta / psf_write (the former single module's names)
-    "PSF_AXES", "HT_AXES", "KINDS", "MAT_V5_LIMIT", "PSFWriter", "PsfFile", "PsfWriter", "ca_index_from_support",
-    "kernel_bounding_box", "matlab_class", "psf_format", "write_matlab", "write_psf",
-]
+__all__ = ["PSFFile", "open_psf", "read_psf", "validate_meta", "recorded_depths", "check_whole_read", "open_mat5"]
 
 
 @dataclass
@@ -266,6 +260,7 @@ def _choose_mat_variable(names: Iterable[str], kind: str | None, path: Path) -> 
 
 
 def open_mat5(path: Path, kind: str | None) -> PSFFile:
+    """Open a MATLAB v5 PSF file, which scipy reads whole (see :func:`check_whole_read`)."""
     import scipy.io
 
     try:
@@ -355,7 +350,10 @@ def read_psf(path: PathLike, kind: str | None = None) -> tuple[np.ndarray, PSFFi
         return psf.load(), psf
 
 
-#: Deprecated alias of :class:`PSFFile` (class names spell PSF in capitals).
-PsfFile = PSFFile
-#: Deprecated alias of :class:`PSFWriter`.
-PsfWriter = PSFWriter
+def check_whole_read(path: str | Path, what: str) -> None:
+    """Refuse a PSF file that is read whole when opened (MATLAB v5) if it cannot fit in memory."""
+    import torch
+
+    if psf_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
+        check_memory(Path(path).stat().st_size, f"{what}{path} (a MATLAB v5 file, read whole when opened)",
+                      torch.device("cpu"), "save it as MATLAB v7.3, npz or TIFF, which are read depth by depth")

@@ -28,6 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
+from lfdeconv.core.psf import PSF_AXES
 from lfdeconv.io.atomic import PathLike
 from lfdeconv.io.errors import FormatError
 
@@ -37,7 +38,6 @@ __all__ = [
     "kernel_bounding_box", "ca_index_from_support",
 ]
 
-PSF_AXES = ("z", "class_y", "class_x", "kernel_y", "kernel_x")  # as lfdeconv.PSF_AXES
 HT_AXES = ("z", "pixel_class_y", "pixel_class_x", "kernel_y", "kernel_x")
 KINDS = ("H", "Ht")
 #: Name of the npz member that holds the JSON format record.

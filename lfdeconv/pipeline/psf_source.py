@@ -9,7 +9,7 @@ import numpy as np
 
 from lfdeconv.config import ConfigError, RunConfig
 from lfdeconv.core.errors import UserError
-from lfdeconv.core.resources import check_whole_read
+from lfdeconv.io.psf_files import check_whole_read
 from lfdeconv.pipeline.context import RunContext
 from lfdeconv.pipeline.inputs import select_depths
 from lfdeconv.pipeline.report import say

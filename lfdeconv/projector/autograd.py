@@ -35,6 +35,7 @@ class PolyphasePair(NamedTuple):
     plan: DepthPlan | None = None
 
     def resolved_grid(self) -> VoxelGrid:
+        """The pair's voxel grid: the one given, else one voxel per pixel at the PSF's period."""
         return voxel_grid(self.period) if self.grid is None else self.grid
 
 

@@ -27,6 +27,7 @@ class TapPrefix:
     cols: tuple[int, ...]
 
     def at(self, t_y: int, t_x: int) -> tuple[int, int]:
+        """``(rows, cols)`` of the GEMM at tap ``(t_y, t_x)``: the active prefix of output and input channels."""
         i = t_y * self.shape[1] + t_x
         return self.rows[i], self.cols[i]
 
@@ -58,6 +59,7 @@ class DepthPlan:
 
     @property
     def identity(self) -> bool:
+        """True where the depth slots keep the volume's depth order (a dense PSF)."""
         return self.order == tuple(range(len(self.order)))
 
     def to_slots(self, volume: torch.Tensor) -> torch.Tensor:

@@ -31,13 +31,16 @@ class AxisTaps(NamedTuple):
 
     @property
     def n_taps(self) -> int:
+        """Taps along this axis, ``d_max − d_min + 1``."""
         return self.d_max - self.d_min + 1
 
     @property
     def period_in(self) -> int:
+        """Classes of the input grid along this axis (the output's ``n`` on one grid)."""
         return self.n if self.n_in is None else self.n_in
 
     def anchor_list(self) -> tuple[int, ...]:
+        """Pixel offset of each input class within the period (``0 … n − 1`` on one grid)."""
         return tuple(range(self.n)) if self.anchors is None else self.anchors
 
 

@@ -18,9 +18,10 @@ Images are ``(y, x)`` numpy arrays, stacks ``(t, y, x)``; intensities are in cam
 """
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
@@ -28,12 +29,14 @@ if TYPE_CHECKING:
     from lfdeconv.config import RawDataConfig
     from lfdeconv.raw.lattice import LensletLattice
     from lfdeconv.raw.rectification import Rectification
+    from lfdeconv.simulate.params import OpticsParams
 
 __all__ = ["rectified_optics", "rectified_shape", "periodic_white_model", "sensor_gain", "estimate_background",
            "RawPreparation", "prepare_raw", "rectify_frame"]
 
 
-def rectified_optics(camera_optics: Any, pixels_per_lenslet: int) -> Any:
+def rectified_optics(camera_optics: "str | os.PathLike | Mapping[str, Any] | OpticsParams",
+                     pixels_per_lenslet: int) -> "OpticsParams":
     """Optics of the rectified sensor: ``pixels_per_lenslet`` effective pixels per lenslet pitch.
 
     Parameters
@@ -282,7 +285,9 @@ def rectify_frame(raw: "RawDataConfig", preparation: RawPreparation, frame: np.n
     return rectify(np.asarray(frame), preparation.lattice, raw.pixels_per_lenslet, order=order)
 
 
-def rectified_shape(raw: "RawDataConfig", frame_shape: tuple[int, int], camera_optics: Any = None) -> tuple[int, int] | None:
+def rectified_shape(raw: "RawDataConfig", frame_shape: tuple[int, int],
+                    camera_optics: "str | os.PathLike | Mapping[str, Any] | OpticsParams | None" = None
+                    ) -> tuple[int, int] | None:
     """The ``(Y, X)`` a raw frame rectifies to, before the lattice is measured (for memory and disk checks).
 
     Exact when ``raw.lattice`` names a lattice file; otherwise estimated from the camera optics'

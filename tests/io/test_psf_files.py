@@ -327,9 +327,12 @@ def test_unknown_extension(tmp_path):
 
 
 def test_old_class_names_are_the_new_classes():
-    """``PsfFile`` / ``PsfWriter`` (deprecated) are ``PSFFile`` / ``PSFWriter``, at lfdeconv.io and psf_files."""
+    """``lfdeconv.io.PsfFile`` / ``PsfWriter`` (deprecated) warn and are ``PSFFile`` / ``PSFWriter``."""
     import lfdeconv.io
-    from lfdeconv.io import psf_files
 
-    assert lfdeconv.io.PsfFile is psf_files.PsfFile is lfdeconv.io.PSFFile
-    assert lfdeconv.io.PsfWriter is psf_files.PsfWriter is PSFWriter
+    with pytest.warns(DeprecationWarning, match="use lfdeconv.io.PSFFile"):
+        assert lfdeconv.io.PsfFile is lfdeconv.io.PSFFile
+    with pytest.warns(DeprecationWarning, match="use lfdeconv.io.PSFWriter"):
+        assert lfdeconv.io.PsfWriter is PSFWriter
+    with pytest.raises(AttributeError, match="no attribute 'PsfReader'"):
+        lfdeconv.io.PsfReader

@@ -452,3 +452,7 @@ def test_old_raw_names_still_work(tmp_path):
     assert isinstance(old, sensor.RawPreparation) and old.provenance() == new.provenance()
     with pytest.warns(DeprecationWarning, match="RawPreparation"):
         assert sensor.RawCalibration is sensor.RawPreparation
+    with pytest.warns(DeprecationWarning, match="lfdeconv.lenslets is now lfdeconv.raw"):
+        assert lfdeconv.lenslets.find_lattice is find_lattice and lfdeconv.lenslets.rectify is rectify
+    with pytest.raises(AttributeError, match="no attribute 'rawdata'"):
+        lfdeconv.rawdata
