@@ -32,7 +32,7 @@ from lfdeconv.io.atomic import HOST, process_gone, make_folder
 
 PathLike = str | os.PathLike
 
-__all__ = ["VolumeSeriesStore", "StoreMismatchError", "volume_checksum", "MANIFEST"]
+__all__ = ["VolumeSeriesStore", "StoreMismatchError", "check_resumable", "volume_checksum", "MANIFEST"]
 
 MANIFEST = "manifest.jsonl"
 _LOCK = ".lfdeconv-writer"
@@ -78,6 +78,30 @@ def read_journal(path: Path) -> _Journal:
         except (json.JSONDecodeError, KeyError, TypeError, ValueError):
             continue  # the last line of a writer killed mid-write
     return journal
+
+
+def _resumable_journal(path: Path, config_hash: str) -> _Journal:
+    """The journal of the store at ``path``, refused unless it is a series store written by this config."""
+    if not (path / MANIFEST).is_file():
+        raise StoreMismatchError(f"{path} is not an lfdeconv series store (no {MANIFEST}); choose another "
+                                 "output.dir")
+    journal = read_journal(path / MANIFEST)
+    theirs = journal.header.get("config_hash")
+    if theirs != config_hash:
+        raise StoreMismatchError(
+            f"{path} was written by another config (hash {str(theirs)[:12]}, this config {config_hash[:12]}); "
+            "resume with the config that wrote it, or pass --overwrite (without --resume) to start again")
+    return journal
+
+
+def check_resumable(path: PathLike, config_hash: str) -> dict[str, Any]:
+    """The manifest header of the store at ``path``, if a run may resume it: a series store of this config.
+
+    Raises :class:`StoreMismatchError` (saying what to do) for a folder that is no series store or a
+    store written by another config (another ``config_hash``). :meth:`VolumeSeriesStore.open_for_resume`
+    makes the same check; a run makes it before any work.
+    """
+    return _resumable_journal(Path(path), config_hash).header
 
 
 class VolumeSeriesStore:
@@ -143,16 +167,8 @@ class VolumeSeriesStore:
         Partial chunk files of a killed writer are removed.
         """
         path = Path(path)
-        if not (path / MANIFEST).is_file():
-            raise StoreMismatchError(f"{path} is not an lfdeconv series store (no {MANIFEST}); choose another "
-                                     "output.dir or drop --resume")
-        journal = read_journal(path / MANIFEST)
+        journal = _resumable_journal(path, config_hash)
         shape = [int(n_frames), *(int(s) for s in volume_shape)]
-        if journal.header.get("config_hash") != config_hash:
-            raise StoreMismatchError(
-                f"{path} was written by another config (hash {str(journal.header.get('config_hash'))[:12]}, this "
-                f"config {config_hash[:12]}); resume with the config that wrote it, or pass --overwrite "
-                "(without --resume) to start again")
         if journal.header.get("shape") != shape:
             raise StoreMismatchError(f"{path} holds volumes {journal.header.get('shape')}, this run makes {shape}; "
                                      "choose another output.dir")

@@ -9,6 +9,7 @@ metrics record and the provenance are those of one image (:mod:`lfdeconv.pipelin
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import json
 import time
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import numpy as np
 
-from lfdeconv.config import RunConfig, to_mapping
+from lfdeconv.config import RENAMED_KEYS, RunConfig, to_mapping
 from lfdeconv.core.errors import UserError
 from lfdeconv.pipeline.context import METHOD_NAMES, FrameRef, RunContext
 from lfdeconv.pipeline.engine import EngineOptions, FrameEngine, batches_of
@@ -43,10 +44,29 @@ def config_hash(mapping: dict[str, Any]) -> str:
 
     ``mapping`` is :func:`lfdeconv.config.schema.to_mapping` of a run config. Where the outputs go, what
     else is written beside them and the torch threads (like ``--workers``) are not part of the
-    hash, so a series can be resumed on another machine.
+    hash, so a series can be resumed on another machine. A renamed key
+    (:data:`lfdeconv.config.RENAMED_KEYS`) is hashed under its former name, so that a config hashes
+    as it did before the rename and a store written then can still be resumed.
     """
-    decisive = {k: v for k, v in mapping.items() if k not in ("output", "threads")}
+    decisive = {k: v for k, v in _former_names(mapping).items() if k not in ("output", "threads")}
     return hashlib.sha256(json.dumps(decisive, sort_keys=True, default=str).encode("utf-8")).hexdigest()
+
+
+def _former_names(mapping: dict[str, Any]) -> dict[str, Any]:
+    """A deep copy of a run-config mapping with every renamed key back under its former name."""
+    out = copy.deepcopy(dict(mapping))
+    for old, new in RENAMED_KEYS.items():
+        section: Any = out
+        for part in new[:-1]:
+            section = section.get(part) if isinstance(section, dict) else None
+        if not isinstance(section, dict) or new[-1] not in section:
+            continue
+        value = section.pop(new[-1])
+        target = out
+        for part in old[:-1]:
+            target = target.setdefault(part, {})
+        target[old[-1]] = value
+    return out
 
 
 @dataclass
@@ -123,17 +143,9 @@ def check_series_outputs(ctx: RunContext, digest: str) -> None:
 
 def _check_resumable(store: Path, digest: str, engine: EngineOptions) -> None:
     """The store to resume was written by this config, with these weights and this batch."""
-    from lfdeconv.io.zarr_store import MANIFEST, StoreMismatchError, read_journal
+    from lfdeconv.io.zarr_store import StoreMismatchError, check_resumable
 
-    if not (store / MANIFEST).is_file():
-        raise StoreMismatchError(f"{store} is not an lfdeconv series store (no {MANIFEST}); choose another "
-                                 "output.dir")
-    header = read_journal(store / MANIFEST).header
-    theirs = header.get("config_hash")
-    if theirs != digest:
-        raise StoreMismatchError(
-            f"{store} was written by another config (hash {str(theirs)[:12]}, this config {digest[:12]}); "
-            "resume with the config that wrote it, or pass --overwrite (without --resume) to start again")
+    header = check_resumable(store, digest)
     if header.get("weights", "both") != engine.weights:
         raise StoreMismatchError(f"{store} was written with --weights {header.get('weights', 'both')}; resume with "
                                  "the same --weights")

@@ -191,13 +191,6 @@ def test_threads_in_the_config_are_checked_naming_the_key(tmp_path, rng, capsys)
     assert load_config(cfg, ["threads=4"]).threads == 4
 
 
-def test_the_threads_do_not_change_the_config_hash():
-    from lfdeconv.pipeline.series import config_hash
-
-    base = {"psf": {"file": "psf.npz"}, "seed": 0}
-    assert config_hash({**base, "threads": 3}) == config_hash({**base, "threads": "auto"}) == config_hash(base)
-
-
 def test_thread_workers_share_the_cores_and_the_process_sets_its_threads_once(tmp_path, rng, capsys, monkeypatch,
                                                                                fake_threads):
     from lfdeconv.cli.app import main

@@ -111,6 +111,38 @@ def test_the_store_is_ome_zarr_with_the_voxel_size_and_holds_the_tiff_volumes(tm
     assert header["lfdeconv_version"] == lfdeconv.__version__ and len(header["config_hash"]) == 64
 
 
+def test_the_threads_do_not_change_the_config_hash():
+    from lfdeconv.pipeline.series import config_hash
+
+    base = {"psf": {"file": "psf.npz"}, "seed": 0}
+    assert config_hash({**base, "threads": 3}) == config_hash({**base, "threads": "auto"}) == config_hash(base)
+
+
+#: A config and its hash as the code before psf.transpose was renamed psf.transpose_mode gave it
+#: (commit c79c454: config_hash(to_mapping(config_from_mapping(...))) with psf.transpose: prevedel)
+_PINNED_CONFIG = {"seed": 3, "psf": {"simulate": {}, "transpose_mode": "prevedel"}, "data": {"synthetic": {}},
+                  "scene": {"depths_um": [-6.0, 0.0, 6.0]}, "reconstruction": {"iterations": 7}}
+_PINNED_HASH = "766d7a0d02005fd780d54742a6de011532b01da0ab058e8103e7e65203793511"
+
+
+def test_a_config_hashes_as_before_its_keys_were_renamed_so_older_stores_resume():
+    import warnings
+
+    from lfdeconv.config import RenamedKeyWarning, config_from_mapping, to_mapping
+    from lfdeconv.pipeline.series import config_hash
+
+    mapping = to_mapping(config_from_mapping(_PINNED_CONFIG))
+    assert mapping["psf"]["transpose_mode"] == "prevedel"
+    assert config_hash(mapping) == _PINNED_HASH
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RenamedKeyWarning)
+        former = {**_PINNED_CONFIG, "psf": {"simulate": {}, "transpose": "prevedel"}}
+        assert config_hash(to_mapping(config_from_mapping(former))) == _PINNED_HASH
+    assert mapping["psf"]["transpose_mode"] == "prevedel"  # the mapping hashed is not changed
+    exact = {**_PINNED_CONFIG, "psf": {"simulate": {}, "transpose_mode": "exact"}}
+    assert config_hash(to_mapping(config_from_mapping(exact))) != _PINNED_HASH
+
+
 def test_a_store_is_never_clobbered_and_a_store_of_another_config_is_refused(tmp_path, rng, capsys):
     cfg = _series(tmp_path, rng, n_frames=2)
     assert main(["run", str(cfg), "--workers", "0"]) == 0
