@@ -21,7 +21,8 @@ if TYPE_CHECKING:
     from lfdeconv.raw.sensor import RawPreparation
     from lfdeconv.pipeline.psf_source import LoadedPSF
 
-__all__ = ["FlatDivide", "FramePrep", "check_image", "rectify", "prepare_lattice", "synthetic_data"]
+__all__ = ["FlatDivide", "FramePrep", "check_image", "divide_may_be_refused", "rectify", "prepare_lattice",
+           "synthetic_data"]
 
 
 @dataclass
@@ -70,12 +71,38 @@ class FramePrep:
         return img
 
     def divided(self, img: np.ndarray, path: str, frame: int | None) -> np.ndarray:
-        """A rectified frame over the gain (``data.raw.flat: divide``), checked again; else the frame itself."""
+        """A checked frame (:meth:`rectified`) over the gain (``data.raw.flat: divide``); else the frame itself.
+
+        The frame is not checked in full again: over a positive gain its dtype and shape stay and a
+        NaN or Inf stays one. What the division can bring is looked for (:func:`divide_may_be_refused`),
+        and only a frame showing it is checked in full, so that the error is :func:`check_image`'s.
+        """
         if self.flat_divide is None:
             return img
-        img = self.flat_divide(img)
-        check_image(img, path, frame, self.cfg)
-        return img
+        out = self.flat_divide(img)
+        if divide_may_be_refused(out, self.cfg):
+            check_image(out, path, frame, self.cfg)
+        return out
+
+
+def divide_may_be_refused(divided: np.ndarray, cfg: RunConfig) -> bool:
+    """Whether :func:`check_image` may refuse a frame that passed it before ``data.raw.flat: divide``.
+
+    ``b + (img - b) / gain`` keeps a frame's dtype and shape, but it falls below 0 where a pixel is
+    under ``b (1 - gain)`` (under the background, with a gain below 1), and a tiny gain can take a value
+    to Inf or beyond the range of the compute dtype. False only where none of these is there.
+    """
+    if divided.dtype.kind != "f" or divided.size == 0:
+        return True  # nothing to divide in practice: leave it to the full check
+    if not np.isfinite(divided).all():
+        return True
+    if not cfg.data.clamp_negative and divided.min() < 0:
+        return True
+    compute = np.finfo(cfg.dtype)
+    if divided.dtype.itemsize > compute.bits // 8:  # a float64 frame, computed in float32
+        peak = float(np.abs(divided).max())
+        return not compute.tiny <= peak <= compute.max and peak != 0.0
+    return False
 
 
 def check_image(image: np.ndarray, path: str, frame: int | None, cfg: RunConfig) -> None:
