@@ -7,7 +7,7 @@ from lfdeconv.config import ConfigError, ReconstructionConfig, RunConfig
 from lfdeconv.pipeline.context import FrameRef, OutputPlan
 
 __all__ = ["plan_frames", "select_depths", "raw_paths", "background_path", "input_paths", "check_inputs",
-           "check_options", "SET_BY_THE_RUNNER", "plan_outputs", "image_sizes", "check_series_shapes"]
+           "check_options", "SET_BY_THE_RUN", "plan_outputs", "image_sizes", "check_series_shapes"]
 
 
 def plan_frames(cfg: RunConfig) -> list[FrameRef]:
@@ -89,12 +89,12 @@ def check_inputs(cfg: RunConfig) -> None:
     check_options(cfg.reconstruction)
 
 
-#: What the runner sets itself from the config, by method class: the config key to use instead.
-SET_BY_THE_RUNNER = {"projector": "psf", "image": "data", "max_iter": "reconstruction.iterations",
-                     "rel_tol": "reconstruction.stop.rel_change", "time_limit_s": "reconstruction.stop.time_limit_s",
-                     "accelerate": "reconstruction.method: rl_accelerated", "progress": "--quiet",
-                     "clamp_negative": "data.clamp_negative", "loss": "reconstruction.loss",
-                     "regularizer": "reconstruction.regularizer"}
+#: What the run sets itself from the config, by method class: the config key to use instead.
+SET_BY_THE_RUN = {"projector": "psf", "image": "data", "max_iter": "reconstruction.iterations",
+                  "rel_tol": "reconstruction.stop.rel_change", "time_limit_s": "reconstruction.stop.time_limit_s",
+                  "accelerate": "reconstruction.method: rl_accelerated", "progress": "--quiet",
+                  "clamp_negative": "data.clamp_negative", "loss": "reconstruction.loss",
+                  "regularizer": "reconstruction.regularizer"}
 
 
 def check_options(rc: ReconstructionConfig) -> None:
@@ -107,10 +107,10 @@ def check_options(rc: ReconstructionConfig) -> None:
     params = inspect.signature(cls.__init__).parameters
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         return
-    allowed = sorted(k for k in params if k != "self" and k not in SET_BY_THE_RUNNER)
+    allowed = sorted(k for k in params if k != "self" and k not in SET_BY_THE_RUN)
     for key in rc.options:
-        if key in SET_BY_THE_RUNNER:
-            raise ConfigError(f"reconstruction.options: {key!r} is set by {SET_BY_THE_RUNNER[key]}, not here")
+        if key in SET_BY_THE_RUN:
+            raise ConfigError(f"reconstruction.options: {key!r} is set by {SET_BY_THE_RUN[key]}, not here")
         if key not in params:
             raise ConfigError(f"reconstruction.options: {key!r} is not an option of {cls.__name__} (method "
                               f"{rc.method!r}); allowed: {allowed}")

@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from lfdeconv.projector.scene import Scene
     from lfdeconv.raw.sensor import RawPreparation
 
-__all__ = ["RunModel", "build_model", "read_background", "build_projector", "raw_model", "set_background"]
+__all__ = ["RunModel", "build_model", "read_background", "build_run_projector", "raw_model", "set_background"]
 
 
 @dataclass
@@ -42,9 +42,9 @@ class RunModel:
     first: np.ndarray | None = None  # data.raw: the first frame rectified, cropped, checked (not divided)
 
     @property
-    def calibration(self) -> "RawPreparation | None":
+    def preparation(self) -> "RawPreparation | None":
         """``data.raw``: the one lattice and rectification of the run."""
-        return self.prep.calibration
+        return self.prep.preparation
 
 
 def build_model(ctx: RunContext) -> RunModel:
@@ -52,12 +52,12 @@ def build_model(ctx: RunContext) -> RunModel:
     cfg = ctx.cfg
     psf = checked_psf(ctx)
     background = read_background(cfg, ctx.dtype)
-    scene, projector = build_projector(ctx, psf)
+    scene, projector = build_run_projector(ctx, psf)
     model = RunModel(psf, scene, projector, FramePrep(cfg, scene), background)
     if cfg.data.raw is not None:
-        model.prep.calibration, model.first = prepare_lattice(ctx, scene)
+        model.prep.preparation, model.first = prepare_lattice(ctx, scene)
         model.background, model.raw_model, model.prep.flat_divide = raw_model(
-            cfg, projector, scene, model.prep.calibration, model.first, background, ctx.quiet)
+            cfg, projector, scene, model.prep.preparation, model.first, background, ctx.quiet)
     return model
 
 
@@ -78,7 +78,7 @@ def read_background(cfg: RunConfig, dtype: "torch.dtype") -> Any:
     return float(cfg.scene.background) if cfg.scene.background else None
 
 
-def build_projector(ctx: RunContext, psf: LoadedPSF) -> tuple["Scene", "LightFieldProjector"]:
+def build_run_projector(ctx: RunContext, psf: LoadedPSF) -> tuple["Scene", "LightFieldProjector"]:
     """The :class:`~lfdeconv.projector.scene.Scene` and its projector on the device; reports the PSF used."""
     from lfdeconv.projector.scene import Scene
 
@@ -100,7 +100,7 @@ def build_projector(ctx: RunContext, psf: LoadedPSF) -> tuple["Scene", "LightFie
     return scene, projector
 
 
-def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", calibration: "RawPreparation",
+def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", preparation: "RawPreparation",
               first: np.ndarray, background: Any, quiet: bool) -> tuple[Any, dict[str, Any], FlatDivide | None]:
     """The background and gain of a raw recording, from its first rectified frame ``first``.
 
@@ -113,7 +113,7 @@ def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", 
 
     raw = cfg.data.raw
     crop = lambda a: np.asarray(scene.crop_image(a))  # noqa: E731
-    dark = calibration.dark
+    dark = preparation.dark
     if cfg.scene.background == BACKGROUND_AUTO or (dark is not None and not cfg.scene.background):
         if dark is not None:
             background = dark if np.isscalar(dark) else torch.from_numpy(crop(dark)).to(projector.dtype)
@@ -129,7 +129,7 @@ def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", 
     flat_divide = None
     if raw.flat != "none":
         white_offset = dark if dark is not None else (background if np.isscalar(background) else 0.0)
-        gain = sensor_gain(crop(calibration.white), projector.H, background=crop(white_offset)
+        gain = sensor_gain(crop(preparation.white), projector.H, background=crop(white_offset)
                            if isinstance(white_offset, np.ndarray) else float(white_offset or 0.0),
                            lenslet_period=projector.period)
         decided["gain_range"] = [float(gain[gain > 0].min()), float(gain.max())]

@@ -42,8 +42,8 @@ def run_record(ctx: RunContext, model: RunModel, frames: list[dict[str, Any]], r
     metrics: dict[str, Any] = {"lfdeconv_version": lfdeconv.__version__, "method": ctx.cfg.reconstruction.method,
                                "psf_shape": list(model.projector.H.shape), "depths_um": psf.depths,
                                "voxel_um": list(psf.voxel_um), **extra, "frames": frames}
-    if model.calibration is not None:
-        metrics["raw"] = {**model.calibration.provenance(), **model.raw_model}
+    if model.preparation is not None:
+        metrics["raw"] = {**model.preparation.provenance(), **model.raw_model}
     if results is not None:
         add_truth_metrics(ctx, metrics, results)
     if ctx.threads is not None:
@@ -62,10 +62,10 @@ def add_truth_metrics(ctx: RunContext, metrics: dict[str, Any], results: RunResu
     say(f"reconstruction vs ground truth: {metrics_summary(metrics)}", ctx.quiet)
 
 
-def write_lattice(calibration: "RawPreparation | None", path: Path, overwrite: bool) -> None:
+def write_lattice(preparation: "RawPreparation | None", path: Path, overwrite: bool) -> None:
     """``data.raw``: the run's lattice as YAML (nothing without raw data)."""
-    if calibration is not None:
-        calibration.lattice.to_yaml(path, overwrite=overwrite)
+    if preparation is not None:
+        preparation.lattice.to_yaml(path, overwrite=overwrite)
 
 
 def write_metrics(ctx: RunContext, path: Path, metrics: dict[str, Any], overwrite: bool) -> None:
@@ -78,13 +78,13 @@ def write_metrics(ctx: RunContext, path: Path, metrics: dict[str, Any], overwrit
     write_text(path, json.dumps(metrics, indent=2, default=float) + "\n", overwrite=overwrite)
 
 
-def write_provenance(ctx: RunContext, path: Path, outputs: list[str], calibration: "RawPreparation | None",
+def write_provenance(ctx: RunContext, path: Path, outputs: list[str], preparation: "RawPreparation | None",
                      overwrite: bool) -> None:
     """The resolved config with the command line, the outputs and (raw data) the lattice, as YAML."""
     from lfdeconv.config import command_line, dump_yaml, provenance
     from lfdeconv.io import write_text
 
-    extra = {"lattice": calibration.lattice.to_dict()} if calibration is not None else {}
+    extra = {"lattice": preparation.lattice.to_dict()} if preparation is not None else {}
     prov = provenance(ctx.cfg, command=command_line(), outputs=outputs, **extra)
     write_text(path, dump_yaml(prov), overwrite=overwrite)
 
@@ -145,7 +145,7 @@ def _write_staged(ctx: RunContext, outputs: "OutputSet", model: RunModel, result
                   metrics: dict[str, Any]) -> None:
     from lfdeconv.io import write_image, write_psf, write_volume
 
-    cfg, plan, psf, calibration = ctx.cfg, ctx.plan, model.psf, model.calibration
+    cfg, plan, psf, preparation = ctx.cfg, ctx.plan, model.psf, model.preparation
     files = {key: outputs.staged(p) for key, p in plan.files.items()}
     overwrite = False  # staged files are new; the set is checked against existing outputs when published
     with ctx.timer("write outputs"):
@@ -157,18 +157,18 @@ def _write_staged(ctx: RunContext, outputs: "OutputSet", model: RunModel, result
                          depths_um=psf.depths, overwrite=overwrite, metadata={"what": "ground truth (photons per voxel)"})
             write_image(files["image"], results.images[0], pixel_um=psf.pixel_um, overwrite=overwrite,
                         metadata={"what": "simulated light-field image with Poisson noise (photons)"})
-        if calibration is not None:
-            write_lattice(calibration, files["lattice"], overwrite)
+        if preparation is not None:
+            write_lattice(preparation, files["lattice"], overwrite)
             write_image(files["rectified"], np.stack(results.images) if len(results.images) > 1 else results.images[0],
                         pixel_um=psf.pixel_um, overwrite=overwrite,
                         metadata={"what": "raw frame(s) rectified onto the lenslet grid (camera units)"
                                   + (", divided by the sensor gain (data.raw.flat: divide)"
                                      if cfg.data.raw.flat == "divide" else ""),
-                                  "first_lenslet": list(calibration.plan.first_lenslet)})
+                                  "first_lenslet": list(preparation.plan.first_lenslet)})
         if "psf" in files:
             write_psf(files["psf"], model.projector.H.detach().cpu().numpy(), "H", depths_um=psf.depths,
                       metadata=psf.meta, overwrite=overwrite)
     if "figure" in files:
         draw_figure(ctx, files["figure"], model, results, metrics, overwrite)
     write_metrics(ctx, files["metrics"], metrics, overwrite)
-    write_provenance(ctx, files["config"], [str(p) for p in plan.paths()], calibration, overwrite)
+    write_provenance(ctx, files["config"], [str(p) for p in plan.paths()], preparation, overwrite)

@@ -42,13 +42,13 @@ class FramePrep:
     """A frame as the reconstruction takes it: read, rectified (raw), cropped, divided (flat: divide), checked.
 
     The same for every frame of a run, in this process or on a worker of a series (it is sent
-    with the projector). ``calibration`` is the run's one lattice (``data.raw``), ``flat_divide``
-    set once the raw model is decided.
+    with the projector). ``preparation`` is the run's one lattice and rectification (``data.raw``),
+    ``flat_divide`` set once the raw model is decided.
     """
 
     cfg: RunConfig
     scene: "Scene"
-    calibration: "RawPreparation | None" = None
+    preparation: "RawPreparation | None" = None
     flat_divide: FlatDivide | None = None
 
     def __call__(self, path: str, frame: int | None) -> np.ndarray:
@@ -60,8 +60,8 @@ class FramePrep:
         from lfdeconv.io.frames import read_series_frame
 
         img = read_series_frame(path, frame) if image is None else image
-        if self.calibration is not None:
-            img = rectify(self.cfg, self.calibration, self.scene, img)
+        if self.preparation is not None:
+            img = rectify(self.cfg, self.preparation, self.scene, img)
         else:
             try:
                 img = np.asarray(self.scene.crop_image(img))
@@ -124,11 +124,11 @@ def check_image(image: np.ndarray, path: str, frame: int | None, cfg: RunConfig)
         raise UserError(f"{where}: {exc}") from None
 
 
-def rectify(cfg: RunConfig, calibration: "RawPreparation", scene: "Scene", img: np.ndarray) -> np.ndarray:
+def rectify(cfg: RunConfig, preparation: "RawPreparation", scene: "Scene", img: np.ndarray) -> np.ndarray:
     """A raw frame rectified with the run's one lattice and cropped to ``scene.roi``."""
     from lfdeconv.raw.sensor import rectify_frame
 
-    img = rectify_frame(cfg.data.raw, calibration, img)
+    img = rectify_frame(cfg.data.raw, preparation, img)
     try:
         return np.asarray(scene.crop_image(img))
     except ValueError as exc:
@@ -148,15 +148,15 @@ def prepare_lattice(ctx: RunContext, scene: "Scene") -> tuple["RawPreparation", 
     raw, first_ref = ctx.cfg.data.raw, ctx.frames[0]
     first = read_series_frame(first_ref.path, first_ref.frame)
     with ctx.timer("calibrate lattice"):
-        calibration = prepare_raw(raw, first.shape)
-    lat = calibration.lattice
-    say(f"lenslet lattice {calibration.source}: {pitch_text(lat)}, angle "
+        preparation = prepare_raw(raw, first.shape)
+    lat = preparation.lattice
+    say(f"lenslet lattice {preparation.source}: {pitch_text(lat)}, angle "
         f"{lat.angle_deg:+.3f} deg, residual {lat.residual_px:.3f} px RMS over {lat.n_lenslets} lenslets; "
-        f"rectified to {calibration.plan.output_shape[0]} x {calibration.plan.output_shape[1]} px "
+        f"rectified to {preparation.plan.output_shape[0]} x {preparation.plan.output_shape[1]} px "
         f"({raw.pixels_per_lenslet} px per lenslet)", ctx.quiet)
     with ctx.timer("rectify"):
-        image = FramePrep(ctx.cfg, scene, calibration).rectified(first_ref.path, first_ref.frame, first)
-    return calibration, image
+        image = FramePrep(ctx.cfg, scene, preparation).rectified(first_ref.path, first_ref.frame, first)
+    return preparation, image
 
 
 def synthetic_data(ctx: RunContext, psf: "LoadedPSF", projector: "LightFieldProjector",

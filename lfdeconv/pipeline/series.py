@@ -173,10 +173,10 @@ def execute_series(ctx: RunContext) -> dict[str, Any]:
     with _open_store(ctx, model, (model.projector.n_z, *image_shape), digest) as store:
         records, engine_info = _reconstruct_series(ctx, job, store)
     metrics = run_record(ctx, model, records, store=str(plan.store), config_hash=digest, engine=engine_info)
-    write_lattice(model.calibration, plan.files.get("lattice"), overwrite=True)
+    write_lattice(model.preparation, plan.files.get("lattice"), overwrite=True)
     write_metrics(ctx, plan.files["metrics"], metrics, overwrite=True)
     write_provenance(ctx, plan.files["config"], [str(plan.store), *map(str, plan.files.values())],
-                     model.calibration, overwrite=True)
+                     model.preparation, overwrite=True)
     failed = [r for r in records if r["status"] == "failed"]
     say("times:\n" + ctx.timer.table(), ctx.quiet)
     say(f"wrote {len(records) - len(failed)} of {len(records)} frames to {plan.store}", ctx.quiet)
