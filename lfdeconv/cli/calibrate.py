@@ -26,6 +26,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from lfdeconv.io import check_output, read_image
     from lfdeconv.io.atomic import OutputSet
     from lfdeconv.raw import find_lattice
+    from lfdeconv.raw.lattice import pitch_text
     from lfdeconv.viz import figures
 
     out = Path(args.output)
@@ -67,7 +68,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         for s in sorted(set(sets.values()), key=lambda s: s is sets[out]):
             s.publish()
     say(f"{lattice.grid} lattice of {lattice.n_lenslets} lenslets ({lattice.n_rejected} rejected): "
-         f"{figures.pitch_text(lattice)}, angle {lattice.angle_deg:+.4f} deg, residual {lattice.residual_px:.4f} px RMS "
+         f"{pitch_text(lattice)}, angle {lattice.angle_deg:+.4f} deg, residual {lattice.residual_px:.4f} px RMS "
          f"({seconds:.2f} s)", args.quiet)
     say(f"wrote {out} and {figure}", args.quiet)
     return 0

@@ -142,8 +142,8 @@ def prepare_lattice(ctx: RunContext, scene: "Scene") -> tuple["RawPreparation", 
     Returns the preparation and the first frame rectified, cropped and checked (not yet divided).
     """
     from lfdeconv.io.frames import read_series_frame
+    from lfdeconv.raw.lattice import pitch_text
     from lfdeconv.raw.sensor import prepare_raw
-    from lfdeconv.viz.figures import pitch_text
 
     raw, first_ref = ctx.cfg.data.raw, ctx.frames[0]
     first = read_series_frame(first_ref.path, first_ref.frame)

@@ -24,7 +24,7 @@ from typing import Any, Mapping, Sequence, Union
 import numpy as np
 import yaml
 
-__all__ = ["LensletLattice", "sites_inside"]
+__all__ = ["LensletLattice", "pitch_text", "sites_inside"]
 
 _SQRT3 = math.sqrt(3.0)
 
@@ -190,6 +190,18 @@ class LensletLattice:
             return cls.from_dict(d)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
+
+
+def pitch_text(lattice: LensletLattice) -> str:
+    """The lattice's pitch as a log line or a figure title says it.
+
+    ``"pitch 15.3870 px along x, 15.4100 px along y"`` for a square grid; for a hex grid along a
+    row and to the next row (:attr:`LensletLattice.pitch_px`, 4 decimals).
+    """
+    p1, p2 = lattice.pitch_px
+    if lattice.grid == "square":
+        return f"pitch {p1:.4f} px along x, {p2:.4f} px along y"
+    return f"pitch {p1:.4f} px along the rows, {p2:.4f} px to the next row"
 
 
 def sites_inside(origin: np.ndarray, basis: np.ndarray, shape: Sequence[int], margin: float) -> np.ndarray:

@@ -11,6 +11,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from lfdeconv.io.atomic import PathLike, atomic_path
+from lfdeconv.raw.lattice import pitch_text
 
 __all__ = ["demo_figure", "psf_info_figure", "image_info_figure", "tradeoff_figure", "class_sum", "mips", "lattice_figure", "comparison_figure"]
 
@@ -400,14 +401,6 @@ def tradeoff_figure(
                fontsize=8, frameon=False)
     fig.suptitle(title)
     return save_figure(fig, path, overwrite)
-
-
-def pitch_text(lattice: Any) -> str:
-    """``"pitch 15.387 px along x, 15.410 px along y"`` (square) or along the two lattice vectors (hex)."""
-    p1, p2 = lattice.pitch_px
-    if lattice.grid == "square":
-        return f"pitch {p1:.4f} px along x, {p2:.4f} px along y"
-    return f"pitch {p1:.4f} px along the rows, {p2:.4f} px to the next row"
 
 
 def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float | None = None,
