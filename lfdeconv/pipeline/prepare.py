@@ -1,7 +1,5 @@
 """Frame preparation, one home for every run: read a frame, rectify a raw one, crop it to ``scene.roi``,
 divide it by the gain (``data.raw.flat: divide``) and refuse what the reconstruction would refuse.
-
-Also the synthetic data of a demo (a phantom imaged through the projector with Poisson noise).
 """
 from __future__ import annotations
 
@@ -16,13 +14,10 @@ from lfdeconv.pipeline.context import RunContext, torch_dtype
 from lfdeconv.pipeline.report import say
 
 if TYPE_CHECKING:
-    from lfdeconv.projector.module import LightFieldProjector
     from lfdeconv.projector.scene import Scene
     from lfdeconv.raw.sensor import RawPreparation
-    from lfdeconv.pipeline.psf_source import LoadedPSF
 
-__all__ = ["FlatDivide", "FramePrep", "check_image", "divide_may_be_refused", "rectify", "prepare_lattice",
-           "synthetic_data"]
+__all__ = ["FlatDivide", "FramePrep", "check_image", "divide_may_be_refused", "rectify", "prepare_lattice"]
 
 
 @dataclass
@@ -157,36 +152,3 @@ def prepare_lattice(ctx: RunContext, scene: "Scene") -> tuple["RawPreparation", 
     with ctx.timer("rectify"):
         image = FramePrep(ctx.cfg, scene, preparation).rectified(first_ref.path, first_ref.frame, first)
     return preparation, image
-
-
-def synthetic_data(ctx: RunContext, psf: "LoadedPSF", projector: "LightFieldProjector",
-                   background: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Image a phantom through the projector with Poisson noise: (the image, the ground truth)."""
-    import torch
-
-    from lfdeconv.simulate.phantom import make_phantom
-
-    cfg = ctx.cfg
-    synthetic, dtype, device = cfg.data.synthetic, projector.dtype, projector.device
-    Y, X = synthetic.size
-    rng = np.random.default_rng(cfg.seed)
-    with ctx.timer("phantom"):
-        g = make_phantom(synthetic.phantom, projector.volume_shape((Y, X)), synthetic.count, rng,
-                         z_scale_px=psf.dz / max(psf.voxel[1], 1e-12) if psf.voxel != (1.0, 1.0) else 4.0)
-    with ctx.timer("project + Poisson noise"):
-        with torch.no_grad():
-            clean = projector.forward_project(torch.from_numpy(g).to(dtype=dtype, device=device), image_shape=(Y, X),
-                                             apply_gain=False)
-        scale = synthetic.photons / float(clean.max())
-        truth = g * scale
-        bg_t = background if background is not None else 0.0
-        if isinstance(bg_t, torch.Tensor) and tuple(bg_t.shape) != (Y, X):
-            raise ConfigError(f"scene.background: the background image is {tuple(bg_t.shape)}, the synthetic "
-                              f"images are {(Y, X)}")
-        mu = (clean * scale + (bg_t.to(device) if isinstance(bg_t, torch.Tensor) else bg_t)).double().clamp_min(0)
-        if synthetic.noise == "poisson":
-            gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
-            image = torch.poisson(mu.cpu(), generator=gen)
-        else:
-            image = mu.cpu()
-    return image.numpy().astype(np.float32), truth

@@ -26,11 +26,11 @@ from lfdeconv.config import ConfigError, RunConfig
 from lfdeconv.core import resources
 from lfdeconv.pipeline.context import METHOD_NAMES, RunContext, Stages, torch_device
 from lfdeconv.pipeline.engine import EngineOptions
-from lfdeconv.pipeline.prepare import synthetic_data
 from lfdeconv.pipeline.inputs import background_path, check_inputs, input_paths, plan_frames, plan_outputs
 from lfdeconv.pipeline.model import RunModel, build_model, set_background
 from lfdeconv.pipeline.outputs import RunResults, run_record, write_outputs
 from lfdeconv.pipeline.report import say
+from lfdeconv.pipeline.synthetic import synthetic_data
 
 if TYPE_CHECKING:
     from lfdeconv.io.atomic import OutputSet
