@@ -13,7 +13,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Load the config (with ``--set`` and ``--threads``) and run it (:func:`lfdeconv.pipeline.run.execute`)."""
     from lfdeconv.config import load_config
     from lfdeconv.pipeline.run import execute
-    from lfdeconv.pipeline.series import EngineOptions
+    from lfdeconv.pipeline.engine import EngineOptions
 
     cfg = load_config(args.config, args.overrides + threads_override(args))
     engine = EngineOptions(workers=args.workers, processes=args.processes, scheduler=args.scheduler,

@@ -22,7 +22,7 @@ import numpy as np
 from lfdeconv.config import RENAMED_KEYS, RunConfig, to_mapping
 from lfdeconv.core.errors import UserError
 from lfdeconv.pipeline.context import METHOD_NAMES, FrameRef, RunContext
-from lfdeconv.pipeline.engine import EngineOptions, FrameEngine, batches_of
+from lfdeconv.pipeline.engine import FrameEngine, batches_of
 from lfdeconv.pipeline.prepare import FramePrep
 from lfdeconv.pipeline.inputs import background_path, check_series_shapes, image_sizes, input_paths
 from lfdeconv.pipeline.model import RunModel, build_model, set_background
@@ -32,9 +32,10 @@ from lfdeconv.pipeline.solve import SUMMARY_KEYS
 
 if TYPE_CHECKING:
     from lfdeconv.io.zarr_store import VolumeSeriesStore
+    from lfdeconv.pipeline.engine import EngineOptions
     from lfdeconv.projector.module import LightFieldProjector
 
-__all__ = ["EngineOptions", "FrameJob", "config_hash", "execute_series", "series_task", "check_series_outputs"]
+__all__ = ["FrameJob", "config_hash", "execute_series", "series_task", "check_series_outputs"]
 
 Record = dict[str, Any]
 
@@ -141,7 +142,7 @@ def check_series_outputs(ctx: RunContext, digest: str) -> None:
                   "write to") from exc
 
 
-def _check_resumable(store: Path, digest: str, engine: EngineOptions) -> None:
+def _check_resumable(store: Path, digest: str, engine: "EngineOptions") -> None:
     """The store to resume was written by this config, with these weights and this batch."""
     from lfdeconv.io.zarr_store import StoreMismatchError, check_resumable
 
