@@ -68,8 +68,9 @@ def _default_reconstruct() -> Callable[..., tuple[Any, dict]]:
 class Stages:
     """The replaceable stages of a run (tests inject their own; :func:`~lfdeconv.pipeline.run.execute` ``stages=``).
 
-    load_psf : ``(ctx, source, dtype) -> LoadedPSF``; by default
-        :func:`lfdeconv.pipeline.psf_source.load_psf` (looked up when the ``Stages`` is made).
+    load_psf : ``(ctx, source) -> LoadedPSF``, ``source`` the open PSF file (``PSFFile``) or None
+        (``psf.simulate``); by default :func:`lfdeconv.pipeline.psf_source.load_psf` (looked up
+        when the ``Stages`` is made).
     reconstruct : ``(projector, image, rc, clamp_negative, progress) -> (volume, summary)``; by
         default :func:`lfdeconv.pipeline.solve.reconstruct`. A series sends it to its workers,
         so it must pickle for worker processes (a module-level function).
@@ -88,7 +89,13 @@ class RunContext:
     frames : the images to reconstruct (headers only).
     plan : the output files.
     engine : how a series runs (:class:`~lfdeconv.pipeline.engine.EngineOptions`).
-    threads, cores : the torch threads chosen for this process and the cores they came from.
+    quiet : no log lines and no progress bars.
+    overwrite : outputs that exist may be replaced (``--overwrite``).
+    resume : a series store that exists is finished, not started again (``--resume``).
+    timer : the wall-clock times of the steps, logged at the end (:class:`~lfdeconv.pipeline.report.Timer`).
+    stages : the replaceable stages (:class:`Stages`).
+    threads, cores : the torch threads chosen for this process and the cores they came from
+        (set by :func:`~lfdeconv.pipeline.run.set_run_threads`).
     """
 
     cfg: RunConfig

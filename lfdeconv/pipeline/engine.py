@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Literal, Sequence
 
 from lfdeconv.core import resources
 
@@ -36,7 +36,7 @@ class EngineOptions:
     processes: bool = False
     scheduler: str | None = None
     batch: int = 1
-    weights: str = "both"
+    weights: Literal["both", "shared"] = "both"
 
     def __post_init__(self) -> None:
         from lfdeconv.config.schema import ConfigError

@@ -24,6 +24,7 @@ class Timer:
         return _Step(self, name)
 
     def table(self) -> str:
+        """The steps and their seconds, one indented line each in the order they first ran, then the total."""
         width = max((len(k) for k in self.steps), default=4)
         lines = [f"  {k:<{width}}  {v:8.3f} s" for k, v in self.steps.items()]
         lines.append(f"  {'total':<{width}}  {sum(self.steps.values()):8.3f} s")
