@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from lfdeconv.core.resources import check_memory
-from lfdeconv.io.atomic import format_bytes
+from lfdeconv.core.resources import format_bytes
 from lfdeconv.pipeline.context import RunContext
 from lfdeconv.pipeline.inputs import image_sizes, select_depths
 

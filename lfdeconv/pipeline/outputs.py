@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lfdeconv.io.atomic import format_bytes
+from lfdeconv.core.resources import format_bytes
 from lfdeconv.pipeline.context import RunContext
 from lfdeconv.pipeline.model import RunModel
 from lfdeconv.pipeline.report import say
