@@ -78,5 +78,6 @@ nav:
   - Benchmarks: benchmarks.md
   - Reference:
       - Config: reference/config.md
+      - Optics: reference/optics.md
       - CLI: reference/cli.md
       - API: reference/api.md

@@ -1,8 +1,10 @@
 """MkDocs hook: write the generated reference pages into the site at build time.
 
 ``reference/config.md`` comes from :func:`lfdeconv.config.reference.config_reference` (the
-RunConfig dataclasses) and ``reference/cli.md`` from :func:`lfdeconv.cli.reference.cli_reference`
-(the argument parser), so both pages always match the installed code. Nothing is written into
+RunConfig dataclasses), ``reference/optics.md`` from
+:func:`lfdeconv.simulate.reference.optics_reference` (OpticsParams and the shipped optics files) and
+``reference/cli.md`` from :func:`lfdeconv.cli.reference.cli_reference`
+(the argument parser), so the pages always match the installed code. Nothing is written into
 ``docs/``: the pages exist only in the build.
 """
 from __future__ import annotations
@@ -11,6 +13,7 @@ from mkdocs.structure.files import File, Files
 
 GENERATED = {
     "reference/config.md": ("lfdeconv.config.reference", "config_reference"),
+    "reference/optics.md": ("lfdeconv.simulate.reference", "optics_reference"),
     "reference/cli.md": ("lfdeconv.cli.reference", "cli_reference"),
 }
 

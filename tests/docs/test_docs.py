@@ -5,6 +5,7 @@
   after a line ``<!-- docs-test: slow -->`` makes its page a slow test (still run in CI); a block
   after ``<!-- docs-test: skip -->`` is not run (say why next to it).
 - The config reference names every key of every RunConfig section, each with a description;
+  the optics reference every OpticsParams field with unit, default and meaning, and the presets;
   the CLI reference names every command and every option.
 - Every ``test_x.py::test_name`` that the docs cite is a test in tests/, every ``lfdeconv/...py``
   path they name is a file, and every ``lfdeconv.x.y`` name they write in code resolves.
@@ -95,6 +96,35 @@ def test_config_reference_names_every_key_with_a_description() -> None:
         assert f"| `{'.'.join(old)}` | `{'.'.join(new)}` |" in page
 
 
+def test_config_reference_lists_the_keys_a_newcomer_missed() -> None:
+    from lfdeconv.config.reference import config_reference
+
+    rows = {line.split(" | ")[0] for line in config_reference().splitlines() if line.startswith("| `")}
+    assert {"| `scene.voxels_per_lenslet`", "| `threads`"} <= rows
+
+
+def test_optics_reference_names_every_field_with_unit_default_and_meaning() -> None:
+    from lfdeconv.simulate import OpticsParams
+    from lfdeconv.simulate.params import PRESETS
+    from lfdeconv.simulate.reference import optics_reference
+
+    page = optics_reference()
+    keys_table = page.split("## Keys")[1].split("## Shipped optics")[0]
+    rows = {line.split(" | ")[0][3:-1]: line.split(" | ") for line in keys_table.splitlines() if line.startswith("| `")}
+    fields = [f.name for f in dataclasses.fields(OpticsParams)]
+    assert len(fields) >= 13 and list(rows) == fields  # every field, in the dataclass's order, nothing else
+    for name, (_, unit, _type, default, meaning) in rows.items():
+        assert unit == ("µm" if name.endswith("_um") else unit) and unit.strip(), name
+        assert default.strip("`") and meaning.strip(" |"), f"{name}: no default or no meaning"
+    assert rows["pitch_um"][1] == "µm" and rows["na"][1].startswith("1 ")
+    assert rows["immersion_index"][3] == "`1.0`" and rows["grid"][3] == '`"square"`' and rows["na"][3] == "`required`"
+    presets = page.split("## Shipped optics")[1]
+    header = next(line for line in presets.splitlines() if line.startswith("| key |"))
+    assert all(f"`{name}`" in header for name in PRESETS)
+    assert all(f"| `{name}` |" in presets for name in fields)  # each key's value per preset
+    assert "| *pixels per lenslet* | 15 | 7 | 26 × 15 | 14 × 8 |" in presets  # derived, as the presets' comments say
+
+
 def test_cli_reference_names_every_command_and_option() -> None:
     import argparse
 
@@ -132,7 +162,7 @@ def test_cited_tests_exist() -> None:
 def test_generated_pages_are_written_by_the_build_only() -> None:
     # docs/hooks.py writes them into the site; a copy in docs/ would be replaced, and go stale unseen
     hooks = (ROOT / "docs" / "hooks.py").read_text(encoding="utf-8")
-    for page in ("reference/config.md", "reference/cli.md"):
+    for page in ("reference/config.md", "reference/optics.md", "reference/cli.md"):
         assert f'"{page}"' in hooks
         assert not (ROOT / "docs" / page).exists()
 
@@ -166,6 +196,9 @@ def test_named_modules_and_objects_exist() -> None:
     texts = {page: page.read_text(encoding="utf-8") for page in PAGES}
     texts[Path("reference/config.md")] = config_reference()  # the generated pages quote docstrings
     texts[Path("reference/cli.md")] = cli_reference()
+    from lfdeconv.simulate.reference import optics_reference
+
+    texts[Path("reference/optics.md")] = optics_reference()
     paths = {(page.name, p) for page, text in texts.items() for p in PATH.findall(text)}
     missing = sorted(f"{p} ({where})" for where, p in paths if not (ROOT / p).exists())
     assert not missing, "the docs name files that are not there: " + ", ".join(missing)
