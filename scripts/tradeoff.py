@@ -13,11 +13,13 @@ depths and with the kernel-crop threshold (and that threshold's error).
     python scripts/tradeoff.py                      # writes out/tradeoff/{tradeoff.md,tradeoff.png,tradeoff.json}
     python scripts/tradeoff.py --iterations 60 --out /tmp/t
     python scripts/tradeoff.py --replot out/tradeoff/tradeoff.json   # redraw tradeoff.png only, from saved numbers
+                                                    # (an earlier run's; without it the script says so, exit 2)
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -34,6 +36,7 @@ from lfdeconv.projector.scene import Scene
 from lfdeconv.simulate import simulate_psf
 
 ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_JSON = ROOT / "out" / "tradeoff" / "tradeoff.json"
 
 
 class Recorder:
@@ -88,10 +91,15 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=5, help="evaluate metrics every N iterations")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "tradeoff")
-    ap.add_argument("--replot", type=Path, default=None, metavar="JSON",
-                    help="measure nothing: redraw tradeoff.png into --out from a tradeoff.json this script wrote")
+    ap.add_argument("--replot", type=Path, nargs="?", const=DEFAULT_JSON, default=None, metavar="JSON",
+                    help="measure nothing: redraw tradeoff.png into --out from a tradeoff.json an earlier run of "
+                         f"this script wrote (default {DEFAULT_JSON.relative_to(ROOT)})")
     args = ap.parse_args()
     if args.replot is not None:
+        if not args.replot.is_file():
+            print(f"tradeoff.py --replot: {args.replot} is missing; a run that measures writes it: "
+                  f"python scripts/tradeoff.py --out {args.replot.parent}", file=sys.stderr)
+            raise SystemExit(2)
         saved = json.loads(args.replot.read_text())
         args.out.mkdir(parents=True, exist_ok=True)
         tradeoff_figure(saved["curves"], args.out / "tradeoff.png", overwrite=True, title=saved.get("title", ""))
