@@ -74,6 +74,7 @@ nav:
       - Real camera frames: guides/raw-frames.md
       - Time series and clusters: guides/series.md
       - File formats and MATLAB: guides/file-formats.md
+      - napari plugin: guides/napari.md
   - Theory: theory.md
   - Benchmarks: benchmarks.md
   - Reference:
