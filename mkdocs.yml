@@ -1,7 +1,5 @@
 site_name: lfdeconv
 site_description: Exact, fast 3D light-field deconvolution in PyTorch
-repo_url: https://github.com/lfdeconv/lfdeconv
-edit_uri: ""
 docs_dir: docs
 strict: true
 exclude_docs: |
