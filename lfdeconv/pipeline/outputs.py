@@ -108,7 +108,9 @@ def draw_figure(ctx: RunContext, path: Path, model: RunModel, results: RunResult
                             convergence=first.get("rel_change") or first.get("loss"),
                             convergence_label="relative change of the volume" if "rel_change" in first
                             else "objective",
-                            title=f"lfdeconv {cfg.reconstruction.method}",
+                            title=figures.run_title(Path(cfg.output.dir).name, cfg.reconstruction.method,
+                                                    first["iterations"], psf.voxel, psf.depths),
+                            kernel_pixels="rectified pixels" if cfg.data.raw is not None else "camera pixels",
                             **({} if truth is not None else {
                                 "count_unit": "camera units",
                                 "image_title": "rectified raw frame" if cfg.data.raw is not None

@@ -13,7 +13,7 @@ import numpy as np
 from lfdeconv.io.atomic import PathLike, atomic_path
 from lfdeconv.raw.lattice import pitch_text
 
-__all__ = ["demo_figure", "psf_info_figure", "image_info_figure", "tradeoff_figure", "class_sum", "mips", "lattice_figure", "comparison_figure"]
+__all__ = ["demo_figure", "run_title", "psf_info_figure", "image_info_figure", "tradeoff_figure", "class_sum", "mips", "lattice_figure", "comparison_figure"]
 
 
 def _figure(width: float, height: float) -> Any:
@@ -148,21 +148,23 @@ def _image_panel(fig: Any, slot: Any, img: np.ndarray, voxel_um: tuple[float, fl
 
 
 def _transpose_panels(fig: Any, grid: Any, Ht: np.ndarray, z: int, depth_um: float,
-                      classes: tuple[tuple[int, int], tuple[int, int]], psf_unit: str) -> None:
-    """``Ht[z]`` of the central and the corner pixel class: one pixel back-projected into depth ``z``."""
+                      classes: tuple[tuple[int, int], tuple[int, int]], psf_unit: str,
+                      kernel_pixels: str = "camera pixels") -> None:
+    """``Ht[z]`` of the central and the corner pixel class: one pixel back-projected into depth ``z``;
+    drawn in the first two columns of ``grid``'s last row, offsets in ``kernel_pixels``."""
     ext_t = _kernel_extent(*Ht.shape[-2:])
     for col, (cls, label) in enumerate(zip(classes, ("central", "corner"))):
-        ax = fig.add_subplot(grid[2, col])
+        ax = fig.add_subplot(grid[-1, col])
         im = ax.imshow(Ht[z, cls[0], cls[1]], cmap="inferno", extent=ext_t)
         ax.set_title(f"Hᵀ, {label} pixel class {cls}:\none pixel back-projected to z = {depth_um:+.1f} µm",
                      fontsize=9)
-        ax.set_xlabel("x offset (pixels)")
-        ax.set_ylabel("y offset (pixels)")
+        ax.set_xlabel(f"x offset ({kernel_pixels})")
+        ax.set_ylabel(f"y offset ({kernel_pixels})")
         fig.colorbar(im, ax=ax, label=f"Hᵀ ({psf_unit})", shrink=0.8, format="%.2g")  # no offset text
 
 
 def _summed_psf_panel(fig: Any, slot: Any, H: np.ndarray, z: int, depth_um: float, period: tuple[int, int],
-                      psf_unit: str) -> None:
+                      psf_unit: str, kernel_pixels: str = "camera pixels") -> None:
     """``H[z]`` summed over its voxel classes: the light of one lenslet period (the paper's Fig. 3);
     the title names the ``period`` (``n_y, n_x``) of the pixel classes."""
     n_y, n_x = period
@@ -171,8 +173,8 @@ def _summed_psf_panel(fig: Any, slot: Any, H: np.ndarray, z: int, depth_um: floa
     im = ax.imshow(summed, cmap="viridis", extent=_kernel_extent(*summed.shape))
     ax.set_title(f"H summed over its {n_y} × {n_x} voxel classes:\nthe light of one lenslet period, "
                  f"z = {depth_um:+.1f} µm", fontsize=9)
-    ax.set_xlabel("x offset (pixels)")
-    ax.set_ylabel("y offset (pixels)")
+    ax.set_xlabel(f"x offset ({kernel_pixels})")
+    ax.set_ylabel(f"y offset ({kernel_pixels})")
     fig.colorbar(im, ax=ax, label=f"sum of H ({psf_unit})", shrink=0.8, format="%.2g")
 
 
@@ -201,6 +203,29 @@ def _convergence_panel(ax: Any, convergence: Sequence[float], label: str) -> Non
     ax.grid(alpha=0.3)
 
 
+METHOD_NAMES = {"rl": "Richardson–Lucy", "rl_accelerated": "accelerated Richardson–Lucy",
+                "gradient": "gradient descent"}
+
+
+def run_title(name: str, method: str, iterations: int, voxel_um: tuple[float, float],
+              depths_um: Sequence[float]) -> str:
+    """A run figure's title: the run's ``name``, the ``method`` and its ``iterations``, the lateral voxel
+    ``(dy, dx)`` in µm and the depths (µm), e.g. ``guv: Richardson–Lucy, 15 iterations; voxels 0.208 µm
+    laterally, 10 planes −4.5 … +4.5 µm, 1 µm apart``."""
+    dy, dx = (float(v) for v in voxel_um)
+    voxel = f"{dx:.3g} µm" if np.isclose(dy, dx) else f"{dy:.3g} × {dx:.3g} µm"
+    d = np.sort(np.asarray(depths_um, dtype=np.float64))
+    if d.size == 1:
+        planes = f"1 plane at {d[0]:+.3g} µm"
+    else:
+        steps = np.diff(d)
+        spacing = f", {steps[0]:.3g} µm apart" if np.allclose(steps, steps[0]) else " (uneven)"
+        planes = f"{d.size} planes {d[0]:+.3g} … {d[-1]:+.3g} µm{spacing}"
+    what = METHOD_NAMES.get(method, method)
+    return (f"{name + ': ' if name else ''}{what}, {iterations} iteration{'s' if iterations != 1 else ''}; "
+            f"voxels {voxel} laterally, {planes}")
+
+
 def demo_figure(
     path: PathLike,
     truth: Any,
@@ -219,13 +244,15 @@ def demo_figure(
     count_unit: str = "photons",
     psf_unit: str = "fraction of a voxel's light",
     image_title: str = "light-field image (noisy)",
+    kernel_pixels: str = "camera pixels",
     overwrite: bool = False,
 ) -> Path:
     """The demo's summary picture.
 
     Top: maximum-intensity projections (xy above xz) of the ground truth and the reconstruction,
     and the noisy light-field image, all on the same lateral grid in µm (pixel (y, x) lies under
-    voxel (y, x)), with colour bars and scale bars. Bottom: two slices of Hᵀ at one depth (one
+    voxel (y, x)), with colour bars and scale bars, and the intensity per plane; the top row's
+    columns share the width, so no slot stays empty when there is no truth. Bottom: two slices of Hᵀ at one depth (one
     pixel of the central and of the corner pixel class back-projected into that depth, as the
     paper's Fig. 10), and H summed over all voxel classes at that depth (as its Fig. 3).
 
@@ -242,6 +269,8 @@ def demo_figure(
     count_unit : the unit of the image's values (the volumes are in ``count_unit`` per voxel).
     psf_unit : the unit of the PSF's values (a simulated PSF holds fractions of a voxel's light).
     image_title : the title over the image (for measured data, say what it is).
+    kernel_pixels : what the kernels' pixel offsets count: ``"camera pixels"``, or ``"rectified pixels"``
+        for a raw frame resampled to whole pixels per lenslet.
     """
     recon = _np(reconstruction)
     truth = None if truth is None else _np(truth)
@@ -249,24 +278,26 @@ def demo_figure(
     depths = [float(d) for d in depths_um]
     z = _widest_depth(H) if depth_index is None else depth_index
     fig = _figure(14, 8.2)
-    grid = fig.add_gridspec(3, 4, height_ratios=[3, 1.4, 3])
+    grid = fig.add_gridspec(2, 4, height_ratios=[4.4, 3])
     panels = [("ground truth", truth), ("reconstruction", recon)] if truth is not None else [("reconstruction", recon)]
+    widths = [0.9] * len(panels) + ([1.0] if image is not None else []) + [1.0]  # volumes, image, axial
+    top = grid[0, :].subgridspec(2, len(widths), height_ratios=[3, 1.4], width_ratios=widths)
     vmax = float(max(recon.max(), truth.max() if truth is not None else 0.0)) or 1.0
-    _volume_panels(fig, grid, panels, depths, voxel_um, vmax, count_unit)
+    _volume_panels(fig, top, panels, depths, voxel_um, vmax, count_unit)
     if image is not None:
-        _image_panel(fig, grid[0:2, len(panels)], _np(image), voxel_um, image_title, count_unit)  # next to the last volume panel
+        _image_panel(fig, top[0:2, len(panels)], _np(image), voxel_um, image_title, count_unit)  # next to the last volume panel
     n_y, n_x = Ht.shape[1:3]
     centre_cls = (n_y // 2, n_x // 2)
     off_cls = (0, 0) if centre_cls != (0, 0) else (n_y - 1, n_x - 1)
-    _transpose_panels(fig, grid, Ht, z, depths[z], (centre_cls, off_cls), psf_unit)
-    _summed_psf_panel(fig, grid[2, 2], H, z, depths[z], (n_y, n_x), psf_unit)
-    _axial_panel(fig.add_subplot(grid[0:2, 3]), depths, truth, recon, count_unit)
+    _transpose_panels(fig, grid, Ht, z, depths[z], (centre_cls, off_cls), psf_unit, kernel_pixels)
+    _summed_psf_panel(fig, grid[1, 2], H, z, depths[z], (n_y, n_x), psf_unit, kernel_pixels)
+    _axial_panel(fig.add_subplot(top[0:2, -1]), depths, truth, recon, count_unit)
     if convergence:
-        _convergence_panel(fig.add_subplot(grid[2, 3]), convergence, convergence_label)
+        _convergence_panel(fig.add_subplot(grid[1, 3]), convergence, convergence_label)
     fig.suptitle(title + (": " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()) if metrics else ""))
     fig.supxlabel(f"A pixel class (row, column) is a pixel's position modulo the {n_y} × {n_x}-pixel lenslet "
                   f"period (a voxel class likewise); {centre_cls} is the class nearest the lenslet's axis, {off_cls} "
-                  "a corner. Kernel offsets are in camera pixels from the voxel or pixel.", fontsize=8)
+                  f"a corner. Kernel offsets are in {kernel_pixels} from the voxel or pixel.", fontsize=8)
     return save_figure(fig, path, overwrite)
 
 
@@ -456,10 +487,20 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     return save_figure(fig, path, overwrite)
 
 
+def _robust_top(values: np.ndarray, percentile: float = 99.9) -> float:
+    """The top of a colour scale that a few hot voxels do not set: the ``percentile`` of ``values`` (1 if 0)."""
+    return float(np.percentile(values, percentile)) or float(values.max()) or 1.0
+
+
 def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um: Sequence[float], voxel_um: float,
                       names: tuple[str, str] = ("lfdeconv", "reference"), correlations: Sequence[float] | None = None,
                       n_planes: int = 4, overwrite: bool = False) -> Path:
-    """Two reconstructions of one sample side by side: z-MIPs, x-MIPs and a few planes, each with a colour bar.
+    """Two reconstructions of one sample side by side: z-MIPs, y-MIPs and a few planes, each with a colour bar.
+
+    Each MIP is scaled to its own robust top, the 99.9th percentile (99.5th for the y-MIP, which has only
+    ``n_z × X`` values: its 99.9th is its hottest voxel); the planes of a row share their volume's 99.9th.
+    A MIP is brighter than any plane, and the y-MIP of a shell brighter still: on the volume's scale it
+    saturates.
 
     Parameters
     ----------
@@ -474,24 +515,27 @@ def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um:
     picks = np.unique(np.linspace(0, n_z - 1, min(n_planes, n_z)).round().astype(int))
     order, edges = _depth_edges(d)
     cols = 2 + len(picks)
-    fig = _figure(2.6 * cols + 0.6, 5.6)
+    fig = _figure(2.7 * cols + 1.4, 5.6)
     axes = fig.subplots(2, cols, squeeze=False)
     ext = _lateral_extent(Y, X, voxel_um, voxel_um)
     for row, (vol, name) in enumerate(zip(vols, names)):
-        top = float(np.percentile(vol, 99.9)) or 1.0
+        xy, xz = vol.max(axis=0), vol.max(axis=1)[order]
         ax = axes[row, 0]
-        im = ax.imshow(vol.max(axis=0), extent=ext, cmap="magma", vmin=0, vmax=top * 1.05)
+        im = ax.imshow(xy, extent=ext, cmap="magma", vmin=0, vmax=_robust_top(xy))
         ax.set_title(f"{name}: MIP along z", fontsize=9)
+        fig.colorbar(im, ax=ax, shrink=0.85, format="%.2g")
         ax = axes[row, 1]
-        xz = vol.max(axis=1)[order]
-        ax.pcolormesh((np.arange(X + 1) - 0.5) * voxel_um, edges, xz, cmap="magma", vmin=0, vmax=top * 1.05)
+        mesh = ax.pcolormesh((np.arange(X + 1) - 0.5) * voxel_um, edges, xz, cmap="magma", vmin=0,
+                             vmax=_robust_top(xz, 99.5), rasterized=True)  # few values: 99.9 is the max
         ax.invert_yaxis()
         ax.set_title(f"{name}: MIP along y", fontsize=9)
         ax.set_ylabel("z (µm)")
         ax.set_xlabel("x (µm)")
+        fig.colorbar(mesh, ax=ax, shrink=0.85, format="%.2g")
+        top = _robust_top(vol)
         for k, z in enumerate(picks):
             ax = axes[row, 2 + k]
-            ax.imshow(vol[z], extent=ext, cmap="magma", vmin=0, vmax=top * 1.05)
+            im = ax.imshow(vol[z], extent=ext, cmap="magma", vmin=0, vmax=top)
             label = f"{name}: z = {d[z]:+.1f} µm"
             if correlations is not None and row == 0:
                 label += f"\ncorrelation {correlations[z]:.3f}"
@@ -499,6 +543,7 @@ def comparison_figure(path: PathLike, volume: Any, reference: Any, *, depths_um:
         for ax in (axes[row, 0], *axes[row, 2:]):
             ax.set_xlabel("x (µm)")
             ax.set_ylabel("y (µm)")
-        fig.colorbar(im, ax=axes[row, -1], shrink=0.85, label=f"{name} (own units)")
-    fig.suptitle(f"{names[0]} against {names[1]} on the same {voxel_um:.3g} µm grid (each row scaled to its 99.9th percentile)")
+        fig.colorbar(im, ax=list(axes[row, 2:]), shrink=0.85, label=f"{name} (own units)", format="%.2g")
+    fig.suptitle(f"{names[0]} against {names[1]} on the same {voxel_um:.3g} µm grid, in their own units: each MIP "
+                 "scaled to its 99.9th percentile (y-MIP 99.5th), the planes of a row to their volume's 99.9th")
     return save_figure(fig, path, overwrite)

@@ -86,6 +86,62 @@ def test_demo_figure_puts_image_and_volume_on_one_grid_in_micrometres(tmp_path, 
         assert bar.txt_label.get_text() == "1 µm"  # a round length near a fifth of the 6.25 µm width
 
 
+def test_run_figure_without_truth_leaves_no_empty_column(tmp_path, drawn, demo_inputs):
+    inputs = {**demo_inputs, "truth": None}
+    figures.demo_figure(tmp_path / "d.png", **inputs, convergence=[1.0, 0.1], title="t")
+    fig = drawn[0]
+    top_row = [_panel(fig, "reconstruction: MIP along z"), _panel(fig, "light-field image"), _panel(fig, "axial")]
+    gridspec = top_row[0].get_subplotspec().get_gridspec()
+    assert all(ax.get_subplotspec().get_gridspec() is gridspec for ax in top_row)
+    covered = set()
+    for ax in fig.axes:
+        spec = ax.get_subplotspec()
+        if spec is not None and spec.get_gridspec() is gridspec:
+            covered |= set(range(spec.colspan.start, spec.colspan.stop))
+    assert covered == set(range(gridspec.ncols)) and gridspec.ncols == 3  # volume, image, axial: no gap
+    # the bottom row still has its four panels
+    bottom = [ax for ax in fig.axes if ax.get_title().startswith(("Hᵀ", "H summed", "convergence"))]
+    assert len(bottom) == 4
+
+
+def test_run_title_names_the_run_the_method_the_iterations_and_the_voxels():
+    title = figures.run_title("guv_experimental", "rl", 15, (0.2083, 0.2083), [0.5, -0.5, 1.5, -1.5])
+    assert title == ("guv_experimental: Richardson–Lucy, 15 iterations; voxels 0.208 µm laterally, "
+                     "4 planes -1.5 … +1.5 µm, 1 µm apart")
+    assert figures.run_title("x", "gradient", 1, (0.5, 0.25), [0.0, 1.0, 3.0]).endswith(
+        "gradient descent, 1 iteration; voxels 0.5 × 0.25 µm laterally, 3 planes +0 … +3 µm (uneven)")
+    assert "1 plane at +2 µm" in figures.run_title("", "rl_accelerated", 3, (1, 1), [2.0])
+
+
+@pytest.mark.parametrize("kernel_pixels", ["camera pixels", "rectified pixels"])
+def test_run_figure_says_which_pixels_the_kernel_offsets_count(tmp_path, drawn, demo_inputs, kernel_pixels):
+    figures.demo_figure(tmp_path / "d.png", **demo_inputs, kernel_pixels=kernel_pixels)
+    fig = drawn[0]
+    assert f"Kernel offsets are in {kernel_pixels}" in fig._supxlabel.get_text()
+    ht = _panel(fig, "Hᵀ, central")
+    assert (ht.get_xlabel(), ht.get_ylabel()) == (f"x offset ({kernel_pixels})", f"y offset ({kernel_pixels})")
+    other = "camera pixels" if kernel_pixels == "rectified pixels" else "rectified pixels"
+    assert other not in _all_text(fig)
+
+
+def test_comparison_figure_mips_are_not_saturated(tmp_path, drawn, rng):
+    # heavy-tailed voxels: the 480 maxima of the y-MIP reach past the volume's 99.9th percentile (the
+    # former shared scale saturated 5 % of that panel; the vesicle's y-MIP nearly all of it)
+    volume = rng.lognormal(0.0, 1.5, (8, 60, 60))
+    reference = 3.0 * rng.lognormal(0.0, 1.5, volume.shape)
+    figures.comparison_figure(tmp_path / "c.png", volume, reference, depths_um=np.arange(8.0), voxel_um=0.5,
+                              names=("a", "b"), n_planes=3)
+    fig = drawn[0]
+    for name in ("a", "b"):
+        for title in (f"{name}: MIP along z", f"{name}: MIP along y"):
+            artist = (_panel(fig, title).images or _panel(fig, title).collections)[0]
+            values, top = np.asarray(artist.get_array()), artist.norm.vmax
+            assert np.mean(values >= top) < 0.01, f"{title}: {np.mean(values >= top):.1%} of it saturated"
+            assert top <= values.max()  # and the scale is the panel's own, not a larger one
+        planes = [_panel(fig, f"{name}: z = {z:+.1f}") for z in (0.0, 4.0, 7.0)]  # one scale for the planes
+        assert len({ax.images[0].norm.vmax for ax in planes}) == 1
+
+
 def test_image_info_figure_matches_the_demo_grid(tmp_path, drawn, rng):
     img = rng.random((20, 25)).astype(np.float32)
     _, info = read_image(write_image(tmp_path / "i.tif", img, pixel_um=(0.5, 0.25)))
