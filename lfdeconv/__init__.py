@@ -5,76 +5,68 @@ The public API is this one import::
     import lfdeconv
     Ht = lfdeconv.transpose_psf(H)                 # exact transposed PSF, by index mapping
     P = lfdeconv.LightFieldProjector(H)            # f = H g + b and its exact adjoint
+
+The names are imported on first use (a module ``__getattr__``), so that ``import lfdeconv`` and
+``lfdeconv --version`` do not load torch; ``from lfdeconv import transpose_psf`` works as usual.
 """
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
 __version__ = "0.1.0"
 
-from lfdeconv.projector.projection import back_project, forward_project
-from lfdeconv.projector.weights import polyphase_weight
-from lfdeconv.transpose.mapping import (
-    CompatibilityWarning,
-    TransposeIndex,
-    prevedel_dropped_mass,
-    transpose_index,
-    transpose_psf,
-    transpose_psf_by_depth,
-)
-from lfdeconv.projector.module import LightFieldProjector
-from lfdeconv.reconstruct import (
-    GradientReconstruction,
-    NonFiniteError,
-    RegularizerConfig,
-    RichardsonLucy,
-    reconstruct_gradient,
-)
-from lfdeconv.projector.scene import Scene
-from lfdeconv import io, simulate
-from lfdeconv import config
-from lfdeconv import raw  # noqa: E402  (subpackages: lfdeconv.io.read_psf, lfdeconv.config.load_config, ...)
-from lfdeconv.simulate.fit import FitResult, fit_psf
-from lfdeconv.simulate import PRESETS, OpticsParams, SimulatedPSF, load_optics, simulate_psf
-from lfdeconv.core.psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf
+#: public name -> the module that defines it (a subpackage's own name maps to itself)
+_HOMES: dict[str, str] = {
+    **dict.fromkeys(["back_project", "forward_project"], "lfdeconv.projector.projection"),
+    "polyphase_weight": "lfdeconv.projector.weights",
+    **dict.fromkeys(["CompatibilityWarning", "TransposeIndex", "prevedel_dropped_mass", "transpose_index",
+                     "transpose_psf", "transpose_psf_by_depth"], "lfdeconv.transpose.mapping"),
+    "LightFieldProjector": "lfdeconv.projector.module",
+    **dict.fromkeys(["GradientReconstruction", "NonFiniteError", "RegularizerConfig", "RichardsonLucy",
+                     "reconstruct_gradient"], "lfdeconv.reconstruct"),
+    "Scene": "lfdeconv.projector.scene",
+    **{name: f"lfdeconv.{name}" for name in ("config", "io", "raw", "simulate")},
+    **dict.fromkeys(["FitResult", "fit_psf"], "lfdeconv.simulate.fit"),
+    **dict.fromkeys(["PRESETS", "OpticsParams", "SimulatedPSF", "load_optics", "simulate_psf"], "lfdeconv.simulate"),
+    **dict.fromkeys(["PSF_AXES", "PSFShape", "pad_kernel_to_odd", "validate_psf"], "lfdeconv.core.psf"),
+}
 
-__all__ = [
-    "config",
-    "io",
-    "raw",
-    "simulate",
-    "FitResult",
-    "OpticsParams",
-    "PRESETS",
-    "SimulatedPSF",
-    "fit_psf",
-    "load_optics",
-    "simulate_psf",
-    "__version__",
-    "PSF_AXES",
-    "PSFShape",
-    "CompatibilityWarning",
-    "GradientReconstruction",
-    "LightFieldProjector",
-    "NonFiniteError",
-    "RegularizerConfig",
-    "RichardsonLucy",
-    "Scene",
-    "TransposeIndex",
-    "back_project",
-    "forward_project",
-    "pad_kernel_to_odd",
-    "polyphase_weight",
-    "prevedel_dropped_mass",
-    "reconstruct_gradient",
-    "transpose_index",
-    "transpose_psf",
-    "transpose_psf_by_depth",
-    "validate_psf",
-]
+__all__ = ["__version__", *_HOMES]
+
+if TYPE_CHECKING:  # for type checkers and IDEs: the names as eager imports
+    from lfdeconv import config, io, raw, simulate  # noqa: F401
+    from lfdeconv.core.psf import PSF_AXES, PSFShape, pad_kernel_to_odd, validate_psf  # noqa: F401
+    from lfdeconv.projector.module import LightFieldProjector  # noqa: F401
+    from lfdeconv.projector.projection import back_project, forward_project  # noqa: F401
+    from lfdeconv.projector.scene import Scene  # noqa: F401
+    from lfdeconv.projector.weights import polyphase_weight  # noqa: F401
+    from lfdeconv.reconstruct import (GradientReconstruction, NonFiniteError, RegularizerConfig,  # noqa: F401
+                                      RichardsonLucy, reconstruct_gradient)
+    from lfdeconv.simulate import PRESETS, OpticsParams, SimulatedPSF, load_optics, simulate_psf  # noqa: F401
+    from lfdeconv.simulate.fit import FitResult, fit_psf  # noqa: F401
+    from lfdeconv.transpose.mapping import (CompatibilityWarning, TransposeIndex,  # noqa: F401
+                                            prevedel_dropped_mass, transpose_index, transpose_psf,
+                                            transpose_psf_by_depth)
 
 
 def __getattr__(name: str) -> object:
-    """``lfdeconv.lenslets``, the former module of the lattice and the rectification: now :mod:`lfdeconv.raw`."""
+    """A public name, imported from its module on first use (then kept here); ``lenslets``, the former
+    module of the lattice and the rectification, is now :mod:`lfdeconv.raw`."""
+    home = _HOMES.get(name)
+    if home is not None:
+        module = importlib.import_module(home)
+        value = module if home == f"lfdeconv.{name}" else getattr(module, name)
+        globals()[name] = value
+        return value
     if name == "lenslets":
         import warnings
 
         warnings.warn("lfdeconv.lenslets is now lfdeconv.raw", DeprecationWarning, stacklevel=2)
-        return raw
+        return importlib.import_module("lfdeconv.raw")
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    """The module's names, the lazily imported public names included."""
+    return sorted(set(globals()) | set(__all__))

@@ -61,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.debug:
         logging.getLogger("tifffile").setLevel(logging.CRITICAL)
     try:
-        with renamed_names_warned(args.command):
+        with renamed_names_warned(args.command, args.debug):
             status = int(args.func(args) or 0)
         sys.stdout.flush()  # a closed pipe (`lfdeconv info ... | head`) shows here, not at exit
         return status

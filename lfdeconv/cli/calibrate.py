@@ -11,12 +11,13 @@ import argparse
 import time
 from contextlib import ExitStack
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from lfdeconv.cli.options import SubParsers, add_overwrite_option
 from lfdeconv.core.errors import UserError
-from lfdeconv.pipeline.report import say
+
+if TYPE_CHECKING:  # numpy and the pipeline are imported when the command runs, not for --help
+    import numpy as np
 
 __all__ = ["cmd_calibrate", "register"]
 
@@ -25,6 +26,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     """Find the lattice on the white image (dark subtracted) and write its YAML and figure, both or neither."""
     from lfdeconv.io import check_output, read_image
     from lfdeconv.io.atomic import OutputSet
+    from lfdeconv.pipeline.report import say
     from lfdeconv.raw import find_lattice
     from lfdeconv.raw.lattice import pitch_text
     from lfdeconv.viz import figures

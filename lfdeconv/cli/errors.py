@@ -4,7 +4,7 @@ User errors (bad configs, bad files, existing outputs, a full disk, an unwritabl
 little memory) print one line and exit with :data:`EXIT_USER_ERROR`, without a traceback
 (``--debug`` shows it); any other exception is reported as an internal error (status 1). A
 reader that stops reading (``lfdeconv info ... | head``) ends the command quietly with
-:data:`EXIT_BROKEN_PIPE`. A config key or option given by its former name warns in one line.
+:data:`EXIT_BROKEN_PIPE`. Warnings (a config key or option given by its former name among them) print in one line each.
 """
 from __future__ import annotations
 
@@ -15,7 +15,6 @@ import sys
 import warnings
 from typing import Iterator
 
-from lfdeconv.config import RenamedKeyWarning
 from lfdeconv.core.errors import UserError
 
 __all__ = ["EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_USER_ERROR", "OS_ADVICE", "error_message",
@@ -73,6 +72,10 @@ def error_message(exc: BaseException, command: str) -> str:
         text = f"{where}{exc.strerror}" + (f"; {advice}" if advice else "")
     else:
         text = str(exc) or type(exc).__name__
+        from lfdeconv.io.errors import OutputExistsError
+
+        if isinstance(exc, OutputExistsError):  # the library names both spellings; the command line has one
+            text = text.replace("--overwrite (overwrite=True)", "--overwrite")
     return "; ".join(part.strip() for part in text.splitlines() if part.strip())
 
 
@@ -86,19 +89,24 @@ def silence_stdout() -> None:
 
 
 @contextlib.contextmanager
-def renamed_names_warned(command: str) -> Iterator[None]:
-    """Within, a config key given by its former name prints ``lfdeconv COMMAND: warning: ...`` on stderr.
+def renamed_names_warned(command: str, debug: bool = False) -> Iterator[None]:
+    """Within, each Python warning prints as one line, ``lfdeconv COMMAND: warning: ...``, on stderr.
 
-    The :class:`~lfdeconv.config.RenamedKeyWarning` names the new key; other warnings are shown as usual.
+    A config key given by its former name (:class:`~lfdeconv.config.RenamedKeyWarning`, which names
+    the new key) warns every time. With ``debug`` the warnings other than that one are shown as Python
+    shows them (with their source line).
     """
+    from lfdeconv.config import RenamedKeyWarning
+
     with warnings.catch_warnings():
         shown = warnings.showwarning
 
         def show(message, category, filename, lineno, file=None, line=None):  # type: ignore[no-untyped-def]
-            if issubclass(category, RenamedKeyWarning):
-                print(f"lfdeconv {command}: warning: {message}", file=sys.stderr)
-            else:
+            if debug and not issubclass(category, RenamedKeyWarning):
                 shown(message, category, filename, lineno, file, line)
+                return
+            text = "; ".join(part.strip() for part in str(message).splitlines() if part.strip())
+            print(f"lfdeconv {command}: warning: {text}", file=sys.stderr)
 
         warnings.showwarning = show
         warnings.simplefilter("always", RenamedKeyWarning)

@@ -1,7 +1,9 @@
-"""``lfdeconv info FILE [--plot [PNG]]``: describe a PSF, image or volume file.
+"""``lfdeconv info FILE [--plot [PNG]]``: describe a PSF, image or volume file, or a series store.
 
-For a PSF (or Ht): format, layout, shape, memory, the depths and each depth's kernel support; for
-an image or a volume (TIFF): shape, pixel spacing, depths and values. ``--plot`` draws a picture.
+For a PSF (or Ht; .npz, .npy, .tif, .mat): format, layout, shape, memory, the depths and each
+depth's kernel support; for an image or a volume (TIFF): shape, pixel spacing, depths and values;
+for an OME-Zarr series store (``.zarr``): the frames done, the shape and the voxel size.
+``--plot`` draws a picture (not of a store).
 """
 from __future__ import annotations
 
@@ -9,10 +11,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from lfdeconv.cli.options import SubParsers, add_overwrite_option
-from lfdeconv.core.resources import format_bytes
 
 __all__ = ["cmd_info", "register"]
 
@@ -27,6 +26,9 @@ def _is_psf_tiff(path: Path) -> bool:
 
 def _psf_report(path: Path) -> tuple[str, dict[str, Any]]:
     """The text ``lfdeconv info`` prints for a PSF file, and what its picture needs."""
+    import numpy as np
+
+    from lfdeconv.core.resources import format_bytes
     from lfdeconv.io import kernel_bounding_box, open_psf
 
     lines = []
@@ -66,6 +68,9 @@ def _psf_report(path: Path) -> tuple[str, dict[str, Any]]:
 
 def _image_report(path: Path) -> tuple[str, dict[str, Any]]:
     """The text ``lfdeconv info`` prints for an image or a volume (TIFF), and the array."""
+    import numpy as np
+
+    from lfdeconv.core.resources import format_bytes
     from lfdeconv.io import open_tiff, tiff_info
 
     info = tiff_info(path)
@@ -91,20 +96,72 @@ def _image_report(path: Path) -> tuple[str, dict[str, Any]]:
     return "\n".join(lines), {"array": data, "info": info}
 
 
+def _store_report(path: Path) -> str:
+    """The text ``lfdeconv info`` prints for an OME-Zarr series store: frames done, shape, voxel size."""
+    import zarr
+
+    from lfdeconv.io.zarr_store import MANIFEST, read_journal
+
+    try:
+        group = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # noqa: BLE001 - any unreadable store is one line
+        raise ValueError(f"{path}: not a readable Zarr store ({type(exc).__name__}: {exc})") from None
+    attrs = dict(group.attrs)
+    scales = attrs.get("multiscales") or [{}]
+    dataset = (scales[0].get("datasets") or [{}])[0]
+    name = dataset.get("path", "0")
+    if name not in group:
+        raise ValueError(f"{path}: a Zarr store without the array {name!r} its metadata names; it is no lfdeconv "
+                         "series store")
+    array = group[name]
+    axes = "".join(a.get("name", "?") for a in scales[0].get("axes", [])) or "?"
+    scale = next((t.get("scale") for t in dataset.get("coordinateTransformations", []) if t.get("type") == "scale"),
+                 None)
+    lines = [f"file:    {path} (OME-Zarr series store)", f"shape:   {tuple(array.shape)}  dtype {array.dtype}  axes {axes}"]
+    if scale and len(scale) == 4:
+        lines.append(f"voxel:   {' x '.join(f'{float(v):g}' for v in scale[1:])} um (dz, dy, dx)")
+    manifest = path / MANIFEST
+    if manifest.is_file():
+        journal = read_journal(manifest)
+        n_frames = int(array.shape[0])
+        done = sorted(t for t, r in journal.records.items() if r.get("status") == "done" and 0 <= t < n_frames)
+        failed = sorted(t for t, r in journal.records.items() if r.get("status") == "failed")
+        lines.append(f"frames:  {len(done)} of {n_frames} done" + (f", {len(failed)} failed" if failed else "")
+                     + (", the rest not yet written (NaN)" if len(done) + len(failed) < n_frames else ""))
+        header = journal.header
+        lines.append(f"written: by lfdeconv {header.get('lfdeconv_version', '?')}, config hash "
+                     f"{str(header.get('config_hash', '?'))[:12]}")
+        for t in failed[:5]:
+            lines.append(f"  frame {t} failed: {journal.records[t].get('reason', '')}")
+    else:
+        lines.append(f"frames:  unknown (no {MANIFEST}: not written by lfdeconv)")
+    z_info = attrs.get("lfdeconv", {})
+    if z_info.get("z_order"):
+        lines.append(f"z order: {z_info['z_order']}" + (f" ({z_info['z_order_means']})" if z_info.get("z_order_means")
+                                                         else ""))
+    return "\n".join(lines)
+
+
 def cmd_info(args: argparse.Namespace) -> int:
-    """Print the report of a PSF, image or volume file; with ``--plot`` or ``-o``, draw its picture."""
-    from lfdeconv.io import psf_format
+    """Print the report of a PSF, image or volume file (or a series store); with ``--plot`` or ``-o``, draw its picture."""
+    from lfdeconv.io.psf_meta import psf_read_format
 
     path = Path(args.file)
+    if path.is_dir() and (path.suffix.lower() == ".zarr" or (path / ".zgroup").is_file()
+                          or (path / "zarr.json").is_file()):
+        if args.plot is not None or args.output is not None:
+            raise ValueError(f"info: {path} is a series store; --plot draws PSF, image and volume files only")
+        print(_store_report(path))
+        return 0
     if path.is_dir():
-        raise IsADirectoryError(f"{path} is a folder; give a PSF, image or volume file")
+        raise IsADirectoryError(f"{path} is a folder; give a PSF, image or volume file, or a .zarr series store")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix in (".tif", ".tiff"):
         is_psf = _is_psf_tiff(path)
     else:
-        psf_format(path)  # raises for unknown types
+        psf_read_format(path)  # raises for unknown types
         is_psf = True
     plot = None
     if args.plot is not None or args.output is not None:
@@ -132,9 +189,10 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def register(sub: SubParsers, parents: list[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     """Add the ``info`` command to ``sub``."""
-    p = sub.add_parser("info", parents=parents, help="describe a PSF, image or volume file",
-                       description="Print shape, dtype, layout, depths, support per depth and memory of a PSF file, "
-                                   "or the shape, pixel spacing and values of an image or volume.")
+    p = sub.add_parser("info", parents=parents, help="describe a PSF, image or volume file, or a series store",
+                       description="Print shape, dtype, layout, depths, support per depth and memory of a PSF file "
+                                   "(.npz, .npy, .tif, .mat), the shape, pixel spacing and values of an image or "
+                                   "volume, or the frames done, shape and voxel size of an OME-Zarr series store.")
     p.add_argument("file", metavar="FILE")
     p.add_argument("--plot", nargs="?", const="auto", default=None, metavar="PNG",
                    help="also write a picture (default: FILE's stem + _info.png, beside FILE)")

@@ -13,15 +13,12 @@ import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
-import numpy as np
-
 from lfdeconv.cli.options import RenamedOption, SubParsers, add_overwrite_option
 from lfdeconv.core.errors import UserError
-from lfdeconv.core.resources import check_memory
-from lfdeconv.io.psf_files import check_whole_read
-from lfdeconv.pipeline.report import progress, say
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # numpy, torch and the rest are imported when a command runs, not for --help
+    import numpy as np
+
     from lfdeconv.io import PSFFile
     from lfdeconv.transpose.mapping import TransposeMode
 
@@ -33,6 +30,8 @@ Dropped = list[float]
 
 def _transpose_depths(psf: PSFFile, transpose_mode: TransposeMode) -> tuple[Callable[[int], np.ndarray], Dropped]:
     """A function giving depth z of the transposed PSF, reading only depth z of the input."""
+    import numpy as np
+
     import lfdeconv
 
     dropped = [0.0, 0.0]  # dropped mass, total mass (compatibility mode only)
@@ -77,6 +76,7 @@ def _check_transpose_resources(psf: PSFFile, dst: Path, by_depth: bool, with_inp
     """Refuse a transpose whose result cannot fit on disk, or (in memory) whose PSF cannot fit in memory."""
     import torch
 
+    from lfdeconv.core.resources import check_memory
     from lfdeconv.io.atomic import check_free_space
 
     out_bytes = _result_bytes(psf) + (psf.nbytes if with_input else 0)
@@ -88,6 +88,8 @@ def _check_transpose_resources(psf: PSFFile, dst: Path, by_depth: bool, with_inp
 
 def _describe_and_check(args: argparse.Namespace, src: Path, dst: Path, psf: PSFFile, out_kind: str) -> None:
     """Say what is transposed, and refuse what cannot be done (before any depth is read)."""
+    from lfdeconv.pipeline.report import say
+
     how = ""
     if args.by_depth:
         how = ", read depth by depth" if psf.format == "mat73" else ", memory-mapped" if psf.memory_mapped else ""
@@ -113,6 +115,7 @@ def _write_by_depth(args: argparse.Namespace, psf: PSFFile, staged: Path, out_ki
                     src: Path) -> Dropped:
     """Transpose and write one depth at a time (peak memory: one depth in, one out)."""
     from lfdeconv.io import PSFWriter
+    from lfdeconv.pipeline.report import progress
 
     depth, dropped = _transpose_depths(psf, args.transpose_mode)
     first = depth(0)
@@ -154,6 +157,8 @@ def cmd_transpose(args: argparse.Namespace) -> int:
     from lfdeconv.io import check_output, open_psf, psf_format
     from lfdeconv.io.atomic import OutputSet
     from lfdeconv.io.errors import require_file
+    from lfdeconv.io.psf_files import check_whole_read
+    from lfdeconv.pipeline.report import say
 
     src, dst = Path(args.input), Path(args.output)
     require_file(src)

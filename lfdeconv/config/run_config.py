@@ -25,6 +25,7 @@ import datetime
 import importlib.resources
 import os
 import re
+import shlex
 import sys
 import warnings
 from pathlib import Path
@@ -283,5 +284,6 @@ def dump_yaml(data: Mapping[str, Any]) -> str:
 
 
 def command_line() -> str:
-    """The command line of this process, for provenance."""
-    return " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
+    """The command line of this process, for provenance, shell-quoted (``shlex.join``): pasted into a
+    shell it runs the same command (``--set 'output.dir=my runs'`` stays one argument)."""
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])

@@ -31,7 +31,12 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the optional dependency
     raise ImportError(
         "lfdeconv.interop.deepinv needs the optional dependency deepinv: pip install 'lfdeconv[deepinv]'"
-    ) from exc
+        f" ({type(exc).__name__}: {exc})") from exc
+except Exception as exc:  # noqa: BLE001 - deepinv is installed but fails on import (a broken torchvision, say)
+    raise ImportError(
+        f"lfdeconv.interop.deepinv: deepinv is installed but cannot be imported ({type(exc).__name__}: "
+        f"{' '.join(str(exc).split())}); reinstall deepinv and a torchvision built for this torch "
+        f"(torch {torch.__version__}), e.g. pip install --force-reinstall 'lfdeconv[deepinv]'") from exc
 
 from lfdeconv.projector.module import LightFieldProjector
 

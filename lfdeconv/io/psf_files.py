@@ -19,7 +19,7 @@ from lfdeconv.io.atomic import PathLike
 from lfdeconv.io.errors import FormatError
 from lfdeconv.io.psf_memmap import npz_header, npz_member_memmap, release_pages
 from lfdeconv.io.psf_meta import (FORMAT_NAME, FROM_MATLAB, H5_SWAP, KINDS, META_KEY, check_kind, honour_ca, pad_to_5d,
-                                  parse_ca_index, psf_axes, psf_format)
+                                  parse_ca_index, psf_axes, psf_read_format)
 
 __all__ = ["PSFFile", "open_psf", "read_psf", "validate_meta", "recorded_depths", "check_whole_read", "open_mat5"]
 
@@ -34,7 +34,7 @@ class PSFFile:
 
     Attributes
     ----------
-    path, format : the file and its format (``"npz"``, ``"tiff"``, ``"mat5"``, ``"mat73"``).
+    path, format : the file and its format (``"npz"``, ``"npy"``, ``"tiff"``, ``"mat5"``, ``"mat73"``).
     kind : ``"H"`` or ``"Ht"``.
     shape, dtype : of the 5-D array in our layout.
     depths_um : depth of each plane in micrometres, when the file records it.
@@ -246,6 +246,21 @@ def _open_tiff(path: Path, kind: str | None, mmap: bool) -> PSFFile:
                    memory_mapped=mapped, _array=arr)
 
 
+def _open_npy(path: Path, kind: str | None, mmap: bool) -> PSFFile:
+    """A bare ``.npy`` array ``(n_z, n_y, n_x, n_t, n_s)``: ``H`` unless ``kind`` says ``Ht``; no depths, no voxel size."""
+    try:
+        arr = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise FormatError(f"{path}: not a readable .npy array ({exc}); it may be truncated") from exc
+    if not isinstance(arr, np.ndarray) or not np.issubdtype(arr.dtype, np.number):
+        raise FormatError(f"{path}: the .npy file holds {getattr(arr, 'dtype', type(arr).__name__)}; "
+                          "expected a numeric PSF array")
+    kind = kind or "H"
+    validate_meta({"kind": kind}, tuple(arr.shape), path)
+    return PSFFile(path=path, format="npy", kind=kind, shape=tuple(arr.shape), dtype=np.dtype(arr.dtype),
+                   memory_mapped=isinstance(arr, np.memmap), _array=arr)
+
+
 def _choose_mat_variable(names: Iterable[str], kind: str | None, path: Path) -> str:
     names = list(names)
     if kind is not None:
@@ -320,9 +335,9 @@ def open_psf(path: PathLike, kind: str | None = None, mmap: bool = True) -> PSFF
 
     Parameters
     ----------
-    path : a ``.npz``, ``.tif``/``.tiff`` or ``.mat`` file.
+    path : a ``.npz``, ``.npy``, ``.tif``/``.tiff`` or ``.mat`` file.
     kind : ``"H"`` or ``"Ht"`` to demand one; None takes what the file declares (a .mat holding
-        both gives ``H``).
+        both gives ``H``; a bare ``.npy``, which declares nothing, is taken as ``H``).
     mmap : memory-map the data where the format allows (uncompressed npz, contiguous TIFF; v7.3
         files are always read lazily through HDF5).
 
@@ -334,9 +349,11 @@ def open_psf(path: PathLike, kind: str | None = None, mmap: bool = True) -> PSFF
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
-    fmt = psf_format(path)
+    fmt = psf_read_format(path)
     if fmt == "npz":
         return _open_npz(path, kind, mmap)
+    if fmt == "npy":
+        return _open_npy(path, kind, mmap)
     if fmt == "tiff":
         return _open_tiff(path, kind, mmap)
     if fmt == "mat5":
@@ -354,6 +371,6 @@ def check_whole_read(path: str | Path, what: str) -> None:
     """Refuse a PSF file that is read whole when opened (MATLAB v5) if it cannot fit in memory."""
     import torch
 
-    if psf_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
+    if psf_read_format(path) == "mat5":  # scipy cannot read part of a v5 MAT-file
         check_memory(Path(path).stat().st_size, f"{what}{path} (a MATLAB v5 file, read whole when opened)",
                       torch.device("cpu"), "save it as MATLAB v7.3, npz or TIFF, which are read depth by depth")

@@ -6,6 +6,8 @@ In memory a PSF ``H`` or a transposed PSF ``Ht`` is a 5-D array ``(n_z, n_y, n_x
 - **npz** (uncompressed, so it can be memory-mapped): the array under the name ``H`` or ``Ht``,
   ``depths_um`` when known, and ``lfdeconv_meta``, a JSON text recording the axes, the shape and
   which of H and Hᵀ the file holds.
+- **npy** (read only): a bare array ``(n_z, n_y, n_x, n_t, n_s)`` as ``np.save`` writes it, taken
+  to be ``H`` unless the reader asks for ``Ht``; it records no depths and no voxel size.
 - **TIFF**: a tifffile "shaped" TIFF of ``n_z·n_y·n_x`` pages of ``(n_t, n_s)``; the same JSON
   record sits in the ImageDescription. Uncompressed and contiguous, so it can be memory-mapped.
 - **MATLAB .mat**: variables ``H``, ``Ht`` (MATLAB order ``(kernel_row, kernel_col, class_row,
@@ -34,7 +36,7 @@ from lfdeconv.io.errors import FormatError
 
 __all__ = [
     "PSF_AXES", "HT_AXES", "KINDS", "META_KEY", "FORMAT_NAME", "FORMAT_VERSION", "MAT_V5_LIMIT", "FROM_MATLAB",
-    "TO_MATLAB", "H5_SWAP", "psf_format", "psf_axes", "check_kind", "pad_to_5d", "parse_ca_index", "honour_ca",
+    "TO_MATLAB", "H5_SWAP", "psf_format", "psf_read_format", "psf_axes", "check_kind", "pad_to_5d", "parse_ca_index", "honour_ca",
     "kernel_bounding_box", "ca_index_from_support",
 ]
 
@@ -71,7 +73,21 @@ def psf_format(path: PathLike) -> str:
         import h5py
 
         return "mat73" if h5py.is_hdf5(path) else "mat5"
+    if suffix == ".npy":
+        raise FormatError(f"{path}: a PSF is written as .npz (which also records H or Ht, the axes and the depths), "
+                          ".tif/.tiff or .mat, not .npy; .npy files are only read")
     raise FormatError(f"{path}: unknown PSF file type {suffix!r}; use .npz, .tif/.tiff or .mat")
+
+
+def psf_read_format(path: PathLike) -> str:
+    """The format of a PSF file to read: those of :func:`psf_format`, and ``"npy"`` for a bare ``.npy`` array."""
+    if Path(path).suffix.lower() == ".npy":
+        return "npy"
+    try:
+        return psf_format(path)
+    except FormatError:
+        raise FormatError(f"{path}: unknown PSF file type {Path(path).suffix.lower()!r}; use .npz, .npy, "
+                          ".tif/.tiff or .mat") from None
 
 
 def psf_axes(kind: str) -> tuple[str, ...]:

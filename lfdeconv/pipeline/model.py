@@ -109,13 +109,16 @@ def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", 
     """
     import torch
 
-    from lfdeconv.raw.sensor import estimate_background, sensor_gain
+    from lfdeconv.raw.sensor import check_dark, estimate_background, sensor_gain
 
     raw = cfg.data.raw
     crop = lambda a: np.asarray(scene.crop_image(a))  # noqa: E731
     dark = preparation.dark
     if cfg.scene.background == BACKGROUND_AUTO or (dark is not None and not cfg.scene.background):
         if dark is not None:
+            dark_seen = dark if np.isscalar(dark) else crop(dark)
+            if np.isscalar(dark_seen) or np.shape(dark_seen) == np.shape(first):
+                check_dark(first, dark_seen, f"data.raw.dark ({raw.dark})")
             background = dark if np.isscalar(dark) else torch.from_numpy(crop(dark)).to(projector.dtype)
             how = f"the dark frame {raw.dark}"
         else:

@@ -53,8 +53,10 @@ class FramePrep:
     def rectified(self, path: str, frame: int | None, image: np.ndarray | None = None) -> np.ndarray:
         """The frame (``image`` where already read) rectified (raw) or cropped to ``scene.roi``, and checked."""
         from lfdeconv.io.frames import read_series_frame
+        from lfdeconv.raw.sensor import check_saturation
 
         img = read_series_frame(path, frame) if image is None else image
+        check_saturation(img, f"{path}" + (f", frame {frame}" if frame is not None else ""))
         if self.preparation is not None:
             img = rectify(self.cfg, self.preparation, self.scene, img)
         else:

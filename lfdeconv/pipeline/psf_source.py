@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Iterator
 
@@ -12,15 +13,17 @@ from lfdeconv.core.errors import UserError
 from lfdeconv.io.psf_files import check_whole_read
 from lfdeconv.pipeline.context import RunContext
 from lfdeconv.pipeline.inputs import select_depths
-from lfdeconv.pipeline.report import say
+from lfdeconv.pipeline.report import progress, say
 
 if TYPE_CHECKING:
     import torch
 
     from lfdeconv.io import PSFFile
+    from lfdeconv.simulate import OpticsParams
 
 __all__ = ["LoadedPSF", "open_psf_source", "load_psf", "checked_psf", "simulated_psf", "psf_from_file",
-           "file_lenslet_period", "check_raw_period"]
+           "file_lenslet_period", "check_raw_period",
+           "check_simulated_size"]
 
 
 @dataclass
@@ -126,11 +129,13 @@ def simulated_psf(ctx: RunContext) -> LoadedPSF:
         source += f"; rectified pixel {optics.pixel_um:.4g} µm = pitch / {cfg.data.raw.pixels_per_lenslet}"
     else:
         optics = load_optics(cfg.psf.simulate.optics)
+    check_simulated_size(ctx, optics)
     say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
-    with ctx.timer("simulate PSF"):
+    with ctx.timer("simulate PSF"), progress(None, quiet, "PSF depths", total=len(cfg.scene.depths_um)) as bar:
         try:  # in the simulation's own precision (options.dtype, float32 by default); H follows the run's
             result = cached_simulate_psf(optics, cfg.scene.depths_um, cache=cfg.psf.simulate.cache,
-                                         voxels_per_lenslet=cfg.scene.voxels_per_lenslet, **cfg.psf.simulate.options)
+                                         voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
+                                         on_depth=lambda done, total: bar.update(1), **cfg.psf.simulate.options)
         except TypeError as exc:
             raise ConfigError(f"psf.simulate.options: {exc}") from exc
         except ValueError as exc:
@@ -147,6 +152,30 @@ def simulated_psf(ctx: RunContext) -> LoadedPSF:
                      lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
 
 
+def check_simulated_size(ctx: RunContext, optics: "OpticsParams") -> None:
+    """Refuse, before simulating, a ``psf.simulate`` PSF that cannot fit in memory (its size estimated from
+    the optics, the depths and the options: :func:`lfdeconv.simulate.estimate_psf_size`), naming the keys to change."""
+    from lfdeconv.simulate import estimate_psf_size
+    from lfdeconv.simulate.sampling import check_simulation_memory
+
+    cfg = ctx.cfg
+    options = cfg.psf.simulate.options
+    kernel_shape = options.get("kernel_shape") if isinstance(options, dict) else None
+    dtype = str(options.get("dtype", "float32")) if isinstance(options, dict) else "float32"
+    try:
+        estimate = estimate_psf_size(optics, cfg.scene.depths_um, kernel_shape=kernel_shape,
+                                     voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
+                                     itemsize=8 if dtype.endswith("float64") else 4)
+    except (TypeError, ValueError):
+        return  # a bad option: simulate_psf names it
+    advice = ("model fewer depths (scene.depths_um)"
+              + (", fewer voxels per lenslet (scene.voxels_per_lenslet)" if estimate.shape[1] * estimate.shape[2] > 1
+                 else "")
+              + (", fewer pixels per lenslet (data.raw.pixels_per_lenslet)" if cfg.data.raw is not None else "")
+              + ", or a smaller kernel (psf.simulate.options.kernel_shape)")
+    check_simulation_memory(estimate, ctx.device, advice)
+
+
 def psf_from_file(ctx: RunContext, psf: "PSFFile") -> LoadedPSF:
     """Read the depths the scene models from the open PSF file ``psf``, one at a time, in the run's dtype."""
     import torch
@@ -158,6 +187,11 @@ def psf_from_file(ctx: RunContext, psf: "PSFFile") -> LoadedPSF:
         for j, i in enumerate(index):  # no second copy of the PSF in the file's dtype
             H[j] = torch.from_numpy(psf.depth(i))
     voxel_meta = psf.metadata.get("extra", {}).get("voxel_um")
+    if not cfg.scene.voxel_um and not voxel_meta:
+        warnings.warn(f"psf.file: {cfg.psf.file} ({psf.format}) records no voxel size, so the lateral voxel size is "
+                      "unknown and the volume is written with a placeholder of 1 x 1 µm; set scene.voxel_um: [dy, dx] "
+                      "(µm in the sample: the lenslet pitch / magnification / pixels per lenslet), or save the PSF "
+                      "with lfdeconv (psf.save), which records it", UserWarning, stacklevel=2)
     period = file_lenslet_period(psf)
     return LoadedPSF(H, depths, tuple(cfg.scene.voxel_um or voxel_meta or (1.0, 1.0)), {},
                      lenslet_period=None if period == tuple(psf.shape[1:3]) else period)

@@ -13,6 +13,8 @@ model is in this module:
   apodization, pixel response). It enters the model as ``f = gain · (H g) + b``.
 * :func:`estimate_background` — a constant camera offset ``b`` estimated from the frame itself,
   for cameras whose dark frame does not match the recording.
+* :func:`check_dark`, :func:`check_saturation` — warnings for a dark frame brighter than many of
+  the frame's pixels, and for integer frames with pixels at their dtype's maximum.
 
 Images are ``(y, x)`` numpy arrays, stacks ``(t, y, x)``; intensities are in camera units (ADU).
 """
@@ -32,6 +34,7 @@ if TYPE_CHECKING:
     from lfdeconv.simulate.params import OpticsParams
 
 __all__ = ["rectified_optics", "rectified_shape", "periodic_white_model", "sensor_gain", "estimate_background",
+           "DARK_ABOVE_SHARE", "dark_above_share", "check_dark", "saturated_share", "check_saturation",
            "RawPreparation", "prepare_raw", "rectify_frame"]
 
 
@@ -179,6 +182,63 @@ def estimate_background(frames: np.ndarray, percentile: float = 0.5) -> float:
     if finite.size == 0:
         raise ValueError("estimate_background: the data hold no finite value")
     return float(np.percentile(finite, percentile))
+
+
+#: A dark frame brighter than more than this share of a frame's pixels does not match the frame.
+DARK_ABOVE_SHARE = 0.05
+
+
+def dark_above_share(frame: np.ndarray, dark: float | np.ndarray) -> float:
+    """The share (0–1) of the frame's finite pixels darker than the dark frame (pixel by pixel, or a number).
+
+    ``frame`` is ``(y, x)`` (ADU); ``dark`` a number or an image of the frame's shape. A dark frame
+    of the same camera, gain and exposure lies below nearly every pixel (the sea urchin's: 0.0001 %
+    of them); napari-LF's vesicle dark frame, which belongs to another recording, lies above 11.5 %.
+    """
+    frame = np.asarray(frame, dtype=np.float64)
+    dark_arr = np.asarray(dark, dtype=np.float64)
+    finite = np.isfinite(frame) & np.isfinite(dark_arr)
+    n = int(np.count_nonzero(finite))
+    return float(np.count_nonzero((frame < dark_arr) & finite)) / n if n else 0.0
+
+
+def check_dark(frame: np.ndarray, dark: float | np.ndarray, what: str) -> float:
+    """Warn when the dark frame ``what`` is brighter than more than :data:`DARK_ABOVE_SHARE` of ``frame``'s pixels.
+
+    Such a dark frame, subtracted or modelled as the background, pushes those pixels below zero:
+    it was probably taken with another gain, exposure or camera. Returns the share (0–1).
+    """
+    share = dark_above_share(frame, dark)
+    if share > DARK_ABOVE_SHARE:
+        warnings.warn(f"{what} is brighter than {100 * share:.3g} % of the frame's pixels (a matching dark frame is "
+                      "below nearly all of them); it may belong to another recording, gain or exposure: check it, "
+                      "or leave it out and set scene.background: auto to estimate the offset from the frame",
+                      UserWarning, stacklevel=2)
+    return share
+
+
+def saturated_share(frame: np.ndarray) -> float:
+    """The share (0–1) of an integer frame's pixels at its dtype's maximum (255 for uint8, 65535 for uint16); 0 for floats."""
+    frame = np.asarray(frame)
+    if frame.dtype.kind not in "ui" or frame.size == 0:
+        return 0.0
+    return float(np.count_nonzero(frame == np.iinfo(frame.dtype).max)) / frame.size
+
+
+def check_saturation(frame: np.ndarray, what: str) -> float:
+    """Warn when pixels of the integer frame ``what`` sit at the dtype's maximum (saturated); returns the share (0–1).
+
+    A saturated pixel records less light than arrived, which the model cannot explain: the
+    reconstruction is too dark around bright structures there.
+    """
+    share = saturated_share(frame)
+    if share > 0:
+        top = np.iinfo(np.asarray(frame).dtype).max
+        count = int(round(share * np.asarray(frame).size))
+        warnings.warn(f"{what}: {count} pixel(s) ({100 * share:.3g} % of the frame) are at {top}, the most a "
+                      f"{np.asarray(frame).dtype} pixel holds, so they are probably saturated; record with a shorter "
+                      "exposure or a lower gain, or expect those regions to be too dark", UserWarning, stacklevel=2)
+    return share
 
 
 # ---------------------------------------------------------------------------------------------

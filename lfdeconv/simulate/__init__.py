@@ -5,6 +5,7 @@ Public API
 :class:`OpticsParams`, :func:`load_optics`, :data:`PRESETS` – validated optical parameters.
 :func:`simulate_psf` -> :class:`SimulatedPSF` – the PSF ``H`` in the layout of docs/theory.md#layout.
 :func:`required_oversampling`, :func:`minimum_oversampling` – the field sampling chosen / allowed.
+:func:`estimate_psf_size` – the shape and bytes of ``H`` before it is simulated.
 
 Modules
 -------
@@ -19,6 +20,8 @@ from lfdeconv.simulate.patterns import DIFFERENTIABLE_PARAMETERS
 from lfdeconv.simulate.psf import SimulatedPSF, simulate_psf
 from lfdeconv.simulate.sampling import (
     NYQUIST_FRACTION,
+    PSFSizeEstimate,
+    estimate_psf_size,
     minimum_oversampling,
     predicted_support_radius_um,
     required_oversampling,
@@ -30,6 +33,8 @@ __all__ = [
     "PRESETS",
     "OpticsParams",
     "NYQUIST_FRACTION",
+    "PSFSizeEstimate",
+    "estimate_psf_size",
     "SimulatedPSF",
     "minimum_oversampling",
     "load_optics",

@@ -26,7 +26,7 @@ import warnings
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Callable, Mapping, Sequence, Union
 
 import numpy as np
 import torch
@@ -188,6 +188,7 @@ def cached_simulate_psf(
     *,
     cache: bool = True,
     folder: str | os.PathLike | None = None,
+    on_depth: Callable[[int, int], None] | None = None,
     **options: Any,
 ) -> CachedPSF:
     """:func:`simulate_psf` through the on-disk cache.
@@ -198,6 +199,7 @@ def cached_simulate_psf(
         or ``"float64"``).
     cache : False simulates without reading or writing the cache.
     folder : the cache folder (default :func:`cache_dir`).
+    on_depth : passed to :func:`simulate_psf` (``on_depth(done, total)`` after each depth); not part of the key.
 
     Returns
     -------
@@ -209,13 +211,13 @@ def cached_simulate_psf(
     if "dtype" in options:
         options["dtype"] = _dtype(options["dtype"])
     if not cache:
-        return CachedPSF(simulate_psf(optics, depths, **options), None, False, "psf.simulate.cache is off")
+        return CachedPSF(simulate_psf(optics, depths, on_depth=on_depth, **options), None, False, "psf.simulate.cache is off")
     try:
         record = key_record(optics, depths, **options)
     except TypeError as exc:
         if "not cached" not in str(exc) and "cannot key" not in str(exc):
             raise
-        return CachedPSF(simulate_psf(optics, depths, **options), None, False, str(exc))
+        return CachedPSF(simulate_psf(optics, depths, on_depth=on_depth, **options), None, False, str(exc))
     key = hashlib.sha256(json.dumps(record, sort_keys=True, separators=(",", ":")).encode("utf-8")).hexdigest()
     root = Path(folder).expanduser() if folder is not None else cache_dir()
     path = _entry_path(root, key)
@@ -229,7 +231,7 @@ def cached_simulate_psf(
                 path.unlink()
             except OSError:
                 pass
-    psf = simulate_psf(optics, depths, **options)
+    psf = simulate_psf(optics, depths, on_depth=on_depth, **options)
     try:
         _write(path, key, record, psf)
     except OSError as exc:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Callable, Mapping, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -36,7 +36,9 @@ from lfdeconv.simulate.params import OpticsParams, load_optics
 from lfdeconv.simulate.patterns import DIFFERENTIABLE_PARAMETERS, Physics, class_patterns
 from lfdeconv.simulate.sampling import (
     NYQUIST_FRACTION,
+    check_simulation_memory,
     choose_oversampling,
+    estimate_psf_size,
     guard_um,
     minimum_oversampling,
     predicted_support_radius_um,
@@ -391,6 +393,7 @@ def simulate_psf(
     device: torch.device | str | None = None,
     max_chunk_elements: int = 1 << 22,
     voxels_per_lenslet: int | tuple[int, int] | None = None,
+    on_depth: Callable[[int, int], None] | None = None,
 ) -> SimulatedPSF:
     """Simulate the wave-optics light-field PSF ``H`` for the requested depths.
 
@@ -420,6 +423,10 @@ def simulate_psf(
         point at its voxel's centre with the kernel centred on the anchor pixel
         (:mod:`lfdeconv.core.voxel_grid`); only those classes are computed (fewer still by symmetry).
         On a hexagonal cell one number gives square voxels (:func:`lfdeconv.core.voxel_grid.hex_voxels`).
+    on_depth : called as ``on_depth(done, total)`` after each depth (for a progress bar).
+
+    Before any depth is computed, a PSF whose estimated size (:func:`estimate_psf_size`) cannot
+    fit in the available memory is refused (:class:`~lfdeconv.core.errors.UserError`).
 
     Returns
     -------
@@ -428,6 +435,7 @@ def simulate_psf(
     Raises
     ------
     ValueError : ``oversampling`` too coarse, even ``kernel_shape``, or an unknown override.
+    UserError : the PSF cannot fit in memory (:func:`check_simulation_memory`).
     """
     optics = load_optics(optics)
     depths = _requested_depths(depths_um)
@@ -436,6 +444,9 @@ def simulate_psf(
     q, q_needed = choose_oversampling(physics.nominal, oversampling, allow_aliasing)
     if kernel_shape is not None:
         kernel_shape = _kernel_shape(kernel_shape)
+    estimate = estimate_psf_size(physics.nominal, depths, kernel_shape=kernel_shape,
+                                 voxels_per_lenslet=voxels_per_lenslet, itemsize=dtype.itemsize)
+    check_simulation_memory(estimate, device)
     sim = _Simulation(optics, physics, q, q_needed, dtype, device, overrides, use_symmetry, voxels_per_lenslet,
                       max_chunk_elements)
     kernels, supports, window_sums, clamped = [], [], [], []
@@ -446,6 +457,8 @@ def simulate_psf(
         clamped.append(removed)
         kernels.append(kernel)
         supports.append(support)
+        if on_depth is not None:
+            on_depth(len(kernels), len(depths))
     return _result(sim, depths, kernels, supports, window_sums, clamped)
 
 

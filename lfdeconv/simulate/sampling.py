@@ -13,16 +13,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 
+from lfdeconv.core.resources import check_memory, format_bytes
+from lfdeconv.core.voxel_grid import hex_voxels, voxel_grid
 from lfdeconv.simulate.microlens import lenslet_circumradius_um, lenslet_half_extent_um
 from lfdeconv.simulate.params import OpticsParams
 
 __all__ = [
     "FFT_MULTIPLE", "FFT_PRIMES", "NYQUIST_FRACTION", "WindowAxis", "choose_oversampling", "fft_size", "guard_um",
-    "minimum_oversampling", "predicted_support_radius_um", "required_oversampling",
+    "minimum_oversampling", "predicted_support_radius_um", "required_oversampling", "PSFSizeEstimate",
+    "estimate_psf_size", "check_simulation_memory",
 ]
 
 #: Largest sample spacing as a fraction of the Nyquist spacing ``1 / (2·f_max)`` chosen by default.
@@ -160,3 +163,74 @@ class WindowAxis:
         """Samples of the pixels ``−box − 1 … box + 1`` around the voxel's pixel."""
         start = self.lo + (self.half - box - 1) * self.q
         return slice(start, start + (2 * box + 3) * self.q)
+
+
+@dataclass(frozen=True)
+class PSFSizeEstimate:
+    """The shape and size of a PSF before it is simulated, from the optics and the depths alone.
+
+    ``shape`` is ``(n_z, n_y, n_x, n_t, n_s)``: the voxel classes, and the kernel of the widest
+    depth's geometric support (:func:`predicted_support_radius_um`). That is a low estimate: the
+    simulated support at the default threshold measured 0.96-1.2x its width on square grids (the
+    ``small`` preset, the vesicle's optics at 8 px per lenslet: 141 px for 127) and 2x on the ``hex``
+    preset, so a refusal stops only a PSF that would not fit (to within a few per cent). ``nbytes`` is ``H``'s
+    size; ``peak_bytes`` the simulation's peak (the depths' kernels and ``H`` stacked from them, 2 ``nbytes``).
+    """
+
+    shape: tuple[int, int, int, int, int]
+    itemsize: int
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of ``H``: ``n_z · n_y · n_x · n_t · n_s · itemsize``."""
+        n_z, n_y, n_x, n_t, n_s = self.shape
+        return n_z * n_y * n_x * n_t * n_s * self.itemsize
+
+    @property
+    def peak_bytes(self) -> int:
+        """Bytes held at the simulation's peak: the kernels of every depth and their stack, ``H``."""
+        return 2 * self.nbytes
+
+    def describe(self) -> str:
+        """``3000 depths x 8 x 8 classes x 171 x 171 px kernels (float32): H 2.6 GiB``."""
+        n_z, n_y, n_x, n_t, n_s = self.shape
+        dtype = {4: "float32", 8: "float64"}.get(self.itemsize, f"{self.itemsize}-byte values")
+        return (f"{n_z} depths x {n_y} x {n_x} classes x {n_t} x {n_s} px kernels ({dtype}): "
+                f"H {format_bytes(self.nbytes)}")
+
+
+def estimate_psf_size(optics: OpticsParams, depths_um: Sequence[float], *,
+                      kernel_shape: tuple[int, int] | None = None,
+                      voxels_per_lenslet: int | tuple[int, int] | None = None, itemsize: int = 4) -> PSFSizeEstimate:
+    """The shape and bytes of the PSF that :func:`~lfdeconv.simulate.simulate_psf` would simulate (nothing is computed).
+
+    The classes are the lenslet period (or ``voxels_per_lenslet``); the kernel ``kernel_shape``
+    where given, else ``2 ⌈r / pixel⌉ + 1`` per axis for the largest :func:`predicted_support_radius_um`
+    ``r`` of the depths (square on a square grid of square pixels, as the simulation makes it).
+    """
+    period = optics.period
+    if voxels_per_lenslet is not None and optics.grid == "hex" and not isinstance(voxels_per_lenslet, (tuple, list)):
+        voxels_per_lenslet = hex_voxels(period, int(voxels_per_lenslet))
+    n_y, n_x = voxel_grid(period, voxels_per_lenslet).voxels
+    if kernel_shape is not None:
+        n_t, n_s = (int(v) for v in kernel_shape)
+    else:
+        radius = max(predicted_support_radius_um(optics, float(z)) for z in depths_um)
+        dy, dx = optics.pixel_size_um
+        half = (math.ceil(radius / dy), math.ceil(radius / dx))
+        if optics.grid == "square" and math.isclose(dy, dx, rel_tol=1e-12):
+            half = (max(half), max(half))
+        n_t, n_s = 2 * half[0] + 1, 2 * half[1] + 1
+    return PSFSizeEstimate((len(depths_um), int(n_y), int(n_x), n_t, n_s), int(itemsize))
+
+
+def check_simulation_memory(estimate: PSFSizeEstimate, device: Any, advice: str | None = None) -> None:
+    """Refuse, in one line, a simulation whose peak (:attr:`PSFSizeEstimate.peak_bytes`) cannot fit in memory.
+
+    ``advice`` says what to change (default: the arguments of :func:`~lfdeconv.simulate.simulate_psf`).
+    """
+    advice = advice or ("simulate fewer depths, fewer voxels per lenslet (voxels_per_lenslet), a smaller "
+                        "kernel_shape, or optics with fewer pixels per lenslet")
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    check_memory(estimate.peak_bytes, f"simulating the PSF ({estimate.describe()} at least, twice that while its "
+                 "depths are stacked)", device, advice)

@@ -8,8 +8,13 @@ from lfdeconv import LightFieldProjector, RichardsonLucy
 
 from tests.conftest import random_psf
 
-dinv = pytest.importorskip("deepinv")
-from lfdeconv.interop.deepinv import LightFieldPhysics  # noqa: E402
+try:  # deepinv may be missing, or installed and failing on import (a torchvision built for another torch)
+    import deepinv as dinv
+
+    from lfdeconv.interop.deepinv import LightFieldPhysics
+except Exception as exc:  # noqa: BLE001 - any failure to import skips the module, with its reason
+    pytest.skip(f"deepinv cannot be imported: {type(exc).__name__}: {' '.join(str(exc).split())}",
+                allow_module_level=True)
 
 
 def _projector(gen, background=None, gain=True):

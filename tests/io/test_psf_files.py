@@ -336,3 +336,25 @@ def test_old_class_names_are_the_new_classes():
         assert lfdeconv.io.PsfWriter is PSFWriter
     with pytest.raises(AttributeError, match="no attribute 'PsfReader'"):
         lfdeconv.io.PsfReader
+
+
+def test_a_bare_npy_psf_is_read_memory_mapped_as_h_or_as_the_kind_asked(tmp_path, rng):
+    H = rng.random((3, 2, 2, 5, 7)).astype(np.float32)
+    np.save(tmp_path / "H.npy", H)
+    with open_psf(tmp_path / "H.npy") as psf:
+        assert (psf.kind, psf.format, psf.shape, psf.memory_mapped) == ("H", "npy", H.shape, True)
+        assert psf.depths_um is None and psf.metadata == {}
+        assert np.array_equal(psf.depth(1), H[1])
+    with open_psf(tmp_path / "H.npy", kind="Ht", mmap=False) as psf:
+        assert psf.kind == "Ht" and not psf.memory_mapped and np.array_equal(psf.load(), H)
+    np.save(tmp_path / "four.npy", H[0])
+    with pytest.raises(FormatError, match="5 dimensions"):
+        open_psf(tmp_path / "four.npy")
+    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(FormatError, match="not a readable .npy"):
+        open_psf(tmp_path / "obj.npy")
+    (tmp_path / "cut.npy").write_bytes((tmp_path / "H.npy").read_bytes()[:100])
+    with pytest.raises(FormatError, match="cut.npy"):
+        open_psf(tmp_path / "cut.npy")
+    with pytest.raises(FormatError, match="not .npy"):
+        write_psf(tmp_path / "out.npy", H)
