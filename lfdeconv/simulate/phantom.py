@@ -18,21 +18,42 @@ def make_phantom(
     z_scale_px: float = 4.0,
     margin_px: int = 6,
 ) -> np.ndarray:
-    """A test volume ``(n_z, Y, X)`` (float64, peak 1).
+    """A seeded ground-truth volume ``(n_z, Y, X)``, float64, in [0, 1] with its peak at 1 (all zeros if
+    ``count`` is 0).
+
+    Units: lateral sizes are in voxels (pixels of the volume grid), axial ones in planes (depth
+    indices), so the volume is unitless until it is imaged; a run scales it to photons
+    (``data.synthetic.photons``) and places plane ``k`` at the ``k``-th depth of its PSF. Objects keep
+    ``margin_px`` from the lateral edges; they may overlap.
 
     Parameters
     ----------
     kind : one of :data:`PHANTOM_KINDS`.
-        ``beads``: Gaussian blobs (lateral σ 0.8–2 px, axial σ 0.6 planes) of random brightness.
-        ``filaments``: thin tubes (σ 0.8 px) along random straight segments, each confined to one
-        depth plane. ``shells``: hollow spheres of radius 3–6 px. ``beads+filaments``: half each.
-    shape : ``(n_z, Y, X)``.
-    count : number of objects.
-    rng : the generator (seed it for repeatable volumes).
-    depths : depth planes that hold objects (default all); the others stay empty, as in a scene
-        whose content lies at known depths.
-    z_scale_px : pixels per depth plane, for the isotropic shells.
-    margin_px : objects keep this distance from the lateral edges.
+        ``beads``: Gaussian blobs (lateral σ 0.8–2 px, axial σ 0.6 planes) of random brightness
+        0.4–1. ``filaments``: thin tubes (σ 0.8 px) along random straight segments 0.3–0.7 of the
+        smaller side long, each confined to one depth plane. ``shells``: hollow spheres of radius
+        3–6 px (wall σ 0.7 px). ``beads+filaments``: alternately one and the other.
+    shape : ``(n_z, Y, X)``: planes, rows, columns.
+    count : number of objects (0 gives an empty volume).
+    rng : the generator (seed it for repeatable volumes: the same seed gives the same volume).
+    depths : plane indices (0 … n_z − 1, or negative from the end) that hold objects (default all);
+        the other planes stay exactly 0, as in a scene whose content lies at known depths.
+    z_scale_px : lateral pixels per depth plane, so that shells are spheres in the sample (a run
+        passes the plane spacing over the lateral voxel size).
+    margin_px : objects' centres keep this distance (px) from the lateral edges (at most a quarter
+        of the side).
+
+    Returns
+    -------
+    numpy.ndarray : ``(n_z, Y, X)`` float64.
+
+    Raises
+    ------
+    ValueError : an unknown ``kind``, or ``depths`` empty or outside the planes.
+
+    Example: ``make_phantom("beads", (5, 63, 63), 12, np.random.default_rng(0), depths=[2])``: 12
+    beads centred on the middle plane of five (the beads' axial tails reach into planes 1 and 3 only
+    where ``depths`` allows: here they do not).
     """
     if kind not in PHANTOM_KINDS:
         raise ValueError(f"unknown phantom {kind!r}; choose one of {list(PHANTOM_KINDS)}")

@@ -159,6 +159,17 @@ def test_cited_tests_exist() -> None:
     assert not missing, "the docs cite tests that are not there: " + ", ".join(missing)
 
 
+def test_example_readmes_list_exactly_the_files_shipped() -> None:
+    for readme in sorted((ROOT / "examples").glob("*/README.md")):
+        listed = set()
+        for line in readme.read_text(encoding="utf-8").splitlines():
+            if line.startswith("| `"):  # the file table: | `name` (, `name`) | what it is |
+                listed |= set(re.findall(r"`([^`]+)`", line.split(" | ")[0]))
+        shipped = {p.name for p in readme.parent.iterdir() if p.is_file()} - {"README.md"}
+        assert listed <= shipped, f"{readme.relative_to(ROOT)} lists files that are not shipped: {sorted(listed - shipped)}"
+        assert shipped <= listed, f"{readme.relative_to(ROOT)} does not list {sorted(shipped - listed)}"
+
+
 def test_generated_pages_are_written_by_the_build_only() -> None:
     # docs/hooks.py writes them into the site; a copy in docs/ would be replaced, and go stale unseen
     hooks = (ROOT / "docs" / "hooks.py").read_text(encoding="utf-8")
