@@ -2,12 +2,19 @@
 
 napari-LF reconstructs on 4 voxels per lenslet; lfdeconv on the rectified pixel grid
 (``data.raw.pixels_per_lenslet`` voxels per lenslet). This script bins lfdeconv's volume to napari-LF's
-lateral grid, reverses napari-LF's slice order (it runs opposite to lfdeconv's z), registers the two
-laterally by the integer shift that maximizes the correlation of their z-MIPs, and prints the
-Pearson correlation of every plane pair. With ``--figure`` it draws MIPs and planes side by side.
+lateral grid, puts the two stacks in one plane order, registers them laterally by the integer
+shift that maximizes the correlation of their z-MIPs, and prints the Pearson correlation of every
+plane pair. With ``--figure`` it draws MIPs and planes side by side.
+
+The plane order comes from the volume's metadata: a volume written with ``output.z_order:
+napari-lf`` is in napari-LF's order and is compared plane by plane as it is; one in lfdeconv's
+order (the default) is compared with napari-LF's stack reversed (napari-LF's z runs opposite to
+lfdeconv's). ``--as-stored`` compares plane ``i`` with plane ``i`` whatever the orders (a check).
 
     lfdeconv run configs/guv_experimental.yaml
     python scripts/compare_guv.py runs/guv_experimental/volume.tif --figure docs/guv_vs_napari.png
+    lfdeconv run configs/guv_experimental.yaml --set output.z_order=napari-lf --set output.dir=runs/guv_napari_order
+    python scripts/compare_guv.py runs/guv_napari_order/volume.tif      # the same figures, no reversal
 
 Run time: a second or two; memory: a few MB.
 """
@@ -36,12 +43,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pixels-per-lenslet", type=int, default=None,
                     help="lfdeconv voxels per lenslet (default: from the volume's voxel size and the 100 µm pitch, 60x)")
     ap.add_argument("--figure", default=None, help="write a PNG comparing MIPs and planes")
+    ap.add_argument("--as-stored", action="store_true",
+                    help="compare plane i with plane i, without putting the stacks in one order")
     args = ap.parse_args(argv)
 
     ours, info = read_volume(args.volume)
     import tifffile
 
-    ref = tifffile.imread(args.reference).astype(np.float64)[::-1]  # napari-LF's slices run opposite to our z
+    ref = tifffile.imread(args.reference).astype(np.float64)
+    z_order = info.metadata.get("z_order", "lfdeconv")
+    reverse = z_order != "napari-lf" and not args.as_stored  # napari-LF's slices run opposite to lfdeconv's z
+    if reverse:
+        ref = ref[::-1]
+    print(f"volume in {z_order!r} order; napari-LF's stack " + ("reversed" if reverse else "as stored"))
     depths = np.asarray(info.depths_um if getattr(info, "depths_um", None) is not None else np.arange(len(ours)))
     n = args.pixels_per_lenslet or int(round(100.0 / 60.0 / info.spacing_um[-1]))
     if n % NAPARI_VOXELS_PER_LENSLET:

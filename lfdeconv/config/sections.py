@@ -96,8 +96,12 @@ class PSFConfig:
 class SceneConfig:
     """What is modelled.
 
-    depths_um : depths of the volume planes in µm. Required for a simulated PSF; for a PSF file it
-        labels the depths (if the file records none) or selects a subset of the recorded ones.
+    depths_um : depths of the volume planes in µm, strictly increasing (unsorted or repeated depths
+        are refused, never reordered). ``z > 0`` is farther from the objective than the native
+        focal plane (``z = 0``), so plane 0 of a volume is the one nearest the objective (see
+        ``output.z_order`` and the theory page's Layout). Required for a simulated PSF; for a PSF
+        file it labels the depths (if the file records none) or selects a subset of the recorded
+        ones, whose planes are then read in this order.
     roi : ``[y0, y1, x0, x1]``, a half-open pixel crop of the images; the PSF's classes are rolled
         so that the crop may start anywhere (light from outside the region is not modelled).
     background : the background ``b`` in image units: a number, an image file (.tif), or ``auto``
@@ -125,6 +129,9 @@ class SceneConfig:
                 raise ConfigError("scene.depths_um: give at least one depth (µm), or leave it out")
             if len(set(self.depths_um)) != len(self.depths_um):
                 raise ConfigError(f"scene.depths_um: depths must be distinct, got {self.depths_um}")
+            if any(b <= a for a, b in zip(self.depths_um, self.depths_um[1:])):
+                raise ConfigError(f"scene.depths_um: list the depths in increasing order (µm; z > 0 is farther "
+                                  f"from the objective), got {self.depths_um}; sorted: {sorted(self.depths_um)}")
         if self.roi is not None:
             if len(self.roi) != 4:
                 raise ConfigError(f"scene.roi: expected [y0, y1, x0, x1], got {self.roi}")
@@ -172,6 +179,12 @@ class ReconstructionConfig:
     loss : data term of the gradient method, ``poisson`` or ``least_squares``.
     optimizer : the gradient method's optimizer (``adam``, ``lbfgs``, ...).
     step_size : the gradient method's learning rate (None: the optimizer's default).
+    antialias : the depth-dependent anti-aliasing filter of Stefanoiu et al. 2019
+        (:mod:`lfdeconv.reconstruct.antialias`; methods ``rl`` and ``rl_accelerated``). Its widths
+        come from the run's optics, depths and voxel grid
+        (:func:`~lfdeconv.reconstruct.antialias.widths_for_optics`) unless
+        ``options.antialias_widths`` gives them by hand (one per depth, in voxels). The former
+        spelling ``options.antialias: true`` means the same.
     options : extra keyword arguments for the method's class (``RichardsonLucy`` or
         ``GradientReconstruction``), passed as they are.
     """
@@ -183,11 +196,25 @@ class ReconstructionConfig:
     loss: Literal["poisson", "least_squares"] = "poisson"
     optimizer: str = "adam"
     step_size: float | None = None
+    antialias: bool = False
     options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def antialias_on(self) -> bool:
+        """Whether the anti-aliasing filter runs: ``antialias`` or the former ``options.antialias: true``."""
+        return self.antialias or self.options.get("antialias") is True
 
     def __post_init__(self) -> None:
         if self.iterations < 1:
             raise ConfigError(f"reconstruction.iterations: must be at least 1, got {self.iterations}")
+        if self.antialias and self.options.get("antialias") is False:
+            raise ConfigError("reconstruction.antialias: true but reconstruction.options.antialias: false; keep one")
+        if self.antialias_on and self.method == "gradient":
+            raise ConfigError("reconstruction.antialias: the filter runs inside Richardson-Lucy; use method rl or "
+                              "rl_accelerated, or turn it off")
+        if self.options.get("antialias_widths") is not None and not self.antialias_on:
+            raise ConfigError("reconstruction.options.antialias_widths: given, but the filter is off; set "
+                              "reconstruction.antialias: true")
         _positive(self.step_size, "reconstruction.step_size")
         if self.regularizer.active and self.method != "gradient":
             raise ConfigError(f"reconstruction.regularizer: TV/L1 weights need method 'gradient' (method is "
@@ -304,6 +331,12 @@ class OutputConfig:
         (one OME-Zarr store ``(t, z, y, x)``, named after ``volume`` with the suffix ``.zarr``,
         each frame written as soon as it is reconstructed, with a manifest; ``lfdeconv run
         --resume`` finishes an interrupted series).
+    z_order : the order of a volume's planes on disk. ``lfdeconv`` (the default): plane 0 is the
+        smallest depth, nearest the objective, and the depths increase along the stack (``z > 0``
+        farther from the objective than the native focal plane). ``napari-lf``: the planes in
+        reverse, as napari-LF and pyolaf write them (their first plane is lfdeconv's last). The
+        depths recorded with the volume (its metadata, slice labels and ``metrics.json``) follow the
+        planes; they are lfdeconv's depths either way. TIFF outputs only.
     """
 
     dir: str = "runs/run"
@@ -313,8 +346,14 @@ class OutputConfig:
     figure: str | None = None
     overwrite: bool = False
     format: Literal["tiff", "zarr"] = "tiff"
+    z_order: Literal["lfdeconv", "napari-lf"] = "lfdeconv"
 
     def __post_init__(self) -> None:
+        if self.z_order not in ("lfdeconv", "napari-lf"):
+            raise ConfigError(f"output.z_order: 'lfdeconv' or 'napari-lf', got {self.z_order!r}")
+        if self.z_order != "lfdeconv" and self.format == "zarr":
+            raise ConfigError("output.z_order: napari-lf is written for output.format tiff; a zarr store keeps "
+                              "lfdeconv's order (plane 0 nearest the objective; reverse its z axis to compare)")
         for key in ("volume", "metrics", "config", "figure"):
             name = getattr(self, key)
             if name is not None and (not name or Path(name).name != name):

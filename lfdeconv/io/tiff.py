@@ -5,6 +5,11 @@ Volumes are written as ImageJ hyperstacks with the voxel spacing in the resoluti
 calibration. The depths of the planes (which need not be evenly spaced) are kept in an extra
 ``lfdeconv`` entry and as slice labels. ImageJ stores only uint8, uint16 and float32 samples;
 other dtypes are written as float32 (float64 loses precision, never scale).
+
+Depths follow lfdeconv's convention (:data:`Z_CONVENTION`): µm in object space, ``z = 0`` the
+native focal plane, ``z > 0`` farther from the objective. A volume's planes run in increasing
+``z`` (``z_order: lfdeconv``) or, for napari-LF and pyolaf, in reverse (``z_order: napari-lf``);
+the metadata records which, with the depth of every plane in the file's order.
 """
 from __future__ import annotations
 
@@ -20,10 +25,21 @@ import tifffile
 from lfdeconv.io.atomic import PathLike, atomic_path
 from lfdeconv.io.errors import FormatError
 
-__all__ = ["TiffInfo", "write_volume", "read_volume", "write_image", "read_image", "open_tiff", "tiff_info",
+__all__ = ["Z_CONVENTION", "Z_ORDERS", "TiffInfo", "write_volume", "volume_in_order", "read_volume", "write_image", "read_image", "open_tiff", "tiff_info",
            "image_frames", "read_frame"]
 
 _IMAGEJ_DTYPES = (np.uint8, np.uint16, np.float32)
+
+#: lfdeconv's depth convention, recorded with every volume it writes (TIFF, OME-Zarr, metrics.json).
+Z_CONVENTION = ("depths in µm in object space: z = 0 is the native focal plane (the plane the objective "
+                "focuses onto the microlens array), z > 0 is farther from the objective, z < 0 nearer to it")
+
+#: The plane orders a volume is written in (``output.z_order``) and what each means.
+Z_ORDERS = {
+    "lfdeconv": "plane 0 has the smallest z (nearest the objective); z increases along the stack",
+    "napari-lf": "napari-LF's and pyolaf's order: plane 0 has the largest z (farthest from the objective); "
+                 "z decreases along the stack",
+}
 
 #: where each of our layouts goes in ImageJ's canonical hyperstack shape (T, Z, C, Y, X, S)
 _HYPERSTACK = {"ZYX": (None, slice(None), None, slice(None), slice(None), None),
@@ -215,6 +231,20 @@ def tiff_info(path: PathLike) -> TiffInfo:
         )
 
 
+def volume_in_order(volume: np.ndarray, depths_um: Sequence[float] | None,
+                    z_order: str) -> tuple[np.ndarray, list[float] | None]:
+    """A volume ``(n_z, Y, X)`` and its depths (µm), given in lfdeconv's order, in the plane order ``z_order``.
+
+    ``lfdeconv`` returns them as they are; ``napari-lf`` reverses both (a view, no copy).
+    """
+    if z_order not in Z_ORDERS:
+        raise ValueError(f"z_order must be one of {list(Z_ORDERS)}, got {z_order!r}")
+    depths = None if depths_um is None else [float(d) for d in depths_um]
+    if z_order == "lfdeconv":
+        return volume, depths
+    return volume[::-1], None if depths is None else depths[::-1]
+
+
 def write_volume(
     path: PathLike,
     volume: Any,
@@ -223,24 +253,31 @@ def write_volume(
     depths_um: Sequence[float] | None = None,
     metadata: dict | None = None,
     overwrite: bool = False,
+    z_order: str = "lfdeconv",
 ) -> Path:
     """Write a volume as an ImageJ hyperstack (ZYX) with voxel spacing; atomic, no clobbering.
 
     Parameters
     ----------
     path : output ``.tif``.
-    volume : array or tensor, shape (n_z, Y, X).
+    volume : array or tensor, shape (n_z, Y, X), its planes in lfdeconv's order (``depths_um``'s).
     voxel_um : (dz, dy, dx) in micrometres. dz defaults to the mean step of ``depths_um``.
     depths_um : the depth of each plane in micrometres, length n_z (kept exactly, even uneven).
     metadata : extra JSON-serialisable entries kept in the ``lfdeconv`` metadata entry.
     overwrite : replace an existing file.
+    z_order : the planes' order in the file (:data:`Z_ORDERS`): ``lfdeconv`` as given, ``napari-lf``
+        reversed; the recorded depths and slice labels follow the planes. The metadata entry
+        records ``z_order``, its meaning and :data:`Z_CONVENTION`.
     """
     vol = _to_numpy(volume)
     if vol.ndim != 3:
         raise ValueError(f"a volume must have 3 dimensions (z, y, x); got shape {vol.shape}")
-    vol = _imagej_dtype(vol)
+    if depths_um is not None and len(depths_um) != vol.shape[0]:
+        raise ValueError(f"depths_um has {len(depths_um)} values for a volume of {vol.shape[0]} planes")
+    vol, depths_um = volume_in_order(vol, depths_um, z_order)
+    vol = np.ascontiguousarray(_imagej_dtype(vol))
     meta = dict(metadata or {})
-    meta["axes"] = "ZYX"
+    meta.update(axes="ZYX", z_convention=Z_CONVENTION, z_order=z_order, z_order_means=Z_ORDERS[z_order])
     if depths_um is not None:
         depths = [float(d) for d in depths_um]
         if len(depths) != vol.shape[0]:

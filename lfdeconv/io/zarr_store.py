@@ -29,6 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from lfdeconv.io.atomic import HOST, process_gone, make_folder
+from lfdeconv.io.tiff import Z_CONVENTION, Z_ORDERS
 
 PathLike = str | os.PathLike
 
@@ -49,11 +50,16 @@ def volume_checksum(volume: np.ndarray) -> str:
 
 
 def _ngff_metadata(name: str, voxel_um: Sequence[float]) -> dict[str, Any]:
+    """The group's attributes: OME-NGFF 0.4 ``multiscales`` and lfdeconv's depth convention (``lfdeconv``).
+
+    A store's planes are always in lfdeconv's order (``z_order: lfdeconv``, :data:`~lfdeconv.io.tiff.Z_ORDERS`).
+    """
     dz, dy, dx = (float(v) for v in voxel_um)
     axes = [{"name": "t", "type": "time"}] + [{"name": a, "type": "space", "unit": "micrometer"} for a in "zyx"]
     return {"multiscales": [{"version": "0.4", "name": name, "axes": axes,
                              "datasets": [{"path": _ARRAY, "coordinateTransformations": [
-                                 {"type": "scale", "scale": [1.0, dz, dy, dx]}]}]}]}
+                                 {"type": "scale", "scale": [1.0, dz, dy, dx]}]}]}],
+            "lfdeconv": {"z_convention": Z_CONVENTION, "z_order": "lfdeconv", "z_order_means": Z_ORDERS["lfdeconv"]}}
 
 
 @dataclass

@@ -34,8 +34,16 @@ def plan_frames(cfg: RunConfig) -> list[FrameRef]:
 
 def select_depths(file_depths: tuple[float, ...] | None, wanted: list[float] | None, n_z: int,
                   path: str) -> tuple[list[int], list[float]]:
-    """The planes of a PSF file the scene models (``scene.depths_um``): their indices and depths (µm)."""
+    """The planes of a PSF file the scene models (``scene.depths_um``): their indices and depths (µm).
+
+    The volume's planes run in increasing depth: a file whose depths do not increase is refused
+    unless ``scene.depths_um`` (increasing) selects its planes; a file is never reordered silently.
+    """
     if wanted is None:
+        if file_depths and any(b <= a for a, b in zip(file_depths, file_depths[1:])):
+            raise ConfigError(f"psf.file: {path} records its depths out of increasing order "
+                              f"{[round(f, 6) for f in file_depths]}; list them in scene.depths_um in increasing "
+                              f"order (µm) and the planes are read in that order")
         return list(range(n_z)), list(file_depths) if file_depths else [float(i) for i in range(n_z)]
     if file_depths is None:
         if len(wanted) != n_z:

@@ -7,6 +7,8 @@ model (background, flat field) decided from it.
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +20,7 @@ from lfdeconv.pipeline.prepare import FlatDivide, FramePrep, prepare_lattice
 from lfdeconv.pipeline.inputs import background_path
 from lfdeconv.pipeline.psf_source import LoadedPSF, checked_psf
 from lfdeconv.pipeline.report import say
+from lfdeconv.pipeline.solve import antialias_optics, antialias_widths, with_antialias_widths
 
 if TYPE_CHECKING:
     import torch
@@ -40,6 +43,7 @@ class RunModel:
     background: Any  # None, a number or an image tensor (Y, X), not yet in the projector
     raw_model: dict[str, Any] = field(default_factory=dict)  # data.raw: background and flat field decided
     first: np.ndarray | None = None  # data.raw: the first frame rectified, cropped, checked (not divided)
+    antialias_widths: list[tuple[float, float]] | None = None  # from the optics (reconstruction.antialias)
 
     @property
     def preparation(self) -> "RawPreparation | None":
@@ -48,12 +52,24 @@ class RunModel:
 
 
 def build_model(ctx: RunContext) -> RunModel:
-    """The PSF (memory and disk checked first), the background, the projector and, for raw data, the raw model."""
+    """The PSF (memory and disk checked first), the background, the projector and, for raw data, the raw model.
+
+    With ``reconstruction.antialias`` and no widths by hand, the optics are found before the PSF
+    (or the run is refused) and the widths, from the PSF's depths and voxel, go to the
+    reconstruct stage of ``ctx.stages``.
+    """
     cfg = ctx.cfg
+    optics = antialias_optics(cfg)
     psf = checked_psf(ctx)
     background = read_background(cfg, ctx.dtype)
     scene, projector = build_run_projector(ctx, psf)
     model = RunModel(psf, scene, projector, FramePrep(cfg, scene), background)
+    if optics is not None:
+        model.antialias_widths = antialias_widths(optics, psf.depths, psf.voxel)
+        ctx.stages = dataclasses.replace(ctx.stages, reconstruct=functools.partial(
+            with_antialias_widths, ctx.stages.reconstruct, model.antialias_widths))
+        say("anti-aliasing filter widths (voxels, from the optics): "
+            + ", ".join(f"{d:g} µm: {w[1]:.3g}" for d, w in zip(psf.depths, model.antialias_widths)), ctx.quiet)
     if cfg.data.raw is not None:
         model.prep.preparation, model.first = prepare_lattice(ctx, scene)
         model.background, model.raw_model, model.prep.flat_divide = raw_model(

@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from lfdeconv.io.atomic import OutputSet
     from lfdeconv.raw.sensor import RawPreparation
 
-__all__ = ["RunResults", "run_record", "add_truth_metrics", "write_lattice", "write_metrics", "write_provenance",
+__all__ = ["RunResults", "run_record", "z_record", "add_truth_metrics", "write_lattice", "write_metrics", "write_provenance",
            "draw_figure", "write_outputs"]
 
 
@@ -41,7 +41,10 @@ def run_record(ctx: RunContext, model: RunModel, frames: list[dict[str, Any]], r
     psf = model.psf
     metrics: dict[str, Any] = {"lfdeconv_version": lfdeconv.__version__, "method": ctx.cfg.reconstruction.method,
                                "psf_shape": list(model.projector.H.shape), "depths_um": psf.depths,
-                               "voxel_um": list(psf.voxel_um), **extra, "frames": frames}
+                               "voxel_um": list(psf.voxel_um), "z": z_record(ctx, psf.depths), **extra,
+                               "frames": frames}
+    if model.antialias_widths is not None:
+        metrics["antialias_widths"] = [list(w) for w in model.antialias_widths]
     if model.preparation is not None:
         metrics["raw"] = {**model.preparation.provenance(), **model.raw_model}
     if results is not None:
@@ -49,6 +52,19 @@ def run_record(ctx: RunContext, model: RunModel, frames: list[dict[str, Any]], r
     if ctx.threads is not None:
         metrics["threads"] = ctx.threads.to_dict()
     return metrics
+
+
+def z_record(ctx: RunContext, depths_um: list[float]) -> dict[str, Any]:
+    """The depth convention of the run's volumes: the convention, the plane order and the depths in that order.
+
+    ``depths_um`` (µm) are in lfdeconv's order (the PSF's, the metrics' ``depths_um``); a zarr store
+    always keeps that order.
+    """
+    from lfdeconv.io.tiff import Z_CONVENTION, Z_ORDERS
+
+    order = ctx.cfg.output.z_order if ctx.plan.store is None else "lfdeconv"
+    return {"convention": Z_CONVENTION, "order": order, "order_means": Z_ORDERS[order],
+            "volume_depths_um": list(depths_um) if order == "lfdeconv" else list(depths_um)[::-1]}
 
 
 def add_truth_metrics(ctx: RunContext, metrics: dict[str, Any], results: RunResults) -> None:
@@ -150,12 +166,13 @@ def _write_staged(ctx: RunContext, outputs: "OutputSet", model: RunModel, result
     cfg, plan, psf, preparation = ctx.cfg, ctx.plan, model.psf, model.preparation
     files = {key: outputs.staged(p) for key, p in plan.files.items()}
     overwrite = False  # staged files are new; the set is checked against existing outputs when published
+    z_order = cfg.output.z_order  # the volumes are in lfdeconv's order until written
     with ctx.timer("write outputs"):
         for p, vol_np, res in zip(map(outputs.staged, plan.volumes), results.volumes, results.summaries):
-            write_volume(p, vol_np, voxel_um=psf.voxel_um, depths_um=psf.depths, overwrite=overwrite,
+            write_volume(p, vol_np, voxel_um=psf.voxel_um, depths_um=psf.depths, overwrite=overwrite, z_order=z_order,
                          metadata={"method": cfg.reconstruction.method, "image": res["image"], "frame": res["frame"]})
         if results.truth is not None:
-            write_volume(files["truth"], results.truth.astype(np.float32), voxel_um=psf.voxel_um,
+            write_volume(files["truth"], results.truth.astype(np.float32), voxel_um=psf.voxel_um, z_order=z_order,
                          depths_um=psf.depths, overwrite=overwrite, metadata={"what": "ground truth (photons per voxel)"})
             write_image(files["image"], results.images[0], pixel_um=psf.pixel_um, overwrite=overwrite,
                         metadata={"what": "simulated light-field image with Poisson noise (photons)"})

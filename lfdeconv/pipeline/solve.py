@@ -2,20 +2,27 @@
 
 Each adapter returns the volume tensor and a summary dict (``iterations``, ``stop_reason``,
 ``last_rel_change`` and the method's own records) that the metrics and the series store keep.
+
+``reconstruction.antialias`` without widths by hand: :func:`antialias_optics` finds the optics
+before the PSF (or refuses), :func:`antialias_widths` turns them into widths once the PSF's depths
+and voxel are known, and :func:`with_antialias_widths` hands them to the reconstruct stage.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
-from lfdeconv.config import ConfigError, ReconstructionConfig, StopConfig
+from lfdeconv.config import ConfigError, ReconstructionConfig, RunConfig, StopConfig
 
 if TYPE_CHECKING:
     import torch
 
     from lfdeconv.projector.module import LightFieldProjector
+    from lfdeconv.simulate import OpticsParams
 
-__all__ = ["reconstruct", "run_rl", "run_gradient", "gradient_stop", "SUMMARY_KEYS"]
+__all__ = ["reconstruct", "run_rl", "run_gradient", "gradient_stop", "SUMMARY_KEYS", "antialias_optics",
+           "antialias_widths", "with_antialias_widths"]
 
 #: The summary entries a series keeps per frame in its store.
 SUMMARY_KEYS = ("iterations", "stop_reason", "final_nll", "final_loss", "last_rel_change")
@@ -36,10 +43,14 @@ def run_rl(projector: "LightFieldProjector", image: "torch.Tensor", rc: Reconstr
     """Richardson–Lucy (plain or accelerated) on one image; returns (volume tensor, summary dict)."""
     from lfdeconv.reconstruct import RichardsonLucy
 
+    options = {**rc.options, **({"antialias": True} if rc.antialias_on else {})}
+    if rc.antialias_on and options.get("antialias_widths") is None:
+        raise ConfigError("reconstruction.antialias: no filter widths; give reconstruction.options.antialias_widths "
+                          "(one per depth, voxels) or run through lfdeconv.pipeline, which takes them from the optics")
     try:
         rl = RichardsonLucy(projector, max_iter=rc.iterations, rel_tol=rc.stop.rel_change,
                             time_limit_s=rc.stop.time_limit_s, accelerate=rc.method == "rl_accelerated",
-                            progress=progress, clamp_negative=clamp_negative, **rc.options)
+                            progress=progress, clamp_negative=clamp_negative, **options)
     except TypeError as exc:
         raise ConfigError(f"reconstruction.options: {exc}") from exc
     volume, hist = rl.reconstruct(image)
@@ -95,3 +106,57 @@ def run_gradient(projector: "LightFieldProjector", image: "torch.Tensor", rc: Re
     summary = {"iterations": hist.iterations, "stop_reason": state["why"], "final_loss": hist.final_loss,
                "last_rel_change": state["rel"], "loss": hist.loss, "notes": hist.notes}
     return model.volume().detach(), summary
+
+
+def antialias_optics(cfg: RunConfig) -> "OpticsParams | None":
+    """The optics the anti-aliasing widths come from, before any PSF is simulated or read.
+
+    None when no widths are to be computed (the filter is off, or ``options.antialias_widths``
+    gives them by hand). A simulated PSF's optics (raw data: for the rectified pixel); a PSF file's
+    optics where its header records them (a file saved by ``psf.save``). Unknown optics are
+    refused with a :class:`ConfigError` saying to give the widths or the optics.
+    """
+    rc = cfg.reconstruction
+    if not rc.antialias_on or rc.options.get("antialias_widths") is not None:
+        return None
+    from lfdeconv.simulate import load_optics
+
+    if cfg.psf.simulate is not None:
+        if cfg.data.raw is None:
+            return load_optics(cfg.psf.simulate.optics)
+        from lfdeconv.raw.sensor import rectified_optics
+
+        return rectified_optics(cfg.psf.simulate.optics, cfg.data.raw.pixels_per_lenslet)
+    from lfdeconv.io import open_psf
+
+    with open_psf(cfg.psf.file, mmap=True) as psf:
+        optics = psf.metadata.get("extra", {}).get("optics")
+    if optics is None:
+        raise ConfigError(f"reconstruction.antialias: the filter widths come from the optics, and psf.file "
+                          f"{cfg.psf.file} records none; give the widths (reconstruction.options.antialias_widths, "
+                          "one per depth, in voxels) or the optics (simulate the PSF with psf.simulate.optics)")
+    return load_optics(optics)
+
+
+def antialias_widths(optics: "OpticsParams", depths_um: Sequence[float],
+                     voxel_um: tuple[float, float]) -> list[tuple[float, float]]:
+    """The filter widths of a run, ``(rows, columns)`` in voxels per depth, from its optics, depths (µm) and
+    lateral voxel ``(dy, dx)`` (µm): :func:`lfdeconv.reconstruct.antialias.widths_for_optics`."""
+    from lfdeconv.reconstruct.antialias import widths_for_optics
+
+    try:
+        return [(float(a), float(b)) for a, b in widths_for_optics(optics, depths_um, voxel_um)]
+    except ValueError as exc:
+        raise ConfigError(f"reconstruction.antialias: {exc}") from None
+
+
+def with_antialias_widths(stage: Callable[..., tuple[Any, dict]], widths: list[tuple[float, float]],
+                          projector: "LightFieldProjector", image: "torch.Tensor", rc: ReconstructionConfig,
+                          clamp_negative: bool, progress: bool) -> tuple["torch.Tensor", dict[str, Any]]:
+    """Run the reconstruct ``stage`` with ``widths`` as ``rc.options.antialias_widths``.
+
+    Bound with :func:`functools.partial` to ``(stage, widths)`` it is a reconstruct stage itself,
+    which pickles for a series' worker processes.
+    """
+    rc = dataclasses.replace(rc, options={**rc.options, "antialias": True, "antialias_widths": widths})
+    return stage(projector, image, rc, clamp_negative, progress)

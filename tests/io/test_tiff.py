@@ -197,3 +197,27 @@ def test_frame_selection_is_checked(tmp_path, rng):
     assert image_frames(single) == [None]
     with pytest.raises(IndexError, match=r"i\.tif is a single image \(y, x\) with no frames to select"):
         image_frames(single, [0])
+
+
+def test_napari_lf_order_reverses_planes_depths_and_labels_and_records_the_convention(tmp_path, rng):
+    from lfdeconv.io.tiff import Z_CONVENTION, Z_ORDERS
+
+    vol = rng.random((3, 5, 6)).astype(np.float32)
+    depths = [-2.0, 0.5, 3.0]  # uneven: dz is the mean step either way
+    ours = write_volume(tmp_path / "a.tif", vol, depths_um=depths)
+    theirs = write_volume(tmp_path / "b.tif", vol, depths_um=depths, z_order="napari-lf")
+    a, info_a = read_volume(ours)
+    b, info_b = read_volume(theirs)
+    np.testing.assert_array_equal(a, vol)  # the default order is the one given
+    np.testing.assert_array_equal(b, vol[::-1])
+    assert info_a.depths_um == tuple(depths) and info_b.depths_um == tuple(depths[::-1])
+    assert info_a.spacing_um[0] == info_b.spacing_um[0] == pytest.approx(2.5)
+    for info, order in ((info_a, "lfdeconv"), (info_b, "napari-lf")):
+        assert info.metadata["z_order"] == order and info.metadata["z_order_means"] == Z_ORDERS[order]
+        assert info.metadata["z_convention"] == Z_CONVENTION
+    with tifffile.TiffFile(theirs) as tif:
+        assert tif.imagej_metadata["Labels"] == ["z=3 um", "z=0.5 um", "z=-2 um"]
+    with pytest.raises(ValueError, match="z_order"):
+        write_volume(tmp_path / "c.tif", vol, z_order="pyolaf")
+    with pytest.raises(ValueError, match="depths_um has 2 values"):
+        write_volume(tmp_path / "c.tif", vol, depths_um=[0.0, 1.0], z_order="napari-lf")

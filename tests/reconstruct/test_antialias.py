@@ -104,3 +104,36 @@ def test_antialias_errors(native_plane_scene):
         RichardsonLucy(P, antialias=DepthLowPass([2.0, 2.0]))
     with pytest.raises(ValueError, match="antialias=True"):
         RichardsonLucy(P, antialias_widths=[1.0, 2.0, 3.0])
+
+
+def test_a_run_finds_the_optics_of_its_widths_or_refuses_before_the_psf(tmp_path):
+    import numpy as np
+
+    from lfdeconv.config import ConfigError, config_from_mapping, to_mapping
+    from lfdeconv.io import write_psf
+    from lfdeconv.pipeline.solve import antialias_optics, antialias_widths
+    from lfdeconv.raw.sensor import rectified_optics
+
+    def cfg(psf, reconstruction, data=None):
+        return config_from_mapping({"psf": psf, "scene": {"depths_um": [-4.0, 0.0, 4.0]},
+                                    "reconstruction": reconstruction, "data": data or {"synthetic": {}}})
+
+    assert antialias_optics(cfg({"simulate": {"optics": "small"}}, {})) is None  # off
+    assert antialias_optics(cfg({"simulate": {"optics": "small"}},
+                                {"antialias": True, "options": {"antialias_widths": [1, 2, 1]}})) is None  # by hand
+    small = load_optics("small")
+    assert antialias_optics(cfg({"simulate": {"optics": "small"}}, {"antialias": True})) == small
+    assert antialias_optics(cfg({"simulate": {"optics": "small"}}, {"options": {"antialias": True}})) == small
+    raw = {"raw": {"image": "f.tif", "white": "w.tif", "pixels_per_lenslet": 5}}
+    assert antialias_optics(cfg({"simulate": {"optics": "small"}}, {"antialias": True}, raw)) == \
+        rectified_optics("small", 5)
+    H = np.ones((3, 1, 1, 3, 3), np.float32)
+    write_psf(tmp_path / "bare.npz", H, "H", depths_um=[-4.0, 0.0, 4.0])
+    write_psf(tmp_path / "saved.npz", H, "H", depths_um=[-4.0, 0.0, 4.0], metadata={"optics": to_mapping(small)})
+    assert antialias_optics(cfg({"file": str(tmp_path / "saved.npz")}, {"antialias": True})) == small
+    with pytest.raises(ConfigError, match=r"records none; give the widths \(reconstruction.options.antialias_widths"):
+        antialias_optics(cfg({"file": str(tmp_path / "bare.npz")}, {"antialias": True}))
+    w = antialias_widths(small, [-4.0, 0.0, 4.0], small.voxel_pitch_um)
+    assert w == [tuple(p) for p in widths_for_optics(small, [-4.0, 0.0, 4.0], small.voxel_pitch_um)]
+    with pytest.raises(ConfigError, match="reconstruction.antialias"):
+        cfg({"simulate": {"optics": "small"}}, {"antialias": True, "method": "gradient"})
