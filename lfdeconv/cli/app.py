@@ -8,7 +8,8 @@
 
 Each command module has ``register(sub, parents)``, which adds its sub-parser with its function
 as ``func``. Errors become one line on stderr and an exit status (:mod:`lfdeconv.cli.errors`):
-2 for a user error, 1 for a bug, 130 when interrupted, 141 when the reader of stdout went away.
+2 for a user error, 1 for a bug, 130 when interrupted, 141 when the reader of stdout went away, 143
+when stopped by SIGTERM (one line saying what was kept).
 """
 from __future__ import annotations
 
@@ -19,8 +20,9 @@ from typing import Any, Sequence
 
 from lfdeconv import __version__
 from lfdeconv.cli import calibrate, demo, info, run, transpose
-from lfdeconv.cli.errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_USER_ERROR, error_message,
-                                 is_out_of_memory, renamed_names_warned, silence_stdout, user_errors)
+from lfdeconv.cli.errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USER_ERROR, Terminated,
+                                 error_message, is_out_of_memory, kept_text, renamed_names_warned, silence_stdout,
+                                 sigterm_stops, user_errors)
 
 __all__ = ["COMMANDS", "build_parser", "main"]
 
@@ -61,12 +63,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.debug:
         logging.getLogger("tifffile").setLevel(logging.CRITICAL)
     try:
-        with renamed_names_warned(args.command, args.debug):
+        with renamed_names_warned(args.command, args.debug), sigterm_stops():
             status = int(args.func(args) or 0)
         sys.stdout.flush()  # a closed pipe (`lfdeconv info ... | head`) shows here, not at exit
         return status
-    except KeyboardInterrupt:
-        print("lfdeconv: interrupted", file=sys.stderr)
+    except Terminated as exc:
+        print(f"lfdeconv {args.command}: stopped by SIGTERM; {kept_text(exc, 'its partial files were removed')}",
+              file=sys.stderr)
+        return EXIT_TERMINATED
+    except KeyboardInterrupt as exc:
+        kept = kept_text(exc, "")
+        print("lfdeconv: interrupted" + (f"; {kept}" if kept else ""), file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:  # the reader stopped reading: stop quietly, as other command-line tools do
         silence_stdout()

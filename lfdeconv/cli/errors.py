@@ -5,24 +5,30 @@ little memory) print one line and exit with :data:`EXIT_USER_ERROR`, without a t
 (``--debug`` shows it); any other exception is reported as an internal error (status 1). A
 reader that stops reading (``lfdeconv info ... | head``) ends the command quietly with
 :data:`EXIT_BROKEN_PIPE`. Warnings (a config key or option given by its former name among them) print in one line each.
+SIGTERM stops a command as Ctrl-C does (:func:`sigterm_stops`: temporary files and staging folders are
+removed, locks released); it ends with one line saying what was kept and :data:`EXIT_TERMINATED`.
 """
 from __future__ import annotations
 
 import contextlib
 import errno
 import os
+import signal
 import sys
+import threading
 import warnings
 from typing import Iterator
 
 from lfdeconv.core.errors import UserError
 
-__all__ = ["EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_USER_ERROR", "OS_ADVICE", "error_message",
-           "is_out_of_memory", "renamed_names_warned", "silence_stdout", "user_errors"]
+__all__ = ["EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_TERMINATED", "EXIT_USER_ERROR", "OS_ADVICE", "Terminated",
+           "error_message", "is_out_of_memory", "kept_text", "renamed_names_warned", "silence_stdout",
+           "sigterm_stops", "user_errors"]
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what `cat` or `grep` return when the reader goes away
+EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 #: What to do about an OS error, by errno.
 OS_ADVICE = {errno.ENOSPC: "free some space or choose another output folder",
@@ -111,3 +117,34 @@ def renamed_names_warned(command: str, debug: bool = False) -> Iterator[None]:
         warnings.showwarning = show
         warnings.simplefilter("always", RenamedKeyWarning)
         yield
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived (raised in the main thread by :func:`sigterm_stops`); not an ``Exception``, like Ctrl-C."""
+
+
+@contextlib.contextmanager
+def sigterm_stops() -> Iterator[None]:
+    """Within, SIGTERM raises :class:`Terminated` in the main thread, so that cleanup runs; the handler is restored after.
+
+    Outside the main thread (a command run from a GUI's worker) nothing is changed.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM does not cut the cleanup short
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def kept_text(exc: BaseException, default: str) -> str:
+    """What a stopped command kept: the ``kept: ...`` notes of ``exc`` (added by the run), else ``default``."""
+    notes = [n[len("kept: "):] for n in getattr(exc, "__notes__", ()) if isinstance(n, str) and n.startswith("kept: ")]
+    return "; ".join(notes) if notes else default

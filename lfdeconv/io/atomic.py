@@ -12,6 +12,11 @@ Temporary files and staging folders carry the host and process id of their write
 (``.volume.tif.lfdHOST-PID-x8k2.part.tif``). One whose process has ended on this machine (it was
 killed, say) is stale and is removed the next time lfdeconv writes into that folder; entries of
 other machines sharing the folder are left alone.
+
+A run holds its output exclusively with an :class:`OutputLock`: a lock file (``.lfdeconv.lock`` in
+the output folder) that names the holder's host and process id, made atomically, removed when the
+run ends. A second run into the same output is refused at once, naming the holder; a lock whose
+holder has ended on this machine (a run killed with ``kill -9``) is stale and is taken over.
 """
 from __future__ import annotations
 
@@ -22,7 +27,7 @@ import shutil
 import socket
 import tempfile
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
+from typing import Iterable, Iterator, NamedTuple, Sequence
 
 from lfdeconv.core.resources import format_bytes
 from lfdeconv.io.errors import OutputExistsError
@@ -38,8 +43,6 @@ _STALE = re.compile(r"^\.(?:.+\.lfd(?P<host>[A-Za-z0-9]*)-(?P<pid>\d+)-[^.]+\.pa
 def writer_tag() -> str:
     """``HOST-PID`` of this process, as lfdeconv's temporary files and staging folders carry it."""
     return f"{HOST}-{os.getpid()}"
-
-
 
 
 def process_gone(host: str, pid: int) -> bool:
@@ -295,3 +298,170 @@ class OutputSet:
             raise
         self.published = True
         return [p for p, _ in items]
+
+
+class OutputLockedError(OutputExistsError):
+    """An output is held by another run (:class:`OutputLock`)."""
+
+
+#: The lock file of an output folder (:class:`OutputLock`).
+LOCK_NAME = ".lfdeconv.lock"
+
+
+class LockHolder(NamedTuple):
+    """Who holds a lock: ``host`` (as :data:`HOST`), process ``pid``, its ``start`` time (clock ticks after boot; "-": unknown)."""
+
+    host: str
+    pid: int
+    start: str
+
+    def __str__(self) -> str:
+        return f"process {self.pid} on {self.host}"
+
+
+def _process_start(pid: int) -> str:
+    """When process ``pid`` started (field 22 of ``/proc/PID/stat``, ticks after boot); "-" where it cannot be read."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return "-"
+
+
+def this_holder() -> LockHolder:
+    """This process as a lock holder."""
+    return LockHolder(HOST, os.getpid(), _process_start(os.getpid()))
+
+
+def holder_gone(holder: LockHolder) -> bool:
+    """Whether the holder of a lock has certainly ended: its pid is gone, or now names a later process."""
+    if process_gone(holder.host, holder.pid):
+        return True
+    if holder.host != HOST or holder.start == "-":
+        return False
+    now = _process_start(holder.pid)
+    return now != "-" and now != holder.start  # the pid was reused by another process
+
+
+def read_holder(lock_file: PathLike) -> LockHolder | None:
+    """The holder a lock file names (``HOST PID START``); None when it is missing or unreadable."""
+    try:
+        host, pid, *rest = Path(lock_file).read_text(encoding="utf-8").split()
+        return LockHolder(host, int(pid), rest[0] if rest else "-")
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+
+
+class OutputLock:
+    """An exclusive lock on an output (a folder, or a store): a lock file naming its holder.
+
+    ::
+
+        with OutputLock(out_dir) as lock:   # refused at once when another run holds it
+            ...                              # lock.took_over: the stale holder replaced, or None
+
+    ``target`` is the output locked; the lock file is ``target / LOCK_NAME`` unless ``lock_file``
+    is given. The file is written in full under a temporary name and linked into place, so a lock
+    is never seen half-written and two runs cannot both make it. A lock already there is refused
+    with :class:`OutputLockedError` naming its holder, unless the holder is
+    this process (``reentrant``) or has ended on this machine (:func:`holder_gone`): then it is
+    taken over and :attr:`took_over` names the former holder. Folders made for the lock are
+    removed again on release when they are empty.
+    """
+
+    def __init__(self, target: PathLike, lock_file: PathLike | None = None, reentrant: bool = False) -> None:
+        self.target = Path(target)
+        self.path = Path(lock_file) if lock_file is not None else self.target / LOCK_NAME
+        self.reentrant = reentrant
+        self.took_over: LockHolder | None = None
+        self.held = False
+        self._created: list[Path] = []
+
+    def acquire(self) -> "OutputLock":
+        """Take the lock (see the class docstring); returns ``self``."""
+        self._created = make_folder(self.path.parent)
+        try:
+            for _ in range(3):  # a stale lock moved away by another taker, or a holder that ended meanwhile
+                if self._link():
+                    self.held = True
+                    return self
+                holder = read_holder(self.path)
+                if holder is not None and (holder_gone(holder) or (self.reentrant and holder[:2] == this_holder()[:2])):
+                    if self._take_over(holder):
+                        self.held = True
+                        return self
+                elif holder is None and not self.path.exists():
+                    continue
+                elif holder is not None:
+                    raise OutputLockedError(
+                        f"output {self.target} is in use by {holder} (lock file {self.path}); wait for that run to "
+                        f"end or choose another output.dir (if no lfdeconv run is writing there, remove {self.path})")
+            raise OutputLockedError(f"output {self.target} is in use (lock file {self.path} is unreadable); if no "
+                                    f"lfdeconv run is writing there, remove {self.path}")
+        except BaseException:
+            self._remove_created()
+            raise
+
+    def _link(self) -> bool:
+        """Make the lock file atomically; False when one is there."""
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.lfd{writer_tag()}-", suffix=".part",
+                                   dir=self.path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(" ".join(map(str, this_holder())) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            try:
+                os.link(tmp, self.path)
+            except FileExistsError:
+                return False
+            except OSError:  # a file system without hard links
+                try:
+                    fd2 = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                except FileExistsError:
+                    return False
+                with os.fdopen(fd2, "w", encoding="utf-8") as fh:
+                    fh.write(Path(tmp).read_text(encoding="utf-8"))
+            return True
+        finally:
+            os.unlink(tmp)
+
+    def _take_over(self, stale: LockHolder) -> bool:
+        """Replace the lock file of ``stale`` by this process's; False when another taker got there first."""
+        moved = self.path.with_name(f".{self.path.name}.lfd{writer_tag()}-stale.part")
+        try:
+            os.rename(self.path, moved)
+        except FileNotFoundError:
+            return False
+        if read_holder(moved) != stale:  # a fresh lock of another taker: put it back
+            with contextlib.suppress(OSError):
+                os.link(moved, self.path)
+            os.unlink(moved)
+            return False
+        os.unlink(moved)
+        if not self._link():
+            return False
+        if stale[:2] != this_holder()[:2]:
+            self.took_over = stale
+        return True
+
+    def release(self) -> None:
+        """Remove the lock file (if it is still this process's) and the folders made for it, when empty."""
+        if self.held:
+            if read_holder(self.path) == this_holder():
+                with contextlib.suppress(OSError):
+                    os.unlink(self.path)
+            self.held = False
+        self._remove_created()
+
+    def _remove_created(self) -> None:
+        for d in reversed(self._created):
+            with contextlib.suppress(OSError):
+                os.rmdir(d)  # only if still empty
+        self._created = []
+
+    def __enter__(self) -> "OutputLock":
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()

@@ -13,8 +13,15 @@ journal *and* its chunk reads back with that checksum, so a chunk that a crash l
 redone. Zarr writes each chunk to a ``.partial`` file first and renames it; partial files left by
 a killed writer are removed when the store is opened again.
 
-One process writes a store at a time: ``.lfdeconv-writer`` holds its host and process id, and
-opening a store whose writer still runs on this machine is refused.
+One process writes a store at a time: ``.lfdeconv-writer`` in the store holds its host and process id
+(an :class:`~lfdeconv.io.atomic.OutputLock`), and opening a store whose writer still runs on this
+machine is refused. A writer that ended without releasing it (killed) leaves a stale lock, taken over.
+
+A new store that would replace an existing one (``overwrite``) is made beside it under a hidden
+staging name (``.volume.zarr.lfdHOST-PID-RANDOM.part.zarr``, in the same folder) and swapped in by
+:meth:`VolumeSeriesStore.publish`; until then the old store is left exactly as it was, and a store
+that is not published is removed (a staging store of a killed writer, the next time lfdeconv writes
+into that folder).
 """
 from __future__ import annotations
 
@@ -22,13 +29,14 @@ import hashlib
 import json
 import os
 import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from lfdeconv.io.atomic import HOST, process_gone, make_folder
+from lfdeconv.io.atomic import OutputLock, holder_gone, make_folder, read_holder, this_holder, writer_tag
 from lfdeconv.io.tiff import Z_CONVENTION, Z_ORDERS
 
 PathLike = str | os.PathLike
@@ -117,13 +125,20 @@ class VolumeSeriesStore:
     for each frame, and :meth:`close` (or a ``with`` block) to release the store.
     """
 
-    def __init__(self, path: Path, journal: _Journal) -> None:
+    def __init__(self, path: Path, journal: _Journal, final_path: Path | None = None) -> None:
         import zarr
 
         self.path = path
+        self.final_path = final_path or path  # where the store goes when published (a staged store)
         self._journal = journal
         self.array = zarr.open_array(str(path / _ARRAY), mode="r+")
-        self._lock_taken = False
+        self._lock = OutputLock(path, path / _LOCK, reentrant=True)
+        self.published = self.path == self.final_path
+
+    @property
+    def staged(self) -> bool:
+        """Whether this new store is still under its staging name, beside the store it replaces."""
+        return not self.published
 
     # -- opening -----------------------------------------------------------------------------
 
@@ -134,41 +149,50 @@ class VolumeSeriesStore:
         """A new, empty store of ``n_frames`` float32 volumes of ``volume_shape`` (z, y, x).
 
         ``voxel_um`` is (dz, dy, dx) in µm; ``frames`` describes each frame's source (recorded in
-        the manifest header, with ``extra``). An existing store is refused unless ``overwrite`` (then removed).
+        the manifest header, with ``extra``). An existing store is refused unless ``overwrite``:
+        then the new store is staged beside it (:attr:`path` is the staging name, :attr:`final_path`
+        ``path``) and replaces it only on :meth:`publish` (or leaving a ``with`` block without an error).
         """
         import zarr
 
         from lfdeconv.io.errors import OutputExistsError
 
-        path = Path(path)
-        if path.exists():
+        final = Path(path)
+        path = final
+        if final.exists():
             if not overwrite:
-                raise OutputExistsError(f"output {path} already exists; pass --resume to finish its frames or "
+                raise OutputExistsError(f"output {final} already exists; pass --resume to finish its frames or "
                                         "--overwrite to start again")
-            if not (path / MANIFEST).is_file() and not (path / ".zgroup").is_file():
-                raise OutputExistsError(f"output {path} exists and is not an lfdeconv store; nothing was replaced")
-            cls._check_writer(path)
-            shutil.rmtree(path)
-        make_folder(path.parent)
+            if not (final / MANIFEST).is_file() and not (final / ".zgroup").is_file():
+                raise OutputExistsError(f"output {final} exists and is not an lfdeconv store; nothing was replaced")
+            cls._check_writer(final)
+            path = Path(tempfile.mkdtemp(prefix=f".{final.name}.lfd{writer_tag()}-", suffix=".part.zarr",
+                                         dir=final.parent))
+        make_folder(final.parent)
         shape = (int(n_frames), *(int(s) for s in volume_shape))
-        group = zarr.open_group(str(path), mode="w", zarr_format=2)
-        group.create_array(_ARRAY, shape=shape, chunks=(1, *shape[1:]), dtype="float32", fill_value=np.nan)
-        group.attrs.update(_ngff_metadata(name, voxel_um))
-        header = {"kind": "lfdeconv series manifest", "lfdeconv_version": version, "config_hash": config_hash,
-                  "shape": list(shape), "voxel_um": [float(v) for v in voxel_um], **(extra or {}),
-                  "frames": list(frames)}
-        with open(path / MANIFEST, "w", encoding="utf-8") as fh:
-            fh.write(json.dumps(header) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        store = cls(path, _Journal(header))
-        store._take_lock()
+        try:
+            group = zarr.open_group(str(path), mode="w", zarr_format=2)
+            group.create_array(_ARRAY, shape=shape, chunks=(1, *shape[1:]), dtype="float32", fill_value=np.nan)
+            group.attrs.update(_ngff_metadata(name, voxel_um))
+            header = {"kind": "lfdeconv series manifest", "lfdeconv_version": version, "config_hash": config_hash,
+                      "shape": list(shape), "voxel_um": [float(v) for v in voxel_um], **(extra or {}),
+                      "frames": list(frames)}
+            with open(path / MANIFEST, "w", encoding="utf-8") as fh:
+                fh.write(json.dumps(header) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            store = cls(path, _Journal(header), final)
+            store._lock.acquire()
+        except BaseException:
+            if path != final:
+                shutil.rmtree(path, ignore_errors=True)
+            raise
         return store
 
     @classmethod
     def open_for_resume(cls, path: PathLike, config_hash: str, n_frames: int,
                         volume_shape: Sequence[int]) -> "VolumeSeriesStore":
-        """Open an existing store to finish it; refuse one of another config or shape.
+        """Open an existing store to finish it, in place; refuse one of another config or shape.
 
         Partial chunk files of a killed writer are removed.
         """
@@ -180,37 +204,69 @@ class VolumeSeriesStore:
                                      "choose another output.dir")
         cls._check_writer(path)
         store = cls(path, journal)
-        store._take_lock()
+        store._lock.acquire()
         for p in (path / _ARRAY).glob("*.partial"):  # chunks a killed writer did not finish
             p.unlink(missing_ok=True)
         return store
 
     @staticmethod
     def _check_writer(path: Path) -> None:
-        lock = path / _LOCK
-        try:
-            host, pid = lock.read_text().split()
-        except (OSError, ValueError):
-            return
-        if host == HOST and not process_gone(host, int(pid)) and int(pid) != os.getpid():
-            raise StoreMismatchError(f"{path} is being written by process {pid} on this machine; wait for it to "
-                                     "end or choose another output.dir")
+        """Refuse a store whose writer still runs on this machine (the store is not changed)."""
+        holder = read_holder(path / _LOCK)
+        if holder is not None and not holder_gone(holder) and holder[:2] != this_holder()[:2]:
+            raise StoreMismatchError(f"{path} is being written by {holder}; wait for it to end or choose another "
+                                     "output.dir")
 
-    def _take_lock(self) -> None:
-        (self.path / _LOCK).write_text(f"{HOST} {os.getpid()}\n")
-        self._lock_taken = True
+    def publish(self) -> Path:
+        """Swap a staged store in for the store it replaces (removed); returns :attr:`final_path`.
+
+        The swap is one atomic exchange where the system has it (Linux ``renameat2``), else two
+        renames, undone if the second fails. A store that is not staged is left as it is.
+        """
+        if self.published:
+            return self.final_path
+        self._lock.release()
+        old = self.path
+        if not _exchange(self.path, self.final_path):  # old store now at the staging name, or moved aside
+            backup = Path(tempfile.mkdtemp(prefix=f".{self.final_path.name}.lfd{writer_tag()}-", suffix=".part.old",
+                                           dir=self.final_path.parent))
+            os.rmdir(backup)
+            os.replace(self.final_path, backup)
+            try:
+                os.replace(self.path, self.final_path)
+            except BaseException:
+                os.replace(backup, self.final_path)
+                raise
+            old = backup
+        shutil.rmtree(old, ignore_errors=True)
+        self.path, self.published = self.final_path, True
+        import zarr
+
+        self.array = zarr.open_array(str(self.path / _ARRAY), mode="r")
+        return self.path
+
+    def discard(self) -> None:
+        """Remove a staged store (the store it would replace stays as it was)."""
+        if self.staged and self.path.exists():
+            self._lock.release()
+            shutil.rmtree(self.path, ignore_errors=True)
 
     def close(self) -> None:
-        """Release the store (its writer lock)."""
-        if self._lock_taken:
-            (self.path / _LOCK).unlink(missing_ok=True)
-            self._lock_taken = False
+        """Release the store (its writer lock); a staged store that was not published is removed."""
+        self._lock.release()
+        if self.staged:
+            self.discard()
 
     def __enter__(self) -> "VolumeSeriesStore":
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        """Publish a staged store when the block ended without an error; then :meth:`close`."""
+        try:
+            if exc_type is None and self.staged and self.path.exists():
+                self.publish()
+        finally:
+            self.close()
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -222,6 +278,12 @@ class VolumeSeriesStore:
     def header(self) -> dict[str, Any]:
         """The manifest header (version, config hash, shape, voxel size, frame sources)."""
         return dict(self._journal.header)
+
+    def reload(self) -> None:
+        """Read the manifest again from disk (after an interruption, which may fall between a line and its record)."""
+        manifest = self.path / MANIFEST
+        if manifest.is_file():
+            self._journal = read_journal(manifest)
 
     def records(self) -> dict[int, dict[str, Any]]:
         """The last manifest record of each frame written: ``{"t", "status", ...}``."""
@@ -269,6 +331,22 @@ class VolumeSeriesStore:
     def read(self, t: int) -> np.ndarray:
         """Volume ``t`` (z, y, x), float32 (NaN where not written)."""
         return np.asarray(self.array[t])
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the paths ``a`` and ``b`` in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where it cannot."""
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), rename_exchange) == 0
 
 
 def _fsync(path: Path) -> None:

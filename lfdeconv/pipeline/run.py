@@ -15,10 +15,11 @@ or, with ``output.format: zarr``, steps 3 to 6 over many frames (:mod:`~lfdeconv
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
@@ -33,9 +34,9 @@ from lfdeconv.pipeline.report import say
 from lfdeconv.pipeline.synthetic import synthetic_data
 
 if TYPE_CHECKING:
-    from lfdeconv.io.atomic import OutputSet
+    from lfdeconv.io.atomic import OutputLock, OutputSet
 
-__all__ = ["execute", "set_run_threads", "run_images", "reconstruct_images", "measured_images"]
+__all__ = ["execute", "lock_output", "set_run_threads", "run_images", "reconstruct_images", "measured_images"]
 
 
 def execute(cfg: RunConfig, *, overwrite: bool = False, quiet: bool = False, resume: bool = False,
@@ -53,6 +54,8 @@ def execute(cfg: RunConfig, *, overwrite: bool = False, quiet: bool = False, res
     says how the frames run. The torch threads are set once, before any work (``cfg.threads``;
     :mod:`lfdeconv.core.resources`), logged and recorded in the metrics (``threads``).
     ``stages`` replaces stages of the run (:class:`~lfdeconv.pipeline.context.Stages`; tests).
+    The output folder is locked for the whole run (:func:`lock_output`), before the PSF is read.
+    An error or a signal that stops the run carries a note ``kept: ...`` saying what it left.
     """
     from lfdeconv.io.atomic import OutputSet
 
@@ -66,20 +69,40 @@ def execute(cfg: RunConfig, *, overwrite: bool = False, quiet: bool = False, res
         raise ConfigError("--weights shared back-projects with the exact Ht; it needs psf.transpose_mode: exact")
     ctx = RunContext(cfg, device, frames, plan, engine, quiet=quiet, overwrite=overwrite, resume=resume,
                      stages=stages or Stages())
-    if plan.store is not None:
-        from lfdeconv.pipeline.series import execute_series
-
-        set_run_threads(ctx)
-        return execute_series(ctx)
-    if resume or dataclasses.replace(engine, weights="both") != EngineOptions():
+    if plan.store is None and (resume or dataclasses.replace(engine, weights="both") != EngineOptions()):
         raise ConfigError("--resume, --workers, --processes, --scheduler and --batch run a series frame by frame "
                           "into a store: set output.format: zarr")
-    with OutputSet(plan.paths(), overwrite, input_paths(cfg)) as outputs:
-        set_run_threads(ctx)
-        metrics = run_images(ctx, outputs)
-        outputs.publish()
+    with lock_output(ctx):
+        if plan.store is not None:
+            from lfdeconv.pipeline.series import execute_series
+
+            set_run_threads(ctx)
+            return execute_series(ctx)
+        try:
+            with OutputSet(plan.paths(), overwrite, input_paths(cfg)) as outputs:
+                set_run_threads(ctx)
+                metrics = run_images(ctx, outputs)
+                outputs.publish()
+        except BaseException as exc:
+            exc.add_note(f"kept: nothing was written to {plan.dir} (a run publishes its outputs together, at the end)")
+            raise
     say(f"wrote {len(plan.paths())} files to {plan.dir}", quiet)
     return metrics
+
+
+@contextlib.contextmanager
+def lock_output(ctx: RunContext) -> Iterator["OutputLock"]:
+    """Hold the run's output folder (and so its store) for the whole run: a second run into it is refused at once.
+
+    The lock file is ``output.dir/.lfdeconv.lock`` (:class:`lfdeconv.io.atomic.OutputLock`); a stale
+    one, of a run that ended without releasing it, is taken over with a line in the log.
+    """
+    from lfdeconv.io.atomic import OutputLock
+
+    with OutputLock(ctx.plan.dir) as lock:
+        if lock.took_over is not None:
+            say(f"took over the lock of {lock.took_over}, which has ended ({lock.path})", ctx.quiet)
+        yield lock
 
 
 def set_run_threads(ctx: RunContext) -> None:

@@ -12,6 +12,7 @@ import contextlib
 import copy
 import hashlib
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +36,7 @@ if TYPE_CHECKING:
     from lfdeconv.pipeline.engine import EngineOptions
     from lfdeconv.projector.module import LightFieldProjector
 
-__all__ = ["FrameJob", "config_hash", "execute_series", "series_task", "check_series_outputs"]
+__all__ = ["ADDED_KEYS", "FrameJob", "config_hash", "execute_series", "series_task", "check_series_outputs"]
 
 Record = dict[str, Any]
 
@@ -46,11 +47,23 @@ def config_hash(mapping: dict[str, Any]) -> str:
     ``mapping`` is :func:`lfdeconv.config.schema.to_mapping` of a run config. Where the outputs go, what
     else is written beside them and the torch threads (like ``--workers``) are not part of the
     hash, so a series can be resumed on another machine. A renamed key
-    (:data:`lfdeconv.config.RENAMED_KEYS`) is hashed under its former name, so that a config hashes
-    as it did before the rename and a store written then can still be resumed.
+    (:data:`lfdeconv.config.RENAMED_KEYS`) is hashed under its former name, and a key added since
+    (:data:`ADDED_KEYS`) is left out at its default, so that a config hashes as it did before and a
+    store written then can still be resumed.
     """
     decisive = {k: v for k, v in _former_names(mapping).items() if k not in ("output", "threads")}
+    for keys, default in ADDED_KEYS.items():  # a key added later hashes only when it changes the run
+        section: Any = decisive
+        for part in keys[:-1]:
+            section = section.get(part) if isinstance(section, dict) else None
+        if isinstance(section, dict) and keys[-1] in section and section[keys[-1]] == default:
+            del section[keys[-1]]
     return hashlib.sha256(json.dumps(decisive, sort_keys=True, default=str).encode("utf-8")).hexdigest()
+
+
+#: Config keys added after stores were first written, with their default: left out of the hash
+#: (:func:`config_hash`) at the default, so that a config hashes as it did before they existed.
+ADDED_KEYS: dict[tuple[str, ...], Any] = {("reconstruction", "antialias"): False}
 
 
 def _former_names(mapping: dict[str, Any]) -> dict[str, Any]:
@@ -160,8 +173,10 @@ def execute_series(ctx: RunContext) -> dict[str, Any]:
 
     The steps: check the frames and the outputs, build the model once (as for one image: the PSF,
     the projector and, for a raw series, the lattice and background from its first frame), open
-    or create the store, reconstruct the frames not yet done on the engine and write each as it
-    finishes, then write the metrics and the resolved config.
+    or create the store (shaped as the projector's voxel grid: ``(T, n_z, V_y, V_x)``), reconstruct
+    the frames not yet done on the engine and write each as it finishes, then write the metrics and
+    the resolved config. With ``--overwrite`` an existing store is replaced only when every frame is
+    done (:meth:`~lfdeconv.io.zarr_store.VolumeSeriesStore.publish`); until then it stays as it was.
     """
     cfg, plan = ctx.cfg, ctx.plan
     digest = config_hash(to_mapping(cfg))
@@ -171,14 +186,18 @@ def execute_series(ctx: RunContext) -> dict[str, Any]:
     image_shape = model.first.shape if model.first is not None else image_sizes(cfg, ctx.frames)[0]
     set_background(model, image_shape, background_path(cfg))
     job = FrameJob(cfg, model.projector, model.prep, ctx.stages.reconstruct)
-    with _open_store(ctx, model, (model.projector.n_z, *image_shape), digest) as store:
+    with _open_store(ctx, model, model.projector.volume_shape(tuple(image_shape)), digest) as store:
         records, engine_info = _reconstruct_series(ctx, job, store)
+        failed = [r for r in records if r["status"] == "failed"]
+        if failed and store.staged:  # --overwrite replaces the store only when every frame is done
+            store.discard()
+            raise UserError(f"{len(failed)} of {len(records)} frames failed (first: t={failed[0]['t']}: "
+                            f"{failed[0]['reason']}); {plan.store} is kept as it was and the new store was removed")
     metrics = run_record(ctx, model, records, store=str(plan.store), config_hash=digest, engine=engine_info)
     write_lattice(model.preparation, plan.files.get("lattice"), overwrite=True)
     write_metrics(ctx, plan.files["metrics"], metrics, overwrite=True)
     write_provenance(ctx, plan.files["config"], [str(plan.store), *map(str, plan.files.values())],
                      model.preparation, overwrite=True)
-    failed = [r for r in records if r["status"] == "failed"]
     say("times:\n" + ctx.timer.table(), ctx.quiet)
     say(f"wrote {len(records) - len(failed)} of {len(records)} frames to {plan.store}", ctx.quiet)
     if failed:
@@ -190,7 +209,12 @@ def execute_series(ctx: RunContext) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def _open_store(ctx: RunContext, model: RunModel, shape: tuple[int, ...], digest: str) -> Iterator["VolumeSeriesStore"]:
-    """The store of the series: resumed (same config and shape), or new (replacing an old one with --overwrite)."""
+    """The store of the series: resumed in place (same config and shape), new, or new and staged beside an old one.
+
+    ``shape`` is the volume ``(n_z, V_y, V_x)``; the store records ``model.psf.voxel_um`` (the voxel
+    of the projector's grid, µm). An error or a signal inside the block adds a note saying what was
+    kept (``kept: ...``, see :func:`kept_note`); a new store in place that holds no frame yet is removed.
+    """
     import lfdeconv
 
     from lfdeconv.io.zarr_store import VolumeSeriesStore
@@ -199,13 +223,35 @@ def _open_store(ctx: RunContext, model: RunModel, shape: tuple[int, ...], digest
     sources = [{"label": label, "file": path, "frame": frame} for label, path, frame in frames]
     if ctx.resume and plan.store.exists():
         store = VolumeSeriesStore.open_for_resume(plan.store, digest, len(frames), shape)
+        made_here = False
     else:
+        made_here = not plan.store.exists()
         store = VolumeSeriesStore.create(plan.store, len(frames), shape, model.psf.voxel_um, digest,
                                          lfdeconv.__version__, sources, overwrite=True,
                                          name=Path(ctx.cfg.output.volume).stem,
                                          extra={"batch": engine.batch, "weights": engine.weights})
-    with store:
-        yield store
+    if store.staged:
+        say(f"the new store fills in at {store.path}; it replaces {plan.store} once every frame is done "
+            "(until then the old store stays as it was)", ctx.quiet)
+    try:
+        with store:
+            yield store
+    except BaseException as exc:
+        store.reload()  # what is on disk: a signal may have come between a manifest line and its record
+        if made_here and not store.records():  # nothing of this run's is in it: leave no empty store
+            shutil.rmtree(plan.store, ignore_errors=True)
+        exc.add_note("kept: " + _kept_text(store, len(frames), made_here))
+        raise
+
+
+def _kept_text(store: "VolumeSeriesStore", n_frames: int, made_here: bool) -> str:
+    """What a series stopped by an error or a signal leaves behind, in words."""
+    if store.staged:
+        return f"{store.final_path} is kept as it was; the new store was removed"
+    if made_here and not store.path.exists():
+        return "no store was left"
+    done = len(store.done_frames())
+    return f"{done} of {n_frames} frames are kept in {store.path}; run again with --resume to finish it"
 
 
 def _reconstruct_series(ctx: RunContext, job: FrameJob, store: "VolumeSeriesStore") -> tuple[list[Record], Any]:

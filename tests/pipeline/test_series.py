@@ -325,3 +325,81 @@ def test_scheduler_sends_the_frames_to_an_existing_cluster(tmp_path, rng, capsys
         assert main(["run", str(cfg), "--scheduler", cluster.scheduler_address]) == 0
     assert f"scheduler {cluster.scheduler_address}, 1 workers, 2 worker threads" in capsys.readouterr().out
     np.testing.assert_allclose(_store(tmp_path), _store(tmp_path, "one"), rtol=1e-6, atol=0)
+
+
+def _tree(path: Path) -> dict[str, bytes]:
+    """Every file under ``path`` (relative name -> bytes): a store compared byte for byte."""
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def _hidden(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def test_a_series_on_a_coarse_voxel_grid_writes_its_store_and_equals_the_per_frame_tiffs(tmp_path, rng):
+    # 3 voxels per 7-px lenslet: H's classes are 3 x 3 and the file records the 7-px lenslet period
+    H = np.zeros((2, 3, 3, 15, 15), np.float32)
+    H[:, :, :, 4:11, 4:11] = rng.random((2, 3, 3, 7, 7))
+    write_psf(tmp_path / "coarse.npz", H, "H", depths_um=[-2.0, 1.0],
+              metadata={"voxel_um": [0.75, 0.75], "lenslet_period": [7, 7]})
+    cfg = _series(tmp_path, rng, n_frames=3, size=(21, 28))
+    cfg.write_text(cfg.read_text().replace("psf.npz", "coarse.npz"))
+    assert main(["run", str(cfg), "--workers", "0"]) == 0
+    assert main(["run", str(cfg), "--set", "output.format=tiff", "--set", f"output.dir={tmp_path / 'tif'}"]) == 0
+    arr = zarr.open_array(str(tmp_path / "out" / "volume.zarr" / "0"), mode="r")
+    assert arr.shape == (3, 2, 9, 12)  # the voxel grid: 3 x 4 lenslets of 3 x 3 voxels, not the 21 x 28 image
+    (ms,) = json.loads((tmp_path / "out" / "volume.zarr" / ".zattrs").read_text())["multiscales"]
+    assert ms["datasets"][0]["coordinateTransformations"][0]["scale"] == [1.0, 3.0, 0.75, 0.75]
+    header = json.loads((tmp_path / "out" / "volume.zarr" / MANIFEST).read_text().splitlines()[0])
+    assert header["shape"] == [3, 2, 9, 12] and header["voxel_um"] == [3.0, 0.75, 0.75]
+    for t in range(3):
+        vol, _ = read_volume(tmp_path / "tif" / f"volume_t{t:04d}.tif")
+        np.testing.assert_array_equal(arr[t], vol)
+    assert _hidden(tmp_path / "out") == []  # no lock, no staging store left
+
+
+def test_overwrite_replaces_a_store_only_when_every_frame_is_done(tmp_path, rng, capsys, monkeypatch):
+    cfg = _series(tmp_path, rng, n_frames=4)
+    assert main(["run", str(cfg), "--workers", "0"]) == 0
+    store, out = tmp_path / "out" / "volume.zarr", tmp_path / "out"
+    before, metrics = _tree(store), (out / "metrics.json").read_bytes()
+    # a frame the checks refuse (frame 0 holds a NaN): the run ends with exit 2 and the old store is as it was
+    bad = rng.poisson(20.0, size=(4, 12, 15)).astype(np.float32)
+    bad[0, 5, 5] = np.nan
+    write_image(tmp_path / "bad.tif", bad)
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--workers", "0", "--overwrite", "--set", "data.images=[bad.tif]",
+                 "--set", "reconstruction.iterations=4"]) == 2
+    out_text, err = capsys.readouterr()
+    assert "the new store fills in at" in out_text and ".volume.zarr.lfd" in out_text
+    assert "1 of 4 frames failed" in err and "is kept as it was" in err
+    assert _tree(store) == before and (out / "metrics.json").read_bytes() == metrics
+    assert _hidden(out) == []
+    # an error mid-run (a write that fails at frame 1): the same
+    write = VolumeSeriesStore.write_frame
+
+    def broken_at_1(self, t, volume, **info):
+        if t == 1:
+            raise ValueError("frame 1: volume (2, 9, 9), the store holds (2, 12, 15)")
+        return write(self, t, volume, **info)
+
+    with monkeypatch.context() as m:
+        m.setattr(VolumeSeriesStore, "write_frame", broken_at_1)
+        assert main(["run", str(cfg), "--workers", "0", "--overwrite", "--set", "reconstruction.iterations=4"]) == 2
+    assert "the store holds" in capsys.readouterr().err
+    assert _tree(store) == before and _hidden(out) == []
+    # success: the new store replaces the old one
+    assert main(["run", str(cfg), "--workers", "0", "--overwrite", "--set", "reconstruction.iterations=4"]) == 0
+    assert _tree(store) != before and _hidden(out) == []
+    assert main(["run", str(cfg), "--workers", "0", "--set", "reconstruction.iterations=4",
+                 "--set", f"output.dir={tmp_path / 'fresh'}"]) == 0
+    np.testing.assert_array_equal(_store(tmp_path), _store(tmp_path, "fresh"))
+
+
+def test_a_new_store_that_fails_before_its_first_frame_is_not_left_behind(tmp_path, rng, capsys, monkeypatch):
+    cfg = _series(tmp_path, rng, n_frames=2)
+    monkeypatch.setattr(VolumeSeriesStore, "write_frame", lambda *a, **k: (_ for _ in ()).throw(ValueError("no")))
+    assert main(["run", str(cfg), "--workers", "0"]) == 2
+    assert not (tmp_path / "out" / "volume.zarr").exists()  # so the corrected run is not blocked by it
+    monkeypatch.undo()
+    assert main(["run", str(cfg), "--workers", "0"]) == 0
