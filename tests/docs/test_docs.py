@@ -55,6 +55,36 @@ def test_code_examples_run(page: Path, tmp_path, monkeypatch) -> None:
             raise AssertionError(f"the example at {page.relative_to(ROOT)} line {line} failed: {exc!r}") from exc
 
 
+def _undefined_names(code: str) -> set[str]:
+    """Names a block reads that it never binds (assignment, import, def, loop or comprehension target, argument)."""
+    import ast
+    import builtins
+
+    tree = ast.parse(code)
+    bound = set(dir(builtins))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name) and isinstance(node.ctx, (ast.Store, ast.Del)):
+            bound.add(node.id)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            bound |= {(a.asname or a.name).split(".")[0] for a in node.names}
+        elif isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            bound.add(node.name)
+        elif isinstance(node, ast.arg):
+            bound.add(node.arg)
+    return {n.id for n in ast.walk(tree) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)} - bound
+
+
+def test_undefined_names_are_found() -> None:
+    assert _undefined_names("import torch\nx = torch.rand(3)\ny = P(x) + [k for k in x]\n") == {"P"}
+
+
+@pytest.mark.parametrize("page", ["docs/guides/voxel-grids.md", "docs/guides/simulation.md"])
+def test_each_example_of_a_page_runs_on_its_own_names(page: str) -> None:
+    # a reader copies one block: it must define or import every name it uses
+    for _, code, line in _blocks(ROOT / page):
+        assert not _undefined_names(code), f"{page} line {line} uses {_undefined_names(code)} without defining them"
+
+
 def test_every_page_has_examples_that_run_or_says_why() -> None:
     skipped = [(page, line) for page in PAGES for mark, code, line in _blocks(page) if mark == "skip"]
     for page, line in skipped:
