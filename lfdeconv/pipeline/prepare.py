@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from lfdeconv.projector.scene import Scene
     from lfdeconv.raw.sensor import RawPreparation
 
-__all__ = ["FlatDivide", "FramePrep", "check_image", "divide_may_be_refused", "rectify", "prepare_lattice"]
+__all__ = ["FlatDivide", "FramePrep", "check_image", "check_raw_finite", "divide_may_be_refused", "rectify", "prepare_lattice"]
 
 
 @dataclass
@@ -58,6 +58,7 @@ class FramePrep:
         img = read_series_frame(path, frame) if image is None else image
         check_saturation(img, f"{path}" + (f", frame {frame}" if frame is not None else ""))
         if self.preparation is not None:
+            check_raw_finite(img, path, frame)
             img = rectify(self.cfg, self.preparation, self.scene, img)
         else:
             try:
@@ -119,6 +120,25 @@ def check_image(image: np.ndarray, path: str, frame: int | None, cfg: RunConfig)
                         "set data.clamp_negative: true to set negative pixels to 0") from None
     except (TypeError, ValueError) as exc:
         raise UserError(f"{where}: {exc}") from None
+
+
+def check_raw_finite(raw: np.ndarray, path: str, frame: int | None) -> None:
+    """Refuse a raw camera frame ``(Y, X)`` holding NaN or Inf, counted in its own pixels (before rectification).
+
+    Rectification spreads one such pixel over every rectified pixel it is interpolated into, so
+    the count after it would not be the frame's.
+    """
+    if raw.dtype.kind not in "fc":
+        return
+    bad = ~np.isfinite(raw)
+    n = int(np.count_nonzero(bad))
+    if n:
+        y, x = (int(i) for i in np.argwhere(bad)[0])
+        n_nan = int(np.count_nonzero(np.isnan(raw)))
+        where = f"data.raw.image: {path}" + (f", frame {frame}" if frame is not None else "")
+        raise UserError(f"{where} holds {n_nan} NaN and {n - n_nan} Inf value(s) among its {raw.shape[0]} x "
+                        f"{raw.shape[1]} camera pixels (the first at y={y}, x={x}); remove or mask them before "
+                        "reconstructing")
 
 
 def rectify(cfg: RunConfig, preparation: "RawPreparation", scene: "Scene", img: np.ndarray) -> np.ndarray:
