@@ -81,7 +81,8 @@ def weight_mb(P) -> float:
     return (P.weight_forward.numel() + P.weight_back.numel()) * P.weight_forward.element_size() / 1e6
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--iterations", type=int, default=100, help="RL iterations / Adam steps (L-BFGS gets a fifth)")
     ap.add_argument("--photons", type=float, default=200.0, help="peak expected counts of the noiseless image")
@@ -94,16 +95,46 @@ def main() -> None:
     ap.add_argument("--replot", type=Path, nargs="?", const=DEFAULT_JSON, default=None, metavar="JSON",
                     help="measure nothing: redraw tradeoff.png into --out from a tradeoff.json an earlier run of "
                          f"this script wrote (default {DEFAULT_JSON.relative_to(ROOT)})")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def replot(saved_json: Path, out: Path) -> None:
+    """Redraw ``out/tradeoff.png`` from an earlier run's ``tradeoff.json``; a missing file is one line, exit 2."""
+    if not saved_json.is_file():
+        print(f"tradeoff.py --replot: {saved_json} is missing; a run that measures writes it: "
+              f"python scripts/tradeoff.py --out {saved_json.parent}", file=sys.stderr)
+        raise SystemExit(2)
+    saved = json.loads(saved_json.read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    tradeoff_figure(saved["curves"], out / "tradeoff.png", overwrite=True, title=saved.get("title", ""))
+    print(f"wrote {out / 'tradeoff.png'} from {saved_json}")
+
+
+def scaling_tables(H, f, truth, truth_unit, clean, background: float, it: int) -> tuple[list, list]:
+    """Time and memory against the modelled depths, and the kernel-crop threshold's error (two lists of rows)."""
+    n_z = H.shape[0]
+    scaling = []
+    for depth_set in ([3], [2, 3, 4], [1, 2, 3, 4, 5], list(range(n_z))):
+        P_s, _ = Scene(depths=depth_set, background=background).build_projector(H, torch.float32)
+        rl = RichardsonLucy(P_s, max_iter=10)
+        rl(f.float())  # warm-up incl. sensitivity
+        t = time.perf_counter(); rl(f.float()); dt = (time.perf_counter() - t) / 10
+        scaling.append((len(depth_set), dt, weight_mb(P_s)))
+    crops = []
+    for thr in (0.0, 1e-3, 1e-2, 3e-2, 1e-1):
+        P_c, rep = Scene(background=background, kernel_threshold=thr).build_projector(H, torch.float32)
+        rl = RichardsonLucy(P_c, max_iter=it)
+        t = time.perf_counter(); vol = rl(f.float()); dt = (time.perf_counter() - t) / it
+        m = volume_metrics(truth, vol.double().numpy())
+        model_err = float((P_c.forward_project(torch.from_numpy(truth_unit).float()) - clean.float()).abs().max() / clean.max())
+        crops.append((thr, rep.kernel_after, rep.max_dropped_energy, model_err, dt, m["psnr_db"], weight_mb(P_c)))
+    return scaling, crops
+
+
+def main() -> None:
+    args = parse_args()
     if args.replot is not None:
-        if not args.replot.is_file():
-            print(f"tradeoff.py --replot: {args.replot} is missing; a run that measures writes it: "
-                  f"python scripts/tradeoff.py --out {args.replot.parent}", file=sys.stderr)
-            raise SystemExit(2)
-        saved = json.loads(args.replot.read_text())
-        args.out.mkdir(parents=True, exist_ok=True)
-        tradeoff_figure(saved["curves"], args.out / "tradeoff.png", overwrite=True, title=saved.get("title", ""))
-        print(f"wrote {args.out / 'tradeoff.png'} from {args.replot}")
+        replot(args.replot, args.out)
         return
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -151,21 +182,7 @@ def main() -> None:
     diff64 = float(np.abs(finals["RL float32"] - finals["RL float64"]).max() / np.abs(finals["RL float64"]).max())
 
     # -- scaling with what is modelled -----------------------------------------------------------
-    scaling = []
-    for depth_set in ([3], [2, 3, 4], [1, 2, 3, 4, 5], list(range(n_z))):
-        P_s, _ = Scene(depths=depth_set, background=args.background).build_projector(H, torch.float32)
-        rl = RichardsonLucy(P_s, max_iter=10)
-        rl(f.float())  # warm-up incl. sensitivity
-        t = time.perf_counter(); rl(f.float()); dt = (time.perf_counter() - t) / 10
-        scaling.append((len(depth_set), dt, weight_mb(P_s)))
-    crops = []
-    for thr in (0.0, 1e-3, 1e-2, 3e-2, 1e-1):
-        P_c, rep = Scene(background=args.background, kernel_threshold=thr).build_projector(H, torch.float32)
-        rl = RichardsonLucy(P_c, max_iter=it)
-        t = time.perf_counter(); vol = rl(f.float()); dt = (time.perf_counter() - t) / it
-        m = volume_metrics(truth, vol.double().numpy())
-        model_err = float((P_c.forward_project(torch.from_numpy(truth_unit).float()) - clean.float()).abs().max() / clean.max())
-        crops.append((thr, rep.kernel_after, rep.max_dropped_energy, model_err, dt, m["psnr_db"], weight_mb(P_c)))
+    scaling, crops = scaling_tables(H, f, truth, truth_unit, clean, args.background, it)
 
     # -- report ----------------------------------------------------------------------------------
     args.out.mkdir(parents=True, exist_ok=True)
