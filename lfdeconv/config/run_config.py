@@ -191,7 +191,7 @@ def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
     raw = cfg.data.raw
     if raw is not None:
         raw = dataclasses.replace(raw, image=_absolute(raw.image, base), white=_absolute(raw.white, base),
-                                  lattice=_absolute(raw.lattice, base),
+                                  lattice=_absolute(raw.lattice, base) if isinstance(raw.lattice, str) else raw.lattice,
                                   dark=_absolute(raw.dark, base) if isinstance(raw.dark, str) else raw.dark)
     data = dataclasses.replace(cfg.data, images=[_absolute(p, base) for p in cfg.data.images], raw=raw)
     scene = cfg.scene

@@ -254,7 +254,13 @@ class RawDataConfig:
     white : a white (radiometry) image of the same camera and lenslet array: the lattice is
         measured from it (:func:`lfdeconv.raw.find_lattice`) and, with ``flat``, the pixel
         gain. Give ``white``, ``lattice`` or both.
-    lattice : a lattice YAML written by ``lfdeconv calibrate`` (used instead of measuring one).
+    lattice : the lenslet lattice, used instead of measuring one: a lattice YAML written by
+        ``lfdeconv calibrate``, or an inline mapping ``{pitch_px, origin_px, angle_deg}`` (pitch in
+        px, one number or ``[along the rows, to the next row]``; ``origin_px`` ``[y, x]`` the centre
+        of any one lenslet; ``angle_deg`` 0 by default; ``rows_along: x|y`` for a hex grid), e.g.
+        ``{pitch_px: 33, origin_px: [16, 16]}`` for frames already rectified to 33 px per lenslet.
+        The grid is ``grid``. With ``white`` too, the lattice is measured against the white image
+        and refused where it does not fit (:func:`lfdeconv.raw.sensor.raw_lattice`).
     dark : the camera bias with no light: a TIFF or a number (ADU). It is *modelled*, as the
         background ``b`` (with ``scene.background: auto`` or 0), never subtracted from the frame.
     grid : ``square`` or ``hex`` lenslets.
@@ -267,7 +273,7 @@ class RawDataConfig:
 
     image: str
     white: str | None = None
-    lattice: str | None = None
+    lattice: str | dict[str, Any] | None = None
     dark: float | str | None = None
     grid: Literal["square", "hex"] = "square"
     pixels_per_lenslet: int = 15
@@ -287,6 +293,13 @@ class RawDataConfig:
             raise ConfigError(f"data.raw.order: a spline order 0..5, got {self.order}")
         if isinstance(self.dark, float):
             _positive(self.dark, "data.raw.dark", allow_zero=True)
+        if isinstance(self.lattice, dict):
+            from lfdeconv.raw.lattice import lattice_from_mapping
+
+            try:
+                lattice_from_mapping(self.lattice, self.grid, "data.raw.lattice")
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
 
 
 @dataclass(frozen=True)

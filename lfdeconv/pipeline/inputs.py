@@ -65,7 +65,8 @@ def raw_paths(cfg: RunConfig) -> list[tuple[str, str | None]]:
     raw = cfg.data.raw
     if raw is None:
         return []
-    return [("data.raw.image", raw.image), ("data.raw.white", raw.white), ("data.raw.lattice", raw.lattice),
+    lattice_file = raw.lattice if isinstance(raw.lattice, str) else None  # not an inline lattice
+    return [("data.raw.image", raw.image), ("data.raw.white", raw.white), ("data.raw.lattice", lattice_file),
             ("data.raw.dark", raw.dark if isinstance(raw.dark, str) else None)]
 
 

@@ -154,9 +154,10 @@ def rectify(cfg: RunConfig, preparation: "RawPreparation", scene: "Scene", img: 
 
 
 def prepare_lattice(ctx: RunContext, scene: "Scene") -> tuple["RawPreparation", np.ndarray]:
-    """``data.raw``: the lattice (calibrated on the first frame, or read) and the first frame rectified.
+    """``data.raw``: the lattice (measured on the white image, or given and checked on it) and the first frame rectified.
 
     Returns the preparation and the first frame rectified, cropped and checked (not yet divided).
+    The log gives the residual only where it was measured in this run (``RawPreparation.measured``).
     """
     from lfdeconv.io.frames import read_series_frame
     from lfdeconv.raw.lattice import pitch_text
@@ -167,9 +168,13 @@ def prepare_lattice(ctx: RunContext, scene: "Scene") -> tuple["RawPreparation", 
     with ctx.timer("calibrate lattice"):
         preparation = prepare_raw(raw, first.shape)
     lat = preparation.lattice
+    if preparation.measured:
+        fit = (f"residual {lat.residual_px:.3f} px RMS over {lat.n_lenslets} lenslets "
+               f"({lat.n_rejected} rejected)")
+    else:
+        fit = "not checked (no data.raw.white to measure it against)"
     say(f"lenslet lattice {preparation.source}: {pitch_text(lat)}, angle "
-        f"{lat.angle_deg:+.3f} deg, residual {lat.residual_px:.3f} px RMS over {lat.n_lenslets} lenslets; "
-        f"rectified to {preparation.plan.output_shape[0]} x {preparation.plan.output_shape[1]} px "
+        f"{lat.angle_deg:+.3f} deg, {fit}; rectified to {preparation.plan.output_shape[0]} x {preparation.plan.output_shape[1]} px "
         f"({raw.pixels_per_lenslet} px per lenslet)", ctx.quiet)
     with ctx.timer("rectify"):
         image = FramePrep(ctx.cfg, scene, preparation).rectified(first_ref.path, first_ref.frame, first)

@@ -24,9 +24,16 @@ from typing import Any, Mapping, Sequence, Union
 import numpy as np
 import yaml
 
-__all__ = ["LensletLattice", "pitch_text", "sites_inside"]
+__all__ = ["INLINE_KEYS", "LensletLattice", "check_conventions", "lattice_from_mapping", "pitch_text", "sites_inside"]
 
 _SQRT3 = math.sqrt(3.0)
+
+#: The keys of an inline lattice (``data.raw.lattice: {pitch_px: 33, origin_px: [16, 16]}``).
+INLINE_KEYS = ("pitch_px", "origin_px", "angle_deg", "rows_along")
+
+#: Largest |angle| (degrees) of ``a₁`` from its nominal axis: a square grid turned further is the
+#: same grid with its vectors relabelled; a hex grid turned by 30° has its rows along the other axis.
+_MAX_ANGLE_DEG = {"square": 45.0, "hex": 30.0}
 
 
 @dataclass(frozen=True)
@@ -65,9 +72,17 @@ class LensletLattice:
                              f"got {self.origin_px!r}, {self.vectors_px!r}")
         if not all(math.isfinite(v) for v in origin + vectors[0] + vectors[1]):
             raise ValueError(f"lattice values must be finite; got origin {origin}, vectors {vectors}")
+        for name, vec in zip(("a₁", "a₂"), vectors):
+            if not math.hypot(*vec) > 0:
+                raise ValueError(f"vectors_px: {name} is {vec}, of zero length: not a lattice (each vector is "
+                                 "the step (dy, dx) in px from a lenslet to its neighbour)")
         det = vectors[0][0] * vectors[1][1] - vectors[0][1] * vectors[1][0]
         if not abs(det) > 1e-6 * (math.hypot(*vectors[0]) * math.hypot(*vectors[1])):
             raise ValueError(f"vectors_px {vectors} are parallel: not a lattice")
+        for name in ("residual_px", "n_lenslets", "n_rejected"):
+            value = getattr(self, name)
+            if isinstance(value, (int, float)) and not (value >= 0 and math.isfinite(value)):
+                raise ValueError(f"{name}: {value!r} must be >= 0")
         object.__setattr__(self, "origin_px", origin)
         object.__setattr__(self, "vectors_px", vectors)
         object.__setattr__(self, "residual_px", float(self.residual_px))
@@ -158,10 +173,13 @@ class LensletLattice:
         if missing:
             raise ValueError(f"lenslet lattice: missing keys {sorted(missing)}")
         try:
-            return cls(**{k: v for k, v in d.items() if k in fields})
+            lattice = cls(**{k: v for k, v in d.items() if k in fields})
         except (TypeError, ValueError) as exc:  # e.g. origin_px: 5, residual_px: abc
             raise ValueError(f"lenslet lattice: {exc}; expected origin_px: [y, x], vectors_px: [[dy, dx], [dy, dx]] "
                              "in pixels and plain numbers elsewhere") from None
+        check_conventions(lattice, "lenslet lattice")
+        _check_derived(lattice, d)
+        return lattice
 
     def to_yaml(self, path: Union[str, Path], overwrite: bool = False) -> None:
         """Write the lattice as YAML (floats by ``repr``, so :meth:`from_yaml` gives it back exactly).
@@ -190,6 +208,111 @@ class LensletLattice:
             return cls.from_dict(d)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
+
+
+def check_conventions(lattice: LensletLattice, where: str) -> None:
+    """Refuse a basis that breaks the module's conventions (``ValueError`` naming ``where``).
+
+    ``a₁`` must lie within 45° (square) or 30° (hex) of its nominal axis and ``a₂`` within 30° of
+    where the grid puts it: a negated or swapped vector describes the same centres but mirrors or
+    transposes the rectified frame.
+    """
+    limit = _MAX_ANGLE_DEG[lattice.grid]
+    angle = lattice.angle_deg
+    axis = "+x" if lattice.rows_along == "x" else "+y"
+    if abs(angle) > limit:
+        raise ValueError(f"{where}: vectors_px a₁ = {lattice.vectors_px[0]} is turned {angle:+.1f}° from {axis}, "
+                         f"beyond ±{limit:g}° (a negated or swapped vector mirrors the rectified frame); write a₁ "
+                         f"as the step to the next lenslet along {axis}, as `lfdeconv calibrate` does")
+    nominal = LensletLattice.regular(lattice.grid, 1.0, angle, (0.0, 0.0), lattice.rows_along).vectors_px[1]
+    a2 = np.asarray(lattice.vectors_px[1])
+    cos = float(a2 @ np.asarray(nominal)) / float(np.hypot(*a2))
+    if cos < math.cos(math.radians(30.0)):
+        want = "+y" if lattice.grid == "square" else "the next row"
+        raise ValueError(f"{where}: vectors_px a₂ = {lattice.vectors_px[1]} does not point to {want} "
+                         f"(nominally {tuple(round(v, 3) for v in nominal)} per px of pitch); a negated a₂ mirrors "
+                         "the rectified frame: write it as `lfdeconv calibrate` does")
+
+
+def _check_derived(lattice: LensletLattice, d: Mapping[str, Any]) -> None:
+    """A file's ``pitch_px`` and ``angle_deg`` (written for the reader) must agree with its ``vectors_px``."""
+    if "pitch_px" in d:
+        try:
+            given = [float(v) for v in d["pitch_px"]]
+        except (TypeError, ValueError):
+            given = None
+        if given is None or len(given) != 2 or not np.allclose(given, lattice.pitch_px, rtol=1e-6, atol=1e-6):
+            raise ValueError(f"lenslet lattice: pitch_px {d['pitch_px']!r} disagrees with the lengths of vectors_px "
+                             f"{[round(p, 6) for p in lattice.pitch_px]}; pitch_px and angle_deg are written for "
+                             "the reader and follow from vectors_px: edit vectors_px (or recalibrate) and delete "
+                             "pitch_px and angle_deg")
+    if "angle_deg" in d:
+        given_angle = d["angle_deg"]
+        if (not isinstance(given_angle, (int, float)) or isinstance(given_angle, bool)
+                or not abs(float(given_angle) - lattice.angle_deg) <= 1e-6):
+            raise ValueError(f"lenslet lattice: angle_deg {given_angle!r} disagrees with vectors_px "
+                             f"({lattice.angle_deg:+.6f}°); angle_deg follows from vectors_px: edit vectors_px "
+                             "(or recalibrate) and delete pitch_px and angle_deg")
+
+
+def lattice_from_mapping(mapping: Mapping[str, Any], grid: str, where: str = "data.raw.lattice") -> LensletLattice:
+    """An inline lattice ``{pitch_px, origin_px, angle_deg}`` (already-rectified frames, a known lattice).
+
+    Parameters
+    ----------
+    mapping : ``pitch_px`` (px: one number, or ``[along the rows, to the next row]``), ``origin_px``
+        (``[y, x]`` px: the centre of any one lenslet), ``angle_deg`` (default 0, as
+        :attr:`LensletLattice.angle_deg`) and, for a hex grid, ``rows_along`` (``x`` (default) or ``y``).
+    grid : ``"square"`` or ``"hex"``.
+    where : the key named in errors.
+
+    Returns the :class:`LensletLattice`, ``residual_px`` 0 and no lenslets counted (nothing measured).
+    A bad value is a ``ValueError`` that names ``where.key``.
+    """
+    if not isinstance(mapping, Mapping):
+        raise ValueError(f"{where}: expected a lattice file or a mapping of {list(INLINE_KEYS[:3])}, got {mapping!r}")
+    unknown = sorted(set(mapping) - set(INLINE_KEYS))
+    if unknown:
+        hint = (" (a lattice with vectors_px belongs in a lattice file)" if "vectors_px" in unknown
+                else " (the grid is data.raw.grid)" if "grid" in unknown else "")
+        raise ValueError(f"{where}: unknown key {where}.{unknown[0]}{hint}; an inline lattice takes {list(INLINE_KEYS)}")
+    for key in ("pitch_px", "origin_px"):
+        if key not in mapping:
+            raise ValueError(f"{where}: missing {where}.{key} (an inline lattice needs pitch_px and origin_px, "
+                             "e.g. {pitch_px: 33, origin_px: [16, 16]} for 33 px lenslets starting at pixel 0)")
+    pitch = _numbers(mapping["pitch_px"], f"{where}.pitch_px", (1, 2))
+    if len(pitch) == 1:
+        pitch = pitch * 2
+    if not all(p > 0 for p in pitch):
+        raise ValueError(f"{where}.pitch_px: a pitch is > 0 px, got {mapping['pitch_px']!r}")
+    origin = _numbers(mapping["origin_px"], f"{where}.origin_px", (2,))
+    angle = _numbers(mapping.get("angle_deg", 0.0), f"{where}.angle_deg", (1,))[0]
+    limit = _MAX_ANGLE_DEG.get(grid, 45.0)
+    if abs(angle) > limit:
+        raise ValueError(f"{where}.angle_deg: {angle:g}° is beyond ±{limit:g}° (a {grid} grid turned further is "
+                         "the same grid at a smaller angle" + (", or rows_along the other axis)" if grid == "hex" else ")"))
+    rows_along = mapping.get("rows_along", "x")
+    if rows_along not in ("x", "y") or (grid == "square" and rows_along != "x"):
+        raise ValueError(f"{where}.rows_along: {rows_along!r} must be 'x'" + (" or 'y'" if grid == "hex" else
+                         " for a square grid (rows_along is for a hex grid)"))
+    try:
+        one = LensletLattice.regular(grid, pitch[0], angle, (origin[0], origin[1]), rows_along)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    if pitch[1] == pitch[0]:
+        return one
+    a2 = tuple(pitch[1] / pitch[0] * v for v in one.vectors_px[1])  # to the next row: its own pitch
+    return LensletLattice(grid, one.origin_px, (one.vectors_px[0], a2), rows_along=rows_along)
+
+
+def _numbers(value: Any, key: str, lengths: tuple[int, ...]) -> list[float]:
+    """``value`` as a list of finite floats of one of ``lengths`` (a lone number for length 1)."""
+    items = [value] if not isinstance(value, (list, tuple)) else list(value)
+    ok = len(items) in lengths and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items)
+    if not ok or not all(math.isfinite(float(v)) for v in items):
+        want = {(1,): "a number", (2,): "[y, x]", (1, 2): "a number or two numbers"}[lengths]
+        raise ValueError(f"{key}: expected {want} (finite, px or degrees), got {value!r}")
+    return [float(v) for v in items]
 
 
 def pitch_text(lattice: LensletLattice) -> str:

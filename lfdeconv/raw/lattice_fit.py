@@ -12,6 +12,7 @@ image of a light-field microscope is. The lattice model: :mod:`lfdeconv.raw.latt
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -23,7 +24,7 @@ from scipy.signal import windows
 from lfdeconv.raw.images import CHUNK_ROWS, ArrayLike, as_image, subtract_dark
 from lfdeconv.raw.lattice import LensletLattice, sites_inside
 
-__all__ = ["MIN_PEAK_CONTRAST", "MIN_PITCH_PX", "find_lattice"]
+__all__ = ["MIN_PEAK_CONTRAST", "MIN_PITCH_PX", "LatticeFit", "find_lattice", "fit_lattice"]
 
 #: Smallest lenslet pitch (px) whose centroids can be measured.
 MIN_PITCH_PX = 4.0
@@ -92,7 +93,7 @@ def _refine_peak(spec: np.ndarray, at: np.ndarray, h: int, w: int) -> np.ndarray
     iy, ix = int(at[0]), int(at[1])
 
     def offset(lo: float, mid: float, hi: float) -> float:
-        lo, mid, hi = (math.log(max(v, 1e-300)) for v in (lo, mid, hi))
+        lo, mid, hi = (math.log(max(float(v), 1e-300)) for v in (lo, mid, hi))
         den = lo - 2 * mid + hi
         return 0.0 if den >= 0 else float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5))
 
@@ -279,9 +280,42 @@ def _fit_lattice(idx: np.ndarray, cm: np.ndarray, usable: np.ndarray):
     return coef[0], coef[1:].T, keep, res
 
 
+@dataclass(frozen=True)
+class LatticeFit:
+    """A lattice fit with its per-lenslet measurements (what :func:`fit_lattice` returns).
+
+    lattice : the fitted :class:`~lfdeconv.raw.lattice.LensletLattice`.
+    indices : (K, 2) lattice indices ``(i, j)`` of every lenslet measured in the last pass.
+    centres : (K, 2) their measured ``(y, x)`` centres, px (NaN where a window was unlit).
+    used : (K,) bool, the lenslets the fit kept (the others are dim, dead or outliers).
+    """
+
+    lattice: LensletLattice
+    indices: np.ndarray
+    centres: np.ndarray
+    used: np.ndarray
+
+    @property
+    def residuals(self) -> np.ndarray:
+        """(K,) distance (px) of each measured centre from its fitted lattice position."""
+        lat = self.lattice
+        predicted = np.asarray(lat.origin_px) + self.indices.astype(np.float64) @ lat.basis.T
+        return np.hypot(*(self.centres - predicted).T)
+
+
 def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None, *,
                  max_iter: int = 20, tol_px: float = 1e-3) -> LensletLattice:
-    """Measure the lenslet lattice of a white (radiometry) image.
+    """Measure the lenslet lattice of a white (radiometry) image (:func:`fit_lattice`'s lattice).
+
+    See :func:`fit_lattice` for the parameters and errors; the fit's quality is judged by
+    :func:`lfdeconv.raw.lattice_check.fit_verdict`.
+    """
+    return fit_lattice(white, grid, dark, max_iter=max_iter, tol_px=tol_px).lattice
+
+
+def fit_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None, *,
+                max_iter: int = 20, tol_px: float = 1e-3) -> LatticeFit:
+    """Measure the lenslet lattice of a white (radiometry) image, with every lenslet's centre.
 
     Parameters
     ----------
@@ -293,7 +327,7 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
 
     Returns
     -------
-    LensletLattice, with the reference lenslet ``(0, 0)`` the one nearest the image centre. Its
+    :class:`LatticeFit`: a LensletLattice, with the reference lenslet ``(0, 0)`` the one nearest the image centre. Its
     ``residual_px`` is the RMS distance of the lenslet centres measured in the last pass from the
     fitted lattice: per-lenslet noise and lenslet-to-lenslet irregularity, which the fit of all
     lenslets averages down.
@@ -379,6 +413,7 @@ def find_lattice(white: np.ndarray, grid: str = "square", dark: ArrayLike = None
     shift = np.rint(np.linalg.solve(basis, centre - origin))
     origin = origin + basis @ shift
     rms = float(np.sqrt(np.mean(res[keep] ** 2)))
-    return LensletLattice(grid=grid, origin_px=tuple(origin), vectors_px=tuple(map(tuple, basis.T)),
-                          residual_px=rms, n_lenslets=int(keep.sum()), n_rejected=int(len(idx) - keep.sum()),
-                          rows_along=rows_along)
+    lattice = LensletLattice(grid=grid, origin_px=tuple(origin), vectors_px=tuple(map(tuple, basis.T)),
+                             residual_px=rms, n_lenslets=int(keep.sum()), n_rejected=int(len(idx) - keep.sum()),
+                             rows_along=rows_along)
+    return LatticeFit(lattice, (idx - shift).astype(np.int64), np.asarray(c, dtype=np.float64), keep.copy())

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 
 __all__ = ["rectified_optics", "rectified_shape", "periodic_white_model", "sensor_gain", "estimate_background",
            "DARK_ABOVE_SHARE", "dark_above_share", "check_dark", "saturated_share", "check_saturation",
-           "RawPreparation", "prepare_raw", "rectify_frame"]
+           "RawPreparation", "given_lattice", "prepare_raw", "raw_lattice", "rectify_frame"]
 
 
 def rectified_optics(camera_optics: "str | os.PathLike | Mapping[str, Any] | OpticsParams",
@@ -252,6 +252,9 @@ class RawPreparation:
     lattice : the lenslet lattice in raw pixels. source : where it came from (for the log).
     plan : the rectification (output shape, first lenslet). white : rectified white image (ADU) or None.
     dark : the camera bias, rectified (a number or a ``(Y, X)`` image), or None.
+    measured : whether ``lattice.residual_px`` was measured on this run's white image (a fit, or a
+        given lattice checked against it); False for a lattice file or inline lattice with no
+        white image, whose residual is the file's own (or 0).
     """
 
     lattice: "LensletLattice"
@@ -259,6 +262,7 @@ class RawPreparation:
     plan: "Rectification"
     white: np.ndarray | None
     dark: float | np.ndarray | None
+    measured: bool = True
 
     def provenance(self) -> dict[str, Any]:
         """Plain data for metrics and the resolved config: the lattice and the rectified block."""
@@ -286,8 +290,6 @@ def prepare_raw(raw: "RawDataConfig", frame_shape: tuple[int, int]) -> RawPrepar
     raw : :class:`lfdeconv.config.RawDataConfig` with absolute paths.
     frame_shape : ``(Y, X)`` of the raw frames; the white and dark images must match it.
     """
-    from lfdeconv.raw.lattice import LensletLattice
-    from lfdeconv.raw.lattice_fit import find_lattice
     from lfdeconv.raw.rectification import DEFAULT_ORDER, plan_rectification, rectify
 
     order = DEFAULT_ORDER if raw.order is None else raw.order
@@ -297,26 +299,73 @@ def prepare_raw(raw: "RawDataConfig", frame_shape: tuple[int, int]) -> RawPrepar
         if isinstance(img, np.ndarray) and img.shape != tuple(frame_shape):
             raise ValueError(f"{key}: the image is {img.shape} but the raw frames are {tuple(frame_shape)}; "
                              "use the white and dark images of the same camera crop")
-    if raw.lattice:
-        try:
-            lattice = LensletLattice.from_yaml(raw.lattice)
-        except ValueError as exc:
-            raise ValueError(f"data.raw.lattice: {exc}") from None
-        source = f"read from {raw.lattice}"
-        if lattice.grid != raw.grid:
-            raise ValueError(f"data.raw.lattice: {raw.lattice} is a {lattice.grid} lattice but data.raw.grid is "
-                             f"{raw.grid!r}")
-    else:
-        try:
-            lattice = find_lattice(white, grid=raw.grid, dark=dark)
-        except ValueError as exc:
-            raise ValueError(f"data.raw.white: {raw.white}: {exc}") from exc
-        source = f"measured on {raw.white}"
+    lattice, source, measured = raw_lattice(raw, white, dark)
     n = raw.pixels_per_lenslet
     plan = plan_rectification(frame_shape, lattice, n)
     white_r = rectify(white, lattice, n, order=order) if white is not None else None
     dark_r = rectify(dark, lattice, n, order=order) if isinstance(dark, np.ndarray) else dark
-    return RawPreparation(lattice, source, plan, white_r, dark_r)
+    return RawPreparation(lattice, source, plan, white_r, dark_r, measured)
+
+
+def given_lattice(raw: "RawDataConfig") -> "LensletLattice | None":
+    """The lattice ``data.raw.lattice`` gives (a file, read and validated, or an inline mapping); None if none.
+
+    Raises ``ValueError`` naming ``data.raw.lattice`` for a malformed one or one of another grid.
+    """
+    from lfdeconv.raw.lattice import LensletLattice, lattice_from_mapping
+
+    if not raw.lattice:
+        return None
+    if isinstance(raw.lattice, Mapping):
+        return lattice_from_mapping(raw.lattice, raw.grid, "data.raw.lattice")
+    try:
+        lattice = LensletLattice.from_yaml(raw.lattice)
+    except ValueError as exc:
+        raise ValueError(f"data.raw.lattice: {exc}") from None
+    if lattice.grid != raw.grid:
+        raise ValueError(f"data.raw.lattice: {raw.lattice} is a {lattice.grid} lattice but data.raw.grid is "
+                         f"{raw.grid!r}")
+    return lattice
+
+
+def raw_lattice(raw: "RawDataConfig", white: np.ndarray | None, dark: float | np.ndarray | None
+                ) -> tuple["LensletLattice", str, bool]:
+    """The run's lattice, where it came from, and whether its residual was measured on ``white``.
+
+    A given lattice (``data.raw.lattice``) with a white image is measured against it
+    (:func:`lfdeconv.raw.lattice_check.measure_against_white`) and refused where it does not fit;
+    without one it is measured on the white image and refused where the fit is not usable
+    (:func:`lfdeconv.raw.lattice_check.require_usable`, which warns of a marginal fit).
+    """
+    from lfdeconv.raw.lattice_check import REFUSED_RESIDUAL_SHARE, measure_against_white, require_usable
+    from lfdeconv.raw.lattice_fit import find_lattice
+
+    given = given_lattice(raw)
+    where = "an inline lattice (data.raw.lattice)" if isinstance(raw.lattice, Mapping) else f"read from {raw.lattice}"
+    if given is not None and white is None:
+        return given, where, False
+    if given is None:
+        try:
+            lattice = find_lattice(white, grid=raw.grid, dark=dark)
+        except ValueError as exc:
+            raise ValueError(f"data.raw.white: {raw.white}: {exc}") from exc
+        require_usable(lattice, f"data.raw.white: {raw.white}")
+        return lattice, f"measured on {raw.white}", True
+    try:
+        checked = measure_against_white(given, white, dark).lattice
+    except ValueError as exc:
+        raise ValueError(f"data.raw.white: {raw.white}: the lattice of data.raw.lattice cannot be checked on it: "
+                         f"{exc}") from None
+    share = checked.residual_px / min(checked.pitch_px)
+    if share > REFUSED_RESIDUAL_SHARE:
+        raise ValueError(
+            f"data.raw.lattice: {where.removeprefix('read from ')} does not fit the white image {raw.white}: its "
+            f"centres are {checked.residual_px:.3g} px RMS ({100 * share:.1f} % of the pitch, refused above "
+            f"{100 * REFUSED_RESIDUAL_SHARE:g} %) from the white image's {checked.n_lenslets} lenslets. Is it the "
+            "lattice of this camera and crop? Recalibrate (`lfdeconv calibrate WHITE -o lattice.yaml`) or leave "
+            "data.raw.lattice out to measure the lattice on data.raw.white")
+    require_usable(checked, f"data.raw.lattice: {where.removeprefix('read from ')} against {raw.white}")
+    return checked, f"{where}, measured against {raw.white}", True
 
 
 def calibrate_raw(raw: "RawDataConfig", frame_shape: tuple[int, int]) -> RawPreparation:
@@ -355,13 +404,12 @@ def rectified_shape(raw: "RawDataConfig", frame_shape: tuple[int, int],
     lenslets (an upper bound: the rectification keeps only whole lenslets inside the frame).
     None when neither is known.
     """
-    from lfdeconv.raw.lattice import LensletLattice
     from lfdeconv.raw.rectification import plan_rectification
     from lfdeconv.simulate.params import lattice_period, optics_mapping
 
     n = raw.pixels_per_lenslet
     if raw.lattice:
-        return plan_rectification(frame_shape, LensletLattice.from_yaml(raw.lattice), n).output_shape
+        return plan_rectification(frame_shape, given_lattice(raw), n).output_shape
     if camera_optics is None:
         return None
     m = optics_mapping(camera_optics)

@@ -434,9 +434,36 @@ def tradeoff_figure(
     return save_figure(fig, path, overwrite)
 
 
+def _residual_map(fig: Any, ax: Any, fit: Any, s: float) -> None:
+    """Each measured lenslet at its centre, coloured by its residual (px); those the fit rejected crossed."""
+    res = np.asarray(fit.residuals, dtype=np.float64)
+    c = np.asarray(fit.centres, dtype=np.float64)
+    ok = np.isfinite(c).all(axis=1) & np.isfinite(res)
+    rejected = ~np.asarray(fit.used, dtype=bool) & ok
+    ax.set_facecolor("0.15")
+    if ok.any():
+        top = float(max(np.percentile(res[ok], 99.5), 1e-3))
+        across = max(float(np.ptp(c[ok], axis=0).max()) / float(min(fit.lattice.pitch_px)), 1.0)
+        size = float(np.clip((300.0 / across) ** 2, 2.0, 400.0))  # marker area (pt²): about one lenslet
+        sc = ax.scatter(c[ok, 1] * s, c[ok, 0] * s, c=res[ok], s=size, marker="s", cmap="magma", vmin=0, vmax=top,
+                        linewidths=0)
+        fig.colorbar(sc, ax=ax, shrink=0.8, label="residual (px, clipped at the 99.5th percentile)")
+        worst = np.flatnonzero(ok)[np.argsort(res[ok])[-5:]]
+        ax.plot(c[worst, 1] * s, c[worst, 0] * s, "o", mfc="none", mec="tab:cyan", ms=9, mew=1.2, label="5 worst")
+        k = worst[-1]
+        ax.set_title(f"per-lenslet residual: RMS {fit.lattice.residual_px:.3f} px (fitted lenslets), worst "
+                     f"{res[k]:.3f} px at (y, x) = ({c[k, 0]:.0f}, {c[k, 1]:.0f})" + (" (rejected)" if rejected[k] else ""),
+                     fontsize=9)
+    if rejected.any():
+        ax.plot(c[rejected, 1] * s, c[rejected, 0] * s, "x", color="tab:green", ms=5, mew=1.0,
+                label=f"{int(rejected.sum())} rejected")
+    ax.set_aspect("equal")
+    ax.legend(loc="lower right", fontsize=7)
+
+
 def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float | None = None,
-                   zoom_lenslets: int = 3, title: str = "", overwrite: bool = False) -> Path:
-    """The white image with the fitted lenslet centres over it, and a zoomed inset.
+                   zoom_lenslets: int = 3, title: str = "", overwrite: bool = False, fit: Any = None) -> Path:
+    """The white image with the fitted lenslet centres over it, a zoomed inset and a map of each lenslet's residual.
 
     Parameters
     ----------
@@ -445,13 +472,25 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     pixel_um : camera pixel size in µm (axes in sensor µm); None: axes in pixels.
     zoom_lenslets : the inset shows this many lenslets across, around the lenslet nearest the
         image centre, with the fitted lattice lines, so a misfit of a tenth of a pixel shows.
+    fit : the per-lenslet measurement, a :class:`lfdeconv.raw.lattice_fit.LatticeFit` of ``lattice``
+        (from ``fit_lattice`` or ``measure_against_white``); None: ``lattice`` is measured against
+        ``white`` here. The third panel maps each lenslet's distance (px) from the lattice, so
+        that where it fits worst shows.
     """
+    from lfdeconv.raw.lattice_check import measure_against_white
+
     w = _np(white).astype(np.float64)
     Y, X = w.shape
     unit, s = ("sensor µm", float(pixel_um)) if pixel_um else ("camera pixels", 1.0)
     centres = np.asarray(lattice.centers((Y, X)), dtype=np.float64)
-    fig = _figure(11.0, 5.4)
-    ax_full, ax_zoom = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.0]})
+    if fit is None:
+        try:
+            fit = measure_against_white(lattice, w)
+        except ValueError:  # no lattice to measure on this image: no map
+            fit = None
+    fig = _figure(16.5 if fit is not None else 11.0, 5.4)
+    axes = fig.subplots(1, 3 if fit is not None else 2)
+    ax_full, ax_zoom = axes[0], axes[1]
     extent = _lateral_extent(Y, X, s, s)
     im = ax_full.imshow(w, cmap="gray", extent=extent, interpolation="nearest")
     ax_full.plot(centres[:, 1] * s, centres[:, 0] * s, "+", color="tab:red", ms=4, mew=0.8)
@@ -479,7 +518,11 @@ def lattice_figure(path: PathLike, white: Any, lattice: Any, *, pixel_um: float 
     ax_zoom.set_title(f"zoom: {zoom_lenslets} × {zoom_lenslets} lenslets (cell edges in cyan)")
     ax_zoom.legend(loc="lower right", fontsize=8)
     ax_full.indicate_inset_zoom(ax_zoom, edgecolor="tab:orange") if hasattr(ax_full, "indicate_inset_zoom") else None
-    for ax in (ax_full, ax_zoom):
+    if fit is not None:
+        _residual_map(fig, axes[2], fit, s)
+        axes[2].set_xlim(*ax_full.get_xlim())
+        axes[2].set_ylim(*ax_full.get_ylim())
+    for ax in axes:
         ax.set_xlabel(f"x ({unit})")
         ax.set_ylabel(f"y ({unit})")
     fig.suptitle(title or f"lenslet lattice ({lattice.grid}): {pitch_text(lattice)}, angle "

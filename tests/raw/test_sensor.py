@@ -456,3 +456,212 @@ def test_old_raw_names_still_work(tmp_path):
         assert lfdeconv.lenslets.find_lattice is find_lattice and lfdeconv.lenslets.rectify is rectify
     with pytest.raises(AttributeError, match="no attribute 'rawdata'"):
         lfdeconv.rawdata
+
+
+# ---------------------------------------------------------------------------------------------
+# a given lattice: inline, or a file checked against the white image; calibrate refuses what is not usable
+
+
+def _inline(rendered) -> dict:
+    """The fixture's camera lattice as an inline data.raw.lattice (it is a regular one: 9.37 px at 0.7°)."""
+    lat = rendered["lattice"]
+    assert np.allclose(lat.vectors_px, LensletLattice.regular("square", 9.37, 0.7, lat.origin_px).vectors_px)
+    return {"pitch_px": 9.37, "origin_px": [float(v) for v in lat.origin_px], "angle_deg": 0.7}
+
+
+def test_an_inline_lattice_runs_and_rectifies_as_its_lattice_file(tmp_path, rendered):
+    from lfdeconv.pipeline import execute
+    from lfdeconv.raw.lattice import lattice_from_mapping
+
+    files = raw_run_files(tmp_path, rendered)
+    inline = _inline(rendered)
+    m1 = execute(config_from_mapping(raw_mapping(files, tmp_path / "inline", lattice=inline)), quiet=True)
+    assert "inline" in m1["raw"]["lattice_source"] and "measured against" in m1["raw"]["lattice_source"]
+    # measured against the white image: the true lattice lies within noise of the white image's centres
+    assert 0 < m1["raw"]["residual_px"] < 0.1
+    lattice = lattice_from_mapping(inline, "square")
+    assert lattice.origin_px == tuple(inline["origin_px"]) and lattice.angle_deg == pytest.approx(0.7, abs=1e-12)
+    path = tmp_path / "lattice.yaml"
+    lattice.to_yaml(path)
+    execute(config_from_mapping(raw_mapping(files, tmp_path / "file", lattice=str(path))), quiet=True)
+    rect1, _ = lfdeconv.io.read_image(tmp_path / "inline" / "rectified.tif")
+    rect2, _ = lfdeconv.io.read_image(tmp_path / "file" / "rectified.tif")
+    np.testing.assert_array_equal(rect1, rect2)
+    np.testing.assert_array_equal(rect1, rectify(rendered["raw"].astype(np.float32), lattice, 7, order=3)
+                                  .astype(rect1.dtype))
+    v1, _ = lfdeconv.io.read_volume(tmp_path / "inline" / "volume.tif")
+    v2, _ = lfdeconv.io.read_volume(tmp_path / "file" / "volume.tif")
+    np.testing.assert_array_equal(v1, v2)
+
+
+@pytest.mark.parametrize("lattice,message", [
+    ({"pitch_px": -3.0, "origin_px": [0, 0]}, "data.raw.lattice.pitch_px: a pitch is > 0"),
+    ({"pitch_px": "33", "origin_px": [0, 0]}, "data.raw.lattice.pitch_px: expected a number"),
+    ({"pitch_px": [33, 33, 33], "origin_px": [0, 0]}, "data.raw.lattice.pitch_px: expected a number or two"),
+    ({"pitch_px": 33}, "missing data.raw.lattice.origin_px"),
+    ({"origin_px": [16, 16]}, "missing data.raw.lattice.pitch_px"),
+    ({"pitch_px": 33, "origin_px": [16]}, r"data.raw.lattice.origin_px: expected \[y, x\]"),
+    ({"pitch_px": 33, "origin_px": [16, float("nan")]}, "data.raw.lattice.origin_px: expected"),
+    ({"pitch_px": 33, "origin_px": [16, 16], "angle_deg": 60}, "data.raw.lattice.angle_deg: 60° is beyond ±45°"),
+    ({"pitch_px": 33, "origin_px": [16, 16], "rows_along": "y"}, "data.raw.lattice.rows_along"),
+    ({"pitch_px": 33, "origin_px": [16, 16], "grid": "hex"}, "unknown key data.raw.lattice.grid .the grid is data.raw.grid"),
+    ({"pitch_px": 33, "origin_px": [16, 16], "vectors_px": [[0, 33], [33, 0]]}, "belongs in a lattice file"),
+    (5, "data.raw.lattice: expected str or dict"),
+])
+def test_a_bad_inline_lattice_is_refused_naming_the_key(tmp_path, rendered, lattice, message):
+    files = raw_run_files(tmp_path, rendered)
+    with pytest.raises(ConfigError, match=message):
+        config_from_mapping(raw_mapping(files, tmp_path, lattice=lattice))
+
+
+def test_an_inline_hex_lattice_and_a_pre_rectified_frame(tmp_path):
+    """grid: hex takes an inline lattice too; frames rectified at 33 px per lenslet run without a white image."""
+    from lfdeconv.raw.lattice import lattice_from_mapping
+    from lfdeconv.raw.sensor import prepare_raw
+
+    hexa = lattice_from_mapping({"pitch_px": 12.0, "origin_px": [5.0, 6.0], "angle_deg": 2.0}, "hex")
+    assert hexa == LensletLattice.regular("hex", 12.0, 2.0, (5.0, 6.0))
+    cfg = config_from_mapping({"psf": {"simulate": {"optics": "small"}}, "scene": {"depths_um": [0.0]},
+                               "data": {"raw": {"image": "frame.tif", "lattice": {"pitch_px": 33, "origin_px": [16, 16]},
+                                                "flat": "none", "pixels_per_lenslet": 33}}}, base_dir=tmp_path)
+    prep = prepare_raw(cfg.data.raw, (99, 132))
+    assert not prep.measured and prep.plan.output_shape == (99, 132) and "inline" in prep.source
+    frame = np.random.default_rng(0).uniform(size=(99, 132))
+    np.testing.assert_allclose(rectify(frame, prep.lattice, 33), frame, atol=1e-12)  # already rectified: unchanged
+
+
+def test_an_edited_lattice_file_is_refused_against_its_white_image(tmp_path, rendered):
+    import dataclasses
+
+    import yaml
+
+    from lfdeconv.pipeline import execute
+
+    files = raw_run_files(tmp_path, rendered)
+    fitted = find_lattice(rendered["white"])
+    # a pitch edited to 8.5 px (vectors and the derived pitch both), with the old residual left in the file
+    edited = LensletLattice("square", fitted.origin_px, tuple(tuple(8.5 / 9.37 * v for v in a) for a in fitted.vectors_px),
+                            residual_px=fitted.residual_px, n_lenslets=fitted.n_lenslets)
+    path = tmp_path / "edited.yaml"
+    edited.to_yaml(path)
+    with pytest.raises(ValueError, match=r"data.raw.lattice: .*edited.yaml does not fit the white image .* % of the pitch"):
+        execute(config_from_mapping(raw_mapping(files, tmp_path / "a", lattice=str(path))), quiet=True)
+    assert not (tmp_path / "a" / "volume.tif").exists()
+    # the derived pitch edited alone is refused on reading: it would be ignored
+    good = dataclasses.replace(fitted, residual_px=0.5)  # a stale residual
+    good.to_yaml(path, overwrite=True)
+    d = yaml.safe_load(path.read_text())
+    d["pitch_px"] = [14.0, 14.0]
+    bad = tmp_path / "pitch.yaml"
+    bad.write_text(yaml.safe_dump(d))
+    with pytest.raises(ValueError, match=r"pitch_px \[14.0, 14.0\] disagrees with the lengths of vectors_px"):
+        LensletLattice.from_yaml(bad)
+    # the right lattice is used, and the residual reported is the one measured now, not the file's
+    m = execute(config_from_mapping(raw_mapping(files, tmp_path / "b", lattice=str(path))), quiet=True)
+    assert m["raw"]["residual_px"] != 0.5 and m["raw"]["residual_px"] == pytest.approx(fitted.residual_px, rel=0.05)
+
+
+@pytest.mark.parametrize("vectors,message", [
+    ([[0.0, 0.0], [9.37, 0.0]], "a₁ is .0.0, 0.0., of zero length"),
+    ([[0.0, 0.0], [0.0, 0.0]], "of zero length"),
+    ([[0.0, 9.37], [0.0, 18.74]], "are parallel"),
+    ([[-0.11, -9.37], [9.37, -0.11]], r"turned [+-]179.3° from \+x"),
+    ([[0.11, 9.37], [-9.37, 0.11]], "a₂ .* does not point to \\+y"),
+])
+def test_a_lattice_file_with_bad_vectors_is_refused_on_reading(tmp_path, rendered, capsys, vectors, message):
+    import yaml
+
+    path = tmp_path / "lattice.yaml"
+    path.write_text(yaml.safe_dump({"grid": "square", "origin_px": [50.0, 50.0], "vectors_px": vectors}))
+    with pytest.raises(ValueError, match=message) as info:
+        LensletLattice.from_yaml(path)
+    assert str(path) in str(info.value)
+    # a run says so, naming the key, before any work (not a disk-space or memory error)
+    files = raw_run_files(tmp_path, rendered)
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(yaml.safe_dump(raw_mapping(files, tmp_path / "o", lattice=str(path))))
+    assert main(["run", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "data.raw.lattice" in err and str(path) in err and "space" not in err
+
+
+def _dotted_white(rng: np.random.Generator, shape=(240, 240), pitch=15.0) -> np.ndarray:
+    """A "radiometry" frame that is no flat field: a white image with a dark dot in each lenslet, off its
+    centre (an average of light fields), then a background subtracted (clipped at 0)."""
+    lat = LensletLattice.regular("square", pitch, 0.3, (shape[0] / 2 + 0.3, shape[1] / 2 - 0.2))
+    img = lfdeconv.raw.render_white_image(shape, lat)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    dots = np.zeros(shape)
+    for c in lat.centers(shape):
+        y, x = c + rng.uniform(-0.3, 0.3, 2) * pitch
+        dots = np.maximum(dots, rng.uniform(0.5, 1) * np.exp(-((yy - y) ** 2 + (xx - x) ** 2) / (2 * (0.2 * pitch) ** 2)))
+    img = rng.poisson(img * (1 - 0.9 * dots) * 1000) / 1000.0
+    return np.clip(img - 0.5, 0, None)
+
+
+@pytest.mark.parametrize("what", ["dotted", "light field", "guv light field"])
+def test_cli_calibrate_refuses_a_frame_that_is_no_white_image(tmp_path, rendered, capsys, what):
+    path = tmp_path / "frame.tif"
+    if what == "dotted":
+        write_image(path, _dotted_white(np.random.default_rng(3)).astype(np.float32))
+    elif what == "light field":
+        write_image(path, rendered["raw"].astype(np.float32))
+    else:
+        path = GUV / "Lightfield_GUVExperim1.tif"
+    out = tmp_path / "cal" / "lattice.yaml"
+    assert main(["calibrate", str(path), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and ("nothing written" in err or "no lenslet lattice visible" in err)
+    assert not out.parent.exists() or not any(out.parent.iterdir())
+    if what == "guv light field":  # the issue's measurement: 1.04 px RMS, 6.8 % of the pitch
+        assert "residual 1.04 px RMS (6.8 % of the 15.41 px pitch)" in err and "flat white" in err
+
+
+def test_a_marginal_fit_warns_and_a_verdict_follows_its_limits(tmp_path, capsys):
+    import dataclasses
+
+    from lfdeconv.raw import lattice_check as lc
+
+    lat = LensletLattice.regular("square", 9.37, 0.7, (60.3, 61.1))
+    noisy = lfdeconv.raw.render_white_image((120, 120), lat, photons=10, rng=np.random.default_rng(0))
+    path = tmp_path / "dim.tif"
+    write_image(path, noisy.astype(np.float32))
+    assert main(["calibrate", str(path), "-o", str(tmp_path / "l.yaml")]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "marginal lattice fit: residual" in err and "% of the 9.3" in err
+    assert (tmp_path / "l.yaml").is_file()
+    with pytest.warns(lc.LatticeWarning, match="where: marginal lattice fit"):  # the warning's class
+        lc.require_usable(find_lattice(noisy), "where")
+    # the verdict against its definition, at the limits (pitch 10 px, 100 lenslets measured)
+    ten = LensletLattice.regular("square", 10.0, 0.0, (0.0, 0.0))
+    for residual, rejected, level in ((0.25, 5, "good"), (0.2501, 0, "marginal"), (0.0, 6, "marginal"),
+                                      (0.5, 20, "marginal"), (0.5001, 0, "refused"), (0.0, 21, "refused")):
+        v = lc.fit_verdict(dataclasses.replace(ten, residual_px=residual, n_lenslets=100 - rejected, n_rejected=rejected))
+        assert v.level == level, (residual, rejected)
+        assert v.residual_share == pytest.approx(residual / 10) and v.rejected_share == pytest.approx(rejected / 100)
+    with pytest.raises(ValueError, match="where: no usable lenslet lattice: residual 0.6 px"):
+        lc.require_usable(dataclasses.replace(ten, residual_px=0.6, n_lenslets=100), "where")
+
+
+def test_cli_calibrate_writes_a_given_lattice_and_checks_it(tmp_path, rendered, capsys):
+    files = raw_run_files(tmp_path, rendered)
+    inline = _inline(rendered)
+    given = ["--pitch-px", "9.37", "--origin-px", *map(str, inline["origin_px"]), "--angle-deg", "0.7"]
+    out = tmp_path / "given.yaml"
+    assert main(["calibrate", *given, "-o", str(out)]) == 0  # no white image: written as given
+    assert "residual not measured" in capsys.readouterr().out
+    assert LensletLattice.from_yaml(out) == lfdeconv.raw.lattice_from_mapping(inline, "square")
+    assert not out.with_suffix(".png").exists()
+    out2 = tmp_path / "checked.yaml"
+    assert main(["calibrate", str(files["white"]), *given, "-o", str(out2)]) == 0
+    text = capsys.readouterr().out
+    checked = LensletLattice.from_yaml(out2)
+    assert "measured against" in text and checked.vectors_px == LensletLattice.from_yaml(out).vectors_px
+    assert 0 < checked.residual_px < 0.1 and checked.n_lenslets >= 100 and out2.with_suffix(".png").is_file()
+    wrong = ["--pitch-px", "8.5", "--origin-px", *map(str, inline["origin_px"])]
+    assert main(["calibrate", str(files["white"]), *wrong, "-o", str(tmp_path / "w.yaml")]) == 2
+    assert "does not fit this white image" in capsys.readouterr().err and not (tmp_path / "w.yaml").exists()
+    assert main(["calibrate", "--pitch-px", "-2", "--origin-px", "0", "0", "-o", str(tmp_path / "n.yaml")]) == 2
+    assert "--pitch-px: a pitch is > 0" in capsys.readouterr().err
+    assert main(["calibrate", "-o", str(tmp_path / "n.yaml")]) == 2
+    assert "give WHITE" in capsys.readouterr().err

@@ -196,3 +196,29 @@ def test_tradeoff_curves_are_distinguishable_even_when_identical(tmp_path, drawn
         assert sizes == sorted(sizes, reverse=True)  # later markers nest inside earlier ones
     (legend,) = fig.legends
     assert [t.get_text() for t in legend.get_texts()] == list(curves)
+
+
+def test_lattice_figure_maps_each_lenslets_residual_and_names_the_worst(tmp_path, drawn):
+    """The third panel colours each lenslet by its distance from the lattice; a lenslet moved by 1.5 px is the worst."""
+    from lfdeconv.raw import LensletLattice, fit_lattice, render_white_image
+
+    lat = LensletLattice.regular("square", 12.0, 0.4, (60.2, 59.7))
+    white = render_white_image((120, 120), lat, photons=2000, rng=np.random.default_rng(0))
+    centres = lat.centers(white.shape)
+    y, x = np.rint(centres[np.argmin(np.hypot(*(centres - (40.0, 70.0)).T))]).astype(int)
+    moved = render_white_image((120, 120), LensletLattice.regular("square", 12.0, 0.4, (60.2, 61.2)),
+                               photons=2000, rng=np.random.default_rng(1))  # the lattice 1.5 px along x
+    white[y - 5:y + 6, x - 5:x + 6] = moved[y - 5:y + 6, x - 5:x + 6]  # that lenslet's image alone moved
+    fit = fit_lattice(white)
+    worst = int(np.nanargmax(fit.residuals))
+    assert np.hypot(*(fit.centres[worst] - (y, x))) < 3 and fit.residuals[worst] > 1.0 and not fit.used[worst]
+    figures.lattice_figure(tmp_path / "lattice.png", white, fit.lattice, fit=fit)
+    fig = drawn[-1]
+    panel = [ax for ax in fig.axes if ax.get_title().startswith("per-lenslet residual")]
+    assert len(panel) == 1
+    title = panel[0].get_title()
+    assert f"worst {fit.residuals[worst]:.3f} px at (y, x) = ({fit.centres[worst, 0]:.0f}, {fit.centres[worst, 1]:.0f}) (rejected)" in title
+    assert any("residual (px" in label for label in _colour_bar_labels(fig))
+    # without a fit, the lattice is measured against the image here: the same map
+    figures.lattice_figure(tmp_path / "lattice2.png", white, fit.lattice)
+    assert [ax.get_title() for ax in drawn[-1].axes if ax.get_title().startswith("per-lenslet")] == [title]
