@@ -451,8 +451,8 @@ def _residual_map(fig: Any, ax: Any, fit: Any, s: float) -> None:
         worst = np.flatnonzero(ok)[np.argsort(res[ok])[-5:]]
         ax.plot(c[worst, 1] * s, c[worst, 0] * s, "o", mfc="none", mec="tab:cyan", ms=9, mew=1.2, label="5 worst")
         k = worst[-1]
-        ax.set_title(f"per-lenslet residual: RMS {fit.lattice.residual_px:.3f} px (fitted lenslets), worst "
-                     f"{res[k]:.3f} px at (y, x) = ({c[k, 0]:.0f}, {c[k, 1]:.0f})" + (" (rejected)" if rejected[k] else ""),
+        ax.set_title(f"per-lenslet residual: RMS {fit.lattice.residual_px:.3f} px (fitted lenslets)\nworst "
+                     f"{res[k]:.3f} px at (y, x) = ({c[k, 0]:.0f}, {c[k, 1]:.0f}) px" + (" (rejected)" if rejected[k] else ""),
                      fontsize=9)
     if rejected.any():
         ax.plot(c[rejected, 1] * s, c[rejected, 0] * s, "x", color="tab:green", ms=5, mew=1.0,

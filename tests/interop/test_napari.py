@@ -97,7 +97,7 @@ def test_the_calibrate_widget_warns_on_a_light_field_taken_for_the_white_image(m
     widget = _docked(viewer, CalibrateWidget(viewer))
     widget.white.value = viewer.add_image(frame)
     widget.fit()
-    assert widget.quality.level == "poor" and "not usable" in widget.warning.value
+    assert widget.quality.level == "poor" and "flat white" in widget.warning.value
 
 
 def _reconstruct(qtbot, viewer, widget, data, tmp_path, iterations=3):

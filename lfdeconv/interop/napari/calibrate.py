@@ -14,40 +14,27 @@ import numpy as np
 from magicgui.widgets import Container
 
 from lfdeconv.raw import LensletLattice, find_lattice
+from lfdeconv.raw.lattice_check import fit_verdict
 
 if TYPE_CHECKING:
     import napari
 
-__all__ = ["CalibrateWidget", "FitQuality", "fit_quality", "cell_edges", "MARGINAL", "POOR"]
-
-#: (residual / pitch, rejected / measured) above which a fit is marginal, and above which it is poor.
-#: Measured here: the vesicle's white image 0.26 % and 0.6 %; its light field taken for a white image
-#: 6.8 % and 24 %; the non-flat "radiometry" frame of issue 20 18 % and 62 %.
-MARGINAL, POOR = (0.015, 0.10), (0.05, 0.20)
-
+__all__ = ["CalibrateWidget", "FitQuality", "fit_quality", "cell_edges"]
 
 class FitQuality:
-    """How good a lattice fit is: ``level`` is ``"good"``, ``"marginal"`` or ``"poor"``, ``message`` says why."""
+    """How good a lattice fit is, by :func:`lfdeconv.raw.lattice_check.fit_verdict` (the limits live there):
+    ``level`` is ``"good"``, ``"marginal"`` or ``"poor"`` (a fit ``lfdeconv calibrate`` refuses), ``message`` says why."""
 
     def __init__(self, lattice: LensletLattice) -> None:
-        pitch = min(lattice.pitch_px)
-        self.residual_share = lattice.residual_px / pitch if pitch > 0 else math.inf
-        measured = lattice.n_lenslets + lattice.n_rejected
-        self.rejected_share = lattice.n_rejected / measured if measured else 1.0
-        shares = (self.residual_share, self.rejected_share)
-        self.level = ("poor" if any(s > p for s, p in zip(shares, POOR))
-                      else "marginal" if any(s > m for s, m in zip(shares, MARGINAL)) else "good")
-        what = (f"residual {lattice.residual_px:.3g} px RMS is {100 * self.residual_share:.1f} % of the pitch, "
-                f"{lattice.n_rejected} of {measured} lenslets ({100 * self.rejected_share:.0f} %) rejected")
-        advice = {"good": "",
-                  "marginal": "; check the image is a flat white (radiometry) frame and the grid type",
-                  "poor": "; this lattice is not usable: is the image a white frame (not a light field or a "
-                          "background-subtracted average), with the right grid and dark level?"}[self.level]
-        self.message = what + advice
+        verdict = fit_verdict(lattice)
+        self.residual_share = verdict.residual_share
+        self.rejected_share = verdict.rejected_share
+        self.level = "poor" if verdict.level == "refused" else verdict.level
+        self.message = verdict.message
 
 
 def fit_quality(lattice: LensletLattice) -> FitQuality:
-    """The verdict on a fitted lattice (see :data:`MARGINAL` and :data:`POOR`)."""
+    """The verdict on a fitted lattice (the limits of :mod:`lfdeconv.raw.lattice_check`)."""
     return FitQuality(lattice)
 
 
