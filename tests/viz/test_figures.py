@@ -217,7 +217,7 @@ def test_lattice_figure_maps_each_lenslets_residual_and_names_the_worst(tmp_path
     panel = [ax for ax in fig.axes if ax.get_title().startswith("per-lenslet residual")]
     assert len(panel) == 1
     title = panel[0].get_title()
-    assert f"worst {fit.residuals[worst]:.3f} px at (y, x) = ({fit.centres[worst, 0]:.0f}, {fit.centres[worst, 1]:.0f}) (rejected)" in title
+    assert f"worst {fit.residuals[worst]:.3f} px at (y, x) = ({fit.centres[worst, 0]:.0f}, {fit.centres[worst, 1]:.0f}) px (rejected)" in title
     assert any("residual (px" in label for label in _colour_bar_labels(fig))
     # without a fit, the lattice is measured against the image here: the same map
     figures.lattice_figure(tmp_path / "lattice2.png", white, fit.lattice)
