@@ -26,13 +26,17 @@ _HOMES: dict[str, str] = {
     **dict.fromkeys(["GradientReconstruction", "NonFiniteError", "RegularizerConfig", "RichardsonLucy",
                      "reconstruct_gradient"], "lfdeconv.reconstruct"),
     "Scene": "lfdeconv.projector.scene",
-    **{name: f"lfdeconv.{name}" for name in ("config", "io", "raw", "simulate")},
+    **{name: f"lfdeconv.{name}" for name in ("config", "core", "io", "pipeline", "projector", "raw", "reconstruct",
+                                             "simulate", "transpose", "viz", "interop", "cli")},
     **dict.fromkeys(["FitResult", "fit_psf"], "lfdeconv.simulate.fit"),
     **dict.fromkeys(["PRESETS", "OpticsParams", "SimulatedPSF", "load_optics", "simulate_psf"], "lfdeconv.simulate"),
     **dict.fromkeys(["PSF_AXES", "PSFShape", "pad_kernel_to_odd", "validate_psf"], "lfdeconv.core.psf"),
 }
 
-__all__ = ["__version__", *_HOMES]
+#: reached as attributes (``lfdeconv.projector...``) but left out of ``from lfdeconv import *``
+_PACKAGES_NOT_STARRED = {"core", "pipeline", "projector", "reconstruct", "transpose", "viz", "interop", "cli"}
+
+__all__ = ["__version__", *(name for name in _HOMES if name not in _PACKAGES_NOT_STARRED)]
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the names as eager imports
     from lfdeconv import config, io, raw, simulate  # noqa: F401
