@@ -267,7 +267,9 @@ class RawDataConfig:
     pixels_per_lenslet : ``N``, pixels per lenslet pitch after rectification; the PSF is simulated
         for the rectified pixel ``pitch_um / N``.
     flat : how the white image's pixel sensitivity enters: ``gain`` (in the model,
-        ``f = gain · H g + b``; the default), ``divide`` (the frame is divided by it) or ``none``.
+        ``f = gain · H g + b``), ``divide`` (the frame is divided by it) or ``none``. By default
+        ``gain`` where there is a white image and ``none`` where there is not (a frame given with
+        its lattice alone, e.g. one already rectified).
     order : spline order of the resampling (0–5); None: :data:`lfdeconv.raw.rectification.DEFAULT_ORDER`.
     """
 
@@ -277,13 +279,15 @@ class RawDataConfig:
     dark: float | str | None = None
     grid: Literal["square", "hex"] = "square"
     pixels_per_lenslet: int = 15
-    flat: Literal["gain", "divide", "none"] = "gain"
+    flat: Literal["gain", "divide", "none"] | None = None
     order: int | None = None
 
     def __post_init__(self) -> None:
         if self.white is None and self.lattice is None:
             raise ConfigError("data.raw: give data.raw.white (a white image to find the lenslet lattice on) or data.raw.lattice "
                               "(a lattice.yaml from `lfdeconv calibrate`)")
+        if self.flat is None:
+            object.__setattr__(self, "flat", "none" if self.white is None else "gain")
         if self.flat != "none" and self.white is None:
             raise ConfigError(f"data.raw.flat: {self.flat!r} needs data.raw.white (the white image); set "
                               "data.raw.flat: none to reconstruct without a flat field")

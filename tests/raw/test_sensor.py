@@ -277,7 +277,10 @@ def test_raw_config_errors(tmp_path, rendered):
     with pytest.raises(ConfigError, match="data.raw.white .* or data.raw.lattice"):
         config_from_mapping(raw_mapping(files, tmp_path, white=None, flat="none"))
     with pytest.raises(ConfigError, match="data.raw.flat: 'gain' needs data.raw.white"):
-        config_from_mapping(raw_mapping(files, tmp_path, white=None, lattice="x.yaml"))
+        config_from_mapping(raw_mapping(files, tmp_path, white=None, lattice="x.yaml", flat="gain"))
+    # without a white image there is no flat field to use: the default is then none, with one gain
+    assert config_from_mapping(raw_mapping(files, tmp_path, white=None, lattice="x.yaml")).data.raw.flat == "none"
+    assert config_from_mapping(raw_mapping(files, tmp_path)).data.raw.flat == "gain"
     with pytest.raises(ConfigError, match="'auto' estimates the camera offset of a raw frame"):
         config_from_mapping({"psf": {"simulate": {"optics": "small"}}, "scene": {"depths_um": [0.0], "background": "auto"},
                              "data": {"synthetic": {}}})
