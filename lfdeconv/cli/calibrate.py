@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import time
-import warnings
 from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -78,23 +77,21 @@ def _read_white(args: argparse.Namespace) -> tuple[np.ndarray, "float | np.ndarr
 def _measure(args: argparse.Namespace, given: "LensletLattice | None", white: np.ndarray,
              dark: "float | np.ndarray | None") -> "LatticeFit":
     """Fit the lattice on the white image, or measure the given one against it; refuse an unusable one."""
-    from lfdeconv.raw.lattice_check import REFUSED_RESIDUAL_SHARE, LatticeWarning, fit_verdict, measure_against_white
+    from lfdeconv.raw.lattice_check import given_misfit, measure_against_white, require_usable
     from lfdeconv.raw.lattice_fit import fit_lattice
 
     try:
         fit = fit_lattice(white, grid=args.grid, dark=dark) if given is None else measure_against_white(given, white, dark)
     except ValueError as exc:
         raise UserError(f"{args.white}: {exc}") from None
-    verdict = fit_verdict(fit.lattice)
-    if given is not None and verdict.residual_share > REFUSED_RESIDUAL_SHARE:
-        raise UserError(f"{args.white}: the given lattice does not fit this white image: its centres are "
-                        f"{fit.lattice.residual_px:.3g} px RMS ({100 * verdict.residual_share:.1f} % of the pitch, "
-                        f"refused above {100 * REFUSED_RESIDUAL_SHARE:g} %) from the image's lenslets; check "
-                        "--pitch-px, --origin-px (y, x) and --angle-deg, or leave them out to fit the lattice")
-    if verdict.level == "refused":
-        raise UserError(f"{args.white}: no usable lenslet lattice, nothing written: {verdict.message}")
-    if verdict.level == "marginal":
-        warnings.warn(f"{args.white}: marginal lattice fit: {verdict.message}", LatticeWarning, stacklevel=2)
+    misfit = given_misfit(fit.lattice) if given is not None else None
+    if misfit is not None:
+        raise UserError(f"{args.white}: the given lattice does not fit this white image: {misfit} from the image's "
+                        "lenslets; check --pitch-px, --origin-px (y, x) and --angle-deg, or leave them out to fit the lattice")
+    try:
+        require_usable(fit.lattice, str(args.white), refused_note=", nothing written")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     return fit
 
 

@@ -25,7 +25,7 @@ from lfdeconv.raw.lattice import LensletLattice
 from lfdeconv.raw.lattice_fit import LatticeFit, fit_lattice
 
 __all__ = ["MARGINAL_REJECTED_SHARE", "MARGINAL_RESIDUAL_SHARE", "REFUSED_REJECTED_SHARE", "REFUSED_RESIDUAL_SHARE",
-           "FitVerdict", "LatticeWarning", "fit_verdict", "measure_against_white", "require_usable"]
+           "FitVerdict", "LatticeWarning", "fit_verdict", "given_misfit", "measure_against_white", "require_usable"]
 
 #: A residual above this share of the pitch refuses the lattice: a light field taken for the white
 #: image gives 6.8 %, a background-subtracted average with dark dots 7–12 %; a flat white image at
@@ -90,11 +90,25 @@ def fit_verdict(lattice: LensletLattice) -> FitVerdict:
     return FitVerdict(level, residual, rejected, text)
 
 
-def require_usable(lattice: LensletLattice, where: str) -> FitVerdict:
-    """Refuse a lattice whose verdict is ``refused`` (``ValueError`` naming ``where``); warn where it is marginal."""
+def given_misfit(measured: LensletLattice) -> str | None:
+    """How far a *given* lattice's centres miss a white image's lenslets, where that refuses it; else None.
+
+    ``measured`` is the given lattice as :func:`measure_against_white` returns it (its residual is the RMS
+    distance, px, of the image's lenslet centres from the lattice's predicted ones).
+    """
+    verdict = fit_verdict(measured)
+    if verdict.residual_share <= REFUSED_RESIDUAL_SHARE:
+        return None
+    return (f"its centres are {measured.residual_px:.3g} px RMS ({100 * verdict.residual_share:.1f} % of the pitch, "
+            f"refused above {100 * REFUSED_RESIDUAL_SHARE:g} %)")
+
+
+def require_usable(lattice: LensletLattice, where: str, refused_note: str = "") -> FitVerdict:
+    """Refuse a lattice whose verdict is ``refused`` (``ValueError`` naming ``where``, then ``refused_note``); warn
+    where it is marginal."""
     verdict = fit_verdict(lattice)
     if verdict.level == "refused":
-        raise ValueError(f"{where}: no usable lenslet lattice: {verdict.message}")
+        raise ValueError(f"{where}: no usable lenslet lattice{refused_note}: {verdict.message}")
     if verdict.level == "marginal":
         warnings.warn(f"{where}: marginal lattice fit: {verdict.message}", LatticeWarning, stacklevel=2)
     return verdict

@@ -337,7 +337,7 @@ def raw_lattice(raw: "RawDataConfig", white: np.ndarray | None, dark: float | np
     without one it is measured on the white image and refused where the fit is not usable
     (:func:`lfdeconv.raw.lattice_check.require_usable`, which warns of a marginal fit).
     """
-    from lfdeconv.raw.lattice_check import REFUSED_RESIDUAL_SHARE, measure_against_white, require_usable
+    from lfdeconv.raw.lattice_check import given_misfit, measure_against_white, require_usable
     from lfdeconv.raw.lattice_fit import find_lattice
 
     given = given_lattice(raw)
@@ -356,12 +356,11 @@ def raw_lattice(raw: "RawDataConfig", white: np.ndarray | None, dark: float | np
     except ValueError as exc:
         raise ValueError(f"data.raw.white: {raw.white}: the lattice of data.raw.lattice cannot be checked on it: "
                          f"{exc}") from None
-    share = checked.residual_px / min(checked.pitch_px)
-    if share > REFUSED_RESIDUAL_SHARE:
+    misfit = given_misfit(checked)
+    if misfit is not None:
         raise ValueError(
-            f"data.raw.lattice: {where.removeprefix('read from ')} does not fit the white image {raw.white}: its "
-            f"centres are {checked.residual_px:.3g} px RMS ({100 * share:.1f} % of the pitch, refused above "
-            f"{100 * REFUSED_RESIDUAL_SHARE:g} %) from the white image's {checked.n_lenslets} lenslets. Is it the "
+            f"data.raw.lattice: {where.removeprefix('read from ')} does not fit the white image {raw.white}: "
+            f"{misfit} from the white image's {checked.n_lenslets} lenslets. Is it the "
             "lattice of this camera and crop? Recalibrate (`lfdeconv calibrate WHITE -o lattice.yaml`) or leave "
             "data.raw.lattice out to measure the lattice on data.raw.white")
     require_usable(checked, f"data.raw.lattice: {where.removeprefix('read from ')} against {raw.white}")
