@@ -252,9 +252,6 @@ class RawPreparation:
     lattice : the lenslet lattice in raw pixels. source : where it came from (for the log).
     plan : the rectification (output shape, first lenslet). white : rectified white image (ADU) or None.
     dark : the camera bias, rectified (a number or a ``(Y, X)`` image), or None.
-    measured : whether ``lattice.residual_px`` was measured on this run's white image (a fit, or a
-        given lattice checked against it); False for a lattice file or inline lattice with no
-        white image, whose residual is the file's own (or 0).
     """
 
     lattice: "LensletLattice"
@@ -262,7 +259,12 @@ class RawPreparation:
     plan: "Rectification"
     white: np.ndarray | None
     dark: float | np.ndarray | None
-    measured: bool = True
+
+    @property
+    def measured(self) -> bool:
+        """Whether ``lattice.residual_px`` was measured on this run's white image (a fit, or a given lattice
+        checked against it); False for a lattice given with no white image (its residual is its own, or 0)."""
+        return self.white is not None
 
     def provenance(self) -> dict[str, Any]:
         """Plain data for metrics and the resolved config: the lattice and the rectified block."""
@@ -299,12 +301,12 @@ def prepare_raw(raw: "RawDataConfig", frame_shape: tuple[int, int]) -> RawPrepar
         if isinstance(img, np.ndarray) and img.shape != tuple(frame_shape):
             raise ValueError(f"{key}: the image is {img.shape} but the raw frames are {tuple(frame_shape)}; "
                              "use the white and dark images of the same camera crop")
-    lattice, source, measured = raw_lattice(raw, white, dark)
+    lattice, source = raw_lattice(raw, white, dark)
     n = raw.pixels_per_lenslet
     plan = plan_rectification(frame_shape, lattice, n)
     white_r = rectify(white, lattice, n, order=order) if white is not None else None
     dark_r = rectify(dark, lattice, n, order=order) if isinstance(dark, np.ndarray) else dark
-    return RawPreparation(lattice, source, plan, white_r, dark_r, measured)
+    return RawPreparation(lattice, source, plan, white_r, dark_r)
 
 
 def given_lattice(raw: "RawDataConfig") -> "LensletLattice | None":
@@ -329,8 +331,8 @@ def given_lattice(raw: "RawDataConfig") -> "LensletLattice | None":
 
 
 def raw_lattice(raw: "RawDataConfig", white: np.ndarray | None, dark: float | np.ndarray | None
-                ) -> tuple["LensletLattice", str, bool]:
-    """The run's lattice, where it came from, and whether its residual was measured on ``white``.
+                ) -> tuple["LensletLattice", str]:
+    """The run's lattice and where it came from (its residual is measured on ``white`` where there is one).
 
     A given lattice (``data.raw.lattice``) with a white image is measured against it
     (:func:`lfdeconv.raw.lattice_check.measure_against_white`) and refused where it does not fit;
@@ -343,14 +345,14 @@ def raw_lattice(raw: "RawDataConfig", white: np.ndarray | None, dark: float | np
     given = given_lattice(raw)
     where = "an inline lattice (data.raw.lattice)" if isinstance(raw.lattice, Mapping) else f"read from {raw.lattice}"
     if given is not None and white is None:
-        return given, where, False
+        return given, where
     if given is None:
         try:
             lattice = find_lattice(white, grid=raw.grid, dark=dark)
         except ValueError as exc:
             raise ValueError(f"data.raw.white: {raw.white}: {exc}") from exc
         require_usable(lattice, f"data.raw.white: {raw.white}")
-        return lattice, f"measured on {raw.white}", True
+        return lattice, f"measured on {raw.white}"
     try:
         checked = measure_against_white(given, white, dark).lattice
     except ValueError as exc:
@@ -364,7 +366,7 @@ def raw_lattice(raw: "RawDataConfig", white: np.ndarray | None, dark: float | np
             "lattice of this camera and crop? Recalibrate (`lfdeconv calibrate WHITE -o lattice.yaml`) or leave "
             "data.raw.lattice out to measure the lattice on data.raw.white")
     require_usable(checked, f"data.raw.lattice: {where.removeprefix('read from ')} against {raw.white}")
-    return checked, f"{where}, measured against {raw.white}", True
+    return checked, f"{where}, measured against {raw.white}"
 
 
 def calibrate_raw(raw: "RawDataConfig", frame_shape: tuple[int, int]) -> RawPreparation:
