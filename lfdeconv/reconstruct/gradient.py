@@ -58,6 +58,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from lfdeconv.projector.adaptive import AdaptiveGridProjector
 from lfdeconv.projector.module import LightFieldProjector
 from lfdeconv.reconstruct.data import prepare_image
 from lfdeconv.reconstruct.losses import least_squares, poisson_nll
@@ -229,8 +230,9 @@ class GradientReconstruction(nn.Module):
 
     Parameters
     ----------
-    projector : LightFieldProjector
-        The model ``μ = H g + b`` (background included). It is used, not copied: it is not part
+    projector : LightFieldProjector or AdaptiveGridProjector
+        The model ``μ = H g + b`` (background included; on an adaptive grid the volume is packed,
+        ``([B,] n)``, and no regularizer applies). It is used, not copied: it is not part
         of this module's state dict (checkpoints hold the volume, not the PSF) and ``.to()`` does
         not move it. The volume takes the projector's dtype and device.
     image : tensor or ndarray ``(Y, X)`` or ``(B, Y, X)``
@@ -263,7 +265,7 @@ class GradientReconstruction(nn.Module):
 
     def __init__(
         self,
-        projector: LightFieldProjector,
+        projector: LightFieldProjector | AdaptiveGridProjector,
         image: torch.Tensor | np.ndarray,
         *,
         loss: DataLoss = "poisson",
@@ -274,8 +276,11 @@ class GradientReconstruction(nn.Module):
         clamp_negative: bool = False,
     ) -> None:
         super().__init__()
-        if not isinstance(projector, LightFieldProjector):
-            raise TypeError(f"projector must be a LightFieldProjector, got {type(projector).__name__}")
+        if not isinstance(projector, (LightFieldProjector, AdaptiveGridProjector)):
+            raise TypeError(f"projector must be a LightFieldProjector or AdaptiveGridProjector, got {type(projector).__name__}")
+        if isinstance(projector, AdaptiveGridProjector) and regularizer is not None and regularization_terms(
+                torch.zeros(1, 1, 1, 1), regularizer):
+            raise ValueError("regularizer: TV and L1 act on one (n_z, Y, X) grid; an adaptive grid has several (set them to 0)")
         if loss not in DATA_LOSSES:
             raise ValueError(f"unknown loss {loss!r}; choose one of {list(DATA_LOSSES)}")
         if nonnegativity not in NONNEGATIVITY:
@@ -329,7 +334,7 @@ class GradientReconstruction(nn.Module):
         if prepared.clamped_pixels:
             self.notes.append(f"{prepared.clamped_pixels} negative pixel(s) were set to 0 (clamp_negative=True)")
         self.data = f
-        self.scale = mean_flux(P, f).to(P.dtype).view(-1, 1, 1, 1)
+        self.scale = mean_flux(P, f).to(P.dtype).view(-1, *(1,) * len(P.volume_shape(f.shape)))
         if previous_volume is not None:
             s = self.scale if self.batched else self.scale[0]
             with torch.no_grad():
@@ -377,12 +382,12 @@ class GradientReconstruction(nn.Module):
 
     def expected_image(self) -> torch.Tensor:
         """``μ = H g + b`` for the current volume, ``([B,] Y, X)``, in counts (differentiable)."""
-        return self.projector(self.volume())
+        return self.projector(self.volume(), tuple(self.data.shape[-2:]))
 
     def objective(self) -> Objective:
         """The objective ``J`` (float64 scalar, summed over the batch) and its parts, each ``(B,)``."""
         g = self.scale * volume_from_latent(self._latent_batched(), self.nonnegativity)
-        mu = self.projector(g)
+        mu = self.projector(g, tuple(self.data.shape[-2:]))
         if self.loss_name == "poisson":
             if self.intensity_floor > 0:
                 mu = mu + self._floor

@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from lfdeconv.reconstruct.antialias import DepthLowPass
+from lfdeconv.projector.adaptive import AdaptiveGridProjector
 from lfdeconv.projector.module import LightFieldProjector
 from lfdeconv.reconstruct.data import prepare_image
 from lfdeconv.reconstruct.losses import poisson_nll
@@ -154,7 +155,7 @@ class _ScaledData(NamedTuple):
 
     def volume(self, g: torch.Tensor) -> torch.Tensor:
         """A scaled volume ``(B, n_z, Y, X)`` in the data's units, ``([B,] n_z, Y, X)`` as the caller gave the data."""
-        volume = g * self.scale.view(-1, 1, 1, 1)
+        volume = g * self.scale.view(-1, *(1,) * (g.ndim - 1))
         return volume if self.batched else volume[0]
 
 
@@ -169,8 +170,9 @@ class RichardsonLucy(nn.Module):
 
     Parameters
     ----------
-    projector : LightFieldProjector
-        The model ``H g + b`` (its background is used as ``b``). Its dtype is the compute dtype.
+    projector : LightFieldProjector or AdaptiveGridProjector
+        The model ``H g + b`` (its background is used as ``b``). Its dtype is the compute dtype. On an
+        :class:`~lfdeconv.projector.adaptive.AdaptiveGridProjector` the volume is its packed ``([B,] n)``.
     max_iter : int
         Iteration limit.
     rel_tol : float, optional
@@ -200,7 +202,7 @@ class RichardsonLucy(nn.Module):
 
     def __init__(
         self,
-        projector: LightFieldProjector,
+        projector: LightFieldProjector | AdaptiveGridProjector,
         *,
         max_iter: int = 50,
         rel_tol: float | None = None,
@@ -212,8 +214,10 @@ class RichardsonLucy(nn.Module):
         antialias_widths: Sequence[float | tuple[float, float]] | None = None,
     ) -> None:
         super().__init__()
-        if not isinstance(projector, LightFieldProjector):
-            raise TypeError(f"projector must be a LightFieldProjector, got {type(projector).__name__}")
+        if not isinstance(projector, (LightFieldProjector, AdaptiveGridProjector)):
+            raise TypeError(f"projector must be a LightFieldProjector or AdaptiveGridProjector, got {type(projector).__name__}")
+        if isinstance(projector, AdaptiveGridProjector) and (antialias is not False or antialias_widths is not None):
+            raise ValueError("the anti-aliasing filter acts on one lateral grid; an adaptive grid has several (turn antialias off)")
         if projector.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"the projector is {projector.dtype}; RL computes in float32 or float64: call projector.to(torch.float32)")
         if projector.psf_requires_grad:
@@ -269,7 +273,8 @@ class RichardsonLucy(nn.Module):
         P = self.projector
         # what the back projection reads: by identity (weak references, so no stale id can match
         # and nothing is kept alive) and by in-place version
-        sources = [t for t in (P.H, getattr(P, "weight_back", None), getattr(P, "gain", None)) if t is not None]
+        sources = P.cached_tensors() if isinstance(P, AdaptiveGridProjector) else \
+            [t for t in (P.H, getattr(P, "weight_back", None), getattr(P, "gain", None)) if t is not None]
         entry = self._sensitivity.get(key)
         current = entry is not None and len(entry[0]) == len(sources) and all(
             ref() is t and version == t._version for (ref, version), t in zip(entry[0], sources)
@@ -416,7 +421,8 @@ class RichardsonLucy(nn.Module):
                 raise ValueError(f"init has shape {tuple(init.shape)}; expected {expected_shape}")
             if not bool(torch.isfinite(init).all()) or bool((init < 0).any()):
                 raise ValueError("init must be finite and nonnegative")
-            g = (init if batched else init[None]) / scale.view(B, 1, 1, 1)
+            g = (init if batched else init[None]) / scale.view(B, *(1,) * len(volume_shape))
             return torch.where(seen, g, torch.zeros_like(g)).clone()
         level = mean_flux_level(f_n, float(sens.values.sum(dtype=torch.float64)), b_n)  # Σ(H c + b) = Σ f
-        return torch.where(seen, level.to(P.dtype).view(B, 1, 1, 1), torch.zeros((), dtype=P.dtype, device=P.device))
+        level = level.to(P.dtype).view(B, *(1,) * seen.ndim)
+        return torch.where(seen, level, torch.zeros((), dtype=P.dtype, device=P.device))
