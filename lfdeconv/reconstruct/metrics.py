@@ -5,7 +5,19 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["volume_metrics", "metrics_summary", "plane_correlations", "bin_lateral", "match_grid"]
+__all__ = [
+    "volume_metrics",
+    "metrics_summary",
+    "plane_correlations",
+    "bin_lateral",
+    "match_grid",
+    "pearson",
+    "plane_nrmse",
+    "truth_agreement",
+    "native_plane_ratio",
+    "harmonic_share",
+    "HARMONIC_HALF_WIDTH",
+]
 
 
 def volume_metrics(truth: np.ndarray, estimate: np.ndarray) -> dict[str, float]:
@@ -106,3 +118,126 @@ def match_grid(volume: np.ndarray, reference: np.ndarray, factor: int,
                 best, best_shift = c, (dy, dx)
     pa, pb = overlap(*best_shift)
     return pa, pb, best_shift
+
+
+def pearson(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson correlation of two arrays of one shape over all their elements (NaN if either is constant)."""
+    a = np.asarray(a, dtype=np.float64).ravel()
+    b = np.asarray(b, dtype=np.float64).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"arrays of {a.size} and {b.size} elements cannot be correlated")
+    a = a - a.mean()
+    b = b - b.mean()
+    den = float(np.sqrt((a @ a) * (b @ b)))
+    return float(a @ b) / den if den > 0 else float("nan")
+
+
+def _fitted_scale(truth: np.ndarray, estimate: np.ndarray) -> float:
+    """The least-squares ``c`` minimising ``‖c·estimate − truth‖`` (1 for an all-zero estimate)."""
+    ee = float((estimate * estimate).sum())
+    return float((estimate * truth).sum()) / ee if ee > 0 else 1.0
+
+
+def plane_nrmse(truth: np.ndarray, estimate: np.ndarray, fit_scale: bool = True) -> tuple[float, np.ndarray]:
+    """NRMSE of ``(n_z, Y, X)`` volumes overall and per plane: ``(overall, (n_z,))``.
+
+    Overall: ``‖c·estimate − truth‖ / ‖truth‖``; plane ``k``: the same norms over plane ``k`` only
+    (NaN where the truth's plane is all zero). ``c`` is one least-squares scale for the whole volume
+    when ``fit_scale`` (a reconstruction's units, photons per voxel, are not the truth's), else 1.
+    """
+    t = np.asarray(truth, dtype=np.float64)
+    e = np.asarray(estimate, dtype=np.float64)
+    if t.shape != e.shape or t.ndim != 3:
+        raise ValueError(f"volumes must be (n_z, Y, X) of one shape; got {t.shape} and {e.shape}")
+    c = _fitted_scale(t, e) if fit_scale else 1.0
+    err = ((c * e - t) ** 2).sum(axis=(1, 2))
+    ref = (t * t).sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_plane = np.where(ref > 0, np.sqrt(err / np.where(ref > 0, ref, 1.0)), np.nan)
+    overall = float(np.sqrt(err.sum() / ref.sum())) if ref.sum() > 0 else float("nan")
+    return overall, per_plane
+
+
+def truth_agreement(truth: np.ndarray, estimate: np.ndarray) -> dict[str, object]:
+    """Pearson and NRMSE (scale fitted, :func:`plane_nrmse`) of ``(n_z, Y, X)`` volumes, overall and per plane.
+
+    Returns ``{"pearson": float, "pearson_planes": [n_z floats], "nrmse": float, "nrmse_planes": [...]}``
+    (plain lists, ready for JSON; NaN where a plane is constant).
+    """
+    overall, planes = plane_nrmse(truth, estimate)
+    return {"pearson": pearson(truth, estimate),
+            "pearson_planes": [float(v) for v in plane_correlations(truth, estimate)],
+            "nrmse": overall, "nrmse_planes": [float(v) for v in planes]}
+
+
+def native_plane_ratio(volume: np.ndarray, plane: int) -> float:
+    """The light of plane ``plane`` of ``(n_z, Y, X)`` over the mean light of its neighbours ``plane ± 1``.
+
+    Light is the plane's sum. Only neighbours inside the volume count (the first and last planes have
+    one). 1 means the plane is as bright as its neighbours; RL's native-plane artifact drives it up.
+    Raises ValueError for a volume of one plane or a plane outside it; gives inf if the neighbours are dark.
+    """
+    v = np.asarray(volume, dtype=np.float64)
+    if v.ndim != 3 or v.shape[0] < 2:
+        raise ValueError(f"need an (n_z, Y, X) volume of at least 2 planes; got shape {v.shape}")
+    n_z = v.shape[0]
+    if not -n_z <= plane < n_z:
+        raise ValueError(f"plane {plane} is outside the {n_z} planes")
+    plane %= n_z
+    light = v.sum(axis=(1, 2))
+    neighbours = [light[k] for k in (plane - 1, plane + 1) if 0 <= k < n_z]
+    mean = float(np.mean(neighbours))
+    return float(light[plane]) / mean if mean > 0 else float("inf")
+
+
+HARMONIC_HALF_WIDTH = 0.1
+"""Default half-width of a lenslet harmonic's band, as a fraction of the fundamental ``1/period``."""
+
+
+def harmonic_share(plane: np.ndarray, period: float | tuple[float, float],
+                   half_width: float = HARMONIC_HALF_WIDTH, window: bool = True) -> float:
+    """The share of a plane's spectral power (DC excluded) at the lenslet harmonics: in [0, 1].
+
+    Definition. ``plane`` is ``(Y, X)`` on a grid with ``period = (p_y, p_x)`` voxels per lenslet
+    (a float, or one for both axes: the lenslet pitch in voxels). The plane's mean is removed and,
+    with ``window``, a separable Hann window applied (so that the image's edges do not leak power
+    along the axes). ``P(f) = |DFT|²`` at the frequencies ``f = (k_y/Y, k_x/X)`` cycles/voxel
+    (``numpy.fft.fftfreq``). The harmonics are the lattice points ``h = (m/p_y, n/p_x)``, integers
+    ``(m, n) ≠ (0, 0)``, ``|m| ≤ p_y/2``, ``|n| ≤ p_x/2`` (those below Nyquist; for a whole-number
+    period they are all the harmonics there are). A frequency is *at a harmonic* if, for some
+    ``h``, ``|f_y − h_y| ≤ r_y`` and ``|f_x − h_x| ≤ r_x`` (distances periodic in 1 cycle/voxel), and
+    it is not within the same box of DC, with ``r = max(half_width / p, 1.5 / n)`` per axis: ``half_width`` of the fundamental,
+    and never under 1.5 DFT bins, so that a windowed peak's main lobe is inside. The share is
+    ``Σ_{f at a harmonic} P(f) / Σ_{f ≠ 0} P(f)``; a constant plane gives 0.
+
+    A grid of one bright spike per lenslet gives about 1, a smooth plane about the band's share of
+    the spectrum it covers (near 0).
+    """
+    a = np.asarray(plane, dtype=np.float64)
+    if a.ndim != 2:
+        raise ValueError(f"plane must be (Y, X); got shape {a.shape}")
+    py, px = (float(period), float(period)) if np.isscalar(period) else (float(period[0]), float(period[1]))
+    if min(py, px) <= 1:
+        raise ValueError(f"period must exceed 1 voxel per lenslet (harmonics below Nyquist); got {period}")
+    a = a - a.mean()
+    if window:
+        a = a * np.outer(np.hanning(a.shape[0]), np.hanning(a.shape[1]))
+    power = np.abs(np.fft.fft2(a)) ** 2
+    power[0, 0] = 0.0
+    total = power.sum()
+    if total <= 0:
+        return 0.0
+    bands = [(np.fft.fftfreq(n), p, max(half_width / p, 1.5 / n)) for n, p in zip(a.shape, (py, px))]
+    near = [_near_harmonic(f, p, r, zero=False) for f, p, r in bands]
+    near_dc = [_near_harmonic(f, p, r, zero=True) for f, p, r in bands]
+    at_harmonic = (near[0][:, None] & near[1][None, :]) & ~(near_dc[0][:, None] & near_dc[1][None, :])
+    return float(power[at_harmonic].sum() / total)
+
+
+def _near_harmonic(freq: np.ndarray, period: float, radius: float, zero: bool) -> np.ndarray:
+    """Whether each frequency (cycles/voxel) lies within ``radius`` (periodic distance, period 1) of a
+    harmonic ``m / period``, ``|m| ≤ period / 2``: of ``m = 0`` only when ``zero``, else of any ``m``."""
+    top = int(np.floor(period / 2))
+    harmonics = np.array([0.0]) if zero else np.arange(-top, top + 1) / period
+    dist = np.abs(((freq[:, None] - harmonics[None, :]) + 0.5) % 1.0 - 0.5).min(axis=1)
+    return dist <= radius + 1e-12

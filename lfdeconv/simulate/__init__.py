@@ -13,7 +13,8 @@ Modules
 :mod:`.debye`, :mod:`.microlens`, :mod:`.propagate` the wave optics; :mod:`.patterns` one depth's
 per-class sensor patterns; :mod:`.symmetry` the class symmetries; :mod:`.psf` the assembly
 (:func:`simulate_psf`); :mod:`.cache` the on-disk PSF cache; :mod:`.fit` fitting optics to a
-measured PSF; :mod:`.phantom` test volumes.
+measured PSF; :mod:`.phantom` test volumes in voxel units; :mod:`.scenes` physical-unit scenes
+(µm) rendered on any voxel grid.
 """
 from lfdeconv.simulate.params import CONFIG_DIR, PRESETS, OpticsParams, load_optics
 from lfdeconv.simulate.patterns import DIFFERENTIABLE_PARAMETERS
