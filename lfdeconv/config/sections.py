@@ -113,7 +113,10 @@ class SceneConfig:
         depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
     voxels_per_lenslet : ``s``, lateral voxels per lenslet and axis (1 … pixels per lenslet) for a
         simulated PSF; None: one voxel per pixel. The volume's lateral shape follows from the image
-        (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm.
+        (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm. A list gives one
+        ``s`` per depth (a depth-adaptive grid, :mod:`lfdeconv.projector.adaptive`), and ``adaptive``
+        picks them from the optics (:func:`lfdeconv.simulate.voxel_rule.adaptive_voxels`); the volume
+        is then written on the finest of those grids.
     """
 
     depths_um: list[float] | None = None
@@ -121,7 +124,7 @@ class SceneConfig:
     background: float | str = 0.0
     voxel_um: list[float] | None = None
     kernel_threshold: float | None = None
-    voxels_per_lenslet: int | None = None
+    voxels_per_lenslet: int | list[int] | str | None = None
 
     def __post_init__(self) -> None:
         if self.depths_um is not None:
@@ -142,12 +145,26 @@ class SceneConfig:
             _positive(self.background, "scene.background", allow_zero=True)
         if self.kernel_threshold is not None and not 0 < self.kernel_threshold < 1:
             raise ConfigError(f"scene.kernel_threshold: a fraction of the peak in (0, 1), got {self.kernel_threshold}")
-        if self.voxels_per_lenslet is not None and (
-            isinstance(self.voxels_per_lenslet, bool) or not isinstance(self.voxels_per_lenslet, int) or self.voxels_per_lenslet < 1
-        ):
-            raise ConfigError(f"scene.voxels_per_lenslet: a whole number ≥ 1 (at most the pixels per lenslet), got {self.voxels_per_lenslet!r}")
+        self._check_voxels_per_lenslet()
         if self.voxel_um is not None and (len(self.voxel_um) != 2 or min(self.voxel_um) <= 0):
             raise ConfigError(f"scene.voxel_um: expected [dy, dx] in µm, both > 0, got {self.voxel_um}")
+
+    def _check_voxels_per_lenslet(self) -> None:
+        v = self.voxels_per_lenslet
+        whole = lambda n: isinstance(n, int) and not isinstance(n, bool) and n >= 1  # noqa: E731
+        if v is None or whole(v) or v == "adaptive":
+            return
+        if not isinstance(v, list) or not v or not all(whole(n) for n in v):
+            raise ConfigError(f"scene.voxels_per_lenslet: a whole number ≥ 1 (at most the pixels per lenslet), a list "
+                              f"of them (one per depth) or adaptive, got {v!r}")
+        if self.depths_um is not None and len(v) != len(self.depths_um):
+            raise ConfigError(f"scene.voxels_per_lenslet: {len(v)} values for {len(self.depths_um)} depths "
+                              "(scene.depths_um); give one per depth")
+
+    @property
+    def adaptive_grid(self) -> bool:
+        """Whether ``voxels_per_lenslet`` gives the depths their own grids (a list or ``adaptive``)."""
+        return isinstance(self.voxels_per_lenslet, (list, str))
 
 
 @dataclass(frozen=True)
@@ -431,6 +448,24 @@ class RunConfig:
                               "a number or a background image for data.images or data.synthetic")
         if self.psf.simulate is not None and self.scene.depths_um is None:
             raise ConfigError("scene.depths_um: a simulated PSF needs the depths to model (µm), e.g. [-6, 0, 6]")
+        if self.scene.adaptive_grid:
+            self._check_adaptive_grid()
+
+    def _check_adaptive_grid(self) -> None:
+        """A depth-adaptive grid (``scene.voxels_per_lenslet`` a list or ``adaptive``): what it does not combine with."""
+        key = "scene.voxels_per_lenslet"
+        if self.psf.simulate is None:
+            raise ConfigError(f"{key}: one grid per depth needs a simulated PSF (psf.simulate); a PSF file has one grid")
+        if self.output.format == "zarr":
+            raise ConfigError(f"{key}: a depth-adaptive grid writes TIFF volumes only; set output.format: tiff")
+        if self.psf.save:
+            raise ConfigError(f"{key}: a depth-adaptive grid has one PSF per grid; psf.save writes one PSF, leave it out")
+        if self.output.figure:
+            raise ConfigError(f"{key}: the summary figure shows one grid's PSF; leave output.figure out (set it to null)")
+        if self.reconstruction.antialias_on:
+            raise ConfigError(f"{key}: the anti-aliasing filter acts on one grid; turn reconstruction.antialias off")
+        if self.reconstruction.regularizer.active:
+            raise ConfigError(f"{key}: TV and L1 act on one grid; set reconstruction.regularizer to 0 with a depth-adaptive grid")
 
 
 #: The former name of :class:`PSFConfig` (class names spell PSF in capitals).

@@ -25,11 +25,13 @@ from lfdeconv.pipeline.solve import antialias_optics, antialias_widths, with_ant
 if TYPE_CHECKING:
     import torch
 
+    from lfdeconv.projector.adaptive import AdaptiveGridProjector
     from lfdeconv.projector.module import LightFieldProjector
     from lfdeconv.projector.scene import Scene
     from lfdeconv.raw.sensor import RawPreparation
 
-__all__ = ["RunModel", "build_model", "read_background", "build_run_projector", "raw_model", "set_background"]
+__all__ = ["RunModel", "build_model", "read_background", "build_run_projector", "adaptive_run_projector", "raw_model",
+           "set_background"]
 
 
 @dataclass
@@ -38,7 +40,7 @@ class RunModel:
 
     psf: LoadedPSF
     scene: "Scene"
-    projector: "LightFieldProjector"
+    projector: "LightFieldProjector | AdaptiveGridProjector"
     prep: FramePrep
     background: Any  # None, a number or an image tensor (Y, X), not yet in the projector
     raw_model: dict[str, Any] = field(default_factory=dict)  # data.raw: background and flat field decided
@@ -102,6 +104,8 @@ def build_run_projector(ctx: RunContext, psf: LoadedPSF) -> tuple["Scene", "Ligh
     roi = tuple(cfg.scene.roi) if cfg.scene.roi is not None else None
     scene = Scene(depths=psf.index, roi=roi, background=None, kernel_threshold=cfg.scene.kernel_threshold,
                   lenslet_period=psf.lenslet_period)
+    if psf.groups is not None:
+        return scene, adaptive_run_projector(ctx, psf, scene)
     with ctx.timer("build projector"):
         projector, crop_report = scene.build_projector(psf.H, dtype=ctx.dtype, transpose_mode=cfg.psf.transpose_mode,
                                                        weights=ctx.engine.weights)
@@ -114,6 +118,26 @@ def build_run_projector(ctx: RunContext, psf: LoadedPSF) -> tuple["Scene", "Ligh
         + (f"; kernels cropped at {cfg.scene.kernel_threshold:g} of the peak, dropping at most "
            f"{100 * crop_report.max_dropped_energy:.3g}% of a depth's energy" if crop_report else ""), ctx.quiet)
     return scene, projector
+
+
+def adaptive_run_projector(ctx: RunContext, psf: LoadedPSF, scene: "Scene") -> "AdaptiveGridProjector":
+    """A depth-adaptive grid's :class:`~lfdeconv.projector.adaptive.AdaptiveGridProjector`: one projector of the
+    scene per group (region and kernel crop alike), on the device; reports the grids."""
+    from lfdeconv.projector.adaptive import AdaptiveGridProjector
+
+    cfg = ctx.cfg
+    with ctx.timer("build projector"):
+        built = [scene.build_projector(H, dtype=ctx.dtype, transpose_mode=cfg.psf.transpose_mode,
+                                       weights=ctx.engine.weights) for _, H in psf.groups]
+        projector = AdaptiveGridProjector([p.to(ctx.device) for p, _ in built], [index for index, _ in psf.groups])
+    dropped = max((crop.max_dropped_energy for _, crop in built if crop is not None), default=None)
+    say(f"PSF on {len(built)} grids of the {projector.period[0]} x {projector.period[1]}-px lenslet: "
+        + "; ".join(f"{p.voxels_per_lenslet[0]} x {p.voxels_per_lenslet[1]} voxels for depths "
+                    f"{[psf.depths[d] for d in index]} µm, H {tuple(p.H.shape)}"
+                    for (p, _), (index, _) in zip(built, psf.groups))
+        + (f"; kernels cropped at {cfg.scene.kernel_threshold:g} of the peak, dropping at most {100 * dropped:.3g}% "
+           "of a depth's energy" if dropped is not None else ""), ctx.quiet)
+    return projector
 
 
 def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", preparation: "RawPreparation",
@@ -148,7 +172,8 @@ def raw_model(cfg: RunConfig, projector: "LightFieldProjector", scene: "Scene", 
     flat_divide = None
     if raw.flat != "none":
         white_offset = dark if dark is not None else (background if np.isscalar(background) else 0.0)
-        gain = sensor_gain(crop(preparation.white), projector.H, background=crop(white_offset)
+        psfs = [p.H for p in projector.projectors] if hasattr(projector, "projectors") else projector.H
+        gain = sensor_gain(crop(preparation.white), psfs, background=crop(white_offset)
                            if isinstance(white_offset, np.ndarray) else float(white_offset or 0.0),
                            lenslet_period=projector.period)
         decided["gain_range"] = [float(gain[gain > 0].min()), float(gain.max())]

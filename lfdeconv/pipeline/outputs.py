@@ -39,10 +39,15 @@ def run_record(ctx: RunContext, model: RunModel, frames: list[dict[str, Any]], r
     import lfdeconv
 
     psf = model.psf
+    projector = model.projector
     metrics: dict[str, Any] = {"lfdeconv_version": lfdeconv.__version__, "method": ctx.cfg.reconstruction.method,
-                               "psf_shape": list(model.projector.H.shape), "depths_um": psf.depths,
+                               "psf_shape": [list(p.H.shape) for p in projector.projectors] if psf.groups is not None
+                               else list(projector.H.shape), "depths_um": psf.depths,
                                "voxel_um": list(psf.voxel_um), "z": z_record(ctx, psf.depths), **extra,
                                "frames": frames}
+    if psf.groups is not None:  # a depth-adaptive grid: psf_shape per group, the volumes on its finest grid
+        metrics["voxels_per_lenslet"] = [list(s) for s in projector.voxels_per_lenslet]
+        metrics["depth_groups"] = [list(index) for index, _ in psf.groups]
     if model.antialias_widths is not None:
         metrics["antialias_widths"] = [list(w) for w in model.antialias_widths]
     if model.preparation is not None:

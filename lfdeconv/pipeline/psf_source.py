@@ -21,7 +21,8 @@ if TYPE_CHECKING:
     from lfdeconv.io import PSFFile
     from lfdeconv.simulate import OpticsParams
 
-__all__ = ["LoadedPSF", "open_psf_source", "load_psf", "checked_psf", "simulated_psf", "psf_from_file",
+__all__ = ["LoadedPSF", "open_psf_source", "load_psf", "checked_psf", "simulated_psf", "simulated_groups", "depth_voxels",
+           "simulation_optics", "psf_from_file",
            "file_lenslet_period", "check_raw_period",
            "check_simulated_size"]
 
@@ -36,6 +37,9 @@ class LoadedPSF:
     meta: dict[str, Any]  # provenance stored with psf.save
     index: list[int] | None = None  # depths for the Scene (None: all of H)
     lenslet_period: tuple[int, int] | None = None  # pixels per lenslet on a coarser voxel grid (None: H's classes)
+    #: a depth-adaptive grid: per group, its depth indices and its PSF ``(n_z_k, s_y, s_x, n_t, n_s)``; ``H`` and
+    #: ``voxel`` are then the finest group's (the grid the volumes are written on)
+    groups: list[tuple[list[int], "torch.Tensor"]] | None = None
 
     @property
     def dz(self) -> float:
@@ -107,17 +111,53 @@ def load_psf(ctx: RunContext, source: "PSFFile | None") -> LoadedPSF:
     if cfg.scene.voxel_um:
         psf.voxel = tuple(cfg.scene.voxel_um)
     psf.meta["voxel_um"] = list(psf.voxel)
-    lfdeconv.validate_psf(psf.H)
+    for H in [psf.H] + [H for _, H in psf.groups or []]:
+        lfdeconv.validate_psf(H)
     return psf
 
 
 def simulated_psf(ctx: RunContext) -> LoadedPSF:
-    """``psf.simulate``: the wave-optics PSF (from the cache where it holds it), for the rectified pixel of raw data."""
+    """``psf.simulate``: the wave-optics PSF (from the cache where it holds it), for the rectified pixel of raw data;
+    with a depth-adaptive grid (``scene.voxels_per_lenslet`` a list or ``adaptive``) one PSF per grid."""
     from lfdeconv.config import to_mapping
-    from lfdeconv.simulate import load_optics
-    from lfdeconv.simulate.cache import cached_simulate_psf
 
     cfg, quiet = ctx.cfg, ctx.quiet
+    optics, source = simulation_optics(cfg)
+    check_simulated_size(ctx, optics)
+    if cfg.scene.adaptive_grid:
+        return simulated_groups(ctx, optics, source)
+    say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
+    with ctx.timer("simulate PSF"), progress(None, quiet, "PSF depths", total=len(cfg.scene.depths_um)) as bar:
+        result = _simulate(cfg, optics, cfg.scene.depths_um, cfg.scene.voxels_per_lenslet, bar)
+    sim = result.psf
+    say(result.describe(), quiet)
+    voxel = tuple(float(v) for v in sim.voxel_um)
+    meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
+    if not sim.voxel_grid.native:
+        meta.update(voxels_per_lenslet=list(sim.voxels_per_lenslet), lenslet_period=list(sim.period))
+    return LoadedPSF(sim.H.detach().to(ctx.dtype), [float(d) for d in sim.depths_um], voxel, meta,
+                     lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
+
+
+def _simulate(cfg: RunConfig, optics: "OpticsParams", depths: list[float], voxels: Any, bar: Any) -> Any:
+    """:func:`~lfdeconv.simulate.cache.cached_simulate_psf` of ``depths`` (µm) with the run's options; errors name the key."""
+    from lfdeconv.simulate.cache import cached_simulate_psf
+
+    try:  # in the simulation's own precision (options.dtype, float32 by default); H follows the run's
+        return cached_simulate_psf(optics, depths, cache=cfg.psf.simulate.cache, voxels_per_lenslet=voxels,
+                        on_depth=lambda done, total: bar.update(1), **cfg.psf.simulate.options)
+    except TypeError as exc:
+        raise ConfigError(f"psf.simulate.options: {exc}") from exc
+    except ValueError as exc:
+        if cfg.scene.voxels_per_lenslet is None:
+            raise
+        raise ConfigError(f"scene.voxels_per_lenslet: {exc}") from exc
+
+
+def simulation_optics(cfg: RunConfig) -> tuple["OpticsParams", str]:
+    """The optics a PSF is simulated for (raw data: the rectified pixel) and a phrase saying where they come from."""
+    from lfdeconv.simulate import load_optics
+
     source = cfg.psf.simulate.optics if isinstance(cfg.psf.simulate.optics, str) else "inline optics"
     if cfg.data.raw is not None:  # the PSF follows the rectified pixel, pitch / N
         from lfdeconv.raw.sensor import rectified_optics
@@ -129,27 +169,45 @@ def simulated_psf(ctx: RunContext) -> LoadedPSF:
         source += f"; rectified pixel {optics.pixel_um:.4g} µm = pitch / {cfg.data.raw.pixels_per_lenslet}"
     else:
         optics = load_optics(cfg.psf.simulate.optics)
-    check_simulated_size(ctx, optics)
-    say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
-    with ctx.timer("simulate PSF"), progress(None, quiet, "PSF depths", total=len(cfg.scene.depths_um)) as bar:
-        try:  # in the simulation's own precision (options.dtype, float32 by default); H follows the run's
-            result = cached_simulate_psf(optics, cfg.scene.depths_um, cache=cfg.psf.simulate.cache,
-                                         voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
-                                         on_depth=lambda done, total: bar.update(1), **cfg.psf.simulate.options)
-        except TypeError as exc:
-            raise ConfigError(f"psf.simulate.options: {exc}") from exc
-        except ValueError as exc:
-            if cfg.scene.voxels_per_lenslet is None:
-                raise
-            raise ConfigError(f"scene.voxels_per_lenslet: {exc}") from exc
-    sim = result.psf
-    say(result.describe(), quiet)
-    voxel = tuple(float(v) for v in sim.voxel_um)
-    meta = {"voxel_um": list(voxel), "optics": to_mapping(optics)}
-    if not sim.voxel_grid.native:
-        meta.update(voxels_per_lenslet=list(sim.voxels_per_lenslet), lenslet_period=list(sim.period))
-    return LoadedPSF(sim.H.detach().to(ctx.dtype), [float(d) for d in sim.depths_um], voxel, meta,
-                     lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
+    return optics, source
+
+
+def depth_voxels(cfg: RunConfig, optics: "OpticsParams") -> list[int]:
+    """``scene.voxels_per_lenslet`` of a depth-adaptive grid, one ``s`` per depth: the list, or the rule's
+    (:func:`lfdeconv.simulate.voxel_rule.adaptive_voxels`) for ``adaptive``; checked against the pixels per lenslet."""
+    from lfdeconv.simulate.voxel_rule import adaptive_voxels
+
+    v = cfg.scene.voxels_per_lenslet
+    voxels = adaptive_voxels(optics, cfg.scene.depths_um) if v == "adaptive" else [int(n) for n in v]
+    N = optics.period[1]
+    if max(voxels) > N:
+        raise ConfigError(f"scene.voxels_per_lenslet: {max(voxels)} is more than the {N} pixels per lenslet; use 1 … {N}")
+    return voxels
+
+
+def simulated_groups(ctx: RunContext, optics: "OpticsParams", source: str) -> LoadedPSF:
+    """A depth-adaptive grid's PSFs: the depths grouped by their voxels per lenslet, each group simulated on its grid."""
+    from lfdeconv.config import to_mapping
+    from lfdeconv.projector.adaptive import group_depths
+
+    cfg, quiet = ctx.cfg, ctx.quiet
+    depths = [float(d) for d in cfg.scene.depths_um]
+    voxels = depth_voxels(cfg, optics)
+    groups = group_depths(voxels)
+    say(f"PSF: simulation of {source}, {len(depths)} depths on {len(groups)} grids (voxels per lenslet by depth: "
+        f"{voxels})...", quiet)
+    sims = []
+    with ctx.timer("simulate PSF"), progress(None, quiet, "PSF depths", total=len(depths)) as bar:
+        for (_, s), index in groups:
+            result = _simulate(cfg, optics, [depths[i] for i in index], s, bar)
+            say(result.describe(), quiet)
+            sims.append(result.psf)
+    finest = max(sims, key=lambda sim: sim.voxels_per_lenslet[0] * sim.voxels_per_lenslet[1])
+    voxel = tuple(float(v) for v in finest.voxel_um)
+    meta = {"voxel_um": list(voxel), "optics": to_mapping(optics), "voxels_per_lenslet": voxels,
+            "lenslet_period": list(finest.period)}
+    return LoadedPSF(finest.H.detach().to(ctx.dtype), depths, voxel, meta, lenslet_period=tuple(finest.period),
+                     groups=[(index, sim.H.detach().to(ctx.dtype)) for (_, index), sim in zip(groups, sims)])
 
 
 def check_simulated_size(ctx: RunContext, optics: "OpticsParams") -> None:
@@ -163,8 +221,9 @@ def check_simulated_size(ctx: RunContext, optics: "OpticsParams") -> None:
     kernel_shape = options.get("kernel_shape") if isinstance(options, dict) else None
     dtype = str(options.get("dtype", "float32")) if isinstance(options, dict) else "float32"
     try:
-        estimate = estimate_psf_size(optics, cfg.scene.depths_um, kernel_shape=kernel_shape,
-                                     voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
+        voxels = cfg.scene.voxels_per_lenslet  # a depth-adaptive grid: at most that of its finest grid
+        voxels = None if voxels == "adaptive" else max(voxels) if isinstance(voxels, list) else voxels
+        estimate = estimate_psf_size(optics, cfg.scene.depths_um, kernel_shape=kernel_shape, voxels_per_lenslet=voxels,
                                      itemsize=8 if dtype.endswith("float64") else 4)
     except (TypeError, ValueError):
         return  # a bad option: simulate_psf names it

@@ -160,6 +160,8 @@ def reconstruct_images(ctx: RunContext, model: RunModel, results: RunResults) ->
                 projector, torch.from_numpy(np.ascontiguousarray(image)).to(projector.device), rc,
                 ctx.cfg.data.clamp_negative, progress)
         summary = {"image": path, "frame": frame, "seconds": time.perf_counter() - t0, **summary}
+        if hasattr(projector, "to_stack"):  # a depth-adaptive grid: the regular stack on its finest grid
+            vol = projector.to_stack(vol.detach(), image.shape)
         vol_np = vol.detach().cpu().numpy()
         results.volumes.append(vol_np)
         results.summaries.append(summary)

@@ -26,13 +26,17 @@ def synthetic_data(ctx: RunContext, psf: "LoadedPSF", projector: "LightFieldProj
     synthetic, dtype, device = cfg.data.synthetic, projector.dtype, projector.device
     Y, X = synthetic.size
     rng = np.random.default_rng(cfg.seed)
+    adaptive = hasattr(projector, "from_stack")  # a depth-adaptive grid: the phantom on its finest grid
+    shape = (projector.n_z, *projector.finest_grid.volume_shape((Y, X))) if adaptive else projector.volume_shape((Y, X))
     with ctx.timer("phantom"):
-        g = make_phantom(synthetic.phantom, projector.volume_shape((Y, X)), synthetic.count, rng,
+        g = make_phantom(synthetic.phantom, shape, synthetic.count, rng,
                          z_scale_px=psf.dz / max(psf.voxel[1], 1e-12) if psf.voxel != (1.0, 1.0) else 4.0)
     with ctx.timer("project + Poisson noise"):
         with torch.no_grad():
-            clean = projector.forward_project(torch.from_numpy(g).to(dtype=dtype, device=device), image_shape=(Y, X),
-                                             apply_gain=False)
+            volume = torch.from_numpy(g).to(dtype=dtype, device=device)
+            if adaptive:  # each coarse voxel holds the light of the finest voxels in its cell
+                volume = projector.from_stack(volume, (Y, X))
+            clean = projector.forward_project(volume, image_shape=(Y, X), apply_gain=False)
         scale = synthetic.photons / float(clean.max())
         truth = g * scale
         bg_t = background if background is not None else 0.0

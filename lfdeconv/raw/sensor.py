@@ -130,7 +130,9 @@ def sensor_gain(white: np.ndarray, H: Any, *, background: float | np.ndarray = 0
     ----------
     white : ``(Y, X)`` rectified white (radiometry) image with the lattice at index 0, in ADU.
     H : the PSF the reconstruction uses ``(n_z, n_y, n_x, n_t, n_s)``; its period must divide
-        nothing in particular, the model is tiled over the image.
+        nothing in particular, the model is tiled over the image. A list: the PSFs of a depth-adaptive
+        grid's groups (:mod:`lfdeconv.projector.adaptive`), on ``lenslet_period``; their white models
+        add, each for the same uniform density (times its voxel cell's area ``N_y N_x / (s_y s_x)`` pixels).
     background : camera offset of the white image (subtracted; a number or a ``(Y, X)`` image).
     lit_fraction : pixels whose model white is below this fraction of its maximum are given gain 0
         (the model says no light reaches them; the measured value there is noise or stray light).
@@ -143,7 +145,11 @@ def sensor_gain(white: np.ndarray, H: Any, *, background: float | np.ndarray = 0
     white = np.asarray(white, dtype=np.float64)
     if white.ndim != 2:
         raise ValueError(f"white: expected one rectified image (y, x), got shape {white.shape}")
-    model = periodic_white_model(H, lenslet_period)
+    if isinstance(H, (list, tuple)):
+        model = sum(periodic_white_model(h, lenslet_period) * (lenslet_period[0] * lenslet_period[1])
+                    / (h.shape[1] * h.shape[2]) for h in H)
+    else:
+        model = periodic_white_model(H, lenslet_period)
     n_y, n_x = model.shape
     Y, X = white.shape
     tiled = np.tile(model, (-(-Y // n_y), -(-X // n_x)))[:Y, :X]

@@ -668,3 +668,23 @@ def test_cli_calibrate_writes_a_given_lattice_and_checks_it(tmp_path, rendered, 
     assert "--pitch-px: a pitch is > 0" in capsys.readouterr().err
     assert main(["calibrate", "-o", str(tmp_path / "n.yaml")]) == 2
     assert "give WHITE" in capsys.readouterr().err
+
+
+def test_white_model_of_a_depth_adaptive_grid_is_the_image_of_a_uniform_density():
+    from lfdeconv.projector.adaptive import adaptive_projector
+
+    gen = torch.Generator().manual_seed(4)
+    psfs = [torch.rand(1, 5, 5, 11, 11, generator=gen, dtype=torch.float64),
+            torch.rand(2, 2, 2, 11, 11, generator=gen, dtype=torch.float64)]
+    P = adaptive_projector(psfs, [[1], [0, 2]], (5, 5))
+    image = (40, 40)
+    # a uniform density of 1 per pixel: each voxel holds its cell's area, N² / s² pixels
+    volume = P.pack([torch.full(shape, 25.0 / p.voxels_per_lenslet[0] ** 2, dtype=torch.float64)
+                     for p, shape in zip(P.projectors, P.layout(image))])
+    expected = P.forward_project(volume, image).numpy()
+    white = 50.0 + expected
+    gain = sensor_gain(white, psfs, background=50.0, lenslet_period=(5, 5))
+    inner = (slice(15, 25), slice(15, 25))  # far from the edges, where the image is periodic
+    np.testing.assert_allclose(gain[inner], np.full((10, 10), gain[inner].mean()), rtol=1e-10)
+    model = sum(periodic_white_model(h, (5, 5)) * 25 / (h.shape[1] * h.shape[2]) for h in psfs)
+    np.testing.assert_allclose(np.tile(model, (8, 8))[inner], expected[inner], rtol=1e-10)
