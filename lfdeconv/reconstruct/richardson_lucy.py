@@ -27,7 +27,7 @@ import time
 import warnings
 import weakref
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple, Optional, Sequence
+from typing import Callable, NamedTuple, Optional, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -40,6 +40,38 @@ from lfdeconv.reconstruct.losses import poisson_nll
 from lfdeconv.reconstruct.start import mean_flux_level
 
 Callback = Callable[[int, torch.Tensor, dict], Optional[bool]]
+
+
+class RLPenalty(Protocol):
+    """A penalty ``λ R(g)`` for one-step-late RL (:class:`lfdeconv.reconstruct.rl_tv.TVPenalty`).
+
+    ``inverse_denominator(g, sensitivity, seen)`` returns ``1 / (Hᵀ1 + λ ∇R(g))`` (guarded; 0 where not
+    ``seen``) for the scaled estimate ``g`` ``(B, n_z, Y, X)``; ``summary()`` what it did.
+    """
+
+    def inverse_denominator(self, g: torch.Tensor, sensitivity: torch.Tensor, seen: torch.Tensor) -> torch.Tensor: ...
+
+    def summary(self) -> dict: ...
+
+
+class RLStopRule(Protocol):
+    """A data-driven stop (:mod:`lfdeconv.reconstruct.stopping`).
+
+    ``begin(image, clamp_negative)`` returns the image to fit (e.g. a thinned copy); ``observe(k, y, mu)``
+    sees the scaled volume ``y`` ``(B, n_z, Y, X)`` that iteration ``k`` projected and its expected image
+    ``mu`` ``(B, Y, X)`` in the data's units, and returns True when every image has stopped;
+    ``volume(g)`` gives the volume to return (scaled, like ``g``); ``reason`` and ``summary()`` say why.
+    """
+
+    reason: str
+
+    def begin(self, image: torch.Tensor | np.ndarray, clamp_negative: bool) -> torch.Tensor: ...
+
+    def observe(self, k: int, y: torch.Tensor, mu: torch.Tensor) -> bool: ...
+
+    def volume(self, g: torch.Tensor) -> torch.Tensor: ...
+
+    def summary(self) -> dict: ...
 
 
 class ZeroSensitivityWarning(UserWarning):
@@ -70,6 +102,8 @@ class RLHistory:
     compute_dtype: str = ""
     clamped_pixels: int = 0
     antialias_widths: list[tuple[float, float]] | None = None  # per depth, voxels (rows, cols); None: no filter
+    penalty: dict | None = None  # what the penalty did (RLPenalty.summary()); None: plain RL
+    stop_rule: dict | None = None  # what the data-driven stop saw and chose (RLStopRule.summary()); None: none
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -192,6 +226,10 @@ class RichardsonLucy(nn.Module):
         the filtered estimates) and it trades resolution where the light field cannot resolve.
     antialias_widths : per depth, the filter width in voxels (one number or ``(rows, columns)``),
         e.g. :func:`lfdeconv.reconstruct.antialias.widths_for_optics`.
+    penalty : an :class:`RLPenalty` (one-step-late MAP-RL), e.g. total variation
+        (:class:`lfdeconv.reconstruct.rl_tv.TVPenalty`, Dey et al. 2006). None: plain RL.
+    stop : an :class:`RLStopRule`, a data-driven stop (:func:`lfdeconv.reconstruct.stopping.make_stop_rule`:
+        the discrepancy principle or a held-out likelihood). None: only the rules above.
 
     Shapes
     ------
@@ -210,6 +248,8 @@ class RichardsonLucy(nn.Module):
         clamp_negative: bool = False,
         antialias: "bool | DepthLowPass" = False,
         antialias_widths: Sequence[float | tuple[float, float]] | None = None,
+        penalty: RLPenalty | None = None,
+        stop: RLStopRule | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(projector, LightFieldProjector):
@@ -235,6 +275,8 @@ class RichardsonLucy(nn.Module):
         self.progress = progress
         self.clamp_negative = clamp_negative
         self.antialias = self._antialias_filter(antialias, antialias_widths, projector)
+        self.penalty = penalty
+        self.stop = stop
         self._sensitivity: dict[tuple[int, int], tuple[tuple, torch.Tensor]] = {}  # shape -> (sources, Hᵀ1)
         self.history: RLHistory | None = None
 
@@ -288,7 +330,7 @@ class RichardsonLucy(nn.Module):
     @torch.no_grad()
     def reconstruct(self, image: torch.Tensor | np.ndarray, init: torch.Tensor | None = None, callback: Callback | None = None) -> RLResult:
         """Run RL on ``image``; see the class docstring. ``callback(k, volume, stats)`` may return True to stop."""
-        data, hist = self._prepare(image)
+        data, hist = self._prepare(image if self.stop is None else self.stop.begin(image, self.clamp_negative))
         if self.antialias is not None:
             hist.antialias_widths = list(self.antialias.widths)
         sens = self._sensitivity_of(data, hist)
@@ -301,16 +343,22 @@ class RichardsonLucy(nn.Module):
                 y, alpha = (g, 0.0) if extrapolation is None else extrapolation.predict(g)
                 mu = self._expected(y, data)
                 hist.nll.append(self._nll(mu, data))
+                rule_stops = self.stop is not None and self.stop.observe(k, y, mu * data.scale)
                 g_new = self._update(y, mu, data, sens)
                 if extrapolation is not None:
                     extrapolation.observe(g, y, g_new)
                 rel_change = _largest(relative_change(g_new, g))
                 g = g_new
                 stats = self._record(hist, k, rel_change, alpha, time.perf_counter() - t_start, bar)
-                reason = self._stop_reason(k, g, data, stats, callback)
+                reason = self._stop_reason(k, g, data, stats, callback) or (self.stop.reason if rule_stops else "")
                 if reason:
                     hist.stop_reason = reason
                     break
+            if self.stop is not None:
+                g = self.stop.volume(g)
+                hist.stop_rule = self.stop.summary()
+            if self.penalty is not None:
+                hist.penalty = self.penalty.summary()
             hist.final_nll = self._nll(self._expected(g, data), data)
         self.history = hist
         return RLResult(data.volume(g), hist)
@@ -362,7 +410,8 @@ class RichardsonLucy(nn.Module):
     def _update(self, y: torch.Tensor, mu: torch.Tensor, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
         """One multiplicative RL step from ``y`` with expected image ``mu``: ``y · Hᵀ(f / max(mu, guard)) / Hᵀ1``."""
         ratio = data.f_n / torch.maximum(mu, data.guard)
-        g_new = y * self.projector.back_project(ratio) * sens.inverse
+        inverse = sens.inverse if self.penalty is None else self.penalty.inverse_denominator(y, sens.values, sens.seen)
+        g_new = y * self.projector.back_project(ratio) * inverse
         if self.antialias is not None:
             g_new = self.antialias(g_new) * sens.seen  # unseen voxels stay 0
         # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
