@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from lfdeconv.projector.autograd import PolyphasePair, back_project_pair, forward_project_pair
+from lfdeconv.projector import fft as fft_path
 from lfdeconv.projector.plan import DepthPlan, depth_plan
 from lfdeconv.projector.projection import back_project, back_project_shared, forward_project
 from lfdeconv.projector.weights import polyphase_weight
@@ -62,6 +63,13 @@ class LightFieldProjector(nn.Module):
         back-projects with its transposes, tap by tap in reversed tap order
         (:func:`lfdeconv.projector.projection.back_project_shared`, the exact adjoint to rounding): about
         half the weights' memory. Exact transpose mode only.
+    strategy : {"auto", "direct", "fft"}
+        How the projections run. ``"direct"``: the polyphase GEMMs. ``"fft"``: real FFTs against
+        cached PSF spectra (:mod:`lfdeconv.projector.fft`; equal to rounding, the exact adjoint pair
+        too, far fewer operations for large kernels, spectra of about ``n_z s_y s_x · Y X`` complex
+        numbers per image shape). ``"auto"`` (default) picks per image shape by the cost model
+        :func:`lfdeconv.projector.fft.choose_projection` (:meth:`resolved_strategy`). The FFT path
+        needs ``transpose_mode="exact"`` and a PSF that does not require grad (``auto`` then runs direct).
 
     Operators
     ---------
@@ -114,8 +122,15 @@ class LightFieldProjector(nn.Module):
         transpose_mode: TransposeMode = "exact",
         lenslet_period: tuple[int, int] | None = None,
         weights: str = "both",
+        strategy: str = "auto",
     ) -> None:
         super().__init__()
+        if strategy not in ("auto", "direct", "fft"):
+            raise ValueError(f"strategy must be 'auto', 'direct' or 'fft', got {strategy!r}")
+        self.strategy = strategy
+        self._strategies: dict[tuple[int, int], str] = {}
+        self.register_buffer("fft_spectra", None, persistent=False)  # PSF spectra of one image shape, built on use
+        self._fft_geometry: fft_path.FFTGeometry | None = None
         if weights not in ("both", "shared"):
             raise ValueError(f"weights must be 'both' or 'shared', got {weights!r}")
         if weights == "shared" and transpose_mode != "exact":
@@ -139,6 +154,9 @@ class LightFieldProjector(nn.Module):
             # it from its graph (and from the caller's leaf), so no gradient would reach it.
             self.register_buffer("H", H_t)
         self.transpose_mode = transpose_mode
+        if strategy == "fft" and (self.psf_requires_grad or transpose_mode != "exact"):
+            raise ValueError("strategy='fft' needs transpose_mode='exact' and a PSF that does not require grad; "
+                             "use strategy='direct' (or 'auto')")
         Ht = transpose_psf(H_t.detach(), transpose_mode=transpose_mode, lenslet_period=self.grid.period)
         self.kernel_t: tuple[int, int] = (int(Ht.shape[3]), int(Ht.shape[4]))
         self.plan: DepthPlan | None = None
@@ -163,6 +181,7 @@ class LightFieldProjector(nn.Module):
         another PSF would keep projecting with the one it was built with.
         """
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._drop_fft_spectra(decisions=True)
         if not self.psf_requires_grad and prefix + "H" in state_dict:
             validate_psf(self.H)
             with torch.no_grad():
@@ -220,6 +239,8 @@ class LightFieldProjector(nn.Module):
         buffers = dict(self._buffers)
         params = {k: (p, None if p is None else p.data, None if p is None else p.grad) for k, p in self._parameters.items()}
         flushed = getattr(self, "flushed_subnormals", 0)
+        self._drop_fft_spectra(decisions=True)  # rebuilt in the new dtype and device on the next FFT projection
+        buffers.pop("fft_spectra", None)
         try:
             out = super()._apply(fn, *args, **kwargs)
             if not self.H.is_floating_point() or self.H.dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
@@ -283,7 +304,7 @@ class LightFieldProjector(nn.Module):
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by this projector's tensors (PSF, cached weights, background)."""
+        """Bytes held by this projector's tensors (PSF, cached weights, background, FFT spectra once built)."""
         return sum(t.numel() * t.element_size() for t in self.buffers()) + sum(
             p.numel() * p.element_size() for p in self.parameters()
         )
@@ -420,13 +441,56 @@ class LightFieldProjector(nn.Module):
             None if self.grid.native else self.grid, self.plan,
         )
 
+    # -- the FFT strategy ----------------------------------------------------------------------
+    def resolved_strategy(self, image_shape: tuple[int, ...] | torch.Size) -> str:
+        """``"direct"`` or ``"fft"``: how this projector projects images of ``image_shape`` ``(..., Y, X)``.
+
+        ``strategy="auto"`` asks :func:`lfdeconv.projector.fft.choose_projection` once per image shape,
+        with the direct GEMMs' multiply–adds from :attr:`plan` and half the available memory as the
+        spectra's limit.
+        """
+        shape = tuple(int(n) for n in image_shape[-2:])
+        if self.strategy != "auto":
+            return self.strategy
+        if self.psf_requires_grad or self.transpose_mode != "exact":
+            return "direct"
+        if shape not in self._strategies:
+            from lfdeconv.core.resources import available_memory
+
+            geometry = fft_path.fft_geometry(self.grid, self.shape.kernel, shape, self.n_z)
+            macs_back = (self.plan.back or self.plan.forward).macs_per_column()
+            avail = available_memory()
+            self._strategies[shape] = fft_path.choose_projection(
+                self.plan.forward.macs_per_column(), macs_back, geometry, self.H.element_size(),
+                memory_limit=None if avail is None else avail // 2)
+        return self._strategies[shape]
+
+    def fft_pair(self, image_shape: tuple[int, int]) -> fft_path.FFTPair:
+        """The PSF spectra for images of ``image_shape`` ``(Y, X)`` (cached: one image shape at a time, not in the state dict)."""
+        shape = tuple(int(n) for n in image_shape[-2:])
+        if self._fft_geometry is None or self._fft_geometry.image_shape != shape or self.fft_spectra is None:
+            self._drop_fft_spectra()  # free the old spectra before building the new ones
+            self.fft_spectra = fft_path.psf_spectra(self.H, self.grid, shape)
+            self._fft_geometry = fft_path.fft_geometry(self.grid, self.shape.kernel, shape, self.n_z)
+        return fft_path.FFTPair(self.fft_spectra, self._fft_geometry)
+
+    def _drop_fft_spectra(self, decisions: bool = False) -> None:
+        """Forget the cached spectra (and with ``decisions`` the strategies chosen per image shape)."""
+        if "fft_spectra" in self._buffers:
+            self._buffers["fft_spectra"] = None
+        self._fft_geometry = None
+        if decisions:
+            self._strategies.clear()
+
     # -- operators -----------------------------------------------------------------------------
     def _forward_psf(self, volume: torch.Tensor, image_shape: tuple[int, int] | None = None) -> torch.Tensor:
         """``H g`` (the PSF alone, no gain): volume ``([B,] n_z, V_y, V_x)`` → image ``([B,] Y, X)``."""
         v, batched = self._check(volume, "volume")
         shape = self._resolve_image_shape(v, image_shape)
         pair = self._adjoint_pair()
-        if pair is not None:
+        if pair is not None and self.resolved_strategy(shape) == "fft":
+            out = fft_path.forward_project_fft_pair(v, self.fft_pair(shape))
+        elif pair is not None:
             out = forward_project_pair(v, pair, shape)
         else:
             out = forward_project(
@@ -454,7 +518,9 @@ class LightFieldProjector(nn.Module):
         if not self.grid.native:
             self._image_shapes[lateral] = tuple(int(n) for n in f.shape[-2:])
         pair = self._adjoint_pair()
-        if pair is not None:
+        if pair is not None and self.resolved_strategy(f.shape) == "fft":
+            out = fft_path.back_project_fft_pair(f, self.fft_pair(tuple(f.shape[-2:])))
+        elif pair is not None:
             out = back_project_pair(f, pair, lateral)
         elif self.weights == "shared":  # a PSF that requires grad: autograd through the shared adjoint
             out = back_project_shared(f, self._forward_weight(), self.grid.voxels, self.shape.kernel, grid=self.grid,
