@@ -23,13 +23,16 @@ autograd pair.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from lfdeconv.core.voxel_grid import GridAxis, VoxelGrid
 from lfdeconv.projector.correlate import depth_to_space, space_to_depth
+from lfdeconv.projector.fftproducts import spectra_apply, spectra_apply_adjoint
 
 __all__ = ["FFTGeometry", "fft_geometry", "psf_spectra", "forward_project_fft", "back_project_fft",
            "spectra_nbytes", "fft_flops", "direct_flops", "choose_projection", "FFTPair", "forward_project_fft_pair", "back_project_fft_pair"]
@@ -156,6 +159,39 @@ def fft_flops(geometry: FFTGeometry, batch: int = 1) -> float:
     return batch * (small + large) + products * max(batch, 1)
 
 
+@functools.lru_cache(maxsize=8)
+def _layout_tables(geometry: FFTGeometry, device: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gather tables between a half spectrum ``(L_y, L_x//2+1)`` and the polyphase layout ``(M_y, M_x//2+1, N_y, N_x)``.
+
+    Returns ``(half_index, half_conj, poly_index, poly_conj)``: entry ``i`` of the half spectrum is
+    entry ``half_index[i]`` of the flat polyphase layout, conjugated where ``half_conj[i]``, and the
+    other way round. A conjugate stands for the frequency ``−ω`` (Hermitian symmetry of real signals).
+    """
+    (Ny, My), (Nx, Mx) = (geometry.y.period, geometry.y.blocks), (geometry.x.period, geometry.x.blocks)
+    Ly, Lx, K = Ny * My, Nx * Mx, geometry.half
+    Lh = Lx // 2 + 1
+
+    def poly_flat(wy: np.ndarray, wx: np.ndarray) -> np.ndarray:
+        return (((wy % My) * K + wx % Mx) * Ny + wy // My) * Nx + wx // Mx
+
+    wy, wx = np.meshgrid(np.arange(Ly), np.arange(Lh), indexing="ij")
+    half_conj = wx % Mx >= K  # only κ_x < K is stored: take −ω there
+    half_index = np.where(half_conj, poly_flat((-wy) % Ly, (-wx) % Lx), poly_flat(wy, wx))
+    ky, kx, by, bx = np.meshgrid(np.arange(My), np.arange(K), np.arange(Ny), np.arange(Nx), indexing="ij")
+    wy, wx = ky + by * My, kx + bx * Mx
+    poly_conj = wx >= Lh  # only ω_x ≤ L_x / 2 is stored: take −ω there
+    poly_index = np.where(poly_conj, ((-wy) % Ly) * Lh + (-wx) % Lx, wy * Lh + wx)
+    to = functools.partial(torch.as_tensor, device=device)
+    return (to(half_index.reshape(-1)), to(half_conj.reshape(-1, 1)), to(poly_index.reshape(-1)),
+            to(poly_conj.reshape(-1, 1)))
+
+
+def _gather(values: torch.Tensor, index: torch.Tensor, conj: torch.Tensor) -> torch.Tensor:
+    """``values[index]`` (rows of a 2-D tensor), conjugated where ``conj``."""
+    out = values.index_select(0, index)
+    return torch.where(conj, out.conj(), out)
+
+
 def _polyphase_from_half(R: torch.Tensor, geometry: FFTGeometry) -> torch.Tensor:
     """Half spectra ``(C, L_y, L_x // 2 + 1)`` of real images → ``(M_y, M_x // 2 + 1, N_y N_x, C)``.
 
@@ -163,26 +199,17 @@ def _polyphase_from_half(R: torch.Tensor, geometry: FFTGeometry) -> torch.Tensor
     frequencies beyond ``L_x / 2`` come from Hermitian symmetry, ``R[ω] = conj(R[−ω])``.
     """
     C = R.shape[0]
-    (Ny, My), (Nx, Mx) = (geometry.y.period, geometry.y.blocks), (geometry.x.period, geometry.x.blocks)
-    Ly, Lx = geometry.length
-    kept = Lx // 2 + 1
-    mirror = R.flip(1).roll(1, 1)[:, :, 1 : Lx - Lx // 2].flip(-1).conj()  # ω_x = kept … L_x − 1
-    full = torch.cat([R, mirror], dim=-1) if Lx > kept else R
-    Q = full.view(C, Ny, My, Nx, Mx)[..., : geometry.half]
-    return Q.permute(2, 4, 1, 3, 0).reshape(My, geometry.half, Ny * Nx, C)
+    _, _, index, conj = _layout_tables(geometry, str(R.device))
+    Q = _gather(R.reshape(C, -1).T, index, conj)
+    return Q.view(*geometry.spectra_shape[:3], C)
 
 
 def _half_from_polyphase(P: torch.Tensor, geometry: FFTGeometry) -> torch.Tensor:
     """The inverse layout of :func:`_polyphase_from_half`: ``(M_y, M_x // 2 + 1, N_y N_x, C)`` → ``(C, L_y, L_x // 2 + 1)``."""
     C = P.shape[-1]
-    (Ny, My), (Nx, Mx) = (geometry.y.period, geometry.y.blocks), (geometry.x.period, geometry.x.blocks)
-    Ly, Lx = geometry.length
-    K = geometry.half
-    rows = P.view(My, K, Ny, Nx, C).permute(4, 2, 0, 3, 1).reshape(C, Ly, Nx, K)  # ω_y = β_y M_y + κ_y
-    # κ_x = K … M_x − 1 is conj(F[−ω]): κ_x' = M_x − κ_x, β_x' = N_x − 1 − β_x, ω_y' = −ω_y
-    mirror = rows.flip(1).roll(1, 1).flip(2)[..., 1 : Mx - K + 1].flip(-1).conj()
-    full = torch.cat([rows, mirror], dim=-1) if Mx > K else rows
-    return full.reshape(C, Ly, Nx * Mx)[..., : Lx // 2 + 1]
+    index, conj, _, _ = _layout_tables(geometry, str(P.device))
+    F = _gather(P.reshape(-1, C), index, conj)
+    return F.T.reshape(C, geometry.y.length, geometry.x.length // 2 + 1)
 
 
 def _depth_spectra(Hz: torch.Tensor, geometry: FFTGeometry, out: torch.Tensor) -> None:
@@ -249,7 +276,7 @@ def forward_project_fft(volume: torch.Tensor, spectra: torch.Tensor, geometry: F
                                          0, ay.volume_blocks * ay.voxels - ay.n_voxels))
     x = space_to_depth(x, (ay.voxels, ax.voxels))  # (B, n_z s_y s_x, A_y, A_x)
     G = torch.fft.rfft2(x, s=geometry.blocks)  # (B, C, M_y, M_x//2+1)
-    P = torch.matmul(spectra, G.permute(2, 3, 1, 0))  # (M_y, K, N_y N_x, B)
+    P = spectra_apply(spectra, G.permute(2, 3, 1, 0))  # (M_y, K, N_y N_x, B)
     F = _half_from_polyphase(P, geometry)
     return torch.fft.irfft2(F, s=geometry.length)[:, : ay.n_pixels, : ax.n_pixels]
 
@@ -265,8 +292,7 @@ def back_project_fft(image: torch.Tensor, spectra: torch.Tensor, geometry: FFTGe
     ay, ax = geometry.y, geometry.x
     R = torch.fft.rfft2(image, s=geometry.length)  # (B, L_y, L_x//2+1)
     Q = _polyphase_from_half(R, geometry)  # (M_y, K, N_y N_x, B)
-    # Sᴴ Q = conj(Sᵀ conj(Q)): the transpose is a strided view that the batched GEMM reads in place
-    G = torch.matmul(spectra.transpose(-1, -2), Q.conj().resolve_conj()).conj()
+    G = spectra_apply_adjoint(spectra, Q)  # (M_y, K, C, B)
     G = G.permute(3, 2, 0, 1) / geometry.pixel_classes  # (B, C, M_y, K)
     x = torch.fft.irfft2(G, s=geometry.blocks)[..., : ay.volume_blocks, : ax.volume_blocks]
     return depth_to_space(x, (ay.voxels, ax.voxels))[..., : ay.n_voxels, : ax.n_voxels]
