@@ -72,18 +72,27 @@ class PSFConfig:
     simulate : a simulation (see :class:`SimulatedPSFConfig`).
     transpose_mode : how Hᵀ is computed: ``exact`` (the true adjoint) or ``prevedel`` (calcHt.m's).
         The former key ``psf.transpose`` is still read, with a warning naming this one.
+    strategy : how the projector projects: ``auto`` (default; per image size, a cost model picks the
+        FFT path where it is clearly faster, which today means frames of at least 1024² pixels with large
+        kernels), ``direct`` (the polyphase GEMMs) or ``fft`` (real FFTs against PSF spectra cached per
+        image size: equal to rounding, far fewer operations for large kernels, about
+        ``8 · n_z · s² · Y · X / 2`` bytes in float32). ``fft`` needs ``transpose_mode: exact``.
     save : optional file name (under ``output.dir``) to save the PSF used, e.g. ``psf.npz``.
     """
 
     file: str | None = None
     simulate: SimulatedPSFConfig | None = None
     transpose_mode: TransposeMode = "exact"
+    strategy: Literal["auto", "direct", "fft"] = "auto"
     save: str | None = None
 
     def __post_init__(self) -> None:
         if (self.file is None) == (self.simulate is None):
             raise ConfigError("psf: give exactly one of psf.file (a PSF file to load) and psf.simulate "
                               "(a simulation to run)")
+        if self.strategy == "fft" and self.transpose_mode != "exact":
+            raise ConfigError("psf.strategy: fft projects with the exact adjoint; it needs psf.transpose_mode: exact "
+                              "(or use psf.strategy: direct)")
 
     @property
     def transpose(self) -> TransposeMode:

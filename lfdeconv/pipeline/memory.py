@@ -21,7 +21,8 @@ __all__ = ["run_memory", "check_run_memory", "check_resources"]
 
 
 def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsize: int, *, batch: int = 1,
-               workers: int = 1, processes: bool = False, shared_weights: bool = False) -> dict[str, int]:
+               workers: int = 1, processes: bool = False, shared_weights: bool = False,
+               strategy: str = "direct", lenslet_period: tuple[int, int] | None = None) -> dict[str, int]:
     """The peak memory of a reconstruction, in bytes, estimated from the shapes alone (nothing is allocated).
 
     ``psf_shape`` is ``H``'s ``(n_z, n_y, n_x, n_t, n_s)`` as the scene models it; ``image_shape``
@@ -34,9 +35,15 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
       back projection, the sensitivity, acceleration and convolution buffers), ``batch`` frames
       per task and one task per worker;
     - worker processes hold a projector each, beside the one of the ``lfdeconv run`` process;
-    - ``shared_weights``: the projectors keep only the forward weight (``kept``) once built.
+    - ``shared_weights``: the projectors keep only the forward weight (``kept``) once built;
+    - ``spectra``: the FFT strategy's PSF spectra for this image (:func:`lfdeconv.projector.fft.spectra_nbytes`),
+      kept by every projector once the first frame is projected: counted for ``strategy="fft"``, and
+      for ``"auto"`` where the cost model (with a dense PSF's multiply–adds) would pick the FFT path;
+      ``lenslet_period`` is the pixels per lenslet when ``H``'s classes are a coarser voxel grid.
     """
-    from lfdeconv.projector.taps import axis_taps
+    from lfdeconv.core.voxel_grid import voxel_grid
+    from lfdeconv.projector import fft as fft_path
+    from lfdeconv.projector.taps import axis_taps, grid_taps
 
     n_z, n_y, n_x, n_t, n_s = psf_shape
     Y, X = image_shape
@@ -47,25 +54,38 @@ def run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsiz
     copies = 1 + (max(workers, 1) if processes else 0)
     kept = weights // 2 if shared_weights else weights
     build = 2 * psf  # while building, the client also holds Ht and a zero-padded copy
-    total = copies * (psf + kept) + max(build, frames)
+    spectra = 0
+    if strategy in ("fft", "auto"):
+        grid = voxel_grid(lenslet_period or (n_y, n_x), (n_y, n_x))
+        geometry = fft_path.fft_geometry(grid, (n_t, n_s), (Y, X), n_z)
+        spectra = fft_path.spectra_nbytes(geometry, itemsize)
+        if strategy == "auto":
+            (ty, tx), (by, bx) = grid_taps(grid, (n_t, n_s), True), grid_taps(grid, (n_t, n_s), False)
+            channels = grid.period[0] * grid.period[1] * n_z * n_y * n_x
+            choice = fft_path.choose_projection(ty.n_taps * tx.n_taps * channels, by.n_taps * bx.n_taps * channels,
+                                                geometry, itemsize)
+            spectra = spectra if choice == "fft" else 0
+    total = copies * (psf + kept + spectra) + max(build, frames)
     return {"psf": psf, "weights": weights, "kept": kept, "build": build, "frames": frames, "copies": copies,
-            "total": total}
+            "spectra": spectra, "total": total}
 
 
 def check_run_memory(psf_shape: tuple[int, ...], image_shape: tuple[int, int], itemsize: int,
-                     device: "torch.device", engine: "EngineOptions | None") -> None:
+                     device: "torch.device", engine: "EngineOptions | None", *, strategy: str = "direct") -> None:
     """Refuse, in one line, a run whose estimated peak memory (:func:`run_memory`) exceeds what is available."""
     local = engine is None or engine.scheduler is None
     est = run_memory(psf_shape, image_shape, itemsize, batch=engine.batch if engine else 1,
                      workers=(engine.workers if engine and local else 1),
                      processes=bool(engine and local and engine.processes),
-                     shared_weights=bool(engine and engine.weights == "shared"))
+                     shared_weights=bool(engine and engine.weights == "shared"), strategy=strategy)
     parts = (f"PSF {format_bytes(est['psf'])} + polyphase weights {format_bytes(est['kept'])}"
+             + (f" + FFT spectra {format_bytes(est['spectra'])}" if est["spectra"] else "")
              + (f", x {est['copies']} processes" if est["copies"] > 1 else "")
              + f", then the larger of the projector's build ({format_bytes(est['build'])}) and the frames in "
                f"flight ({format_bytes(est['frames'])})")
     advice = ("reduce it with fewer depths (scene.depths_um), a region (scene.roi), cropped kernels "
               "(scene.kernel_threshold)" + (", dtype float32" if itemsize > 4 else "")
+              + (", psf.strategy: direct (no FFT spectra)" if est["spectra"] else "")
               + (", --weights shared" if not (engine and engine.weights == "shared") else "")
               + (", a smaller --batch" if engine and engine.batch > 1 else "")
               + (", fewer --workers or threads instead of --processes" if est["copies"] > 1 else
@@ -102,7 +122,7 @@ def check_resources(ctx: RunContext, source: "PSFFile | None") -> None:
         return
     if source is not None:
         check_run_memory((n_z, *source.shape[1:]), max(sizes, key=lambda s: s[0] * s[1]), itemsize, device,
-                         ctx.engine)
+                         ctx.engine, strategy=cfg.psf.strategy)
     need = sum(n_z * Y * X * itemsize for Y, X in sizes) + (psf_bytes if cfg.psf.save else 0)
     if cfg.data.synthetic is not None:
         Y, X = sizes[0]

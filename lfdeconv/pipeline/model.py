@@ -104,7 +104,7 @@ def build_run_projector(ctx: RunContext, psf: LoadedPSF) -> tuple["Scene", "Ligh
                   lenslet_period=psf.lenslet_period)
     with ctx.timer("build projector"):
         projector, crop_report = scene.build_projector(psf.H, dtype=ctx.dtype, transpose_mode=cfg.psf.transpose_mode,
-                                                       weights=ctx.engine.weights)
+                                                       weights=ctx.engine.weights, strategy=cfg.psf.strategy)
         projector = projector.to(ctx.device)
     n_z, n_y, n_x, n_t, n_s = projector.H.shape
     grid = "" if projector.grid.native else \

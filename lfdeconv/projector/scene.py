@@ -149,14 +149,14 @@ class Scene:
 
     def build_projector(
         self, H: ArrayLike, dtype: torch.dtype | None = None, *, transpose_mode: TransposeMode = "exact",
-        weights: str = "both",
+        weights: str = "both", strategy: str = "auto",
     ) -> ScenedProjector:
         """A :class:`LightFieldProjector` for this scene, and the kernel-crop report, as a :class:`ScenedProjector`.
 
         ``H`` ``(n_z, n_y, n_x, n_t, n_s)`` is the whole PSF; the projector's is restricted to the
         scene's depths, region and kernel support. ``dtype`` converts it (``None``: as given).
-        ``transpose_mode`` and ``weights`` are the projector's (:class:`LightFieldProjector`): how
-        its ``Ht`` is built and which polyphase weights it keeps.
+        ``transpose_mode``, ``weights`` and ``strategy`` are the projector's (:class:`LightFieldProjector`):
+        how its ``Ht`` is built, which polyphase weights it keeps and how it projects.
         """
         H_s, report = self.restrict_psf(H)
         if dtype is not None:
@@ -165,7 +165,7 @@ class Scene:
         gain = self._crop_pixels(self.gain, "gain")
         P = LightFieldProjector(
             H_s, background=background, gain=gain, transpose_mode=transpose_mode, lenslet_period=self.lenslet_period,
-            weights=weights,
+            weights=weights, strategy=strategy,
         )
         return ScenedProjector(P, report)
 
