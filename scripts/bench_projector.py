@@ -19,7 +19,9 @@ are then ``n_voxels · n_t · n_s`` with the coarser voxel count.
 kernel ``k = 2·round(6·n) + 1`` (about 12 lenslets across, 13 × 13 taps), random dense PSF; each
 cell is the effective MAC rate as a fraction of the same-run 4096² matmul, for the per-tap GEMMs of
 before (``strategy="tap"``; the back weight as a contiguous copy, the layout it had) and for the
-automatic choice now (``strategy="auto"``). ``--periods`` / ``--lenslets`` narrow it.
+automatic choice now (``strategy="auto"``), and for the FFT strategy (:mod:`lfdeconv.projector.fft`, its
+spectra built before the timing; a cell whose spectra exceed ``--fft-max-gb`` shows "–"). The FFT rate
+counts the same effective MACs, so it can exceed 1. ``--periods`` / ``--lenslets`` narrow it.
 
 ``--psf``: a PSF saved with ``numpy.save`` (e.g. a simulated one with per-depth kernel sizes): MACs
 executed with the per-depth support plan against the padded count (every depth at the largest
@@ -36,6 +38,7 @@ import torch
 from _benchutil import MatmulReference, best_time, interleaved_best, matmul_rate
 
 import lfdeconv
+from lfdeconv.projector import fft as fft_path
 from lfdeconv.projector import functional as fn
 
 TARGET_FRACTION = 0.60  # effective MAC rate ≥ 60 % of a float32 matmul in the same run
@@ -53,6 +56,7 @@ def main() -> None:
     p.add_argument("--table", action="store_true", help="period × image × direction table (before / after)")
     p.add_argument("--periods", type=int, nargs="+", default=[5, 8, 11, 15, 19])
     p.add_argument("--lenslets", type=int, nargs="+", default=[10, 20, 40, 60])
+    p.add_argument("--fft-max-gb", type=float, default=2.0, help="--table: skip the FFT cell where its spectra exceed this")
     p.add_argument("--psf", default=None, help="a .npy PSF (n_z, n, n, n_t, n_s): per-depth support MACs and times")
     p.add_argument("--replot", default=None, metavar="TABLE",
                    help="draw the figure of a saved --table output (the printed text) instead of measuring")
@@ -81,9 +85,16 @@ def main() -> None:
         with torch.no_grad():
             t_fwd = best_time(lambda: P.forward_project(g, image_shape=image), args.repeats)
             t_back = best_time(lambda: P.back_project(f), args.repeats)
+            t_fft = (None, None)
+            geometry = fft_path.fft_geometry(P.grid, P.shape.kernel, image, args.nz)
+            if fft_path.spectra_nbytes(geometry, 4) <= args.fft_max_gb * 1e9:
+                spectra = fft_path.psf_spectra(P.H, P.grid, image)
+                t_fft = (best_time(lambda: fft_path.forward_project_fft(g[None], spectra, geometry), args.repeats),
+                         best_time(lambda: fft_path.back_project_fft(f[None], spectra, geometry), args.repeats))
+                spectra = None
         macs = g.numel() * args.kernel**2  # n_voxels · n_t · n_s
         weights_mb = (P.weight_forward.numel() + P.weight_back.numel()) * 4 / 1e6
-        rows.append((s, tuple(vol_shape), t_build, t_fwd, t_back, macs, H.numel() * 4 / 1e6, weights_mb))
+        rows.append((s, tuple(vol_shape), t_build, t_fwd, t_back, macs, H.numel() * 4 / 1e6, weights_mb, t_fft))
         if s == voxels[-1]:
             P64 = lfdeconv.LightFieldProjector(H.double(), lenslet_period=(args.period, args.period))
             with torch.no_grad():
@@ -95,13 +106,14 @@ def main() -> None:
           f"kernel {args.kernel}², image {args.image}², float32")
     print(f"matmul 4096² reference: {rate_mm / 1e9:.1f} / {rate_mm2 / 1e9:.1f} GMAC/s (before / after; fractions use the faster)")
     print(f"target: ≥ {TARGET_FRACTION:g} of the matmul rate")
-    print("| voxels per lenslet s | volume | operation | seconds | effective GMAC/s | fraction of matmul rate | target met | set-up s | H MB | weights MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for s, vol, t_build, t_fwd, t_back, macs, h_mb, w_mb in rows:
-        for name, t in (("forward H g", t_fwd), ("back projection Hᵀ f", t_back)):
+    print("| voxels per lenslet s | volume | operation | seconds | effective GMAC/s | fraction of matmul rate | target met | set-up s | H MB | weights MB | FFT seconds | FFT fraction |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for s, vol, t_build, t_fwd, t_back, macs, h_mb, w_mb, t_fft in rows:
+        for name, t, tf in (("forward H g", t_fwd, t_fft[0]), ("back projection Hᵀ f", t_back, t_fft[1])):
             frac = macs / t / rate_ref
+            fft_cells = "– | –" if tf is None else f"{tf:.3f} | {macs / tf / rate_ref:.2f}"
             print(f"| {s} | {vol} | {name} | {t:.3f} | {macs / t / 1e9:.1f} | **{frac:.2f}** | "
-                  f"{'yes' if frac >= TARGET_FRACTION else '**no**'} | {t_build:.2f} | {h_mb:.0f} | {w_mb:.0f} |")
+                  f"{'yes' if frac >= TARGET_FRACTION else '**no**'} | {t_build:.2f} | {h_mb:.0f} | {w_mb:.0f} | {fft_cells} |")
     print(f"float32 vs float64 forward (s = {voxels[-1]}): max relative error {err:.2e}")
 
 
@@ -121,12 +133,19 @@ def table(args: argparse.Namespace) -> None:
             g = torch.rand((1, args.nz, Y, Y), generator=gen)
             f = torch.rand((1, Y, Y), generator=gen)
             macs = g.numel() * k * k
+            geometry = fft_path.fft_geometry(P.grid, P.shape.kernel, (Y, Y), args.nz)
+            spectra = None
+            if fft_path.spectra_nbytes(geometry, 4) <= args.fft_max_gb * 1e9:
+                spectra = fft_path.psf_spectra(P.H, P.grid, (Y, Y))
             runs = {
                 ("forward", "tap"): lambda: fn.forward_project(g, P.weight_forward, P.period, P.shape.kernel, plan=P.plan, strategy="tap"),
                 ("forward", "auto"): lambda: fn.forward_project(g, P.weight_forward, P.period, P.shape.kernel, plan=P.plan),
                 ("back", "tap"): lambda: fn.back_project(f, w_old, P.period, P.kernel_t, strategy="tap"),
                 ("back", "auto"): lambda: fn.back_project(f, P.weight_back, P.period, P.kernel_t, plan=P.plan),
             }
+            if spectra is not None:
+                runs["forward", "fft"] = lambda: fft_path.forward_project_fft(g, spectra, geometry)
+                runs["back", "fft"] = lambda: fft_path.back_project_fft(f, spectra, geometry)
             with torch.no_grad():
                 first = interleaved_best(runs, 1)  # warm-up; small cells repeat to fill about 0.3 s
                 rounds = max(args.repeats, min(30, int(0.3 / max(min(first.values()), 1e-6))))
@@ -136,8 +155,10 @@ def table(args: argparse.Namespace) -> None:
             for d in ("forward", "back"):
                 C_out, C_in = (n * n, args.nz * n * n) if d == "forward" else (args.nz * n * n, n * n)
                 chosen = fn.choose_strategy(P.weight_forward if d == "forward" else P.weight_back, L * L, False)
-                rows.append((n, k, L, d, macs / t[d, "tap"], macs / t[d, "auto"], chosen, t[d, "auto"], max(local)))
+                r_fft = macs / t[d, "fft"] if (d, "fft") in t else None
+                rows.append((n, k, L, d, macs / t[d, "tap"], macs / t[d, "auto"], chosen, t[d, "auto"], max(local), r_fft))
             print(f"  period {n}, {L} lenslets done", flush=True)
+            spectra = None
         P = w_old = H = None  # free this period's weights before the next is built
     rate_mm2 = ref.rate()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.nz} depths, kernel 2·round(6n)+1, "
@@ -146,12 +167,13 @@ def table(args: argparse.Namespace) -> None:
           "fastest; each cell's fractions use the faster of the two matmuls timed next to it")
     print(f"target: ≥ {TARGET_FRACTION:g} of the matmul rate (effective MACs n_voxels · n_t · n_s)")
     print("| period n | kernel | lenslets | image | direction | per-tap (before) | auto (now) | strategy chosen | now s | "
-          "matmul next to it GMAC/s | target met |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for n, k, L, d, r_old, r_new, chosen, t, rate in rows:
+          "matmul next to it GMAC/s | target met | FFT |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for n, k, L, d, r_old, r_new, chosen, t, rate, r_fft in rows:
         frac = r_new / rate
+        fft_cell = "–" if r_fft is None else f"{r_fft / rate:.2f}"
         print(f"| {n} | {k} | {L} | {L * n}² | {d} | {r_old / rate:.2f} | **{frac:.2f}** | {chosen} | {t:.3f} | "
-              f"{rate / 1e9:.0f} | {'yes' if frac >= TARGET_FRACTION else '**no**'} |")
+              f"{rate / 1e9:.0f} | {'yes' if frac >= TARGET_FRACTION else '**no**'} | {fft_cell} |")
 
 
 def replot(table_path: str, figure_path: str) -> None:
