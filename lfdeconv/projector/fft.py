@@ -382,7 +382,7 @@ def direct_flops(macs_forward: float, macs_back: float, geometry: FFTGeometry) -
 
 def choose_projection(macs_forward: float, macs_back: float, geometry: FFTGeometry, itemsize: int, *,
                       memory_limit: int | None = None) -> str:
-    """``"fft"`` or ``"direct"`` for ``strategy="auto"``: the cost model of docs/benchmarks.md#fft-strategy.
+    """``"fft"`` or ``"direct"`` for ``strategy="auto"``: the cost model of docs/benchmarks.md#fft-strategy-python-scriptsbench_framepy.
 
     FFT where the image has at least :data:`AUTO_FFT_MIN_PIXELS` pixels, its modelled time
     (:func:`fft_flops` of a forward and a back projection times :data:`FFT_FLOP_COST`) is at least
