@@ -212,13 +212,20 @@ def _half_from_polyphase(P: torch.Tensor, geometry: FFTGeometry) -> torch.Tensor
     return F.T.reshape(C, geometry.y.length, geometry.x.length // 2 + 1)
 
 
+def _phase_ramp(length: int, shifts: list[int], frequencies: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``exp(−2πi·ω·t / L)`` for each shift ``t`` and frequency ``ω``: ``(len(shifts), *frequencies.shape)``, the DFT of a circular shift."""
+    t = torch.tensor(shifts, dtype=torch.float64, device=frequencies.device).view(-1, *([1] * frequencies.ndim))
+    angle = (-2 * math.pi / length) * ((t * frequencies.to(torch.float64)) % length)
+    return torch.polar(torch.ones_like(angle), angle).to(dtype)
+
+
 def _depth_spectra(Hz: torch.Tensor, geometry: FFTGeometry, out: torch.Tensor) -> None:
     """One depth's kernels ``(s_y, s_x, n_t, n_s)`` → their spectra, written into ``out`` ``(M_y, M_x//2+1, N_y N_x, s_y s_x)``.
 
     Kernel tap offset ``d`` (from the centre) of class ``m`` sits on pixel ``(o(m) + d) mod L``; only
-    the offsets ``lo … hi`` that can reach the image are kept, so no two taps share a pixel. The
-    columns are transformed on the kept kernel rows only, then the rows on the whole grid, and only
-    the frequencies the polyphase layout reads (``κ_x ≤ M_x / 2``) are kept.
+    the offsets ``lo … hi`` that can reach the image are kept, so no two taps share a pixel. The kept
+    block is transformed zero-padded to ``L`` (columns on its rows only, then rows), keeping only the
+    frequencies the polyphase layout reads (``κ_x ≤ M_x / 2``), and shifted to ``o(m) + lo`` by a phase ramp.
     """
     sy, sx, n_t, n_s = Hz.shape
     ay, ax = geometry.y, geometry.x
@@ -229,18 +236,14 @@ def _depth_spectra(Hz: torch.Tensor, geometry: FFTGeometry, out: torch.Tensor) -
         return
     cy, cx = n_t // 2, n_s // 2
     block = Hz[:, :, ay.lo + cy : ay.hi + cy + 1, ax.lo + cx : ax.hi + cx + 1]
-    oy = GridAxis(Ny, sy).voxel_anchors().tolist()
-    ox = GridAxis(Nx, sx).voxel_anchors().tolist()
-    dy = torch.arange(ay.lo, ay.hi + 1, device=Hz.device)
-    dx = torch.arange(ax.lo, ax.hi + 1, device=Hz.device)
-    band = Hz.new_zeros((sy, sx, block.shape[2], Lx))
-    for mx in range(sx):
-        band[:, mx].index_copy_(-1, (ox[mx] + dx) % Lx, block[:, mx])
-    cols = torch.fft.fft(band, dim=-1).view(sy, sx, -1, Nx, Mx)[..., :K]  # ω_x = β_x M_x + κ_x, κ_x < K
-    grid = cols.new_zeros((sy, sx, Ly, Nx, K))
-    for my in range(sy):
-        grid[my].index_copy_(1, (oy[my] + dy) % Ly, cols[my])
-    spec = torch.fft.fft(grid, dim=2).reshape(C, Ny * My * Nx * K).T  # ω_y = β_y M_y + κ_y
+    cdtype = out.dtype
+    wx = torch.arange(Nx, device=Hz.device).view(-1, 1) * Mx + torch.arange(K, device=Hz.device)  # (N_x, K)
+    shift_x = _phase_ramp(Lx, [int(o) + ax.lo for o in GridAxis(Nx, sx).voxel_anchors()], wx, cdtype).view(1, sx, 1, Nx, K)
+    cols = torch.fft.fft(block, n=Lx, dim=-1).view(sy, sx, -1, Nx, Mx)[..., :K] * shift_x  # ω_x = β_x M_x + κ_x
+    wy = torch.arange(Ly, device=Hz.device).view(-1, 1, 1)
+    shift_y = _phase_ramp(Ly, [int(o) + ay.lo for o in GridAxis(Ny, sy).voxel_anchors()], wy, cdtype)  # (s_y, L_y, 1, 1)
+    spec = torch.fft.fft(cols, n=Ly, dim=2) * shift_y.unsqueeze(1)  # (s_y, s_x, L_y, N_x, K), ω_y = β_y M_y + κ_y
+    spec = spec.reshape(C, Ny * My * Nx * K).T
     out.copy_(spec.view(Ny, My, Nx, K, C).permute(1, 3, 0, 2, 4).reshape(My, K, Ny * Nx, C))
 
 
