@@ -7,7 +7,8 @@ radius (a simulated PSF is not needed for timing; the per-depth supports are wha
 depth plan sees). The image is the forward projection of a few bright voxels plus a background.
 
 Each strategy runs ``--iterations`` RL iterations (``lfdeconv.reconstruct.RichardsonLucy``, its
-sensitivity included) on one projector, in interleaved rounds, and is reported as a ratio to a
+sensitivity included) on one projector, in interleaved rounds (``auto`` is the path it resolves to,
+timed once where that path is also listed), and is reported as a ratio to a
 float32 4096² matmul timed just before and after it in the same process (the faster of the two).
 The FFT spectra are built once before the rounds (their time is reported apart, also as a ratio).
 Printed: the peak resident memory against the up-front estimate (:func:`lfdeconv.pipeline.memory.run_memory`),
@@ -156,8 +157,10 @@ def main(argv: list[str] | None = None) -> dict:
         mm_build = ref.n**3 / ref.rate()
         times: dict[str, float] = {s: float("inf") for s in args.strategies}
         volumes: dict[str, torch.Tensor] = {}
+        # auto runs exactly the path it resolves to: time that path once and report it for both
+        timed = [s for s in args.strategies if not (s == "auto" and auto in args.strategies)]
         for _ in range(args.rounds):
-            for strategy in args.strategies:
+            for strategy in timed:
                 P.strategy = strategy  # one projector: the FFT spectra are shared by auto and fft
                 before = ref.n**3 / ref.rate()
                 t, volumes[strategy] = time_rl(P, image, args.iterations)
@@ -165,6 +168,8 @@ def main(argv: list[str] | None = None) -> dict:
                 times[strategy] = min(times[strategy], t / min(before, after))
                 print(f"  {strategy}: {t:.1f} s, {times[strategy]:.1f} matmul-times", flush=True)
         P.strategy = "auto"
+        if "auto" not in timed:
+            times["auto"] = times[auto]
         errors = {}
         if "direct" in volumes and "fft" in volumes:
             d, f = volumes["direct"], volumes["fft"]

@@ -109,8 +109,9 @@ class LightFieldProjector(nn.Module):
 
     Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
     where ``T ≈ n_t / n_y + 1`` taps per axis (docs/theory.md#the-polyphase-projector; 3.3 × |H| for 15 × 15 classes and 181²
-    kernels). Construction briefly adds one copy of ``Ht`` and of a zero-padded ``H``. See
-    :attr:`nbytes`.
+    kernels). Construction briefly adds one copy of ``Ht`` and of a zero-padded ``H``. The FFT
+    strategy adds the PSF spectra of one image shape once it is used
+    (:func:`lfdeconv.projector.fft.spectra_nbytes`). See :attr:`nbytes`.
     """
 
     def __init__(
