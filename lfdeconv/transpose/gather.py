@@ -173,42 +173,114 @@ def gather_depth_torch(
 if HAVE_NUMBA:
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
-    def _polyphase_kernel(K, out, iy, ix):  # pragma: no cover - compiled
-        # out[ty, tx, uy, ux, z, my, mx] = K[z, my, mx, iy[ty, uy, my], ix[tx, ux, mx]] (-1: zero)
-        T_y, T_x, o_y, o_x, n_z, c_y, c_x = out.shape
-        for q in numba.prange(T_y * o_y):
-            ty = q // o_y
-            uy = q - ty * o_y
-            for z in range(n_z):
-                for my in range(c_y):
-                    r = iy[ty, uy, my]
-                    for tx in range(T_x):
-                        for ux in range(o_x):
+    def _table_gather_kernel(K_flat, out, row_off, col_off, depth_off):  # pragma: no cover - compiled
+        # out[a, b, c, d, j, e, f] = K_flat[depth_off[j] + row_off[a, c, e] + col_off[b, d, f]] (0 where an
+        # offset is -1). For one (a, c, j, e) the source rows read stay in cache; writes run F entries.
+        A, B, C, D, Z, E, F = out.shape
+        o = out.reshape(-1)
+        for q in numba.prange(A * C):
+            a = q // C
+            c = q - a * C
+            for j in range(Z):
+                zo = depth_off[j]
+                for e in range(E):
+                    r = row_off[a, c, e]
+                    for b in range(B):
+                        for d in range(D):
+                            base = ((((a * B + b) * C + c) * D + d) * Z + j) * E * F + e * F
                             if r < 0:
-                                for mx in range(c_x):
-                                    out[ty, tx, uy, ux, z, my, mx] = 0
+                                for f in range(F):
+                                    o[base + f] = 0
                                 continue
-                            for mx in range(c_x):
-                                c = ix[tx, ux, mx]
-                                if c < 0:
-                                    out[ty, tx, uy, ux, z, my, mx] = 0
-                                else:
-                                    out[ty, tx, uy, ux, z, my, mx] = K[z, my, mx, r, c]
+                            src = zo + r
+                            for f in range(F):
+                                cf = col_off[b, d, f]
+                                v = K_flat[np.uint64(src + max(cf, 0))]
+                                o[np.uint64(base + f)] = v if cf >= 0 else 0
+
+    @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
+    def _support_kernel(Kz, row_back, col_back, level, tiny, forward, back, subnormal):  # pragma: no cover - compiled
+        # forward[N, J, I] |= K[N, M, J, I] counts; back[N, row_back[N, J], col_back[M, I]] |= the same;
+        # subnormal[N] = how many nonzero entries have |v| < tiny
+        n_y, n_x, n_t, n_s = Kz.shape
+        for N in numba.prange(n_y):
+            count = 0
+            for M in range(n_x):
+                for J in range(n_t):
+                    jb = row_back[N, J]
+                    for I in range(n_s):
+                        v = abs(Kz[N, M, J, I])
+                        hit = v >= level if level > 0 else v != 0
+                        if v != 0 and v < tiny:
+                            count += 1
+                        if hit:
+                            forward[N, J, I] = True
+                            ib = col_back[M, I]
+                            if jb >= 0 and ib >= 0:
+                                back[N, jb, ib] = True
+            subnormal[N] = count
 
 
-def polyphase_gather_numba(K: np.ndarray, out: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
-    """Compiled polyphase gather ``out[ty, tx, uy, ux, z, my, mx] = K[z, my, mx, iy[ty, uy, my], ix[tx, ux, mx]]``.
-
-    ``K`` ``(n_z, c_y, c_x, n_t, n_s)``; ``out`` a 7-D array (any strides: the back weight's
-    layout is passed as a transposed view); ``iy`` ``(T_y, o_y, c_y)`` and ``ix`` ``(T_x, o_x, c_x)``
-    int64 kernel indices, ``-1`` for a zero. Parallel over ``(ty, uy)``; for each ``(z, my)`` the
-    source rows ``K[z, my, :, r, :]`` stay in cache while every column tap reads them.
-    """
+def _with_torch_threads(kernel, *args) -> None:
+    """Run a compiled parallel kernel on torch's thread count, and leave torch's count as it was."""
     threads = torch.get_num_threads()
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     try:
-        _polyphase_kernel(np.ascontiguousarray(K), out, iy, ix)
+        kernel(*args)
     finally:
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
+
+
+def table_gather_numba(K: np.ndarray, out: np.ndarray, row_class: np.ndarray, row_tap: np.ndarray,
+                       col_class: np.ndarray, col_tap: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """Compiled separable gather into a 7-D ``out`` ``(A, B, C, D, Z, E, F)`` (C-contiguous).
+
+    ``out[a, b, c, d, j, e, f] = K[order[j], row_class[a, c, e], col_class[b, d, f], row_tap[a, c, e], col_tap[b, d, f]]``,
+    zero where a class is ``-1``. ``K`` ``(n_z, n_y, n_x, n_t, n_s)``; the row tables ``(A, C, E)``
+    and column tables ``(B, D, F)`` int64 name each entry's source class and kernel index, so one
+    kernel writes the forward weight and the back weight straight from ``H`` (no ``Ht``). Parallel
+    over ``(a, c)``; every write run is ``F`` contiguous entries.
+    """
+    if not out.flags.c_contiguous:
+        raise ValueError("out must be C-contiguous")
+    K = np.ascontiguousarray(K)
+    n_z, n_y, n_x, n_t, n_s = K.shape
+    # flat source offsets (-1: zero); the row part carries the class row and kernel row, the column part the rest
+    row_off = np.where((row_class >= 0) & (row_tap >= 0), row_class * (n_x * n_t * n_s) + row_tap * n_s, -1)
+    col_off = np.where((col_class >= 0) & (col_tap >= 0), col_class * (n_t * n_s) + col_tap, -1)
+    depth_off = np.asarray(order, dtype=np.int64) * (n_y * n_x * n_t * n_s)
+    _with_torch_threads(_table_gather_kernel, K.reshape(-1), out, np.ascontiguousarray(row_off, np.int64),
+                        np.ascontiguousarray(col_off, np.int64), depth_off)
+    return out
+
+
+def support_numba(Kz: np.ndarray, row_back: np.ndarray, col_back: np.ndarray, back_shape: tuple[int, int],
+                  level: float, tiny: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """One pass over a PSF depth ``Kz`` ``(n_y, n_x, n_t, n_s)``: its support and that of its transpose.
+
+    Returns ``(forward, back, subnormals)``: ``forward[J, I]`` whether some class has a kernel entry
+    that counts at ``(J, I)`` (``|v| ≥ level``, or ``v ≠ 0`` for ``level ≤ 0``); ``back`` ``back_shape``
+    the same for the transposed PSF, entry ``(N, M, J, I)`` landing at ``(row_back[N, J], col_back[M, I])``
+    (``-1``: nowhere); ``subnormals`` the count of nonzero entries below ``tiny`` in magnitude.
+    """
+    n_y, n_x, n_t, n_s = Kz.shape
+    forward = np.zeros((n_y, n_t, n_s), np.bool_)
+    back = np.zeros((n_y,) + tuple(back_shape), np.bool_)
+    subnormal = np.zeros(n_y, np.int64)
+    _with_torch_threads(_support_kernel, np.ascontiguousarray(Kz), row_back, col_back, float(level), float(tiny),
+                        forward, back, subnormal)
+    return forward.any(0), back.any(0), int(subnormal.sum())
+
+
+def offset_gather_numba(src_flat: np.ndarray, out: np.ndarray, row_off: np.ndarray, col_off: np.ndarray) -> np.ndarray:
+    """``out[n, m, j, i] = src_flat[row_off[n, j] + col_off[m, i]]`` (``-1`` in either: 0) for any flat source.
+
+    The compiled loop of :func:`gather_depth_numba` without its slab prefetch (the source here is
+    not a PSF depth): ``src_flat`` 1-D, ``out`` ``(n_y, n_x, n_t, n_s)`` C-contiguous, the tables int64.
+    """
+    if src_flat.ndim != 1 or not out.flags.c_contiguous:
+        raise ValueError("src_flat must be 1-D and out C-contiguous")
+    _with_torch_threads(_gather_depth_kernel, np.ascontiguousarray(src_flat), out, row_off, col_off, 1,
+                        int(src_flat.size), int(src_flat.size), False)
     return out
