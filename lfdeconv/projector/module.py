@@ -9,10 +9,10 @@ import torch
 from torch import nn
 
 from lfdeconv.projector.autograd import PolyphasePair, back_project_pair, forward_project_pair
-from lfdeconv.projector.plan import DepthPlan, depth_plan
+from lfdeconv.projector.plan import DepthPlan, depth_plan, psf_support
 from lfdeconv.projector.projection import back_project, back_project_shared, forward_project
-from lfdeconv.projector.weights import polyphase_weight
-from lfdeconv.transpose.mapping import TransposeMode, transpose_psf
+from lfdeconv.projector.weights import polyphase_back_weight, polyphase_weight, psf_from_forward_weight
+from lfdeconv.transpose.mapping import TransposeMode, transpose_index, transpose_psf
 from lfdeconv.core.psf import PSFShape, validate_psf
 from lfdeconv.core.voxel_grid import VoxelGrid, voxel_grid
 
@@ -57,11 +57,15 @@ class LightFieldProjector(nn.Module):
         (today's model bit for bit). Polyphase channels are ``n_z·s_y·s_x`` voxel-side and
         ``N_y·N_x`` pixel-side per tap.
     weights : {"both", "shared"}
-        ``"both"`` (default) caches the forward weight and the back weight built from the exact
-        ``Ht`` by the paper's index mapping. ``"shared"`` caches only the forward weight and
-        back-projects with its transposes, tap by tap in reversed tap order
-        (:func:`lfdeconv.projector.projection.back_project_shared`, the exact adjoint to rounding): about
-        half the weights' memory. Exact transpose mode only.
+        ``"both"`` (default) caches the forward weight and the back weight of the exact ``Ht``
+        (both gathered straight from ``H``), and keeps ``H``. ``"shared"`` holds the forward weight
+        alone and back-projects with its transposes, tap by tap in reversed tap order
+        (:func:`lfdeconv.projector.projection.back_project_shared`, the exact adjoint to rounding).
+        It keeps no ``H`` either: the weight is a rearrangement of ``H`` plus zeros, so :attr:`H`,
+        :meth:`transpose_psf` and the state dict's ``H`` are gathered back from it on demand
+        (:func:`~lfdeconv.projector.weights.psf_from_forward_weight`, bit for bit; subnormal values,
+        which the weights flush, come back as 0), and loading a state dict rebuilds the weight. About
+        a third of the bytes of ``"both"``. Exact transpose mode only; a PSF that requires grad is kept.
 
     Operators
     ---------
@@ -101,8 +105,9 @@ class LightFieldProjector(nn.Module):
 
     Memory: ``H`` plus the two polyphase weights, about ``|H| · (1 + 2 · n_y n_x T_y T_x / (n_t n_s))``
     where ``T ≈ n_t / n_y + 1`` taps per axis (docs/theory.md#the-polyphase-projector; 3.3 × |H| for 15 × 15 classes and 181²
-    kernels). Construction briefly adds one copy of ``Ht`` and of a zero-padded ``H``. See
-    :attr:`nbytes`.
+    kernels); ``weights="shared"``: the forward weight alone, ``|H| · n_y n_x T_y T_x / (n_t n_s)``.
+    On the CPU, construction builds no ``Ht`` (both weights are gathered straight from ``H``, after one
+    pass over ``H`` for the per-depth support); elsewhere it briefly adds a copy of ``Ht``. See :attr:`nbytes`.
     """
 
     def __init__(
@@ -132,49 +137,132 @@ class LightFieldProjector(nn.Module):
         self._image_shapes: dict[tuple[int, int], tuple[int, int]] = {}
         H_t = torch.as_tensor(H)
         self.psf_requires_grad = isinstance(H, nn.Parameter) or bool(H_t.requires_grad)
+        # "shared" with a fixed PSF holds the forward weight alone; H is gathered back from it on demand
+        self._psf_in_weight = weights == "shared" and not self.psf_requires_grad
         if isinstance(H, nn.Parameter):
             self.H = H
-        else:
+        elif not self._psf_in_weight:
             # Kept as given: wrapping a tensor that requires grad in a new nn.Parameter would cut
             # it from its graph (and from the caller's leaf), so no gradient would reach it.
             self.register_buffer("H", H_t)
         self.transpose_mode = transpose_mode
-        Ht = transpose_psf(H_t.detach(), transpose_mode=transpose_mode, lenslet_period=self.grid.period)
-        self.kernel_t: tuple[int, int] = (int(Ht.shape[3]), int(Ht.shape[4]))
+        self.kernel_t: tuple[int, int] = self._transposed_kernel()
         self.plan: DepthPlan | None = None
+        self._psf_subnormals: int | None = None  # nonzero entries of H below the smallest normal number, if counted
         if not self.psf_requires_grad:
             # Cached polyphase weights (derived from H; not saved in the state dict), depths in the
             # plan's order so that each tap multiplies only the depths that reach it.
-            self.plan = depth_plan(H_t, self.grid, Ht if weights == "both" else None, flush_below=_flush_level(H_t))
-            self.register_buffer("weight_forward", polyphase_weight(H_t, depth_in_input=True, grid=self.grid,
-                                                                       depth_order=self.plan.order), persistent=False)
-            self.register_buffer("weight_back", polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
-                                                                    depth_order=self.plan.order)
-                                 if weights == "both" else None, persistent=False)
-        del Ht
+            self.register_buffer("weight_forward", None, persistent=False)
+            self.register_buffer("weight_back", None, persistent=False)
+            self._build_weights(H_t.detach())
         self.flushed_subnormals = self._flush_subnormal_weights()
         self.set_background(background)
         self.set_gain(gain)
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+    def _transposed_kernel(self) -> tuple[int, int]:
+        """``(n_t', n_s')`` of this projector's ``Ht`` (from the transpose index alone; nothing is built)."""
+        shape = tuple(self.shape)
+        if self.transpose_mode == "prevedel":
+            return shape[3], shape[4]  # calcHt.m's Ht keeps H's shape
+        out = transpose_index(shape, lenslet_period=self.grid.period).out_shape
+        return out.n_t, out.n_s
+
+    def _build_weights(self, H: torch.Tensor) -> None:
+        """Set :attr:`plan`, ``weight_forward`` and ``weight_back`` from the (detached) PSF ``H``.
+
+        On the CPU in exact mode: one compiled pass over ``H`` for the per-depth support of ``H``
+        and ``Ht`` (:func:`~lfdeconv.projector.plan.psf_support`) and each weight gathered straight
+        from ``H`` (:func:`~lfdeconv.projector.weights.polyphase_back_weight`): no ``Ht`` is built.
+        """
+        flush = _flush_level(H)
+        both = self.weights == "both"
+        support = psf_support(H, self.grid, flush_below=flush) if self.transpose_mode == "exact" else None
+        Ht = None
+        if support is None and (both or self.transpose_mode != "exact"):
+            Ht = transpose_psf(H, transpose_mode=self.transpose_mode, lenslet_period=self.grid.period)
+        self._psf_subnormals = None if support is None else support.subnormals
+        if support is not None and not both:
+            support = support._replace(back=None)  # no back weight, no back prefix
+        self.plan = depth_plan(H, self.grid, Ht if both else None, flush_below=flush, support=support)
+        self.weight_forward = polyphase_weight(H, depth_in_input=True, grid=self.grid, depth_order=self.plan.order)
+        if not both:
+            self.weight_back = None
+        elif Ht is None:
+            self.weight_back = polyphase_back_weight(H, self.grid, self.plan.order)
+        else:
+            self.weight_back = polyphase_weight(Ht, depth_in_input=False, grid=self.grid, depth_order=self.plan.order)
+
+    def __getattr__(self, name: str):
+        # H of shared weights is gathered back from the forward weight (nn.Module keeps buffers in
+        # _buffers, so this runs only for names not found there)
+        if name == "H" and self.__dict__.get("_psf_in_weight", False):
+            return self.psf_from_weights()
+        return super().__getattr__(name)
+
+    def psf_from_weights(self) -> torch.Tensor:
+        """``H`` ``(n_z, s_y, s_x, n_t, n_s)`` gathered from the cached forward weight (a new tensor, exact).
+
+        What :attr:`H` returns with ``weights="shared"`` (which holds no ``H``): bit for bit the PSF
+        the projector uses (subnormal values, flushed in the weights, are 0).
+        """
+        if self.psf_requires_grad:
+            raise ValueError("a projector whose PSF requires grad keeps H and caches no weight; read projector.H")
+        return psf_from_forward_weight(self.weight_forward, self.shape.kernel, self.grid, self.plan.order)
+
+    @property
+    def holds_psf(self) -> bool:
+        """Whether ``H`` is held as a tensor (``False`` for shared weights: :attr:`H` is regenerated per access)."""
+        return not self._psf_in_weight
+
+    @property
+    def operator_tensors(self) -> tuple[torch.Tensor, ...]:
+        """The tensors the projections read (held ``H``, cached weights, gain): what a cache of derived values depends on."""
+        held = (self._buffers.get("H"), self._parameters.get("H"), self._buffers.get("weight_forward"),
+                self._buffers.get("weight_back"), self._buffers.get("gain"))
+        return tuple(t for t in held if t is not None)
+
+    def _save_to_state_dict(self, destination, prefix, keep_vars):  # type: ignore[override]
+        if self._psf_in_weight:  # the state dict of shared weights holds H, as that of "both" does
+            destination[prefix + "H"] = self.psf_from_weights()
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):  # type: ignore[override]
         """Load ``H`` (and the background) and rebuild the cached weights from the loaded ``H``.
 
         The weights are not in the state dict; without the rebuild, a projector that loads
-        another PSF would keep projecting with the one it was built with.
+        another PSF would keep projecting with the one it was built with. Shared weights hold no
+        ``H``: the state dict's ``H`` (of either mode) is checked and the weight rebuilt from it.
         """
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-        if not self.psf_requires_grad and prefix + "H" in state_dict:
+        key = prefix + "H"
+        if self._psf_in_weight:
+            self._load_psf_into_weight(state_dict.get(key), key, strict, missing_keys, error_msgs)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+        if self._psf_in_weight:
+            while key in unexpected_keys:
+                unexpected_keys.remove(key)
+        elif not self.psf_requires_grad and key in state_dict:
             validate_psf(self.H)
             with torch.no_grad():
-                Ht = transpose_psf(self.H, transpose_mode=self.transpose_mode, lenslet_period=self.grid.period)
-                self.plan = depth_plan(self.H, self.grid, Ht if self.weights == "both" else None,
-                                          flush_below=_flush_level(self.H))
-                self.weight_forward = polyphase_weight(self.H, depth_in_input=True, grid=self.grid,
-                                                          depth_order=self.plan.order)
-                if self.weights == "both":
-                    self.weight_back = polyphase_weight(Ht, depth_in_input=False, grid=self.grid,
-                                                           depth_order=self.plan.order)
+                self._build_weights(self.H.detach())
             self.flushed_subnormals = self._flush_subnormal_weights()
+
+    def _load_psf_into_weight(self, H, key: str, strict: bool, missing_keys: list, error_msgs: list) -> None:
+        """Rebuild shared weights from a state dict's ``H`` (converted to this projector's dtype and device)."""
+        if H is None:
+            if strict:
+                missing_keys.append(key)
+            return
+        if tuple(H.shape) != tuple(self.shape):
+            error_msgs.append(f"size mismatch for {key}: copying a param with shape {tuple(H.shape)} from checkpoint, "
+                              f"the shape in current model is {tuple(self.shape)}.")
+            return
+        H = H.detach().to(dtype=self.dtype, device=self.device)
+        validate_psf(H)
+        with torch.no_grad():
+            self._build_weights(H)
+        self.flushed_subnormals = self._flush_subnormal_weights()
 
     def _flush_subnormal_weights(self) -> int:
         """Set subnormal weight entries (``0 < |w| < finfo.tiny``) to 0; return how many there were.
@@ -185,9 +273,11 @@ class LightFieldProjector(nn.Module):
         """
         if self.psf_requires_grad:
             return 0
-        if self.H.is_floating_point() and self.H.dtype == self.weight_forward.dtype:
-            # Every weight entry is an entry of H (or a zero), so a PSF without subnormals gives
-            # weights without them: one pass over H (per depth, small masks) instead of over the weights.
+        if self._psf_subnormals == 0:
+            return 0  # counted by the support pass over H: every weight entry is an entry of H (or a zero)
+        if self.holds_psf and self.H.dtype == self.weight_forward.dtype:
+            # A PSF without subnormals gives weights without them: one pass over H (per depth, small
+            # masks) instead of over the weights.
             tiny = torch.finfo(self.H.dtype).tiny
             H = self.H.detach()
             if not any(bool(((d != 0) & (d.abs() < tiny)).any()) for d in H):
@@ -220,15 +310,18 @@ class LightFieldProjector(nn.Module):
         buffers = dict(self._buffers)
         params = {k: (p, None if p is None else p.data, None if p is None else p.grad) for k, p in self._parameters.items()}
         flushed = getattr(self, "flushed_subnormals", 0)
+        counted = getattr(self, "_psf_subnormals", None)
         try:
             out = super()._apply(fn, *args, **kwargs)
-            if not self.H.is_floating_point() or self.H.dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
-                raise TypeError(f"a projector's PSF must be a real floating-point tensor, not {self.H.dtype}; "
+            if self.dtype not in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+                raise TypeError(f"a projector's PSF must be a real floating-point tensor, not {self.dtype}; "
                                 "use .to(torch.float32) or .to(torch.float64)")
-            if hasattr(self, "weight_forward") and self.H.device.type != "meta":  # meta tensors hold no values
+            if self._buffers.get("weight_forward") is not None and self.device.type != "meta":  # meta tensors hold no values
+                self._psf_subnormals = None  # a conversion can make subnormals: count again
                 self.flushed_subnormals = self._flush_subnormal_weights()
             return out
         except BaseException:
+            self._psf_subnormals = counted
             self._buffers.update(buffers)
             for k, (p, data, grad) in params.items():
                 self._parameters[k] = p
@@ -273,13 +366,17 @@ class LightFieldProjector(nn.Module):
                 return tuple(int(n) for n in t.shape)
         return self._image_shapes.get(lateral, self.grid.image_shape(lateral))
 
+    def _reference_tensor(self) -> torch.Tensor:
+        """A held tensor of the projector's dtype and device (``H``, or the weight where ``H`` is not held)."""
+        return self.weight_forward if self._psf_in_weight else self.H
+
     @property
     def dtype(self) -> torch.dtype:
-        return self.H.dtype
+        return self._reference_tensor().dtype
 
     @property
     def device(self) -> torch.device:
-        return self.H.device
+        return self._reference_tensor().device
 
     @property
     def nbytes(self) -> int:
@@ -293,7 +390,7 @@ class LightFieldProjector(nn.Module):
         if background is None:
             self.register_buffer("background", None)
             return
-        b = torch.as_tensor(background, dtype=self.H.dtype, device=self.H.device)
+        b = torch.as_tensor(background, dtype=self.dtype, device=self.device)
         if b.ndim not in (0, 2):
             raise ValueError(f"background must be a scalar or an image (Y, X); got shape {tuple(b.shape)}")
         if not bool(torch.isfinite(b).all()) or bool((b < 0).any()):
@@ -315,7 +412,7 @@ class LightFieldProjector(nn.Module):
             raise TypeError(f"gain has dtype {dtype}; give a real image of per-pixel sensitivities")
         if not isinstance(gain, (torch.Tensor, np.ndarray, int, float)) or isinstance(gain, bool):
             raise TypeError(f"gain must be None, a number or an image (tensor or ndarray), got {type(gain).__name__}")
-        g = torch.as_tensor(gain).detach().to(dtype=self.H.dtype, device=self.H.device)
+        g = torch.as_tensor(gain).detach().to(dtype=self.dtype, device=self.device)
         if g.ndim > 2:
             raise ValueError(
                 f"gain must be a scalar or an image (Y, X) (or broadcastable to one, e.g. (1, X)); got shape {tuple(g.shape)}"

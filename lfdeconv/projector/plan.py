@@ -6,7 +6,9 @@ prefix of channels that may be nonzero (:class:`TapPrefix`), for the forward and
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from lfdeconv.core.voxel_grid import VoxelGrid
@@ -78,6 +80,49 @@ class DepthPlan:
         return volume.index_select(1, torch.tensor(inverse, device=volume.device))
 
 
+class PSFSupport(NamedTuple):
+    """Per-depth nonzero support of ``H`` and of its exact transpose, from one pass over ``H`` (:func:`psf_support`).
+
+    ``forward[z]`` ``(n_t, n_s)`` and ``back[z]`` ``(n_t', n_s')``: whether some class has an entry
+    that counts at that kernel position (bool, CPU); ``subnormals``: how many nonzero entries of
+    ``H`` are below the dtype's smallest normal number.
+    """
+
+    forward: torch.Tensor
+    back: torch.Tensor | None
+    subnormals: int
+
+
+def _kernel_support(K: torch.Tensor, flush_below: float) -> torch.Tensor:
+    """``(n_z, n_t, n_s)`` bool: the union over classes of each depth's counted kernel entries (min/max passes)."""
+    n_z, c_y, c_x, n_t, n_s = K.shape
+    Kd = K.detach()
+    out = torch.empty((n_z, n_t, n_s), dtype=torch.bool)
+    for z in range(n_z):
+        flat = Kd[z].reshape(c_y * c_x, n_t * n_s)  # amax and amin: together 3.6x faster than aminmax here
+        if flush_below > 0:  # entries below it count as the zeros they become in the weights
+            support = (flat.amax(0) >= flush_below) | (flat.amin(0) <= -flush_below)
+        else:
+            support = (flat.amax(0) != 0) | (flat.amin(0) != 0)
+        out[z] = support.view(n_t, n_s).cpu()
+    return out
+
+
+def _tap_activity(support: torch.Tensor, taps: tuple[AxisTaps, AxisTaps]) -> torch.Tensor:
+    """``(n_z, T_y, T_x)`` bool from a kernel support ``(n_z, k_y, k_x)``: a tap is active where it reads a counted entry."""
+    def reads(t: AxisTaps) -> torch.Tensor:  # (T, k): tap t reads kernel index j for some classes
+        idx = axis_kernel_index(t).permute(2, 0, 1).reshape(t.n_taps, -1)
+        r = torch.zeros(t.n_taps, t.k + 1, dtype=torch.float64)
+        r.scatter_(1, idx, 1.0)
+        return r[:, : t.k]
+
+    Ry, Rx = reads(taps[0]), reads(taps[1])
+    active = torch.empty((support.shape[0], taps[0].n_taps, taps[1].n_taps), dtype=torch.bool)
+    for z in range(support.shape[0]):
+        active[z] = (Ry @ support[z].to(torch.float64) @ Rx.T) > 0
+    return active
+
+
 def depth_tap_support(K: torch.Tensor, grid: VoxelGrid | None = None, *, forward: bool = True,
                       flush_below: float = 0.0) -> torch.Tensor:
     """``active[z, t_y, t_x]``: whether depth ``z`` of ``K`` has any nonzero weight at polyphase tap ``(t_y, t_x)``.
@@ -91,42 +136,68 @@ def depth_tap_support(K: torch.Tensor, grid: VoxelGrid | None = None, *, forward
     dtype's smallest normal number), so that such a PSF gets the plan of its flushed self.
     Returns a bool tensor ``(n_z, T_y, T_x)`` on the CPU.
     """
-    n_z, c_y, c_x, n_t, n_s = K.shape
     grid = native_grid(K) if grid is None else grid
-    ty, tx = grid_taps(grid, (n_t, n_s), forward=forward)
+    return _tap_activity(_kernel_support(K, flush_below), grid_taps(grid, tuple(K.shape[3:]), forward=forward))
 
-    def reads(taps: AxisTaps, k: int) -> torch.Tensor:  # (T, k): tap t reads kernel index j for some classes
-        idx = axis_kernel_index(taps).permute(2, 0, 1).reshape(taps.n_taps, -1)
-        r = torch.zeros(taps.n_taps, k + 1, dtype=torch.float64)
-        r.scatter_(1, idx, 1.0)
-        return r[:, :k]
 
-    Ry, Rx = reads(ty, n_t), reads(tx, n_s)
-    Kd = K.detach()
-    active = torch.empty((n_z, ty.n_taps, tx.n_taps), dtype=torch.bool)
+def _inverse_rows(class_t: np.ndarray, kernel_t: np.ndarray, n_class: int, n_kernel: int) -> np.ndarray | None:
+    """``(n_class, n_kernel)``: the transposed kernel index ``j'`` each source pair ``(N, J)`` lands at; None if not one."""
+    n, j = np.nonzero((class_t >= 0) & (kernel_t >= 0))
+    out = np.full((n_class, n_kernel), -1, np.int64)
+    out[class_t[n, j], kernel_t[n, j]] = j
+    hits = np.zeros((n_class, n_kernel), np.int64)
+    np.add.at(hits, (class_t[n, j], kernel_t[n, j]), 1)
+    return out if bool((hits == 1).all()) else None
+
+
+def psf_support(H: torch.Tensor, grid: VoxelGrid | None = None, *, flush_below: float = 0.0) -> PSFSupport | None:
+    """The :class:`PSFSupport` of ``H`` and its exact transpose in one compiled pass over ``H`` (no ``Ht`` built).
+
+    The same masks as :func:`depth_tap_support` on ``H`` and on ``transpose_psf(H)`` take before
+    mapping to taps (``flush_below`` likewise). ``None`` where the compiled pass does not apply (not
+    a CPU float32/float64 tensor that needs no gradient): build ``Ht`` and use :func:`depth_plan`.
+    """
+    from lfdeconv.projector.weights import compiled_gather_applies
+    from lfdeconv.transpose.gather import support_numba
+    from lfdeconv.transpose.mapping import transpose_index
+
+    grid = native_grid(H) if grid is None else grid
+    if not compiled_gather_applies(H):
+        return None
+    n_z, n_y, n_x, n_t, n_s = (int(n) for n in H.shape)
+    index = transpose_index(H.shape, lenslet_period=grid.period)
+    row_back = _inverse_rows(index.class_y, index.kernel_y, n_y, n_t)
+    col_back = _inverse_rows(index.class_x, index.kernel_x, n_x, n_s)
+    if row_back is None or col_back is None:  # pragma: no cover - the exact mapping is a bijection
+        return None
+    H_np = H.detach().numpy()
+    tiny = float(torch.finfo(H.dtype).tiny)
+    fwd, back, subnormals = [], [], 0
     for z in range(n_z):
-        flat = Kd[z].reshape(c_y * c_x, n_t * n_s)  # amax and amin: together 3.6x faster than aminmax here
-        if flush_below > 0:  # entries below it count as the zeros they become in the weights
-            support = (flat.amax(0) >= flush_below) | (flat.amin(0) <= -flush_below)
-        else:
-            support = (flat.amax(0) != 0) | (flat.amin(0) != 0)
-        support = support.view(n_t, n_s).to("cpu", torch.float64)
-        active[z] = (Ry @ support @ Rx.T) > 0
-    return active
+        f, b, count = support_numba(H_np[z], row_back, col_back, (index.out_shape.n_t, index.out_shape.n_s), flush_below, tiny)
+        fwd.append(torch.from_numpy(f))
+        back.append(torch.from_numpy(b))
+        subnormals += count
+    return PSFSupport(torch.stack(fwd), torch.stack(back), subnormals)
 
 
 def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor | None = None, *,
-               flush_below: float = 0.0) -> DepthPlan:
+               flush_below: float = 0.0, support: PSFSupport | None = None) -> DepthPlan:
     """The :class:`DepthPlan` of ``H`` (and of its transpose ``Ht`` for a back weight), from their supports.
 
     Depth slots are sorted by the number of taps each depth reaches (descending, stable, so a PSF
     whose depths all reach every tap keeps ``order = 0 … n_z − 1``); a tap's prefix is one more than
     the highest slot active there. Cost: one min/max pass over ``H`` (and ``Ht``). ``flush_below``:
-    see :func:`depth_tap_support`.
+    see :func:`depth_tap_support`. ``support`` (:func:`psf_support`, made with the same ``flush_below``)
+    replaces those passes, and gives the back prefix without ``Ht``.
     """
     n_z, c_y, c_x = (int(n) for n in H.shape[:3])
     grid = native_grid(H) if grid is None else grid
-    active = depth_tap_support(H, grid, forward=True, flush_below=flush_below)
+    kernel = (int(H.shape[3]), int(H.shape[4]))
+    if support is None:
+        active = depth_tap_support(H, grid, forward=True, flush_below=flush_below)
+    else:
+        active = _tap_activity(support.forward, grid_taps(grid, kernel, forward=True))
     reach = active.flatten(1).sum(1)
     order = sorted(range(n_z), key=lambda z: -int(reach[z]))
     rank = torch.empty(n_z, dtype=torch.int64)
@@ -142,8 +213,12 @@ def depth_plan(H: torch.Tensor, grid: VoxelGrid | None = None, Ht: torch.Tensor 
     shape = (int(active.shape[1]), int(active.shape[2]))
     fwd = TapPrefix(shape, tuple(n_pix * int(v > 0) for v in p), tuple(int(v) * n_vox for v in p))
     back = None
+    act_b = None
     if Ht is not None:
         act_b = depth_tap_support(Ht, grid, forward=False, flush_below=flush_below)
+    elif support is not None and support.back is not None:
+        act_b = _tap_activity(support.back, grid_taps(grid, tuple(support.back.shape[1:]), forward=False))
+    if act_b is not None:
         pb = prefix(act_b)
         back = TapPrefix((int(act_b.shape[1]), int(act_b.shape[2])), tuple(int(v) * n_vox for v in pb),
                          tuple(n_pix * int(v > 0) for v in pb))

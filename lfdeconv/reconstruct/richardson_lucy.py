@@ -269,7 +269,7 @@ class RichardsonLucy(nn.Module):
         P = self.projector
         # what the back projection reads: by identity (weak references, so no stale id can match
         # and nothing is kept alive) and by in-place version
-        sources = [t for t in (P.H, getattr(P, "weight_back", None), getattr(P, "gain", None)) if t is not None]
+        sources = list(P.operator_tensors)
         entry = self._sensitivity.get(key)
         current = entry is not None and len(entry[0]) == len(sources) and all(
             ref() is t and version == t._version for (ref, version), t in zip(entry[0], sources)

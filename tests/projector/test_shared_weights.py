@@ -40,11 +40,12 @@ def test_shared_weights_back_project_as_the_exact_ht(shape, image, period, gen):
     assert abs(lhs - rhs) <= 1e-14 * (float(Pg.norm() * f.norm()) + float(v.norm() * Bf.norm()))
 
 
-def test_shared_weights_hold_half_the_weights_and_reconstruct_the_same(gen):
+def test_shared_weights_hold_the_forward_weight_alone_and_reconstruct_the_same(gen):
     both, shared = _pair((3, 5, 5, 13, 13), None, gen)
-    assert shared.weight_back is None
+    assert shared.weight_back is None and not shared.holds_psf and "H" not in dict(shared.named_buffers())
     w = both.weight_forward.numel() * both.weight_forward.element_size()
-    assert both.nbytes - shared.nbytes == both.weight_back.numel() * both.weight_back.element_size() == w
+    assert both.weight_back.numel() * both.weight_back.element_size() == w
+    assert shared.nbytes == w and both.nbytes == w + w + both.H.numel() * both.H.element_size()
     image = both.forward_project(torch.rand(3, 20, 25, generator=gen, dtype=torch.float64), apply_gain=False) + 0.5
     a = RichardsonLucy(both, max_iter=10)(image)
     b = RichardsonLucy(shared, max_iter=10)(image)
