@@ -17,6 +17,7 @@ lattice starting at pixel index 0.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple, Union
 
 import numpy as np
@@ -112,6 +113,12 @@ def validate_psf(H: ArrayLike, name: str = "H", *, check_values: bool = True) ->
         )
     if check_values:
         t = torch.as_tensor(H) if isinstance(H, np.ndarray) else H.detach()
+        # the usual case in two reading passes per depth (amin, amax: NaN propagates, ±Inf shows);
+        # the checks below count and locate bad values only where there are some
+        tiny = float(torch.finfo(t.dtype).tiny)
+        ranges = [(float(d.amin()), float(d.amax())) for d in t]
+        if all(math.isfinite(lo) and math.isfinite(hi) and lo >= 0 for lo, hi in ranges) and max(hi for _, hi in ranges) >= tiny:
+            return shape
         finite = torch.isfinite(t)
         if not bool(finite.all()):
             bad = int((~finite).sum())

@@ -8,6 +8,8 @@ along the inner dimension (``"im2col"``, the back weight) or a tall GEMM of stac
 """
 from __future__ import annotations
 
+import functools
+import threading
 from typing import Sequence
 
 import numpy as np
@@ -37,13 +39,29 @@ IM2COL_SCRATCH_ELEMENTS = 1 << 22
 STRATEGIES = ("auto", "tap", "im2col", "col2im")
 
 
+_SCRATCH = threading.local()  # per thread: (dtype, device) -> the reused scratch tensor
+
+
 def scratch_buffer(like: torch.Tensor, elements: int) -> torch.Tensor:
     """An uninitialised 1-D buffer of ``elements`` entries of ``like``'s dtype and device: the GEMM scratch.
 
-    The one place the im2col and col2im kernels allocate scratch (a seam for tests that check the
-    bound :data:`IM2COL_SCRATCH_ELEMENTS`).
+    The one place the im2col and col2im kernels take scratch (a seam for tests that check the
+    bound :data:`IM2COL_SCRATCH_ELEMENTS`). The buffer is kept per thread, dtype and device and
+    reused by the next projection (no allocation, no fresh pages to fault in, warm in cache: inside
+    an iterative method the projections otherwise paid both); one of up to twice the bound is kept,
+    a larger one is allocated per call. Callers overwrite what they read and keep no view of it.
     """
-    return like.new_empty(elements)
+    cache = getattr(_SCRATCH, "buffers", None)
+    if cache is None:
+        cache = _SCRATCH.buffers = {}
+    key = (like.dtype, like.device)
+    buf = cache.get(key)
+    if buf is not None and buf.numel() >= elements:
+        return buf[:elements]
+    buf = like.new_empty(elements)
+    if elements <= 2 * IM2COL_SCRATCH_ELEMENTS:
+        cache[key] = buf
+    return buf
 
 
 def choose_strategy(weight: torch.Tensor, columns: int, track: bool) -> str:
@@ -69,6 +87,20 @@ def tap_runs(rows: Sequence[int], max_len: int) -> list[tuple[int, int, int]]:
     Inactive taps (``rows == 0``) are skipped; a run's ``r`` is the largest of its taps (a
     superset, exact), and a run grows only while that multiplies at most 1/8 more zeros.
     """
+    return list(_tap_runs_cached(tuple(int(r) for r in rows), int(max_len)))
+
+
+@functools.lru_cache(maxsize=4096)
+def _im2col_row_runs(prefix: TapPrefix, max_len: int) -> tuple[tuple[int, int, int, int], ...]:
+    """``(t_y, t0, t1, r)`` of every tap row's runs (:func:`tap_runs` of the rows' output prefixes), computed once per prefix."""
+    T_y, T_x = prefix.shape
+    return tuple((t_y, t0, t1, r) for t_y in range(T_y)
+                 for t0, t1, r in _tap_runs_cached(tuple(prefix.at(t_y, t)[0] for t in range(T_x)), max_len))
+
+
+@functools.lru_cache(maxsize=4096)
+def _tap_runs_cached(rows: tuple[int, ...], max_len: int) -> tuple[tuple[int, int, int], ...]:
+    """:func:`tap_runs`, computed once per ``(rows, max_len)``: a projection's runs repeat every call."""
     runs, t, n = [], 0, len(rows)
     while t < n:
         if rows[t] == 0:
@@ -79,7 +111,7 @@ def tap_runs(rows: Sequence[int], max_len: int) -> list[tuple[int, int, int]]:
             r, total, t1 = max(r, rows[t1]), total + rows[t1], t1 + 1
         runs.append((t, t1, r))
         t = t1
-    return runs
+    return tuple(runs)
 
 
 def _correlate_im2col(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix) -> torch.Tensor:
@@ -115,14 +147,12 @@ def _correlate_im2col(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix) 
     max_len = max(1, min(T_x, IM2COL_SCRATCH_ELEMENTS // max(1, M * C_in)))
     scratch = scratch_buffer(x, M * C_in * max_len)
     strides = (Hp * Wp * C_in, Wp * C_in, C_in, C_in, 1)
-    for t_y in range(T_y):
-        rows = [prefix.at(t_y, t)[0] for t in range(T_x)]
-        for t0, t1, r in tap_runs(rows, max_len):
-            c = t1 - t0
-            src = xc.as_strided((B, A_y, A_x, c, C_in), strides, xc.storage_offset() + (t_y * Wp + t0) * C_in)
-            col = scratch[: M * c * C_in].view(B, A_y, A_x, c, C_in)
-            col.copy_(src)
-            o2[:, :r].addmm_(col.view(M, c * C_in), wT[t_y, t0:t1].reshape(c * C_in, C_out)[:, :r])
+    for t_y, t0, t1, r in _im2col_row_runs(prefix, max_len):  # per tap row, its runs (cached per prefix)
+        c = t1 - t0
+        src = xc.as_strided((B, A_y, A_x, c, C_in), strides, xc.storage_offset() + (t_y * Wp + t0) * C_in)
+        col = scratch[: M * c * C_in].view(B, A_y, A_x, c, C_in)
+        col.copy_(src)
+        o2[:, :r].addmm_(col.view(M, c * C_in), wT[t_y, t0:t1].reshape(c * C_in, C_out)[:, :r])
     return out.permute(0, 3, 1, 2)
 
 
@@ -164,7 +194,7 @@ def correlate_col2im(x: torch.Tensor, weight: torch.Tensor, prefix: TapPrefix, o
 
         rows_np = np.asarray(prefix.rows, dtype=np.int64)
         out_np = out.numpy()
-    for t0, t1, c in tap_runs(prefix.cols, max_len):
+    for t0, t1, c in _tap_runs_cached(prefix.cols, max_len):
         n = t1 - t0
         Z = scratch[: n * C_out * n_cols].view(n * C_out, n_cols)
         torch.mm(W[t0 * C_out : t1 * C_out, :c], X[:c], out=Z)
