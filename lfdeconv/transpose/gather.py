@@ -175,7 +175,8 @@ if HAVE_NUMBA:
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
     def _table_gather_kernel(K_flat, out, row_off, col_off, depth_off):  # pragma: no cover - compiled
         # out[a, b, c, d, j, e, f] = K_flat[depth_off[j] + row_off[a, c, e] + col_off[b, d, f]] (0 where an
-        # offset is -1). For one (a, c, j, e) the source rows read stay in cache; writes run F entries.
+        # offset is -1). For one (a, c, j) the E·F source rows read stay in L2 while every (b, d) reads
+        # them, and each (b, d) writes E·F contiguous entries.
         A, B, C, D, Z, E, F = out.shape
         o = out.reshape(-1)
         for q in numba.prange(A * C):
@@ -183,41 +184,45 @@ if HAVE_NUMBA:
             c = q - a * C
             for j in range(Z):
                 zo = depth_off[j]
-                for e in range(E):
-                    r = row_off[a, c, e]
-                    for b in range(B):
-                        for d in range(D):
-                            base = ((((a * B + b) * C + c) * D + d) * Z + j) * E * F + e * F
+                for b in range(B):
+                    for d in range(D):
+                        base = ((((a * B + b) * C + c) * D + d) * Z + j) * E * F
+                        for e in range(E):
+                            r = row_off[a, c, e]
+                            be = base + e * F
                             if r < 0:
                                 for f in range(F):
-                                    o[base + f] = 0
+                                    o[be + f] = 0
                                 continue
                             src = zo + r
                             for f in range(F):
                                 cf = col_off[b, d, f]
                                 v = K_flat[np.uint64(src + max(cf, 0))]
-                                o[np.uint64(base + f)] = v if cf >= 0 else 0
+                                o[np.uint64(be + f)] = v if cf >= 0 else 0
 
     @numba.njit(parallel=True, cache=True, boundscheck=False, nogil=True)
     def _support_kernel(Kz, row_back, col_back, level, tiny, forward, back, subnormal):  # pragma: no cover - compiled
-        # forward[N, J, I] |= K[N, M, J, I] counts; back[N, row_back[N, J], col_back[M, I]] |= the same;
-        # subnormal[N] = how many nonzero entries have |v| < tiny
+        # forward[N, J, I] |= |K[N, M, J, I]| >= level; back[N, row_back[N, J], col_back[M, I]] |= the same
+        # (the tables hold every entry: the transpose is a bijection); subnormal[N] counts 0 < |v| < tiny
         n_y, n_x, n_t, n_s = Kz.shape
         for N in numba.prange(n_y):
             count = 0
+            hits = np.empty(n_s, np.bool_)
             for M in range(n_x):
                 for J in range(n_t):
-                    jb = row_back[N, J]
-                    for I in range(n_s):
+                    any_hit = False
+                    for I in range(n_s):  # a loop that vectorizes; the scatter below only where needed
                         v = abs(Kz[N, M, J, I])
-                        hit = v >= level if level > 0 else v != 0
-                        if v != 0 and v < tiny:
-                            count += 1
-                        if hit:
-                            forward[N, J, I] = True
-                            ib = col_back[M, I]
-                            if jb >= 0 and ib >= 0:
-                                back[N, jb, ib] = True
+                        h = v >= level
+                        hits[I] = h
+                        count += (v > 0) & (v < tiny)
+                        forward[N, J, I] |= h
+                        any_hit |= h
+                    if any_hit:
+                        jb = row_back[N, J]
+                        for I in range(n_s):
+                            if hits[I]:
+                                back[N, jb, col_back[M, I]] = True
             subnormal[N] = count
 
 
@@ -262,9 +267,14 @@ def support_numba(Kz: np.ndarray, row_back: np.ndarray, col_back: np.ndarray, ba
     Returns ``(forward, back, subnormals)``: ``forward[J, I]`` whether some class has a kernel entry
     that counts at ``(J, I)`` (``|v| ≥ level``, or ``v ≠ 0`` for ``level ≤ 0``); ``back`` ``back_shape``
     the same for the transposed PSF, entry ``(N, M, J, I)`` landing at ``(row_back[N, J], col_back[M, I])``
-    (``-1``: nowhere); ``subnormals`` the count of nonzero entries below ``tiny`` in magnitude.
+    (every entry lands: the exact transpose is a bijection); ``subnormals`` the count of nonzero
+    entries below ``tiny`` in magnitude.
     """
     n_y, n_x, n_t, n_s = Kz.shape
+    if (row_back < 0).any() or (col_back < 0).any():
+        raise ValueError("the back tables must place every entry (the exact transpose is a bijection)")
+    if level <= 0:  # every nonzero counts: the smallest positive value of the dtype
+        level = float(np.nextafter(np.zeros((), Kz.dtype), np.ones((), Kz.dtype)))
     forward = np.zeros((n_y, n_t, n_s), np.bool_)
     back = np.zeros((n_y,) + tuple(back_shape), np.bool_)
     subnormal = np.zeros(n_y, np.int64)
