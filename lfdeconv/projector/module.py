@@ -9,10 +9,11 @@ import torch
 from torch import nn
 
 from lfdeconv.projector.autograd import PolyphasePair, back_project_pair, forward_project_pair
-from lfdeconv.projector.plan import DepthPlan, depth_plan, psf_support
+from lfdeconv.projector.build import build_weights, transposed_kernel
+from lfdeconv.projector.plan import DepthPlan
 from lfdeconv.projector.projection import back_project, back_project_shared, forward_project
-from lfdeconv.projector.weights import polyphase_back_weight, polyphase_weight, psf_from_forward_weight
-from lfdeconv.transpose.mapping import TransposeMode, transpose_index, transpose_psf
+from lfdeconv.projector.weights import polyphase_weight, psf_from_forward_weight
+from lfdeconv.transpose.mapping import TransposeMode, transpose_psf
 from lfdeconv.core.psf import PSFShape, validate_psf
 from lfdeconv.core.voxel_grid import VoxelGrid, voxel_grid
 
@@ -23,11 +24,6 @@ Gain = Union[None, float, torch.Tensor, np.ndarray]
 def _deprecated(old: str, new: str, owner: str = "LightFieldProjector") -> None:
     """Warn that ``owner.old`` is a deprecated alias of ``new`` (at the caller of the alias)."""
     warnings.warn(f"{owner}.{old} is deprecated; use {new}", DeprecationWarning, stacklevel=3)
-
-
-def _flush_level(H: torch.Tensor) -> float:
-    """The magnitude below which :meth:`LightFieldProjector._flush_subnormal_weights` zeroes weights (0: none)."""
-    return float(torch.finfo(H.dtype).tiny) if H.is_floating_point() else 0.0
 
 
 class LightFieldProjector(nn.Module):
@@ -146,7 +142,7 @@ class LightFieldProjector(nn.Module):
             # it from its graph (and from the caller's leaf), so no gradient would reach it.
             self.register_buffer("H", H_t)
         self.transpose_mode = transpose_mode
-        self.kernel_t: tuple[int, int] = self._transposed_kernel()
+        self.kernel_t: tuple[int, int] = transposed_kernel(tuple(self.shape), self.grid, transpose_mode)
         self.plan: DepthPlan | None = None
         self._psf_subnormals: int | None = None  # nonzero entries of H below the smallest normal number, if counted
         if not self.psf_requires_grad:
@@ -159,38 +155,10 @@ class LightFieldProjector(nn.Module):
         self.set_background(background)
         self.set_gain(gain)
 
-    def _transposed_kernel(self) -> tuple[int, int]:
-        """``(n_t', n_s')`` of this projector's ``Ht`` (from the transpose index alone; nothing is built)."""
-        shape = tuple(self.shape)
-        if self.transpose_mode == "prevedel":
-            return shape[3], shape[4]  # calcHt.m's Ht keeps H's shape
-        out = transpose_index(shape, lenslet_period=self.grid.period).out_shape
-        return out.n_t, out.n_s
-
     def _build_weights(self, H: torch.Tensor) -> None:
-        """Set :attr:`plan`, ``weight_forward`` and ``weight_back`` from the (detached) PSF ``H``.
-
-        On the CPU in exact mode: one compiled pass over ``H`` for the per-depth support of ``H``
-        and ``Ht`` (:func:`~lfdeconv.projector.plan.psf_support`) and each weight gathered straight
-        from ``H`` (:func:`~lfdeconv.projector.weights.polyphase_back_weight`): no ``Ht`` is built.
-        """
-        flush = _flush_level(H)
-        both = self.weights == "both"
-        support = psf_support(H, self.grid, flush_below=flush) if self.transpose_mode == "exact" else None
-        Ht = None
-        if support is None and (both or self.transpose_mode != "exact"):
-            Ht = transpose_psf(H, transpose_mode=self.transpose_mode, lenslet_period=self.grid.period)
-        self._psf_subnormals = None if support is None else support.subnormals
-        if support is not None and not both:
-            support = support._replace(back=None)  # no back weight, no back prefix
-        self.plan = depth_plan(H, self.grid, Ht if both else None, flush_below=flush, support=support)
-        self.weight_forward = polyphase_weight(H, depth_in_input=True, grid=self.grid, depth_order=self.plan.order)
-        if not both:
-            self.weight_back = None
-        elif Ht is None:
-            self.weight_back = polyphase_back_weight(H, self.grid, self.plan.order)
-        else:
-            self.weight_back = polyphase_weight(Ht, depth_in_input=False, grid=self.grid, depth_order=self.plan.order)
+        """Set :attr:`plan`, ``weight_forward`` and ``weight_back`` from the (detached) PSF ``H`` (:func:`~lfdeconv.projector.build.build_weights`)."""
+        built = build_weights(H, self.grid, both=self.weights == "both", transpose_mode=self.transpose_mode)
+        self.plan, self.weight_forward, self.weight_back, self._psf_subnormals = built
 
     def __getattr__(self, name: str):
         # H of shared weights is gathered back from the forward weight (nn.Module keeps buffers in
