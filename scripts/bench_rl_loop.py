@@ -15,11 +15,12 @@ Cases (``name: n_z, pixels per lenslet N, voxels per lenslet s, kernel, image``)
   same random support rule; their per-iteration ratio against the multiply–adds' ratio shows the
   fixed per-iteration costs.
 
-For each case, interleaved and best of ``--repeats``: one ``forward_project`` alone, one
-``back_project`` alone (under ``torch.no_grad``, as RL runs), and an RL iteration (from
-``history.seconds``, 10 iterations, the first left out). ``in RL / alone`` is the iteration's time
-over forward + back alone: what RL's own per-pixel work and any slowdown of the projections inside
-the loop cost. ``--against DIR`` measures another checkout in child processes alternately with
+For each case, interleaved and best of ``--repeats`` rounds: ``forward_project`` alone and
+``back_project`` alone (best of 5 calls each, under ``torch.no_grad`` as RL runs), and an RL
+iteration (the best of 10 from ``history.seconds``, like the best call alone; the mean in brackets:
+on a busy machine the mean holds the time the process waited for a core). ``RL's own`` is the
+iteration less forward and back alone, and ``in RL / alone`` the iteration over forward + back
+alone. ``--against DIR`` measures another checkout in child processes alternately with
 this one (``--rounds`` each): before and after in one run.
 """
 from __future__ import annotations
@@ -89,15 +90,16 @@ def measure(cases: dict, psf_file: Path | None, repeats: int, iterations: int) -
             image = P.forward_project(torch.rand(P.volume_shape((Y, Y)), generator=gen), (Y, Y)) + 0.1
         volume = torch.rand(P.volume_shape((Y, Y)), generator=gen)
         setups[name] = (P, image, volume, RichardsonLucy(P, max_iter=iterations))
-    times = {name: {"forward": [], "back": [], "rl": []} for name in cases}
+    times = {name: {"forward": [], "back": [], "rl": [], "rl_mean": []} for name in cases}
     for _ in range(repeats + 1):  # the first round warms up (numba kernels, caches)
         for name, (P, image, volume, rl) in setups.items():
             Y = image.shape[-1]
             with torch.no_grad():
-                times[name]["forward"].append(_best(lambda: P.forward_project(volume, (Y, Y)), 1))
-                times[name]["back"].append(_best(lambda: P.back_project(image), 1))
+                times[name]["forward"].append(_best(lambda: P.forward_project(volume, (Y, Y)), 5))
+                times[name]["back"].append(_best(lambda: P.back_project(image), 5))
             seconds = rl.reconstruct(image).history.seconds
-            times[name]["rl"].append((seconds[-1] - seconds[0]) / (len(seconds) - 1))
+            times[name]["rl"].append(float(np.diff(seconds).min()))  # the best iteration, as the best call alone
+            times[name]["rl_mean"].append((seconds[-1] - seconds[0]) / (len(seconds) - 1))
     out = {"tree": str(Path(lfdeconv.__file__).parents[1]), "threads": torch.get_num_threads(), "cases": {}}
     for name, t in times.items():
         P = setups[name][0]
@@ -110,17 +112,17 @@ def _rows(label: str, m: dict) -> list[str]:
     rows = []
     for name, c in m["cases"].items():
         alone = c["forward"] + c["back"]
-        rows.append(f"| {label} | {name} | {1e3 * c['forward']:.1f} | {1e3 * c['back']:.1f} | {1e3 * c['rl']:.1f} | "
-                    f"{c['rl'] / alone:.2f} |")
+        rows.append(f"| {label} | {name} | {1e3 * c['forward']:.2f} | {1e3 * c['back']:.2f} | {1e3 * c['rl']:.2f} "
+                    f"({1e3 * c['rl_mean']:.2f}) | {1e3 * (c['rl'] - alone):.2f} | {c['rl'] / alone:.2f} |")
     pairs = [(a, b) for a, b in (("demo s=3", "demo s=7"), ("small s=2", "small s=5")) if a in m["cases"]]
     for a, b in pairs:
         ca, cb = m["cases"][a], m["cases"][b]
-        rows.append(f"| {label} | {b} / {a} | | | {cb['rl'] / ca['rl']:.2f} (MACs {cb['macs'] / ca['macs']:.2f}) | |")
+        rows.append(f"| {label} | {b} / {a} | | | {cb['rl'] / ca['rl']:.2f} (MACs {cb['macs'] / ca['macs']:.2f}) | | |")
     return rows
 
 
-HEADER = ("| tree | case | forward alone ms | back alone ms | RL iteration ms | in RL / alone |\n"
-          "|---|---|---|---|---|---|")
+HEADER = ("| tree | case | forward alone ms | back alone ms | RL iteration ms, best (mean) | RL's own ms | "
+          "in RL / alone |\n|---|---|---|---|---|---|---|")
 
 
 def _child(tree: Path, args: argparse.Namespace) -> dict:

@@ -27,8 +27,9 @@ def test_rl_loop_quick_prints_alone_and_in_rl_per_case():
     cases = [r for r in rows if r[2]]  # rows with times (the last is the ratio of the two cases)
     assert [r[1] for r in cases] == ["small s=2", "small s=5"]
     for r in cases:
-        forward, back, iteration, ratio = (float(v) for v in r[2:6])
+        forward, back, iteration, ratio = (float(v.split()[0]) for v in (r[2], r[3], r[4], r[6]))
         assert forward > 0 and back > 0 and iteration > 0
+        assert float(r[5]) == pytest.approx(iteration - forward - back, abs=0.02)
         assert ratio == pytest.approx(iteration / (forward + back), rel=0.1, abs=0.02)
     assert "MACs 6.25" in rows[-1][4]  # (5 / 2)² voxels per lenslet
 
