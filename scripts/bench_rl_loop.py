@@ -20,12 +20,13 @@ For each case, interleaved and best of ``--repeats`` rounds: ``forward_project``
 iteration (the best of 10 from ``history.seconds``, like the best call alone; the mean in brackets:
 on a busy machine the mean holds the time the process waited for a core). ``RL's own`` is the
 iteration less forward and back alone, and ``in RL / alone`` the iteration over forward + back
-alone. ``--against DIR`` measures another checkout in child processes alternately with
+alone. Inside RL each projection call is timed too (best call, ``alone / in RL``). ``--against DIR`` measures another checkout in child processes alternately with
 this one (``--rounds`` each): before and after in one run.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -75,6 +76,30 @@ def _best(fn, repeats: int) -> float:
     return best
 
 
+@contextlib.contextmanager
+def _timed_calls(P):
+    """Record the seconds of each ``forward_project`` / ``back_project`` call of ``P`` (instance wrappers)."""
+    calls: dict[str, list[float]] = {"forward_project": [], "back_project": []}
+
+    def timed(name):
+        method = getattr(P, name)
+
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = method(*args, **kwargs)
+            calls[name].append(time.perf_counter() - t0)
+            return out
+        return call
+
+    for name in calls:
+        setattr(P, name, timed(name))
+    try:
+        yield calls
+    finally:
+        for name in calls:
+            delattr(P, name)
+
+
 def measure(cases: dict, psf_file: Path | None, repeats: int, iterations: int) -> dict:
     """Per case: forward and back alone and an RL iteration, seconds (best of ``repeats``, interleaved)."""
     import lfdeconv
@@ -90,14 +115,17 @@ def measure(cases: dict, psf_file: Path | None, repeats: int, iterations: int) -
             image = P.forward_project(torch.rand(P.volume_shape((Y, Y)), generator=gen), (Y, Y)) + 0.1
         volume = torch.rand(P.volume_shape((Y, Y)), generator=gen)
         setups[name] = (P, image, volume, RichardsonLucy(P, max_iter=iterations))
-    times = {name: {"forward": [], "back": [], "rl": [], "rl_mean": []} for name in cases}
+    times = {name: {k: [] for k in ("forward", "back", "forward_in_rl", "back_in_rl", "rl", "rl_mean")} for name in cases}
     for _ in range(repeats + 1):  # the first round warms up (numba kernels, caches)
         for name, (P, image, volume, rl) in setups.items():
             Y = image.shape[-1]
             with torch.no_grad():
                 times[name]["forward"].append(_best(lambda: P.forward_project(volume, (Y, Y)), 5))
                 times[name]["back"].append(_best(lambda: P.back_project(image), 5))
-            seconds = rl.reconstruct(image).history.seconds
+            with _timed_calls(P) as inside:
+                seconds = rl.reconstruct(image).history.seconds
+            times[name]["forward_in_rl"].append(min(inside["forward_project"]))
+            times[name]["back_in_rl"].append(min(inside["back_project"]))
             times[name]["rl"].append(float(np.diff(seconds).min()))  # the best iteration, as the best call alone
             times[name]["rl_mean"].append((seconds[-1] - seconds[0]) / (len(seconds) - 1))
     out = {"tree": str(Path(lfdeconv.__file__).parents[1]), "threads": torch.get_num_threads(), "cases": {}}
@@ -112,8 +140,9 @@ def _rows(label: str, m: dict) -> list[str]:
     rows = []
     for name, c in m["cases"].items():
         alone = c["forward"] + c["back"]
-        rows.append(f"| {label} | {name} | {1e3 * c['forward']:.2f} | {1e3 * c['back']:.2f} | {1e3 * c['rl']:.2f} "
-                    f"({1e3 * c['rl_mean']:.2f}) | {1e3 * (c['rl'] - alone):.2f} | {c['rl'] / alone:.2f} |")
+        rows.append(f"| {label} | {name} | {1e3 * c['forward']:.2f} / {1e3 * c['forward_in_rl']:.2f} | "
+                    f"{1e3 * c['back']:.2f} / {1e3 * c['back_in_rl']:.2f} | {1e3 * c['rl']:.2f} ({1e3 * c['rl_mean']:.2f}) | "
+                    f"{1e3 * (c['rl'] - alone):.2f} | {c['rl'] / alone:.2f} |")
     pairs = [(a, b) for a, b in (("demo s=3", "demo s=7"), ("small s=2", "small s=5")) if a in m["cases"]]
     for a, b in pairs:
         ca, cb = m["cases"][a], m["cases"][b]
@@ -121,7 +150,7 @@ def _rows(label: str, m: dict) -> list[str]:
     return rows
 
 
-HEADER = ("| tree | case | forward alone ms | back alone ms | RL iteration ms, best (mean) | RL's own ms | "
+HEADER = ("| tree | case | forward ms, alone / in RL | back ms, alone / in RL | RL iteration ms, best (mean) | RL's own ms | "
           "in RL / alone |\n|---|---|---|---|---|---|---|")
 
 

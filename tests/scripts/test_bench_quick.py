@@ -29,6 +29,7 @@ def test_rl_loop_quick_prints_alone_and_in_rl_per_case():
     for r in cases:
         forward, back, iteration, ratio = (float(v.split()[0]) for v in (r[2], r[3], r[4], r[6]))
         assert forward > 0 and back > 0 and iteration > 0
+        assert float(r[2].split("/")[1]) > 0 and float(r[3].split("/")[1]) > 0  # the calls inside RL
         assert float(r[5]) == pytest.approx(iteration - forward - back, abs=0.02)
         assert ratio == pytest.approx(iteration / (forward + back), rel=0.1, abs=0.02)
     assert "MACs 6.25" in rows[-1][4]  # (5 / 2)² voxels per lenslet
