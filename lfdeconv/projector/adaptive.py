@@ -291,11 +291,12 @@ class AdaptiveGridProjector(nn.Module):
         """``back_project(1)`` for an image of ``shape`` ``(Y, X)``: packed ``(n,)``."""
         return self.back_project(torch.ones(tuple(shape), dtype=self.dtype, device=self.device))
 
-    def cached_tensors(self) -> list[torch.Tensor]:
-        """The tensors a back projection reads (every group's PSF and back weight, the gain): a cache of
+    @property
+    def operator_tensors(self) -> tuple[torch.Tensor, ...]:
+        """The tensors the projections read (every group's held PSF and weights, the gain): a cache of
         :meth:`sensitivity` is current while these are the same tensors at the same version."""
-        out = [t for p in self.projectors for t in (p.H, getattr(p, "weight_back", None)) if t is not None]
-        return out + ([self.gain] if self.gain is not None else [])
+        held = tuple(t for p in self.projectors for t in p.operator_tensors)
+        return held + ((self.gain,) if self.gain is not None else ())
 
     def extra_repr(self) -> str:
         groups = ", ".join(f"{p.voxels_per_lenslet[1]}: {list(d)}" for p, d in zip(self.projectors, self.depths))
