@@ -27,6 +27,7 @@ from lfdeconv.config.sections import (
     METHODS,
     DataConfig,
     OutputConfig,
+    PenaltyConfig,
     PSFConfig,
     PsfConfig,
     RawDataConfig,
@@ -41,7 +42,7 @@ from lfdeconv.config.sections import (
 
 __all__ = [
     "BACKGROUND_AUTO", "CONFIG_VERSION", "DEMO_CONFIG_FILE", "METHODS", "RENAMED_KEYS", "ConfigError", "DataConfig",
-    "OutputConfig", "PSFConfig", "PsfConfig", "RawDataConfig", "ReconstructionConfig", "RenamedKeyWarning", "RunConfig",
+    "OutputConfig", "PenaltyConfig", "PSFConfig", "PsfConfig", "RawDataConfig", "ReconstructionConfig", "RenamedKeyWarning", "RunConfig",
     "SceneConfig", "SimulatedPSFConfig", "SimulatedPsfConfig", "StopConfig", "SyntheticDataConfig",
     "apply_overrides", "command_line", "config_from_mapping", "demo_mapping", "dump_yaml", "from_mapping",
     "load_config", "load_yaml", "parse_override", "provenance", "rename_keys", "to_mapping", "yaml_error_message",

@@ -22,14 +22,16 @@ from lfdeconv.transpose.mapping import TransposeMode
 
 __all__ = [
     "BACKGROUND_AUTO", "CONFIG_VERSION", "METHODS", "SimulatedPSFConfig", "SimulatedPsfConfig", "PSFConfig", "PsfConfig",
-    "SceneConfig", "StopConfig", "ReconstructionConfig", "SyntheticDataConfig", "RawDataConfig", "DataConfig",
+    "SceneConfig", "StopConfig", "PenaltyConfig", "ReconstructionConfig", "SyntheticDataConfig", "RawDataConfig", "DataConfig",
     "OutputConfig", "RunConfig",
 ]
 
 CONFIG_VERSION = 1
 #: ``scene.background: auto``: estimate a constant camera offset from the data (raw frames only).
 BACKGROUND_AUTO = "auto"
-METHODS = ("rl", "rl_accelerated", "gradient")
+METHODS = ("rl", "rl_accelerated", "gradient", "rl_tv", "poisson_pg")
+#: The methods a data-driven ``reconstruction.stop.rule`` applies to (the Richardson–Lucy family).
+RL_METHODS = ("rl", "rl_accelerated", "rl_tv")
 
 
 def _positive(value: float | int | None, key: str, allow_zero: bool = False) -> None:
@@ -156,26 +158,85 @@ class StopConfig:
 
     rel_change : stop when ``‖g_k − g_{k−1}‖ / ‖g_{k−1}‖`` falls below this.
     time_limit_s : stop after this many seconds (per frame).
+    rule : a data-driven stop for the Richardson–Lucy methods (``rl``, ``rl_accelerated``, ``rl_tv``;
+        :mod:`lfdeconv.reconstruct.stopping`): ``none`` (default), ``discrepancy`` (the first iteration
+        where ``2/N Σ KL(f, Hg+b)`` reaches what Poisson noise gives on average) or ``holdout`` (fit a
+        binomially thinned copy of the counts and keep the iterate that best predicts the held-out
+        counts). Both assume counts in photons, with the camera gain and offset in the model.
+        ``reconstruction.iterations`` stays the most iterations.
+    holdout_fraction : the share of the counts held out by ``rule: holdout``, in (0, 1).
+    patience : ``rule: holdout`` stops after this many iterations without a better held-out likelihood.
     """
 
     rel_change: float | None = None
     time_limit_s: float | None = None
+    rule: Literal["none", "discrepancy", "holdout"] = "none"
+    holdout_fraction: float = 0.1
+    patience: int = 5
 
     def __post_init__(self) -> None:
         _positive(self.rel_change, "reconstruction.stop.rel_change")
         _positive(self.time_limit_s, "reconstruction.stop.time_limit_s")
+        if self.rule not in ("none", "discrepancy", "holdout"):
+            raise ConfigError(f"reconstruction.stop.rule: 'none', 'discrepancy' or 'holdout', got {self.rule!r}")
+        if not 0 < self.holdout_fraction < 1:
+            raise ConfigError(f"reconstruction.stop.holdout_fraction: a share of the counts in (0, 1), got {self.holdout_fraction}")
+        if isinstance(self.patience, bool) or not isinstance(self.patience, int) or self.patience < 1:
+            raise ConfigError(f"reconstruction.stop.patience: a whole number of iterations >= 1, got {self.patience!r}")
+
+
+#: ``reconstruction.penalty.strength: auto``: chosen from the data by the discrepancy principle.
+STRENGTH_AUTO = "auto"
+
+
+@dataclass(frozen=True)
+class PenaltyConfig:
+    """The penalty of the regularized Poisson methods ``rl_tv`` and ``poisson_pg`` (``reconstruction.penalty``).
+
+    kind : ``tv`` (isotropic total variation; ``rl_tv`` and ``poisson_pg``) or ``hessian`` (the
+        Hessian–Frobenius, second-order penalty; ``poisson_pg``), :mod:`lfdeconv.reconstruct.penalties`.
+    strength : ``λ / mean(Hᵀ1)``, dimensionless and the same for both methods (a number ≥ 0), or
+        ``auto``: chosen per frame by the Poisson discrepancy principle
+        (:func:`lfdeconv.reconstruct.strength.discrepancy_strength`, a few runs within ``bracket``;
+        counts in photons, gain and offset in the model). ``rl_tv``'s one-step-late update suits weak
+        strengths (about 0.005 and below); ``poisson_pg`` any.
+    lateral_weight, axial_weight : weights of the lateral and axial differences in the penalty
+        (``axial_weight = Δxy / Δz`` measures edges in µm for planes ``Δz`` apart on a ``Δxy`` grid).
+    bracket : ``[low, high]``, the strengths ``auto`` searches between.
+    """
+
+    kind: Literal["tv", "hessian"] = "tv"
+    strength: float | str = 0.003
+    lateral_weight: float = 1.0
+    axial_weight: float = 1.0
+    bracket: list[float] = field(default_factory=lambda: [1e-4, 1.0])
+
+    def __post_init__(self) -> None:
+        if isinstance(self.strength, str):
+            if self.strength != STRENGTH_AUTO:
+                raise ConfigError(f"reconstruction.penalty.strength: a number >= 0 or 'auto', got {self.strength!r}")
+        else:
+            _positive(self.strength, "reconstruction.penalty.strength", allow_zero=True)
+        _positive(self.lateral_weight, "reconstruction.penalty.lateral_weight", allow_zero=True)
+        _positive(self.axial_weight, "reconstruction.penalty.axial_weight", allow_zero=True)
+        if len(self.bracket) != 2 or not 0 < self.bracket[0] < self.bracket[1] < math.inf:
+            raise ConfigError(f"reconstruction.penalty.bracket: [low, high] with 0 < low < high, got {self.bracket}")
 
 
 @dataclass(frozen=True)
 class ReconstructionConfig:
     """How the volume is reconstructed.
 
-    method : ``rl`` (Richardson–Lucy), ``rl_accelerated`` (Biggs–Andrews) or ``gradient``.
+    method : ``rl`` (Richardson–Lucy), ``rl_accelerated`` (Biggs–Andrews), ``gradient``, ``rl_tv``
+        (Richardson–Lucy with total variation, :mod:`lfdeconv.reconstruct.rl_tv`) or ``poisson_pg``
+        (Poisson proximal gradient with a TV or Hessian penalty, :mod:`lfdeconv.reconstruct.proximal`).
     iterations : the most iterations (gradient: optimizer steps) to run.
     stop : early stopping (:class:`StopConfig`).
     regularizer : TV and L1 weights for the gradient method
         (:class:`lfdeconv.reconstruct.regularizers.RegularizerConfig`: ``tv``, ``tv_kind``,
         ``tv_lateral``, ``tv_axial``, ``tv_smoothing``, ``l1``).
+    penalty : the penalty of ``rl_tv`` and ``poisson_pg`` (:class:`PenaltyConfig`: ``kind``,
+        ``strength`` (a number or ``auto``), ``lateral_weight``, ``axial_weight``, ``bracket``).
     loss : data term of the gradient method, ``poisson`` or ``least_squares``.
     optimizer : the gradient method's optimizer (``adam``, ``lbfgs``, ...).
     step_size : the gradient method's learning rate (None: the optimizer's default).
@@ -189,10 +250,11 @@ class ReconstructionConfig:
         ``GradientReconstruction``), passed as they are.
     """
 
-    method: Literal["rl", "rl_accelerated", "gradient"] = "rl"
+    method: Literal["rl", "rl_accelerated", "gradient", "rl_tv", "poisson_pg"] = "rl"
     iterations: int = 30
     stop: StopConfig = field(default_factory=StopConfig)
     regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
+    penalty: PenaltyConfig = field(default_factory=PenaltyConfig)
     loss: Literal["poisson", "least_squares"] = "poisson"
     optimizer: str = "adam"
     step_size: float | None = None
@@ -209,9 +271,18 @@ class ReconstructionConfig:
             raise ConfigError(f"reconstruction.iterations: must be at least 1, got {self.iterations}")
         if self.antialias and self.options.get("antialias") is False:
             raise ConfigError("reconstruction.antialias: true but reconstruction.options.antialias: false; keep one")
-        if self.antialias_on and self.method == "gradient":
-            raise ConfigError("reconstruction.antialias: the filter runs inside Richardson-Lucy; use method rl or "
-                              "rl_accelerated, or turn it off")
+        if self.antialias_on and self.method in ("gradient", "poisson_pg"):
+            raise ConfigError("reconstruction.antialias: the filter runs inside Richardson-Lucy; use method rl, "
+                              "rl_accelerated or rl_tv, or turn it off")
+        if self.stop.rule != "none" and self.method not in RL_METHODS:
+            raise ConfigError(f"reconstruction.stop.rule: {self.stop.rule!r} stops the Richardson-Lucy methods "
+                              f"{list(RL_METHODS)}; method is {self.method!r}: set the rule to none")
+        if self.penalty != PenaltyConfig() and self.method not in ("rl_tv", "poisson_pg"):
+            raise ConfigError(f"reconstruction.penalty: used by methods rl_tv and poisson_pg (method is "
+                              f"{self.method!r}); leave it out or choose one of them")
+        if self.method == "rl_tv" and self.penalty.kind != "tv":
+            raise ConfigError("reconstruction.penalty.kind: rl_tv is Richardson-Lucy with total variation (tv); "
+                              "the hessian penalty needs method poisson_pg")
         if self.options.get("antialias_widths") is not None and not self.antialias_on:
             raise ConfigError("reconstruction.options.antialias_widths: given, but the filter is off; set "
                               "reconstruction.antialias: true")

@@ -103,7 +103,9 @@ SET_BY_THE_RUN = {"projector": "psf", "image": "data", "max_iter": "reconstructi
                   "rel_tol": "reconstruction.stop.rel_change", "time_limit_s": "reconstruction.stop.time_limit_s",
                   "accelerate": "reconstruction.method: rl_accelerated", "progress": "--quiet",
                   "clamp_negative": "data.clamp_negative", "loss": "reconstruction.loss",
-                  "regularizer": "reconstruction.regularizer"}
+                  "regularizer": "reconstruction.regularizer", "penalty": "reconstruction.penalty.kind",
+                  "strength": "reconstruction.penalty.strength", "lateral_weight": "reconstruction.penalty.lateral_weight",
+                  "axial_weight": "reconstruction.penalty.axial_weight", "stop": "reconstruction.stop.rule"}
 
 
 def check_options(rc: ReconstructionConfig) -> None:
@@ -111,8 +113,11 @@ def check_options(rc: ReconstructionConfig) -> None:
     import inspect
 
     from lfdeconv.reconstruct import GradientReconstruction, RichardsonLucy
+    from lfdeconv.reconstruct.proximal import PoissonProximalGradient
+    from lfdeconv.reconstruct.rl_tv import RichardsonLucyTV
 
-    cls = GradientReconstruction if rc.method == "gradient" else RichardsonLucy
+    cls = {"gradient": GradientReconstruction, "rl_tv": RichardsonLucyTV,
+           "poisson_pg": PoissonProximalGradient}.get(rc.method, RichardsonLucy)
     params = inspect.signature(cls.__init__).parameters
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         return

@@ -63,7 +63,14 @@ def config_hash(mapping: dict[str, Any]) -> str:
 
 #: Config keys added after stores were first written, with their default: left out of the hash
 #: (:func:`config_hash`) at the default, so that a config hashes as it did before they existed.
-ADDED_KEYS: dict[tuple[str, ...], Any] = {("reconstruction", "antialias"): False}
+ADDED_KEYS: dict[tuple[str, ...], Any] = {
+    ("reconstruction", "antialias"): False,
+    ("reconstruction", "stop", "rule"): "none",
+    ("reconstruction", "stop", "holdout_fraction"): 0.1,
+    ("reconstruction", "stop", "patience"): 5,
+    ("reconstruction", "penalty"): {"kind": "tv", "strength": 0.003, "lateral_weight": 1.0, "axial_weight": 1.0,
+                                    "bracket": [1e-4, 1.0]},
+}
 
 
 def _former_names(mapping: dict[str, Any]) -> dict[str, Any]:

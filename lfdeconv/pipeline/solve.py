@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from lfdeconv.projector.module import LightFieldProjector
     from lfdeconv.simulate import OpticsParams
 
-__all__ = ["reconstruct", "run_rl", "run_gradient", "gradient_stop", "SUMMARY_KEYS", "antialias_optics",
+__all__ = ["reconstruct", "run_rl", "run_gradient", "run_poisson_pg", "gradient_stop", "SUMMARY_KEYS", "antialias_optics",
            "antialias_widths", "with_antialias_widths"]
 
 #: The summary entries a series keeps per frame in its store.
@@ -34,32 +34,99 @@ def reconstruct(projector: "LightFieldProjector", image: "torch.Tensor", rc: Rec
 
     The default ``reconstruct`` stage of :class:`~lfdeconv.pipeline.context.Stages`.
     """
-    run = run_gradient if rc.method == "gradient" else run_rl
+    run = {"gradient": run_gradient, "poisson_pg": run_poisson_pg}.get(rc.method, run_rl)
     return run(projector, image, rc, clamp_negative, progress)
+
+
+def _with_strength(rc: ReconstructionConfig, image: "torch.Tensor",
+                   run_at: Callable[["torch.Tensor", float], tuple["torch.Tensor", dict[str, Any]]]) -> tuple["torch.Tensor", dict[str, Any]]:
+    """``run_at(image, strength)`` at ``reconstruction.penalty.strength``, or, for ``auto``, at the strength the
+    discrepancy principle picks for each frame of ``image`` (``(Y, X)`` or a batch); the summary records it."""
+    import torch
+
+    from lfdeconv.config.sections import STRENGTH_AUTO
+    from lfdeconv.reconstruct.strength import discrepancy_strength
+
+    if rc.penalty.strength != STRENGTH_AUTO:
+        volume, summary = run_at(image, float(rc.penalty.strength))
+        return volume, {**summary, "strength": float(rc.penalty.strength)}
+    frames = image if image.ndim == 3 else image[None]
+    volumes, choices, summary = [], [], {}
+    for frame in frames:
+        runs: dict[float, dict[str, Any]] = {}
+
+        def solve(strength: float, frame: "torch.Tensor" = frame, runs: dict = runs) -> tuple["torch.Tensor", "torch.Tensor"]:
+            volume, runs[strength] = run_at(frame, strength)
+            return volume, runs[strength].pop("expected")
+
+        choice, volume = discrepancy_strength(solve, frame, bracket=tuple(rc.penalty.bracket))
+        volumes.append(volume)
+        choices.append(choice.as_dict())
+        summary = runs[choice.strength]
+    volume = torch.stack(volumes) if image.ndim == 3 else volumes[0]
+    return volume, {**summary, "strength": [c["strength"] for c in choices], "strength_choice": choices}
 
 
 def run_rl(projector: "LightFieldProjector", image: "torch.Tensor", rc: ReconstructionConfig, clamp_negative: bool,
            progress: bool) -> tuple["torch.Tensor", dict[str, Any]]:
     """Richardson–Lucy (plain or accelerated) on one image; returns (volume tensor, summary dict)."""
     from lfdeconv.reconstruct import RichardsonLucy
+    from lfdeconv.reconstruct.rl_tv import TVPenalty
+    from lfdeconv.reconstruct.stopping import make_stop_rule
 
     options = {**rc.options, **({"antialias": True} if rc.antialias_on else {})}
     if rc.antialias_on and options.get("antialias_widths") is None:
         raise ConfigError("reconstruction.antialias: no filter widths; give reconstruction.options.antialias_widths "
                           "(one per depth, voxels) or run through lfdeconv.pipeline, which takes them from the optics")
-    try:
-        rl = RichardsonLucy(projector, max_iter=rc.iterations, rel_tol=rc.stop.rel_change,
-                            time_limit_s=rc.stop.time_limit_s, accelerate=rc.method == "rl_accelerated",
-                            progress=progress, clamp_negative=clamp_negative, **options)
-    except TypeError as exc:
-        raise ConfigError(f"reconstruction.options: {exc}") from exc
-    volume, hist = rl.reconstruct(image)
-    summary = {"iterations": hist.iterations, "stop_reason": hist.stop_reason,
-               "final_nll": hist.final_nll,
-               "last_rel_change": hist.rel_change[-1] if hist.rel_change else None,
-               "zero_sensitivity_voxels": hist.zero_sensitivity_voxels, "clamped_pixels": hist.clamped_pixels,
-               "nll": hist.nll, "rel_change": hist.rel_change}
-    return volume, summary
+    tv_options = {k: options.pop(k) for k in ("smoothing", "min_denominator") if k in options}
+    if tv_options and rc.method != "rl_tv":
+        raise ConfigError(f"reconstruction.options: {sorted(tv_options)} are options of method rl_tv")
+
+    def run_at(frames: "torch.Tensor", strength: float | None) -> tuple["torch.Tensor", dict[str, Any]]:
+        penalty = None if strength is None else TVPenalty(strength, lateral_weight=rc.penalty.lateral_weight,
+                                                          axial_weight=rc.penalty.axial_weight, **tv_options)
+        stop = make_stop_rule(rc.stop.rule, held_out=rc.stop.holdout_fraction, patience=rc.stop.patience)
+        try:
+            rl = RichardsonLucy(projector, max_iter=rc.iterations, rel_tol=rc.stop.rel_change,
+                                time_limit_s=rc.stop.time_limit_s, accelerate=rc.method == "rl_accelerated",
+                                progress=progress, clamp_negative=clamp_negative, penalty=penalty, stop=stop, **options)
+        except TypeError as exc:
+            raise ConfigError(f"reconstruction.options: {exc}") from exc
+        volume, hist = rl.reconstruct(frames)
+        summary = {"iterations": hist.iterations, "stop_reason": hist.stop_reason,
+                   "final_nll": hist.final_nll,
+                   "last_rel_change": hist.rel_change[-1] if hist.rel_change else None,
+                   "zero_sensitivity_voxels": hist.zero_sensitivity_voxels, "clamped_pixels": hist.clamped_pixels,
+                   "nll": hist.nll, "rel_change": hist.rel_change,
+                   **({"stop_rule": hist.stop_rule} if hist.stop_rule is not None else {}),
+                   **({"penalty": hist.penalty} if hist.penalty is not None else {})}
+        return volume, {**summary, "expected": projector(volume)} if strength is not None and rc.penalty.strength == "auto" else summary
+
+    if rc.method != "rl_tv":
+        return run_at(image, None)
+    return _with_strength(rc, image, run_at)
+
+
+def run_poisson_pg(projector: "LightFieldProjector", image: "torch.Tensor", rc: ReconstructionConfig,
+                   clamp_negative: bool, progress: bool) -> tuple["torch.Tensor", dict[str, Any]]:
+    """The Poisson proximal-gradient method (TV or Hessian penalty) on one image or a batch; (volume, summary)."""
+    from lfdeconv.reconstruct.proximal import PoissonProximalGradient
+
+    def run_at(frames: "torch.Tensor", strength: float) -> tuple["torch.Tensor", dict[str, Any]]:
+        try:
+            pg = PoissonProximalGradient(projector, penalty=rc.penalty.kind, strength=strength,
+                                         lateral_weight=rc.penalty.lateral_weight, axial_weight=rc.penalty.axial_weight,
+                                         max_iter=rc.iterations, rel_tol=rc.stop.rel_change,
+                                         time_limit_s=rc.stop.time_limit_s, clamp_negative=clamp_negative, **rc.options)
+        except TypeError as exc:
+            raise ConfigError(f"reconstruction.options: {exc}") from exc
+        volume, hist = pg.reconstruct(frames)
+        summary = {"iterations": hist.iterations, "stop_reason": hist.stop_reason, "final_objective": hist.final_objective,
+                   "last_rel_change": hist.rel_change[-1] if hist.rel_change else None, "objective": hist.objective,
+                   "zero_sensitivity_voxels": hist.zero_sensitivity_voxels, "clamped_pixels": hist.clamped_pixels}
+        return volume, {**summary, "expected": projector(volume)} if rc.penalty.strength == "auto" else summary
+
+    return _with_strength(rc, image, run_at)
 
 
 def gradient_stop(stop: StopConfig, start: "torch.Tensor") -> tuple[Callable[[int, float, Any], bool], dict[str, Any]]:
