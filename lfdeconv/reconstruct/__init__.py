@@ -19,23 +19,37 @@ from lfdeconv.reconstruct.richardson_lucy import (
     relative_change,
 )
 from lfdeconv.reconstruct.start import MEAN_FLUX_FLOOR, mean_flux
+from lfdeconv.reconstruct.rl_tv import RichardsonLucyTV, TVPenalty
+from lfdeconv.reconstruct.proximal import PGHistory, PGResult, PoissonProximalGradient
+from lfdeconv.reconstruct.stopping import DiscrepancyStop, HoldoutStop, make_stop_rule
+from lfdeconv.reconstruct.strength import StrengthChoice, discrepancy_strength
 
 __all__ = [
+    "DiscrepancyStop",
     "GradientHistory",
     "GradientReconstruction",
+    "HoldoutStop",
     "MEAN_FLUX_FLOOR",
     "NonFiniteError",
     "Objective",
+    "PGHistory",
+    "PGResult",
+    "PoissonProximalGradient",
     "PreparedImage",
     "RLHistory",
     "RLResult",
     "RegularizerConfig",
     "RichardsonLucy",
+    "RichardsonLucyTV",
+    "StrengthChoice",
+    "TVPenalty",
     "ZeroSensitivityWarning",
     "biggs_andrews_alpha",
+    "discrepancy_strength",
     "l1_norm",
     "least_squares",
     "make_optimizer",
+    "make_stop_rule",
     "mean_flux",
     "poisson_nll",
     "prepare_image",
