@@ -81,8 +81,10 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=60, help="iterations of the regularized methods")
     ap.add_argument("--photons", type=float, default=1000.0, help="peak of the phantom, photons per voxel")
     ap.add_argument("--quick", action="store_true", help="20 iterations, no auto strength")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: small element-wise operations on a "
+                    "loaded machine are thousands of times slower with more threads than free cores)")
     args = ap.parse_args()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    torch.set_num_threads(args.threads)
     H = simulate_psf("small", DEPTHS, kernel_shape=(31, 31), dtype=torch.float32).H
     P = LightFieldProjector(H, background=2.0)
     iterations = 20 if args.quick else args.iterations

@@ -41,6 +41,14 @@ __all__ = ["PENALTIES", "PenaltyKind", "ProxResult", "apply_operator", "apply_ad
 _PAIRS = ((1, 1), (2, 2), (3, 3), (1, 2), (1, 3), (2, 3))  # (a, b) axes of the batched volume: z=1, y=2, x=3
 
 
+def _channel_norm_squared(field: torch.Tensor) -> torch.Tensor:
+    """``Σ_c field[:, c]²``, ``(B, 1, ...)``: channel by channel (a reduction over dim 1 is many times slower on CPU)."""
+    acc = field[:, :1] * field[:, :1]
+    for c in range(1, field.shape[1]):
+        acc = acc.addcmul(field[:, c:c + 1], field[:, c:c + 1])
+    return acc
+
+
 def axis_weights(plane_spacing_um: float, lateral_voxel_um: float) -> tuple[float, float]:
     """``(lateral_weight, axial_weight) = (1, Δxy / Δz)`` for planes ``Δz`` apart on a lateral grid of ``Δxy`` (µm)."""
     if not (plane_spacing_um > 0 and lateral_voxel_um > 0):
@@ -148,9 +156,9 @@ def penalty_value(kind: PenaltyKind, volume: torch.Tensor, lateral_weight: float
     Lg = apply_operator(kind, volume, lateral_weight, axial_weight)
     eps = torch.as_tensor(smoothing, dtype=Lg.dtype, device=Lg.device).reshape(-1, 1, 1, 1)
     if bool((eps == 0).all()):
-        per_voxel = torch.linalg.vector_norm(Lg, dim=1)
+        per_voxel = torch.sqrt(_channel_norm_squared(Lg))[:, 0]
     else:
-        per_voxel = torch.sqrt((Lg**2).sum(1) + eps**2) - eps
+        per_voxel = torch.sqrt(_channel_norm_squared(Lg)[:, 0] + eps**2) - eps
     return per_voxel.flatten(1).sum(1)
 
 
@@ -165,14 +173,14 @@ def penalty_gradient(kind: PenaltyKind, volume: torch.Tensor, smoothing: float |
     eps = torch.as_tensor(smoothing, dtype=Lg.dtype, device=Lg.device).reshape(-1, 1, 1, 1, 1)
     if not bool((eps > 0).all()):
         raise ValueError("penalty_gradient needs a smoothing ε > 0 (the unsmoothed penalty has no gradient at flat regions)")
-    norm = torch.sqrt((Lg**2).sum(1, keepdim=True) + eps**2)
+    norm = torch.sqrt(_channel_norm_squared(Lg) + eps**2)
     return apply_adjoint(kind, Lg / norm, lateral_weight, axial_weight)
 
 
 def project_dual_ball(field: torch.Tensor, radius: torch.Tensor | float) -> torch.Tensor:
     """Project each voxel's vector ``field[:, :, voxel]`` onto the ball ``‖·‖₂ ≤ radius`` (``(B,)`` or a number)."""
     r = torch.as_tensor(radius, dtype=field.dtype, device=field.device).reshape(-1, 1, 1, 1, 1)
-    norm = torch.linalg.vector_norm(field, dim=1, keepdim=True)
+    norm = torch.sqrt(_channel_norm_squared(field))
     return field / torch.clamp(norm / r.clamp(min=torch.finfo(field.dtype).tiny), min=1.0)
 
 
@@ -234,6 +242,6 @@ def _duality_gap(v, x, p, t, D, kind, lateral_weight, axial_weight) -> torch.Ten
     quad = torch.where(moving, (x - v) ** 2 / torch.where(moving, D, torch.ones_like(D)), torch.zeros_like(x))
     quad = 0.5 * quad.flatten(1).sum(1)
     Lx = apply_operator(kind, x, lateral_weight, axial_weight)
-    primal = quad + t * torch.linalg.vector_norm(Lx, dim=1).flatten(1).sum(1)
+    primal = quad + t * torch.sqrt(_channel_norm_squared(Lx)).flatten(1).sum(1)
     dual = quad + (Lx * p).flatten(1).sum(1)
     return (primal - dual).clamp(min=0)

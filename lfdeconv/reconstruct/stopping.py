@@ -112,10 +112,15 @@ class _PerImage:
     name = ""
 
     def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        """Forget the last run (every ``begin`` starts afresh)."""
         self.reason = ""
         self.chosen: torch.Tensor | None = None  # (B,) long, −1: none yet
         self.kept: torch.Tensor | None = None  # (B, n_z, Y, X), scaled volumes
         self.curve: list[list[float]] = []
+        self._best: torch.Tensor | None = None
 
     def _keep(self, k: int, y: torch.Tensor, which: torch.Tensor) -> None:
         if self.kept is None:
@@ -158,7 +163,7 @@ class DiscrepancyStop(_PerImage):
 
     def begin(self, image: torch.Tensor | np.ndarray, clamp_negative: bool = False) -> torch.Tensor:
         prepared = prepare_image(image, dtype=torch.float64, clamp_negative=clamp_negative).image
-        self.__init__(self.factor)
+        self._reset()
         self._f = prepared if prepared.ndim == 3 else prepared[None]
         return image
 
@@ -196,11 +201,10 @@ class HoldoutStop(_PerImage):
             raise ValueError(f"patience must be ≥ 1 iteration, got {patience}")
         self.held_out, self.patience, self.seed = float(held_out), int(patience), int(seed)
         self._held: torch.Tensor | None = None
-        self._best: torch.Tensor | None = None
 
     def begin(self, image: torch.Tensor | np.ndarray, clamp_negative: bool = False) -> torch.Tensor:
         prepared = prepare_image(image, dtype=torch.float64, clamp_negative=clamp_negative).image
-        self.__init__(self.held_out, self.patience, self.seed)
+        self._reset()
         fit, held = poisson_thinning(prepared, self.held_out, torch.Generator().manual_seed(self.seed))
         self._held = held if held.ndim == 3 else held[None]
         return fit / (1.0 - self.held_out)

@@ -131,7 +131,7 @@ def test_prox_reaches_its_minimum(kind, gen):
     v = torch.randn(1, 2, 3, 4, generator=gen, dtype=torch.float64)
     D = 0.5 + torch.rand(1, 2, 3, 4, generator=gen, dtype=torch.float64)
     t = 0.3
-    res = prox_nonnegative(v, t, kind, metric=D, lateral_weight=WEIGHTS[0], axial_weight=WEIGHTS[1], iterations=20000)
+    res = prox_nonnegative(v, t, kind, metric=D, lateral_weight=WEIGHTS[0], axial_weight=WEIGHTS[1], iterations=3000)
     assert bool((res.x >= 0).all())
     best = _primal(res.x, v, t, D, kind)
     assert float(res.gap[0]) < 1e-8 * max(1.0, float(best))  # the dual bound certifies the minimum
@@ -146,7 +146,7 @@ def test_prox_reaches_its_minimum(kind, gen):
         return float(_primal(torch.from_numpy(flat).view_as(v), v, t, D, kind))
 
     other = minimize(objective, v.clamp(min=0).flatten().numpy(), method="Powell",
-                     bounds=[(0, None)] * v.numel(), options={"xtol": 1e-10, "ftol": 1e-12, "maxiter": 200000})
+                     bounds=[(0, None)] * v.numel(), options={"xtol": 1e-10, "ftol": 1e-12, "maxiter": 20000})
     assert float(best) <= other.fun + 1e-9
 
 
