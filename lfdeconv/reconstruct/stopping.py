@@ -50,13 +50,12 @@ _TABLE_POINTS = 801
 @lru_cache(maxsize=1)
 def _expected_discrepancy_table() -> tuple[np.ndarray, np.ndarray]:
     """``(log μ, e(μ))`` on a log grid from 1e-6 to 100, by summing the Poisson probabilities."""
-    from scipy.stats import poisson
-
-    mus = np.geomspace(_TABLE_FROM, _ASYMPTOTIC_FROM, _TABLE_POINTS)
-    n = np.arange(0, int(_ASYMPTOTIC_FROM + 20 * math.sqrt(_ASYMPTOTIC_FROM) + 40))
-    n_log_n = np.where(n > 1, n * np.log(np.maximum(n, 1)), 0.0)
-    values = np.array([2.0 * (np.sum(poisson.pmf(n, mu) * n_log_n) - mu * math.log(mu)) for mu in mus])
-    return np.log(mus), values
+    mus = torch.from_numpy(np.geomspace(_TABLE_FROM, _ASYMPTOTIC_FROM, _TABLE_POINTS))
+    n = torch.arange(0, int(_ASYMPTOTIC_FROM + 20 * math.sqrt(_ASYMPTOTIC_FROM) + 40), dtype=torch.float64)
+    n_log_n = torch.where(n > 1, n * torch.log(n.clamp(min=1)), torch.zeros_like(n))
+    pmf = torch.exp(n[None, :] * torch.log(mus[:, None]) - mus[:, None] - torch.lgamma(n[None, :] + 1))
+    values = 2.0 * (pmf @ n_log_n - mus * torch.log(mus))
+    return np.log(mus.numpy()), values.numpy()
 
 
 def expected_discrepancy(mu: torch.Tensor) -> torch.Tensor:
