@@ -50,13 +50,12 @@ _TABLE_POINTS = 801
 @lru_cache(maxsize=1)
 def _expected_discrepancy_table() -> tuple[np.ndarray, np.ndarray]:
     """``(log μ, e(μ))`` on a log grid from 1e-6 to 100, by summing the Poisson probabilities."""
-    from scipy.stats import poisson
-
-    mus = np.geomspace(_TABLE_FROM, _ASYMPTOTIC_FROM, _TABLE_POINTS)
-    n = np.arange(0, int(_ASYMPTOTIC_FROM + 20 * math.sqrt(_ASYMPTOTIC_FROM) + 40))
-    n_log_n = np.where(n > 1, n * np.log(np.maximum(n, 1)), 0.0)
-    values = np.array([2.0 * (np.sum(poisson.pmf(n, mu) * n_log_n) - mu * math.log(mu)) for mu in mus])
-    return np.log(mus), values
+    mus = torch.from_numpy(np.geomspace(_TABLE_FROM, _ASYMPTOTIC_FROM, _TABLE_POINTS))
+    n = torch.arange(0, int(_ASYMPTOTIC_FROM + 20 * math.sqrt(_ASYMPTOTIC_FROM) + 40), dtype=torch.float64)
+    n_log_n = torch.where(n > 1, n * torch.log(n.clamp(min=1)), torch.zeros_like(n))
+    pmf = torch.exp(n[None, :] * torch.log(mus[:, None]) - mus[:, None] - torch.lgamma(n[None, :] + 1))
+    values = 2.0 * (pmf @ n_log_n - mus * torch.log(mus))
+    return np.log(mus.numpy()), values.numpy()
 
 
 def expected_discrepancy(mu: torch.Tensor) -> torch.Tensor:
@@ -112,10 +111,15 @@ class _PerImage:
     name = ""
 
     def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        """Forget the last run (every ``begin`` starts afresh)."""
         self.reason = ""
         self.chosen: torch.Tensor | None = None  # (B,) long, −1: none yet
         self.kept: torch.Tensor | None = None  # (B, n_z, Y, X), scaled volumes
         self.curve: list[list[float]] = []
+        self._best: torch.Tensor | None = None
 
     def _keep(self, k: int, y: torch.Tensor, which: torch.Tensor) -> None:
         if self.kept is None:
@@ -158,7 +162,7 @@ class DiscrepancyStop(_PerImage):
 
     def begin(self, image: torch.Tensor | np.ndarray, clamp_negative: bool = False) -> torch.Tensor:
         prepared = prepare_image(image, dtype=torch.float64, clamp_negative=clamp_negative).image
-        self.__init__(self.factor)
+        self._reset()
         self._f = prepared if prepared.ndim == 3 else prepared[None]
         return image
 
@@ -196,11 +200,10 @@ class HoldoutStop(_PerImage):
             raise ValueError(f"patience must be ≥ 1 iteration, got {patience}")
         self.held_out, self.patience, self.seed = float(held_out), int(patience), int(seed)
         self._held: torch.Tensor | None = None
-        self._best: torch.Tensor | None = None
 
     def begin(self, image: torch.Tensor | np.ndarray, clamp_negative: bool = False) -> torch.Tensor:
         prepared = prepare_image(image, dtype=torch.float64, clamp_negative=clamp_negative).image
-        self.__init__(self.held_out, self.patience, self.seed)
+        self._reset()
         fit, held = poisson_thinning(prepared, self.held_out, torch.Generator().manual_seed(self.seed))
         self._held = held if held.ndim == 3 else held[None]
         return fit / (1.0 - self.held_out)
