@@ -23,7 +23,7 @@ from lfdeconv.simulate.params import OpticsParams, load_optics
 __all__ = ["ADAPTIVE_MINIMUM", "ADAPTIVE_OVERSAMPLE", "adaptive_voxels", "lenslets_sampling"]
 
 #: The defaults of ``scene.voxels_per_lenslet: adaptive``: the fewest voxels per lenslet of any depth ...
-ADAPTIVE_MINIMUM = 2
+ADAPTIVE_MINIMUM = 3
 #: ... and voxels per sampling period ``w(z)``.
 ADAPTIVE_OVERSAMPLE = 1.0
 
