@@ -258,6 +258,8 @@ class RichardsonLucy(nn.Module):
             raise TypeError(f"projector must be a LightFieldProjector or AdaptiveGridProjector, got {type(projector).__name__}")
         if isinstance(projector, AdaptiveGridProjector) and (antialias is not False or antialias_widths is not None):
             raise ValueError("the anti-aliasing filter acts on one lateral grid; an adaptive grid has several (turn antialias off)")
+        if isinstance(projector, AdaptiveGridProjector) and penalty is not None:
+            raise ValueError("the penalty acts on one (n_z, Y, X) grid; an adaptive grid has several (give no penalty)")
         if projector.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"the projector is {projector.dtype}; RL computes in float32 or float64: call projector.to(torch.float32)")
         if projector.psf_requires_grad:

@@ -200,10 +200,14 @@ def test_richardson_lucy_converges_on_a_small_phantom(gen):
     assert batch.shape == (2, *P.volume_shape(image_shape))
 
 
-def test_richardson_lucy_refuses_the_antialias_filter(gen):
+def test_richardson_lucy_refuses_the_antialias_filter_and_a_penalty(gen):
     P, _ = _projector(*CASES[1][:3], gen, dtype=torch.float32)
     with pytest.raises(ValueError, match="one lateral grid"):
         RichardsonLucy(P, antialias=True, antialias_widths=[2.0, 2.0, 2.0])
+    from lfdeconv.reconstruct.rl_tv import TVPenalty
+
+    with pytest.raises(ValueError, match="penalty acts on one"):
+        RichardsonLucy(P, penalty=TVPenalty(0.01))
 
 
 def test_gradient_reconstruction_on_an_adaptive_grid(gen):
