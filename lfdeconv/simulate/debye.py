@@ -27,7 +27,13 @@ import numpy as np
 import scipy.special
 import torch
 
+from lfdeconv.simulate.hermite import hermite_grid, hermite_grid_supports
+
 Scalar = Union[float, torch.Tensor]
+
+#: Use the compiled interpolation (:mod:`lfdeconv.simulate.hermite`) where it applies; the same
+#: result bit for bit (benchmarks and tests switch it off to compare with the torch formula).
+COMPILED_HERMITE = True
 
 
 class _BesselJ0(torch.autograd.Function):
@@ -137,6 +143,7 @@ def debye_radial_field(
     apodization: str = "aplanatic",
     n_nodes: int | None = None,
     with_derivative: bool = False,
+    bessel_cache: dict | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """NIP field ``U_z(ρ)`` of an on-axis point source, by Gauss–Legendre quadrature.
 
@@ -149,6 +156,8 @@ def debye_radial_field(
     apodization : ``"aplanatic"`` or ``"none"``.
     n_nodes : quadrature nodes; ``None`` chooses them from the largest phase.
     with_derivative : also return ``dU/dρ`` (per µm).
+    bessel_cache : a dict kept between calls (one per simulation) that reuses the Bessel matrices
+        ``J(β·ρ·s)`` (:func:`bessel_matrices`); the result is the same bit for bit.
 
     Returns
     -------
@@ -177,14 +186,36 @@ def debye_radial_field(
     weight = (w * amp * s)[None, :]
     weight_re = weight * torch.cos(phase)
     weight_im = weight * torch.sin(phase)
-    arg = beta * radii_um[:, None] * s[None, :]                          # (n_r, n_q)
-    j0 = bessel_j0(arg)
+    j0, j1s = bessel_matrices(radii_um, s, beta, with_derivative, bessel_cache)   # (n_r, n_q) each
     field = torch.complex(weight_re @ j0.T, weight_im @ j0.T) * norm
-    if not with_derivative:
+    if j1s is None:
         return field, None
-    j1s = bessel_j1(arg) * (-beta * s)[None, :]
     derivative = torch.complex(weight_re @ j1s.T, weight_im @ j1s.T) * norm
     return field, derivative
+
+
+def bessel_matrices(radii_um: torch.Tensor, s: torch.Tensor, beta: torch.Tensor, with_derivative: bool,
+                    cache: dict | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``J₀(β·ρ·s)`` and (``with_derivative``) ``−β·s·J₁(β·ρ·s)``, each (n_r, n_q), for radii ``ρ`` and nodes ``s``.
+
+    Every entry is computed on its own, so the rows of a longer radius grid that starts with
+    ``radii_um`` are these matrices exactly: ``cache`` (a dict) keeps the longest grid seen per
+    node count, ``β`` and precision and serves any grid it starts with, as a contiguous row prefix
+    (the NIP fields of one simulation share a table spacing: their tables differ in length only).
+    Nothing is cached while a gradient is wanted.
+    """
+    n_r = radii_um.shape[0]
+    usable = cache is not None and not (radii_um.requires_grad or beta.requires_grad)
+    key = (s.shape[0], float(beta.detach()), radii_um.dtype, str(radii_um.device), with_derivative)
+    hit = cache.get(key) if usable else None
+    if hit is not None and hit[0].shape[0] >= n_r and torch.equal(hit[0][:n_r], radii_um):
+        return hit[1][:n_r], (hit[2][:n_r] if with_derivative else None)
+    arg = beta * radii_um[:, None] * s[None, :]
+    j0 = bessel_j0(arg)
+    j1s = bessel_j1(arg) * (-beta * s)[None, :] if with_derivative else None
+    if usable and (hit is None or hit[0].shape[0] < n_r):
+        cache[key] = (radii_um.detach().clone(), j0, j1s)
+    return j0, j1s
 
 
 def hermite_interpolate(table: torch.Tensor, derivative: torch.Tensor, step_um: float,
@@ -200,7 +231,12 @@ def hermite_interpolate(table: torch.Tensor, derivative: torch.Tensor, step_um: 
     Returns
     -------
     (n_z, ...) interpolated values.
+
+    Without gradients on the CPU the compiled loop of :mod:`lfdeconv.simulate.hermite` computes
+    the same formula bit for bit, several times faster.
     """
+    if COMPILED_HERMITE and hermite_grid_supports(table, derivative, radii_um):
+        return hermite_grid(table, derivative, step_um, radii_um)
     u = radii_um / step_um
     k = torch.clamp(u.floor().long(), 0, table.shape[-1] - 2)
     t = (u - k.to(u.dtype)).to(table.real.dtype if table.is_complex() else table.dtype)
@@ -227,6 +263,7 @@ def native_image_field(
     immersion_index: Scalar = 1.0,
     apodization: str = "aplanatic",
     table_step_um: float | None = None,
+    bessel_cache: dict | None = None,
 ) -> torch.Tensor:
     """NIP field of a point source centred at ``(0, 0)`` on the grid ``y_um × x_um``.
 
@@ -237,6 +274,7 @@ def native_image_field(
     depths_um : (n_z,) axial offsets, µm (object space).
     table_step_um : spacing of the radial table that is interpolated (cubic Hermite with exact
         derivatives); ``None`` uses half the finer grid spacing.
+    bessel_cache : reuse of the table's Bessel matrices between calls (:func:`bessel_matrices`).
 
     Returns
     -------
@@ -253,7 +291,7 @@ def native_image_field(
     grid = torch.arange(n_r, dtype=y_um.dtype, device=y_um.device) * table_step_um
     table, derivative = debye_radial_field(
         grid, depths_um, na=na, magnification=magnification, wavelength_um=wavelength_um,
-        immersion_index=immersion_index, apodization=apodization, with_derivative=True)
+        immersion_index=immersion_index, apodization=apodization, with_derivative=True, bessel_cache=bessel_cache)
     quadrant = hermite_interpolate(table, derivative, table_step_um, radii)
     if y_index is not None:
         quadrant = quadrant[:, y_index]

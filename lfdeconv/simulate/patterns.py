@@ -67,8 +67,10 @@ class Physics:
 
 
 def nip_field(physics: "Physics", optics: OpticsParams, depth_um: float, axes: tuple[WindowAxis, WindowAxis],
-               offset_px: tuple[float, float], dtype: torch.dtype, device: Any) -> torch.Tensor:
-    """NIP field ``(N_y, N_x)`` of the point ``offset_px`` from the voxel pixel's centre."""
+              offset_px: tuple[float, float], dtype: torch.dtype, device: Any,
+              bessel_cache: dict | None = None) -> torch.Tensor:
+    """NIP field ``(N_y, N_x)`` of the point ``offset_px`` from the voxel pixel's centre
+    (``bessel_cache``: see :func:`lfdeconv.simulate.debye.bessel_matrices`)."""
     dy, dx = optics.pixel_size_um
     y_sym = axes[0].symmetric_positions(dy, dtype, device) - offset_px[0] * dy
     x_sym = axes[1].symmetric_positions(dx, dtype, device) - offset_px[1] * dx
@@ -76,7 +78,7 @@ def nip_field(physics: "Physics", optics: OpticsParams, depth_um: float, axes: t
     nip = native_image_field(
         y_sym, x_sym, z, na=physics.na, magnification=physics.magnification,
         wavelength_um=physics.wavelength_um, immersion_index=physics.immersion_index,
-        apodization=optics.apodization)[0]
+        apodization=optics.apodization, bessel_cache=bessel_cache)[0]
     (ay, ax) = axes
     return nip[ay.hi - ay.lo:ay.hi - ay.lo + ay.n, ax.hi - ax.lo:ax.hi - ax.lo + ax.n]
 
@@ -101,7 +103,8 @@ def class_patterns(
     (rows, columns; |·| ≤ ½) from that pixel's centre (0 on one grid; a coarser voxel's centre
     otherwise). The field is propagated on a window of ``box + guard`` pixels each side (more up to
     the next fast FFT size); only the kept pixels (and one more each side, for the pixel
-    integration's end correction) are integrated.
+    integration's end correction) are integrated. ``transfer_cache`` (a dict, one per simulation)
+    keeps what later calls reuse: the transfer functions and the NIP table's Bessel matrices.
 
     Returns
     -------
@@ -114,7 +117,7 @@ def class_patterns(
     n_y_s, n_x_s = axes[0].n, axes[1].n
     y_rel = axes[0].positions(dy, dtype, device)
     x_rel = axes[1].positions(dx, dtype, device)
-    nip = nip_field(physics, optics, depth_um, axes, offset_px, dtype, device)
+    nip = nip_field(physics, optics, depth_um, axes, offset_px, dtype, device, transfer_cache.setdefault("bessel", {}))
     key = (n_y_s, n_x_s, q, dtype)
     if key not in transfer_cache:
         transfer = transfer_function(
