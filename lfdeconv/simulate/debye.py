@@ -34,6 +34,9 @@ Scalar = Union[float, torch.Tensor]
 #: Use the compiled interpolation (:mod:`lfdeconv.simulate.hermite`) where it applies; the same
 #: result bit for bit (benchmarks and tests switch it off to compare with the torch formula).
 COMPILED_HERMITE = True
+#: Reuse the radial table's Bessel matrices between the NIP fields of one simulation
+#: (:func:`bessel_matrices`); the same result bit for bit (switched off the same way).
+REUSE_BESSEL = True
 
 
 class _BesselJ0(torch.autograd.Function):
@@ -199,23 +202,39 @@ def bessel_matrices(radii_um: torch.Tensor, s: torch.Tensor, beta: torch.Tensor,
     """``J₀(β·ρ·s)`` and (``with_derivative``) ``−β·s·J₁(β·ρ·s)``, each (n_r, n_q), for radii ``ρ`` and nodes ``s``.
 
     Every entry is computed on its own, so the rows of a longer radius grid that starts with
-    ``radii_um`` are these matrices exactly: ``cache`` (a dict) keeps the longest grid seen per
-    node count, ``β`` and precision and serves any grid it starts with, as a contiguous row prefix
-    (the NIP fields of one simulation share a table spacing: their tables differ in length only).
-    Nothing is cached while a gradient is wanted.
+    ``radii_um`` are these matrices exactly. ``cache`` (a dict) keeps, per node count, ``β``,
+    precision and first two radii (the grid's spacing), the longest grid seen: a grid it starts with is served as a
+    contiguous row prefix, a longer one computes only its new rows (the NIP fields of one
+    simulation share a few table spacings; their tables differ in length only). Nothing is cached
+    while a gradient is wanted.
     """
     n_r = radii_um.shape[0]
-    usable = cache is not None and not (radii_um.requires_grad or beta.requires_grad)
-    key = (s.shape[0], float(beta.detach()), radii_um.dtype, str(radii_um.device), with_derivative)
-    hit = cache.get(key) if usable else None
-    if hit is not None and hit[0].shape[0] >= n_r and torch.equal(hit[0][:n_r], radii_um):
-        return hit[1][:n_r], (hit[2][:n_r] if with_derivative else None)
+    usable = REUSE_BESSEL and cache is not None and n_r > 1 and not (radii_um.requires_grad or beta.requires_grad)
+    if not usable:
+        return _bessel_rows(radii_um, s, beta, with_derivative)
+    key = (s.shape[0], float(beta), radii_um.dtype, str(radii_um.device), with_derivative,
+           float(radii_um[0]), float(radii_um[1]))
+    hit = cache.get(key)
+    done = 0
+    if hit is not None:
+        done = min(n_r, hit[0].shape[0])
+        if not torch.equal(hit[0][:done], radii_um[:done]):
+            return _bessel_rows(radii_um, s, beta, with_derivative)
+        if done == n_r:
+            return hit[1][:n_r], (hit[2][:n_r] if with_derivative else None)
+    j0, j1s = _bessel_rows(radii_um[done:], s, beta, with_derivative)
+    if hit is not None:
+        j0 = torch.cat([hit[1], j0])
+        j1s = torch.cat([hit[2], j1s]) if with_derivative else None
+    cache[key] = (radii_um.detach().clone(), j0, j1s)
+    return j0, j1s
+
+
+def _bessel_rows(radii_um: torch.Tensor, s: torch.Tensor, beta: torch.Tensor,
+                 with_derivative: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
     arg = beta * radii_um[:, None] * s[None, :]
     j0 = bessel_j0(arg)
-    j1s = bessel_j1(arg) * (-beta * s)[None, :] if with_derivative else None
-    if usable and (hit is None or hit[0].shape[0] < n_r):
-        cache[key] = (radii_um.detach().clone(), j0, j1s)
-    return j0, j1s
+    return j0, (bessel_j1(arg) * (-beta * s)[None, :] if with_derivative else None)
 
 
 def hermite_interpolate(table: torch.Tensor, derivative: torch.Tensor, step_um: float,

@@ -78,22 +78,29 @@ def test_reused_bessel_matrices_give_the_same_tables_in_any_order(dtype):
         assert len(cache) == 1 and next(iter(cache.values()))[0].shape[0] == 1400
 
 
-def test_the_cache_serves_only_grids_it_starts_with():
+def test_the_cache_serves_prefixes_extends_longer_grids_and_recomputes_the_rest():
     s, _ = debye.gauss_legendre_unit(64, dtype=torch.float64)
     beta = torch.tensor(1.7, dtype=torch.float64)
+
+    def alone(radii):
+        return debye.bessel_j0(beta * radii[:, None] * s[None, :])
+
     cache: dict = {}
-    long_grid = torch.arange(200, dtype=torch.float64) * 0.5
-    j0, j1s = bessel_matrices(long_grid, s, beta, True, cache)
-    hit, _ = bessel_matrices(long_grid[:50], s, beta, True, cache)
-    assert hit.data_ptr() == j0.data_ptr() and hit.shape == (50, 64)  # a row prefix of the stored matrix
-    other = torch.arange(50, dtype=torch.float64) * 0.25                # another spacing: computed afresh
-    fresh, _ = bessel_matrices(other, s, beta, True, cache)
-    assert fresh.data_ptr() != j0.data_ptr()
-    assert torch.equal(fresh, debye.bessel_j0(beta * other[:, None] * s[None, :]))
+    grid = torch.arange(200, dtype=torch.float64) * 0.5
+    j0, _ = bessel_matrices(grid[:120], s, beta, True, cache)
+    longer, j1s = bessel_matrices(grid, s, beta, True, cache)       # 80 new rows appended
+    assert torch.equal(longer, alone(grid)) and torch.equal(j1s[:120], bessel_matrices(grid[:120], s, beta, True)[1])
+    hit, _ = bessel_matrices(grid[:50], s, beta, True, cache)
+    assert hit.data_ptr() == longer.data_ptr() and hit.shape == (50, 64)  # a row prefix of the stored matrix
+    bent = grid[:50].clone()
+    bent[10:] += 0.1                                               # starts alike, not a prefix: afresh
+    fresh, _ = bessel_matrices(bent, s, beta, True, cache)
+    assert fresh.data_ptr() != longer.data_ptr() and torch.equal(fresh, alone(bent)) and len(cache) == 1
+    other = torch.arange(50, dtype=torch.float64) * 0.25           # another spacing: its own entry
+    assert torch.equal(bessel_matrices(other, s, beta, True, cache)[0], alone(other)) and len(cache) == 2
     wanting_grad = torch.tensor(1.7, dtype=torch.float64, requires_grad=True)
-    j0_grad, _ = bessel_matrices(long_grid, s, wanting_grad, True, cache)
-    assert j0_grad.requires_grad and j0_grad.data_ptr() != j0.data_ptr()  # not served from the cache
-    assert len(cache) == 1 and next(iter(cache.values()))[1].data_ptr() == j0.data_ptr()  # nor stored
+    j0_grad, _ = bessel_matrices(grid, s, wanting_grad, True, cache)
+    assert j0_grad.requires_grad and len(cache) == 2               # neither served from the cache nor stored
 
 
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (-1 / 6, 1 / 6), (0.0, 0.5)])
