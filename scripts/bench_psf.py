@@ -13,6 +13,17 @@ clamps each pattern at 0.005 of its maximum.
     python scripts/bench_psf.py                       # the default (float32), float64, pyolaf
     python scripts/bench_psf.py --dtype float32 --repeats 3
     python scripts/bench_psf.py --oversampling 3 --threshold 1e-2 --no-pyolaf
+
+Coarse voxel grids (``--grids GEOMETRY``): the simulation at ``s = N`` and at each ``s < N``
+(``--voxels``), each with the NIP field's speed paths off ("before": the torch interpolation,
+the Bessel matrices computed per field) and on ("after"), interleaved over ``--rounds`` rounds in
+one process; times as multiples of a float32 matmul timed between the runs, the ratios
+``s / N`` per path, and whether before and after give the same H bit for bit.
+
+    python scripts/bench_psf.py --grids n11            # 11-px lenslets, s = 11, 5, 3
+    python scripts/bench_psf.py --grids guv            # the vesicle's 8-px optics, s = 8, 4, 3
+    python scripts/bench_psf.py --grids mouse --depth-count 3   # 40x / 0.9 air, 33 px, s = 33, 11, 5, 3
+    python scripts/bench_psf.py --grids quick --quick  # seconds (tests/scripts/test_bench_psf.py)
 """
 from __future__ import annotations
 
@@ -20,15 +31,22 @@ import argparse
 import contextlib
 import io
 import os
+import sys
 import tempfile
 import time
 import warnings
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-from lfdeconv.simulate import OpticsParams, load_optics, minimum_oversampling, required_oversampling, simulate_psf
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's lfdeconv, not an installed one
+
+from lfdeconv.simulate import (  # noqa: E402
+    OpticsParams, SimulatedPSF, load_optics, minimum_oversampling, required_oversampling, simulate_psf)
+from lfdeconv.simulate import debye  # noqa: E402
 
 
 def best_of(fn: Callable[[], object], repeats: int) -> float:
@@ -110,6 +128,83 @@ def pyolaf_h(optics: OpticsParams, depths: list[float]) -> Callable[[], object] 
     return build
 
 
+def grid_geometry(name: str, depth_count: int | None) -> tuple[str, OpticsParams, list[float], dict, list[int]]:
+    """(description, optics, depths, simulate_psf options, default coarse s) of a ``--grids`` geometry."""
+    if name == "quick":
+        optics, depths, options, voxels = load_optics("small"), [0.0, 3.0], dict(kernel_shape=(21, 21)), [3]
+        text = "small preset (7-px lenslets), 2 depths, 21² kernels"
+    elif name == "n11":
+        optics = load_optics("small").replace(pixel_um=45.5 / 11)
+        depths, options, voxels = [-6.0, -3.0, 0.0, 3.0, 6.0], {}, [5, 3]
+        text = "small preset on 11-px lenslets (pixel 45.5/11 µm), 5 depths -6…6 µm, threshold 1e-3"
+    elif name == "guv":
+        from lfdeconv.raw.sensor import rectified_optics
+
+        optics = rectified_optics(ROOT / "configs" / "optics" / "guv_60x_na12.yaml", 8)
+        depths, options, voxels = [-4.5 + k for k in range(10)], {}, [4, 3]
+        text = "the vesicle's 60x / 1.2 optics rectified to 8-px lenslets, its 10 depths, threshold 1e-3"
+    elif name == "mouse":
+        # 40x / 0.9 air, 214.5 µm f-number-matched lenslets of 33 px of 6.5 µm, GFP emission.
+        optics = OpticsParams(magnification=40.0, na=0.9, wavelength_um=0.525, pitch_um=214.5,
+                              f_microlens_um=4766.0, pixel_um=6.5)
+        depths, options, voxels = [float(z) for z in np.linspace(-12.6, 12.6, 15)], dict(kernel_shape=(301, 301)), [11, 5, 3]
+        text = "40x / 0.9 air, 33-px lenslets, depths -12.6…12.6 µm, 301² kernels"
+    else:
+        raise SystemExit(f"--grids: unknown geometry {name!r}; choose quick, n11, guv or mouse")
+    if depth_count is not None and depth_count < len(depths):
+        depths = [depths[round(i * (len(depths) - 1) / max(1, depth_count - 1))] for i in range(depth_count)]
+        text += f" (of them {depth_count} depths: {', '.join(f'{z:g}' for z in depths)})"
+    return text, optics, depths, options, voxels
+
+
+def set_speed_paths(on: bool) -> None:
+    """The NIP field's compiled interpolation and Bessel-matrix reuse on ("after") or off ("before")."""
+    debye.COMPILED_HERMITE = on
+    debye.REUSE_BESSEL = on
+
+
+def time_grids(args: argparse.Namespace) -> None:
+    """``--grids``: s = N against each s < N, before and after, interleaved; ratios to a matmul of the same run."""
+    from _benchutil import MatmulReference
+
+    text, optics, depths, options, default_voxels = grid_geometry(args.grids, args.depth_count)
+    voxels = [None] + [int(v) for v in (args.voxels or default_voxels)]
+    n = optics.period[1]
+    reference = MatmulReference(1024 if args.quick else 4096)
+    print(f"{text}: period {optics.period}; torch threads {torch.get_num_threads()}; {args.rounds} round(s), "
+          f"best of each; times in float32 {reference.n}² matmuls timed between the runs")
+    for path in (False, True):  # warm-up (first calls, the compiled loop)
+        set_speed_paths(path)
+        simulate_psf(optics, depths[:1], voxels_per_lenslet=voxels[-1], **options)
+    best: dict[tuple, tuple[float, float]] = {}
+    results: dict[tuple, SimulatedPSF] = {}
+    for _ in range(args.rounds):
+        for s in voxels:
+            for path in ("before", "after"):
+                set_speed_paths(path == "after")
+                rate = reference.rate()
+                cpu, start = time.process_time(), time.perf_counter()
+                psf = simulate_psf(optics, depths, voxels_per_lenslet=s, **options)
+                wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+                per = reference.n ** 3 / max(rate, reference.rate())
+                old = best.get((s, path), (float("inf"), float("inf")))
+                best[(s, path)] = (min(old[0], wall / per), min(old[1], cpu / per))
+                results[(s, path)] = psf
+    set_speed_paths(True)
+    print("| s | classes computed (of s²) | H | before: wall / CPU (matmuls) | after: wall / CPU (matmuls) "
+          "| after / before (wall) | s / N before (wall) | s / N after (wall) | H before = after |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for s in voxels:
+        b, a = best[(s, "before")], best[(s, "after")]
+        psf = results[(s, "after")]
+        same = torch.equal(results[(s, "before")].H, psf.H)
+        label = f"{n} (= N)" if s is None else str(s)
+        print(f"| {label} | {psf.computed_classes} of {psf.H.shape[1] * psf.H.shape[2]} | {tuple(psf.H.shape)} "
+              f"| {b[0]:.2f} / {b[1]:.2f} | {a[0]:.2f} / {a[1]:.2f} | {a[0] / b[0]:.2f} "
+              f"| {b[0] / best[(None, 'before')][0]:.2f} | {a[0] / best[(None, 'after')][0]:.2f} "
+              f"| {'bit for bit' if same else 'DIFFERENT'} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="lfm_10x_na03")
@@ -121,7 +216,17 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=1e-3, help="support threshold")
     parser.add_argument("--repeats", type=int, default=1, help="best of this many runs per case")
     parser.add_argument("--no-pyolaf", action="store_true", help="skip pyolaf even when it is installed")
+    parser.add_argument("--grids", metavar="GEOMETRY", help="time s = N against s < N: quick, n11, guv or mouse")
+    parser.add_argument("--voxels", type=int, nargs="*", help="--grids: the coarse s to time (default per geometry)")
+    parser.add_argument("--rounds", type=int, default=2, help="--grids: interleaved rounds (best of them)")
+    parser.add_argument("--depth-count", type=int, help="--grids: only this many of the geometry's depths, evenly spread")
+    parser.add_argument("--quick", action="store_true", help="--grids: one round and a 1024² matmul (seconds)")
     args = parser.parse_args()
+    if args.grids:
+        if args.quick:
+            args.rounds = 1
+        time_grids(args)
+        return
     optics = load_optics(args.preset)
     depths = list(args.depths)
     qs = args.oversampling or [required_oversampling(optics)]
