@@ -10,7 +10,8 @@ Public API
 Modules
 -------
 :mod:`.params` optics and presets; :mod:`.sampling` sampling rules and window sizes;
-:mod:`.debye`, :mod:`.microlens`, :mod:`.propagate` the wave optics; :mod:`.patterns` one depth's
+:mod:`.debye`, :mod:`.microlens`, :mod:`.propagate` the wave optics (:mod:`.hermite` the NIP field's
+compiled interpolation); :mod:`.patterns` one depth's
 per-class sensor patterns; :mod:`.symmetry` the class symmetries; :mod:`.psf` the assembly
 (:func:`simulate_psf`); :mod:`.cache` the on-disk PSF cache; :mod:`.fit` fitting optics to a
 measured PSF; :mod:`.phantom` test volumes.
