@@ -170,7 +170,7 @@ def time_grids(args: argparse.Namespace) -> None:
     text, optics, depths, options, default_voxels = grid_geometry(args.grids, args.depth_count)
     voxels = [None] + [int(v) for v in (args.voxels or default_voxels)]
     n = optics.period[1]
-    reference = MatmulReference(1024 if args.quick else 4096)
+    reference = MatmulReference(512 if args.quick else 2048)
     print(f"{text}: period {optics.period}; torch threads {torch.get_num_threads()}; {args.rounds} round(s), "
           f"best of each; times in float32 {reference.n}² matmuls timed between the runs")
     for path in (False, True):  # warm-up (first calls, the compiled loop)
@@ -182,26 +182,29 @@ def time_grids(args: argparse.Namespace) -> None:
         for s in voxels:
             for path in ("before", "after"):
                 set_speed_paths(path == "after")
-                rate = reference.rate()
                 cpu, start = time.process_time(), time.perf_counter()
                 psf = simulate_psf(optics, depths, voxels_per_lenslet=s, **options)
                 wall, cpu = time.perf_counter() - start, time.process_time() - cpu
-                per = reference.n ** 3 / max(rate, reference.rate())
+                per = reference.n ** 3 / reference.rate()  # one matmul right after each run
                 old = best.get((s, path), (float("inf"), float("inf")))
                 best[(s, path)] = (min(old[0], wall / per), min(old[1], cpu / per))
                 results[(s, path)] = psf
     set_speed_paths(True)
     print("| s | classes computed (of s²) | H | before: wall / CPU (matmuls) | after: wall / CPU (matmuls) "
-          "| after / before (wall) | s / N before (wall) | s / N after (wall) | H before = after |")
+          "| after / before (wall / CPU) | s / N before (wall / CPU) | s / N after (wall / CPU) | H before = after |")
     print("|---|---|---|---|---|---|---|---|---|")
+
+    def ratio(x: tuple[float, float], y: tuple[float, float]) -> str:
+        return f"{x[0] / y[0]:.2f} / {x[1] / y[1]:.2f}"
+
     for s in voxels:
         b, a = best[(s, "before")], best[(s, "after")]
         psf = results[(s, "after")]
         same = torch.equal(results[(s, "before")].H, psf.H)
         label = f"{n} (= N)" if s is None else str(s)
         print(f"| {label} | {psf.computed_classes} of {psf.H.shape[1] * psf.H.shape[2]} | {tuple(psf.H.shape)} "
-              f"| {b[0]:.2f} / {b[1]:.2f} | {a[0]:.2f} / {a[1]:.2f} | {a[0] / b[0]:.2f} "
-              f"| {b[0] / best[(None, 'before')][0]:.2f} | {a[0] / best[(None, 'after')][0]:.2f} "
+              f"| {b[0]:.2f} / {b[1]:.2f} | {a[0]:.2f} / {a[1]:.2f} | {ratio(a, b)} "
+              f"| {ratio(b, best[(None, 'before')])} | {ratio(a, best[(None, 'after')])} "
               f"| {'bit for bit' if same else 'DIFFERENT'} |")
 
 
@@ -220,8 +223,11 @@ def main() -> None:
     parser.add_argument("--voxels", type=int, nargs="*", help="--grids: the coarse s to time (default per geometry)")
     parser.add_argument("--rounds", type=int, default=2, help="--grids: interleaved rounds (best of them)")
     parser.add_argument("--depth-count", type=int, help="--grids: only this many of the geometry's depths, evenly spread")
-    parser.add_argument("--quick", action="store_true", help="--grids: one round and a 1024² matmul (seconds)")
+    parser.add_argument("--quick", action="store_true", help="--grids: one round and a 512² matmul (seconds)")
+    parser.add_argument("--threads", type=int, help="torch (and compiled-loop) threads; default torch's")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.grids:
         if args.quick:
             args.rounds = 1
