@@ -27,7 +27,16 @@ import numpy as np
 import scipy.special
 import torch
 
+from lfdeconv.simulate.hermite import hermite_grid, hermite_grid_supports
+
 Scalar = Union[float, torch.Tensor]
+
+#: Use the compiled interpolation (:mod:`lfdeconv.simulate.hermite`) where it applies; the same
+#: result bit for bit (benchmarks and tests switch it off to compare with the torch formula).
+COMPILED_HERMITE = True
+#: Reuse the radial table's Bessel matrices between the NIP fields of one simulation
+#: (:func:`bessel_matrices`); the same result bit for bit (switched off the same way).
+REUSE_BESSEL = True
 
 
 class _BesselJ0(torch.autograd.Function):
@@ -137,6 +146,7 @@ def debye_radial_field(
     apodization: str = "aplanatic",
     n_nodes: int | None = None,
     with_derivative: bool = False,
+    bessel_cache: dict | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """NIP field ``U_z(ρ)`` of an on-axis point source, by Gauss–Legendre quadrature.
 
@@ -149,6 +159,8 @@ def debye_radial_field(
     apodization : ``"aplanatic"`` or ``"none"``.
     n_nodes : quadrature nodes; ``None`` chooses them from the largest phase.
     with_derivative : also return ``dU/dρ`` (per µm).
+    bessel_cache : a dict kept between calls (one per simulation) that reuses the Bessel matrices
+        ``J(β·ρ·s)`` (:func:`bessel_matrices`); the result is the same bit for bit.
 
     Returns
     -------
@@ -177,14 +189,52 @@ def debye_radial_field(
     weight = (w * amp * s)[None, :]
     weight_re = weight * torch.cos(phase)
     weight_im = weight * torch.sin(phase)
-    arg = beta * radii_um[:, None] * s[None, :]                          # (n_r, n_q)
-    j0 = bessel_j0(arg)
+    j0, j1s = bessel_matrices(radii_um, s, beta, with_derivative, bessel_cache)   # (n_r, n_q) each
     field = torch.complex(weight_re @ j0.T, weight_im @ j0.T) * norm
-    if not with_derivative:
+    if j1s is None:
         return field, None
-    j1s = bessel_j1(arg) * (-beta * s)[None, :]
     derivative = torch.complex(weight_re @ j1s.T, weight_im @ j1s.T) * norm
     return field, derivative
+
+
+def bessel_matrices(radii_um: torch.Tensor, s: torch.Tensor, beta: torch.Tensor, with_derivative: bool,
+                    cache: dict | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``J₀(β·ρ·s)`` and (``with_derivative``) ``−β·s·J₁(β·ρ·s)``, each (n_r, n_q), for radii ``ρ`` and nodes ``s``.
+
+    Every entry is computed on its own, so the rows of a longer radius grid that starts with
+    ``radii_um`` are these matrices exactly. ``cache`` (a dict) keeps, per node count, ``β``,
+    precision and first two radii (the grid's spacing), the longest grid seen: a grid it starts with is served as a
+    contiguous row prefix, a longer one computes only its new rows (the NIP fields of one
+    simulation share a few table spacings; their tables differ in length only). Nothing is cached
+    while a gradient is wanted.
+    """
+    n_r = radii_um.shape[0]
+    usable = REUSE_BESSEL and cache is not None and n_r > 1 and not (radii_um.requires_grad or beta.requires_grad)
+    if not usable:
+        return _bessel_rows(radii_um, s, beta, with_derivative)
+    key = (s.shape[0], float(beta), radii_um.dtype, str(radii_um.device), with_derivative,
+           float(radii_um[0]), float(radii_um[1]))
+    hit = cache.get(key)
+    done = 0
+    if hit is not None:
+        done = min(n_r, hit[0].shape[0])
+        if not torch.equal(hit[0][:done], radii_um[:done]):
+            return _bessel_rows(radii_um, s, beta, with_derivative)
+        if done == n_r:
+            return hit[1][:n_r], (hit[2][:n_r] if with_derivative else None)
+    j0, j1s = _bessel_rows(radii_um[done:], s, beta, with_derivative)
+    if hit is not None:
+        j0 = torch.cat([hit[1], j0])
+        j1s = torch.cat([hit[2], j1s]) if with_derivative else None
+    cache[key] = (radii_um.detach().clone(), j0, j1s)
+    return j0, j1s
+
+
+def _bessel_rows(radii_um: torch.Tensor, s: torch.Tensor, beta: torch.Tensor,
+                 with_derivative: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    arg = beta * radii_um[:, None] * s[None, :]
+    j0 = bessel_j0(arg)
+    return j0, (bessel_j1(arg) * (-beta * s)[None, :] if with_derivative else None)
 
 
 def hermite_interpolate(table: torch.Tensor, derivative: torch.Tensor, step_um: float,
@@ -200,7 +250,12 @@ def hermite_interpolate(table: torch.Tensor, derivative: torch.Tensor, step_um: 
     Returns
     -------
     (n_z, ...) interpolated values.
+
+    Without gradients on the CPU the compiled loop of :mod:`lfdeconv.simulate.hermite` computes
+    the same formula bit for bit, several times faster.
     """
+    if COMPILED_HERMITE and hermite_grid_supports(table, derivative, radii_um):
+        return hermite_grid(table, derivative, step_um, radii_um)
     u = radii_um / step_um
     k = torch.clamp(u.floor().long(), 0, table.shape[-1] - 2)
     t = (u - k.to(u.dtype)).to(table.real.dtype if table.is_complex() else table.dtype)
@@ -227,6 +282,7 @@ def native_image_field(
     immersion_index: Scalar = 1.0,
     apodization: str = "aplanatic",
     table_step_um: float | None = None,
+    bessel_cache: dict | None = None,
 ) -> torch.Tensor:
     """NIP field of a point source centred at ``(0, 0)`` on the grid ``y_um × x_um``.
 
@@ -237,6 +293,7 @@ def native_image_field(
     depths_um : (n_z,) axial offsets, µm (object space).
     table_step_um : spacing of the radial table that is interpolated (cubic Hermite with exact
         derivatives); ``None`` uses half the finer grid spacing.
+    bessel_cache : reuse of the table's Bessel matrices between calls (:func:`bessel_matrices`).
 
     Returns
     -------
@@ -253,7 +310,7 @@ def native_image_field(
     grid = torch.arange(n_r, dtype=y_um.dtype, device=y_um.device) * table_step_um
     table, derivative = debye_radial_field(
         grid, depths_um, na=na, magnification=magnification, wavelength_um=wavelength_um,
-        immersion_index=immersion_index, apodization=apodization, with_derivative=True)
+        immersion_index=immersion_index, apodization=apodization, with_derivative=True, bessel_cache=bessel_cache)
     quadrant = hermite_interpolate(table, derivative, table_step_um, radii)
     if y_index is not None:
         quadrant = quadrant[:, y_index]
