@@ -220,7 +220,7 @@ def _phase_ramp(length: int, shifts: list[int], frequencies: torch.Tensor, dtype
 
 
 def _depth_spectra(Hz: torch.Tensor, geometry: FFTGeometry, out: torch.Tensor) -> None:
-    """One depth's kernels ``(s_y, s_x, n_t, n_s)`` → their spectra, written into ``out`` ``(M_y, M_x//2+1, N_y N_x, s_y s_x)``.
+    """One depth's kernels ``(s_y, s_x, n_t, n_s)`` → their spectra, written into ``out`` ``(M_y, M_x//2+1, N_y, N_x, s_y s_x)`` (a view).
 
     Kernel tap offset ``d`` (from the centre) of class ``m`` sits on pixel ``(o(m) + d) mod L``; only
     the offsets ``lo … hi`` that can reach the image are kept, so no two taps share a pixel. The kept
@@ -240,18 +240,18 @@ def _depth_spectra(Hz: torch.Tensor, geometry: FFTGeometry, out: torch.Tensor) -
     wx = torch.arange(Nx, device=Hz.device).view(-1, 1) * Mx + torch.arange(K, device=Hz.device)  # (N_x, K)
     shift_x = _phase_ramp(Lx, [int(o) + ax.lo for o in GridAxis(Nx, sx).voxel_anchors()], wx, cdtype).view(1, sx, 1, Nx, K)
     cols = torch.fft.fft(block, n=Lx, dim=-1).view(sy, sx, -1, Nx, Mx)[..., :K] * shift_x  # ω_x = β_x M_x + κ_x
-    wy = torch.arange(Ly, device=Hz.device).view(-1, 1, 1)
-    shift_y = _phase_ramp(Ly, [int(o) + ay.lo for o in GridAxis(Ny, sy).voxel_anchors()], wy, cdtype)  # (s_y, L_y, 1, 1)
-    spec = torch.fft.fft(cols, n=Ly, dim=2) * shift_y.unsqueeze(1)  # (s_y, s_x, L_y, N_x, K), ω_y = β_y M_y + κ_y
-    spec = spec.reshape(C, Ny * My * Nx * K).T
-    out.copy_(spec.view(Ny, My, Nx, K, C).permute(1, 3, 0, 2, 4).reshape(My, K, Ny * Nx, C))
+    wy = torch.arange(Ly, device=Hz.device)
+    shift_y = _phase_ramp(Ly, [int(o) + ay.lo for o in GridAxis(Ny, sy).voxel_anchors()], wy, cdtype)  # (s_y, L_y)
+    rows = cols.permute(0, 1, 3, 4, 2).contiguous()  # (s_y, s_x, N_x, K, kept rows): transform along the last axis
+    spec = torch.fft.fft(rows, n=Ly, dim=-1) * shift_y.view(sy, 1, 1, 1, Ly)  # ω_y = β_y M_y + κ_y
+    out.copy_(spec.view(C, Nx, K, Ny, My).permute(4, 2, 3, 1, 0))
 
 
 def psf_spectra(H: torch.Tensor, grid: VoxelGrid, image_shape: tuple[int, int]) -> torch.Tensor:
     """The PSF spectra of ``H`` ``(n_z, s_y, s_x, n_t, n_s)`` for images ``(Y, X)``: ``(M_y, M_x//2+1, N_y N_x, n_z s_y s_x)``.
 
     Complex in ``H``'s precision (complex64 for float32), built one depth at a time (transient
-    memory about ``2 s_y s_x`` half-spectra of the padded image). Column ``(z, m_y, m_x)`` is the DFT
+    memory about ``2 s_y s_x`` half-spectra of the padded image; each depth is written in place). Column ``(z, m_y, m_x)`` is the DFT
     of kernel ``H[z, m_y, m_x]`` centred on the anchor pixel of class ``m``.
     """
     H = H.detach()
@@ -260,10 +260,9 @@ def psf_spectra(H: torch.Tensor, grid: VoxelGrid, image_shape: tuple[int, int]) 
     per_depth = geometry.y.voxels * geometry.x.voxels
     cdtype = torch.complex128 if H.dtype == torch.float64 else torch.complex64
     S = torch.empty(geometry.spectra_shape, dtype=cdtype, device=H.device)
-    depth = torch.empty(geometry.spectra_shape[:3] + (per_depth,), dtype=cdtype, device=H.device)
+    by_depth = S.view(*geometry.spectra_shape[:2], geometry.y.period, geometry.x.period, n_z, per_depth)
     for z in range(n_z):
-        _depth_spectra(H[z], geometry, depth)
-        S[..., z * per_depth : (z + 1) * per_depth] = depth
+        _depth_spectra(H[z], geometry, by_depth[:, :, :, :, z])
     return S
 
 

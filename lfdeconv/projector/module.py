@@ -447,8 +447,8 @@ class LightFieldProjector(nn.Module):
         """``"direct"`` or ``"fft"``: how this projector projects images of ``image_shape`` ``(..., Y, X)``.
 
         ``strategy="auto"`` asks :func:`lfdeconv.projector.fft.choose_projection` once per image shape,
-        with the direct GEMMs' multiply–adds from :attr:`plan` and half the available memory as the
-        spectra's limit.
+        with the direct GEMMs' multiply–adds from :attr:`plan` and three quarters of the memory available
+        now as the spectra's limit (the spectra are by far the largest part of an FFT run).
         """
         shape = tuple(int(n) for n in image_shape[-2:])
         if self.strategy != "auto":
@@ -463,7 +463,7 @@ class LightFieldProjector(nn.Module):
             avail = available_memory()
             self._strategies[shape] = fft_path.choose_projection(
                 self.plan.forward.macs_per_column(), macs_back, geometry, self.H.element_size(),
-                memory_limit=None if avail is None else avail // 2)
+                memory_limit=None if avail is None else avail * 3 // 4)
         return self._strategies[shape]
 
     def fft_pair(self, image_shape: tuple[int, int]) -> fft_path.FFTPair:
