@@ -15,7 +15,7 @@ Printed: the peak resident memory against the up-front estimate (:func:`lfdeconv
 and how far the FFT path's volume and projection are from the direct path's.
 
     nice -n 5 python scripts/bench_frame.py                 # the full frame (about 6 GB of memory)
-    python scripts/bench_frame.py --quick                   # a 150² image, 4 depths: seconds
+    python scripts/bench_frame.py --quick                   # a 150² image, 4 depths: seconds (1024² matmul)
     python scripts/bench_frame.py --image 1020 --depths 10  # in between
     python scripts/bench_frame.py --errors                  # the FFT path's error table, float32 and float64
 
@@ -118,7 +118,8 @@ def error_table() -> None:
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="a 150² image, 4 depths, radius ≤ 30, 2 iterations, 1 round")
+    p.add_argument("--quick", action="store_true",
+                   help="a 150² image, 4 depths, radius ≤ 30, 2 iterations, 1 round, a 1024² matmul as the reference")
     p.add_argument("--image", type=int, default=2040)
     p.add_argument("--depths", type=int, default=30)
     p.add_argument("--period", type=int, default=15)
@@ -142,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
     gen = torch.Generator().manual_seed(0)
     shape = (args.image, args.image)
     H = synthetic_psf(args.depths, args.voxels, args.radius, gen)
-    ref = MatmulReference()
+    ref = MatmulReference(1024 if args.quick else 4096)
     with PeakRSS() as rss:
         t0 = time.perf_counter()
         P = lfdeconv.LightFieldProjector(H, lenslet_period=(args.period, args.period))
@@ -187,7 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; image {args.image}², {args.period}-px lenslets, "
           f"{args.voxels} voxels per lenslet, {args.depths} depths, kernels up to {2 * args.radius + 1}², float32, "
           f"{args.iterations} RL iterations, best of {args.rounds} interleaved round(s)")
-    print(f"matmul 4096² reference: {ref.best / 1e9:.1f} GMAC/s at best in this run; auto chose {auto!r}")
+    print(f"matmul {ref.n}² reference: {ref.best / 1e9:.1f} GMAC/s at best in this run; auto chose {auto!r}")
     print(f"projector build {t_build:.1f} s; FFT spectra {t_spectra:.1f} s ({t_spectra / mm_build:.1f} matmul-times), "
           f"{format_bytes(P.fft_spectra.numel() * 8) if P.fft_spectra is not None else 'none'}")
     print(f"memory: peak RSS {format_bytes(rss.peak)}; estimated (run_memory, strategy auto) {format_bytes(est['total'])}, "
