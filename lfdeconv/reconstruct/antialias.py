@@ -56,15 +56,81 @@ def sampling_period_um(depths_um: Sequence[float], lenslet_pitch_um: float, na: 
     return [p if z == 0 else min(p, p * p / (2.0 * abs(float(z)) * tan_theta)) for z in depths_um]
 
 
-def widths_for_optics(optics, depths_um: Sequence[float], voxel_um: tuple[float, float]) -> list[tuple[float, float]]:
+def pixel_ray_slopes(optics, axis: int = 1) -> list[float]:
+    """``tan α_u`` of the chief ray of each pixel ``u`` behind a lenslet, in the sample, along ``axis`` (1: columns).
+
+    Pinhole model of the lenslet: pixel ``u`` of ``N`` sits ``s_u = (u − (N − 1)/2) · pitch / N`` from the
+    lenslet's axis on the sensor and takes the ray of image-side slope ``s_u / f_microlens``; the
+    objective maps it into the sample by the sine condition, ``n sin α = M sin α'``. Pixels whose ray
+    lies outside the objective's aperture (``sin α ≥ NA / n``) see no light and are left out.
+    """
+    n_px = int(optics.period[axis])
+    pitch_sensor = float(optics.pitch_um)
+    focal = float(optics.sensor_distance_um)
+    slopes = []
+    for u in range(n_px):
+        offset = (u - (n_px - 1) / 2) * pitch_sensor / n_px
+        sin_alpha = optics.magnification * math.sin(math.atan(offset / focal)) / optics.immersion_index
+        if abs(sin_alpha) < optics.na / optics.immersion_index:
+            slopes.append(math.tan(math.asin(sin_alpha)))
+    return slopes
+
+
+def sample_gap_um(depths_um: Sequence[float], lenslet_pitch_um: float, slopes: Sequence[float],
+                  reach: str = "footprint") -> list[float]:
+    """The light field's lateral sampling period at each depth from its sample positions (µm, object space).
+
+    A pixel with ray slope ``t`` samples depth ``z`` at ``x = z · t`` from its lenslet's axis; all
+    lenslets together sample ``{L · p + z · t_u}``. The positions repeat with the pitch ``p``:
+
+    - ``reach="footprint"``: the gap between one lenslet's cluster of samples and the next,
+      ``max(p − |z| · (t_max − t_min), p / n_u)`` (``n_u`` the pixels with light): the lenslet
+      pitch at ``z = 0``, shrinking linearly to the pixel pitch where one lenslet's samples span
+      the pitch. This is where the light field samples coarsely; beyond it the samples of
+      neighbouring lenslets interleave.
+    - ``reach="gap"``: the largest gap between all sample positions modulo ``p`` (never below
+      ``p / n_u``), which also counts the depths where the lenslets' samples fall on each other.
+    """
+    p = float(lenslet_pitch_um)
+    t = sorted(float(v) for v in slopes)
+    if not t:
+        raise ValueError("no pixel ray inside the aperture: check the optics' NA, pitch and microlens focal length")
+    if reach not in ("footprint", "gap"):
+        raise ValueError(f"reach must be 'footprint' or 'gap', got {reach!r}")
+    floor = p / len(t)
+    out = []
+    for z in depths_um:
+        if reach == "footprint":
+            out.append(max(p - abs(float(z)) * (t[-1] - t[0]), floor))
+            continue
+        x = sorted((float(z) * v) % p for v in t)
+        gaps = [b - a for a, b in zip(x, x[1:])] + [x[0] + p - x[-1]]
+        out.append(max(max(gaps), floor))
+    return out
+
+
+#: How :func:`widths_for_optics` models the sampling period: ``blur`` counts the lenslets a depth's
+#: blur disc covers (:func:`sampling_period_um`, the first version); ``footprint`` and ``gap`` place
+#: the pixels' samples (:func:`sample_gap_um`).
+WIDTH_MODELS = ("blur", "footprint", "gap")
+
+
+def widths_for_optics(optics, depths_um: Sequence[float], voxel_um: tuple[float, float],
+                      model: str = "blur") -> list[tuple[float, float]]:
     """Filter widths ``ω = w(z) / voxel`` in voxels, ``(rows, columns)`` per depth, for simulated optics.
 
     ``optics`` is an :class:`lfdeconv.simulate.OpticsParams` (its lenslet pitch in the sample is
-    ``period · voxel_pitch_um``); ``voxel_um`` is the reconstruction's lateral voxel ``(dy, dx)`` in µm.
+    ``period · voxel_pitch_um``); ``voxel_um`` is the reconstruction's lateral voxel ``(dy, dx)`` in µm;
+    ``model`` one of :data:`WIDTH_MODELS`.
     """
     per_pixel = optics.voxel_pitch_um
     pitch = 0.5 * (optics.period[0] * per_pixel[0] + optics.period[1] * per_pixel[1])
-    w = sampling_period_um(depths_um, pitch, optics.na, optics.immersion_index)
+    if model == "blur":
+        w = sampling_period_um(depths_um, pitch, optics.na, optics.immersion_index)
+    elif model in ("footprint", "gap"):
+        w = sample_gap_um(depths_um, pitch, pixel_ray_slopes(optics), reach=model)
+    else:
+        raise ValueError(f"model must be one of {list(WIDTH_MODELS)}, got {model!r}")
     return [(wz / voxel_um[0], wz / voxel_um[1]) for wz in w]
 
 

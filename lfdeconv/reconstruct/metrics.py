@@ -1,7 +1,7 @@
 """Quality of a reconstructed volume against ground truth (scikit-image metrics)."""
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -15,6 +15,7 @@ __all__ = [
     "plane_nrmse",
     "truth_agreement",
     "native_plane_ratio",
+    "native_planes",
     "harmonic_share",
     "HARMONIC_HALF_WIDTH",
 ]
@@ -170,24 +171,48 @@ def truth_agreement(truth: np.ndarray, estimate: np.ndarray) -> dict[str, object
             "nrmse": overall, "nrmse_planes": [float(v) for v in planes]}
 
 
-def native_plane_ratio(volume: np.ndarray, plane: int) -> float:
-    """The light of plane ``plane`` of ``(n_z, Y, X)`` over the mean light of its neighbours ``plane ± 1``.
+def native_plane_ratio(volume: np.ndarray, plane: int | Sequence[int]) -> float:
+    """The light of the native plane(s) of ``(n_z, Y, X)`` over the mean light of the planes beside them.
 
-    Light is the plane's sum. Only neighbours inside the volume count (the first and last planes have
-    one). 1 means the plane is as bright as its neighbours; RL's native-plane artifact drives it up.
-    Raises ValueError for a volume of one plane or a plane outside it; gives inf if the neighbours are dark.
+    ``plane``: one plane index, or a run of adjacent ones (a stack whose depths straddle the native
+    plane, e.g. ±0.5 µm, has two). Light is a plane's sum; the ratio is the mean light of the given
+    planes over the mean light of the planes just outside the run (``min − 1`` and ``max + 1``,
+    those inside the volume). 1 means as bright as the neighbours; RL's native-plane artifact
+    drives it up. Raises ValueError where no neighbour exists or a plane is outside the volume or
+    the planes are not adjacent; gives inf if the neighbours are dark.
     """
     v = np.asarray(volume, dtype=np.float64)
     if v.ndim != 3 or v.shape[0] < 2:
         raise ValueError(f"need an (n_z, Y, X) volume of at least 2 planes; got shape {v.shape}")
     n_z = v.shape[0]
-    if not -n_z <= plane < n_z:
-        raise ValueError(f"plane {plane} is outside the {n_z} planes")
-    plane %= n_z
+    planes = [plane] if np.isscalar(plane) else list(plane)
+    if not planes or any(not -n_z <= int(k) < n_z for k in planes):
+        raise ValueError(f"plane(s) {plane} outside the {n_z} planes")
+    planes = sorted({int(k) % n_z for k in planes})
+    if planes != list(range(planes[0], planes[-1] + 1)):
+        raise ValueError(f"planes {planes} are not adjacent")
     light = v.sum(axis=(1, 2))
-    neighbours = [light[k] for k in (plane - 1, plane + 1) if 0 <= k < n_z]
+    neighbours = [light[k] for k in (planes[0] - 1, planes[-1] + 1) if 0 <= k < n_z]
+    if not neighbours:
+        raise ValueError(f"planes {planes} fill the volume: no neighbour to compare with")
     mean = float(np.mean(neighbours))
-    return float(light[plane]) / mean if mean > 0 else float("inf")
+    return float(np.mean(light[planes])) / mean if mean > 0 else float("inf")
+
+
+def native_planes(depths_um: Sequence[float]) -> list[int]:
+    """The planes at the native focal plane: the one at ``z = 0``, or the two that straddle it (within
+    half the spacing), e.g. ±0.5 µm of a 1 µm stack; ``[]`` if the stack does not reach 0."""
+    z = np.asarray(depths_um, dtype=np.float64)
+    if z.size == 0:
+        return []
+    if np.any(z == 0):
+        return [int(np.flatnonzero(z == 0)[0])]
+    order = np.argsort(z)
+    below = [int(k) for k in order if z[k] < 0]
+    above = [int(k) for k in order if z[k] > 0]
+    if not below or not above:
+        return []
+    return sorted({below[-1], above[0]})
 
 
 HARMONIC_HALF_WIDTH = 0.1

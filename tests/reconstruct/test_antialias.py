@@ -137,3 +137,51 @@ def test_a_run_finds_the_optics_of_its_widths_or_refuses_before_the_psf(tmp_path
     assert w == [tuple(p) for p in widths_for_optics(small, [-4.0, 0.0, 4.0], small.voxel_pitch_um)]
     with pytest.raises(ConfigError, match="reconstruction.antialias"):
         cfg({"simulate": {"optics": "small"}}, {"antialias": True, "method": "gradient"})
+
+
+def test_pixel_ray_slopes_follow_the_sine_condition_and_the_aperture():
+    from lfdeconv.reconstruct.antialias import pixel_ray_slopes
+
+    optics = load_optics("small")            # 7 px per lenslet, f-number matched: the outer pixels reach the NA
+    t = pixel_ray_slopes(optics)
+    N = optics.period[1]
+    assert len(t) == N and t == pytest.approx([-v for v in reversed(t)])
+    sin_outer = optics.magnification * math.sin(math.atan(3 * optics.pitch_um / N / optics.f_microlens_um)) / optics.immersion_index
+    assert t[-1] == pytest.approx(math.tan(math.asin(sin_outer)))
+    assert sin_outer < optics.na / optics.immersion_index
+    narrow = optics.replace(na=0.25)         # half the aperture: the outer pixels see no light
+    assert len(pixel_ray_slopes(narrow)) < N
+
+
+def test_sample_gap_is_the_pitch_at_focus_and_follows_the_sample_positions():
+    from lfdeconv.reconstruct.antialias import sample_gap_um
+
+    p, t = 2.0, [-0.75, -0.25, 0.25, 0.75]   # four pixels' slopes
+    fp = sample_gap_um([0.0, 0.5, -1.0, 4.0], p, t)
+    assert fp[0] == p                          # every pixel samples the lenslet's axis
+    assert fp[1] == pytest.approx(p - 0.5 * 1.5) and fp[2] == pytest.approx(p - 1.5)
+    assert fp[3] == pytest.approx(p / 4)       # the clusters touch: the pixel pitch
+    gap = sample_gap_um([0.0, 0.5, 2.0], p, t, reach="gap")
+    assert gap[0] == p
+    assert gap[1] == pytest.approx(p - 0.75)   # samples at ±0.125, ±0.375 µm: the wrap-around gap
+    # at z = 2 µm the samples sit at ±0.5, ±1.5 µm: modulo 2 µm at 0.5 and 1.5 only, a gap of 1 µm
+    assert gap[2] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="reach"):
+        sample_gap_um([0.0], p, t, reach="x")
+    with pytest.raises(ValueError, match="aperture"):
+        sample_gap_um([0.0], p, [])
+
+
+def test_widths_for_optics_by_model():
+    optics = load_optics("small")
+    depths = [-6.0, 0.0, 0.2, 6.0]
+    voxel = optics.voxel_pitch_um
+    N = optics.period[1]
+    for model in ("blur", "footprint", "gap"):
+        w = widths_for_optics(optics, depths, voxel, model=model)
+        assert w[1] == pytest.approx((N, N))   # the native plane: the lenslet pitch
+    foot = widths_for_optics(optics, depths, voxel, model="footprint")
+    blur = widths_for_optics(optics, depths, voxel, model="blur")
+    assert foot[2][1] < blur[2][1] and foot[0][1] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="model"):
+        widths_for_optics(optics, depths, voxel, model="box")

@@ -109,3 +109,19 @@ def test_harmonic_share_band_against_its_definition(rng):
         harmonic_share(np.ones((8, 8)), 1.0)
     with pytest.raises(ValueError, match="plane"):
         harmonic_share(np.ones(8), 4)
+
+
+def test_native_plane_ratio_of_two_straddling_planes_and_native_planes():
+    from lfdeconv.reconstruct.metrics import native_planes
+
+    v = np.ones((6, 3, 3))
+    v[2:4] *= 4.0
+    v[1] *= 2.0
+    assert native_plane_ratio(v, [2, 3]) == pytest.approx(4.0 / 1.5)
+    with pytest.raises(ValueError, match="adjacent"):
+        native_plane_ratio(v, [1, 3])
+    with pytest.raises(ValueError, match="no neighbour"):
+        native_plane_ratio(v[:2], [0, 1])
+    assert native_planes([-1.0, 0.0, 1.0]) == [1]
+    assert native_planes([1.5, 0.5, -0.5, -1.5]) == [1, 2]
+    assert native_planes([1.0, 2.0]) == []
