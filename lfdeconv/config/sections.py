@@ -92,6 +92,10 @@ class PSFConfig:
         return self.transpose_mode
 
 
+#: Voxels per lenslet of ``scene.lateral_grid: auto`` (at most the pixels per lenslet).
+AUTO_VOXELS_PER_LENSLET = 4
+
+
 @dataclass(frozen=True)
 class SceneConfig:
     """What is modelled.
@@ -112,8 +116,14 @@ class SceneConfig:
     kernel_threshold : crop each depth's kernels to their support above this fraction of the
         depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
     voxels_per_lenslet : ``s``, lateral voxels per lenslet and axis (1 … pixels per lenslet) for a
-        simulated PSF; None: one voxel per pixel. The volume's lateral shape follows from the image
-        (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm.
+        simulated PSF; None: as ``lateral_grid`` says. The volume's lateral shape follows from the
+        image (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm.
+    lateral_grid : the lateral grid of a simulated PSF when ``voxels_per_lenslet`` is not given:
+        ``auto`` (the default) reconstructs on :data:`AUTO_VOXELS_PER_LENSLET` voxels per lenslet
+        (all the pixels where a lenslet has fewer), the trade measured in docs/guides/quality.md: a
+        clean native focal plane and the best agreement with ground truth, several times faster;
+        ``pixels`` puts one voxel over every pixel (the default before). A PSF file keeps its own
+        classes, and ``psf.transpose_mode: prevedel`` (one voxel per pixel only) means ``pixels``.
     """
 
     depths_um: list[float] | None = None
@@ -122,6 +132,7 @@ class SceneConfig:
     voxel_um: list[float] | None = None
     kernel_threshold: float | None = None
     voxels_per_lenslet: int | None = None
+    lateral_grid: Literal["auto", "pixels"] = "auto"
 
     def __post_init__(self) -> None:
         if self.depths_um is not None:
@@ -146,6 +157,8 @@ class SceneConfig:
             isinstance(self.voxels_per_lenslet, bool) or not isinstance(self.voxels_per_lenslet, int) or self.voxels_per_lenslet < 1
         ):
             raise ConfigError(f"scene.voxels_per_lenslet: a whole number ≥ 1 (at most the pixels per lenslet), got {self.voxels_per_lenslet!r}")
+        if self.lateral_grid not in ("auto", "pixels"):
+            raise ConfigError(f"scene.lateral_grid: 'auto' or 'pixels', got {self.lateral_grid!r}")
         if self.voxel_um is not None and (len(self.voxel_um) != 2 or min(self.voxel_um) <= 0):
             raise ConfigError(f"scene.voxel_um: expected [dy, dx] in µm, both > 0, got {self.voxel_um}")
 
@@ -185,6 +198,11 @@ class ReconstructionConfig:
         (:func:`~lfdeconv.reconstruct.antialias.widths_for_optics`) unless
         ``options.antialias_widths`` gives them by hand (one per depth, in voxels). The former
         spelling ``options.antialias: true`` means the same.
+    antialias_model : how the filter's widths follow the depth
+        (:data:`lfdeconv.reconstruct.antialias.WIDTH_MODELS`): ``footprint`` (the default) places
+        the pixels' samples and filters only where one lenslet's samples leave a gap to the next
+        (at and near the native plane); ``gap`` the largest gap between all samples; ``blur``
+        counts the lenslets a depth's blur disc covers (the widths before; docs/guides/quality.md).
     options : extra keyword arguments for the method's class (``RichardsonLucy`` or
         ``GradientReconstruction``), passed as they are.
     """
@@ -197,6 +215,7 @@ class ReconstructionConfig:
     optimizer: str = "adam"
     step_size: float | None = None
     antialias: bool = False
+    antialias_model: Literal["footprint", "gap", "blur"] = "footprint"
     options: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -207,6 +226,8 @@ class ReconstructionConfig:
     def __post_init__(self) -> None:
         if self.iterations < 1:
             raise ConfigError(f"reconstruction.iterations: must be at least 1, got {self.iterations}")
+        if self.antialias_model not in ("footprint", "gap", "blur"):
+            raise ConfigError(f"reconstruction.antialias_model: 'footprint', 'gap' or 'blur', got {self.antialias_model!r}")
         if self.antialias and self.options.get("antialias") is False:
             raise ConfigError("reconstruction.antialias: true but reconstruction.options.antialias: false; keep one")
         if self.antialias_on and self.method == "gradient":

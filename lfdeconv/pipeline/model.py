@@ -65,7 +65,7 @@ def build_model(ctx: RunContext) -> RunModel:
     scene, projector = build_run_projector(ctx, psf)
     model = RunModel(psf, scene, projector, FramePrep(cfg, scene), background)
     if optics is not None:
-        model.antialias_widths = antialias_widths(optics, psf.depths, psf.voxel)
+        model.antialias_widths = antialias_widths(optics, psf.depths, psf.voxel, cfg.reconstruction.antialias_model)
         ctx.stages = dataclasses.replace(ctx.stages, reconstruct=functools.partial(
             with_antialias_widths, ctx.stages.reconstruct, model.antialias_widths))
         say("anti-aliasing filter widths (voxels, from the optics): "

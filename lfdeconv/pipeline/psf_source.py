@@ -111,6 +111,22 @@ def load_psf(ctx: RunContext, source: "PSFFile | None") -> LoadedPSF:
     return psf
 
 
+def simulated_voxels_per_lenslet(cfg: "RunConfig", period: tuple[int, int]) -> int | None:
+    """The ``voxels_per_lenslet`` a simulated PSF of lenslet ``period`` ``(N_y, N_x)`` pixels is built with:
+    ``scene.voxels_per_lenslet`` where given, else per ``scene.lateral_grid`` (``auto``: at most
+    :data:`~lfdeconv.config.sections.AUTO_VOXELS_PER_LENSLET`; ``pixels`` or a ``prevedel`` transpose:
+    None, one voxel per pixel)."""
+    from lfdeconv.config.sections import AUTO_VOXELS_PER_LENSLET
+
+    scene = cfg.scene
+    if scene.voxels_per_lenslet is not None:
+        return scene.voxels_per_lenslet
+    if scene.lateral_grid == "pixels" or cfg.psf.transpose_mode == "prevedel":
+        return None
+    s = min(AUTO_VOXELS_PER_LENSLET, *period)
+    return None if s >= max(period) else s
+
+
 def simulated_psf(ctx: RunContext) -> LoadedPSF:
     """``psf.simulate``: the wave-optics PSF (from the cache where it holds it), for the rectified pixel of raw data."""
     from lfdeconv.config import to_mapping
@@ -129,12 +145,13 @@ def simulated_psf(ctx: RunContext) -> LoadedPSF:
         source += f"; rectified pixel {optics.pixel_um:.4g} µm = pitch / {cfg.data.raw.pixels_per_lenslet}"
     else:
         optics = load_optics(cfg.psf.simulate.optics)
-    check_simulated_size(ctx, optics)
+    voxels = simulated_voxels_per_lenslet(cfg, optics.period)
+    check_simulated_size(ctx, optics, voxels)
     say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
     with ctx.timer("simulate PSF"), progress(None, quiet, "PSF depths", total=len(cfg.scene.depths_um)) as bar:
         try:  # in the simulation's own precision (options.dtype, float32 by default); H follows the run's
             result = cached_simulate_psf(optics, cfg.scene.depths_um, cache=cfg.psf.simulate.cache,
-                                         voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
+                                         voxels_per_lenslet=voxels,
                                          on_depth=lambda done, total: bar.update(1), **cfg.psf.simulate.options)
         except TypeError as exc:
             raise ConfigError(f"psf.simulate.options: {exc}") from exc
@@ -152,7 +169,7 @@ def simulated_psf(ctx: RunContext) -> LoadedPSF:
                      lenslet_period=None if sim.voxel_grid.native else tuple(sim.period))
 
 
-def check_simulated_size(ctx: RunContext, optics: "OpticsParams") -> None:
+def check_simulated_size(ctx: RunContext, optics: "OpticsParams", voxels: int | None = None) -> None:
     """Refuse, before simulating, a ``psf.simulate`` PSF that cannot fit in memory (its size estimated from
     the optics, the depths and the options: :func:`lfdeconv.simulate.estimate_psf_size`), naming the keys to change."""
     from lfdeconv.simulate import estimate_psf_size
@@ -164,7 +181,7 @@ def check_simulated_size(ctx: RunContext, optics: "OpticsParams") -> None:
     dtype = str(options.get("dtype", "float32")) if isinstance(options, dict) else "float32"
     try:
         estimate = estimate_psf_size(optics, cfg.scene.depths_um, kernel_shape=kernel_shape,
-                                     voxels_per_lenslet=cfg.scene.voxels_per_lenslet,
+                                     voxels_per_lenslet=voxels,
                                      itemsize=8 if dtype.endswith("float64") else 4)
     except (TypeError, ValueError):
         return  # a bad option: simulate_psf names it

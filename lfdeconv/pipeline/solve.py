@@ -139,13 +139,14 @@ def antialias_optics(cfg: RunConfig) -> "OpticsParams | None":
 
 
 def antialias_widths(optics: "OpticsParams", depths_um: Sequence[float],
-                     voxel_um: tuple[float, float]) -> list[tuple[float, float]]:
+                     voxel_um: tuple[float, float], model: str = "footprint") -> list[tuple[float, float]]:
     """The filter widths of a run, ``(rows, columns)`` in voxels per depth, from its optics, depths (µm) and
-    lateral voxel ``(dy, dx)`` (µm): :func:`lfdeconv.reconstruct.antialias.widths_for_optics`."""
+    lateral voxel ``(dy, dx)`` (µm) by ``model`` (``reconstruction.antialias_model``):
+    :func:`lfdeconv.reconstruct.antialias.widths_for_optics`."""
     from lfdeconv.reconstruct.antialias import widths_for_optics
 
     try:
-        return [(float(a), float(b)) for a, b in widths_for_optics(optics, depths_um, voxel_um)]
+        return [(float(a), float(b)) for a, b in widths_for_optics(optics, depths_um, voxel_um, model=model)]
     except ValueError as exc:
         raise ConfigError(f"reconstruction.antialias: {exc}") from None
 

@@ -192,6 +192,9 @@ class RichardsonLucy(nn.Module):
         the filtered estimates) and it trades resolution where the light field cannot resolve.
     antialias_widths : per depth, the filter width in voxels (one number or ``(rows, columns)``),
         e.g. :func:`lfdeconv.reconstruct.antialias.widths_for_optics`.
+    antialias_target : what the filter low-passes: ``"estimate"`` (the new estimate after each
+        update, as Stefanoiu et al.) or ``"update"`` (the multiplicative correction
+        ``Hᵀ(f / (H g + b)) / Hᵀ1`` before it multiplies the estimate: RL's fixed points are kept).
 
     Shapes
     ------
@@ -210,6 +213,7 @@ class RichardsonLucy(nn.Module):
         clamp_negative: bool = False,
         antialias: "bool | DepthLowPass" = False,
         antialias_widths: Sequence[float | tuple[float, float]] | None = None,
+        antialias_target: str = "estimate",
     ) -> None:
         super().__init__()
         if not isinstance(projector, LightFieldProjector):
@@ -235,6 +239,9 @@ class RichardsonLucy(nn.Module):
         self.progress = progress
         self.clamp_negative = clamp_negative
         self.antialias = self._antialias_filter(antialias, antialias_widths, projector)
+        if antialias_target not in ("estimate", "update"):
+            raise ValueError(f"antialias_target must be 'estimate' or 'update', got {antialias_target!r}")
+        self.antialias_target = antialias_target
         self._sensitivity: dict[tuple[int, int], tuple[tuple, torch.Tensor]] = {}  # shape -> (sources, Hᵀ1)
         self.history: RLHistory | None = None
 
@@ -362,9 +369,12 @@ class RichardsonLucy(nn.Module):
     def _update(self, y: torch.Tensor, mu: torch.Tensor, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
         """One multiplicative RL step from ``y`` with expected image ``mu``: ``y · Hᵀ(f / max(mu, guard)) / Hᵀ1``."""
         ratio = data.f_n / torch.maximum(mu, data.guard)
-        g_new = y * self.projector.back_project(ratio) * sens.inverse
+        correction = self.projector.back_project(ratio) * sens.inverse
+        if self.antialias is not None and self.antialias_target == "update":
+            correction = self.antialias(correction)
+        g_new = y * correction
         if self.antialias is not None:
-            g_new = self.antialias(g_new) * sens.seen  # unseen voxels stay 0
+            g_new = (self.antialias(g_new) if self.antialias_target == "estimate" else g_new) * sens.seen  # unseen voxels stay 0
         # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach
         # the subnormal range in long runs, where CPU arithmetic is ~20× slower.
         g_new.masked_fill_(g_new < torch.finfo(g_new.dtype).tiny, 0)
