@@ -72,18 +72,27 @@ class PSFConfig:
     simulate : a simulation (see :class:`SimulatedPSFConfig`).
     transpose_mode : how Hᵀ is computed: ``exact`` (the true adjoint) or ``prevedel`` (calcHt.m's).
         The former key ``psf.transpose`` is still read, with a warning naming this one.
+    strategy : how the projector projects: ``auto`` (default; per image size, a cost model picks the
+        FFT path where it is clearly faster, which today means frames of at least 1024² pixels with large
+        kernels), ``direct`` (the polyphase GEMMs) or ``fft`` (real FFTs against PSF spectra cached per
+        image size: equal to rounding, far fewer operations for large kernels, about
+        ``8 · n_z · s² · Y · X / 2`` bytes in float32). ``fft`` needs ``transpose_mode: exact``.
     save : optional file name (under ``output.dir``) to save the PSF used, e.g. ``psf.npz``.
     """
 
     file: str | None = None
     simulate: SimulatedPSFConfig | None = None
     transpose_mode: TransposeMode = "exact"
+    strategy: Literal["auto", "direct", "fft"] = "auto"
     save: str | None = None
 
     def __post_init__(self) -> None:
         if (self.file is None) == (self.simulate is None):
             raise ConfigError("psf: give exactly one of psf.file (a PSF file to load) and psf.simulate "
                               "(a simulation to run)")
+        if self.strategy == "fft" and self.transpose_mode != "exact":
+            raise ConfigError("psf.strategy: fft projects with the exact adjoint; it needs psf.transpose_mode: exact "
+                              "(or use psf.strategy: direct)")
 
     @property
     def transpose(self) -> TransposeMode:
@@ -116,8 +125,11 @@ class SceneConfig:
     kernel_threshold : crop each depth's kernels to their support above this fraction of the
         depth's peak (faster; the dropped energy is reported). None: keep the full kernels.
     voxels_per_lenslet : ``s``, lateral voxels per lenslet and axis (1 … pixels per lenslet) for a
-        simulated PSF; None: as ``lateral_grid`` says. The volume's lateral shape follows from the
-        image (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm.
+        simulated PSF; None: as ``lateral_grid`` says. The volume's lateral shape follows from the image
+        (:mod:`lfdeconv.core.voxel_grid`) and the run records the voxel size in µm. A list gives one
+        ``s`` per depth (a depth-adaptive grid, :mod:`lfdeconv.projector.adaptive`), and ``adaptive``
+        picks them from the optics (:func:`lfdeconv.simulate.voxel_rule.adaptive_voxels`); the volume
+        is then written on the finest of those grids.
     lateral_grid : the lateral grid of a simulated PSF when ``voxels_per_lenslet`` is not given:
         ``auto`` (the default) reconstructs on :data:`AUTO_VOXELS_PER_LENSLET` voxels per lenslet
         (all the pixels where a lenslet has fewer), the trade measured in docs/guides/quality.md: a
@@ -131,7 +143,7 @@ class SceneConfig:
     background: float | str = 0.0
     voxel_um: list[float] | None = None
     kernel_threshold: float | None = None
-    voxels_per_lenslet: int | None = None
+    voxels_per_lenslet: int | list[int] | str | None = None
     lateral_grid: Literal["auto", "pixels"] = "auto"
 
     def __post_init__(self) -> None:
@@ -153,14 +165,28 @@ class SceneConfig:
             _positive(self.background, "scene.background", allow_zero=True)
         if self.kernel_threshold is not None and not 0 < self.kernel_threshold < 1:
             raise ConfigError(f"scene.kernel_threshold: a fraction of the peak in (0, 1), got {self.kernel_threshold}")
-        if self.voxels_per_lenslet is not None and (
-            isinstance(self.voxels_per_lenslet, bool) or not isinstance(self.voxels_per_lenslet, int) or self.voxels_per_lenslet < 1
-        ):
-            raise ConfigError(f"scene.voxels_per_lenslet: a whole number ≥ 1 (at most the pixels per lenslet), got {self.voxels_per_lenslet!r}")
+        self._check_voxels_per_lenslet()
         if self.lateral_grid not in ("auto", "pixels"):
             raise ConfigError(f"scene.lateral_grid: 'auto' or 'pixels', got {self.lateral_grid!r}")
         if self.voxel_um is not None and (len(self.voxel_um) != 2 or min(self.voxel_um) <= 0):
             raise ConfigError(f"scene.voxel_um: expected [dy, dx] in µm, both > 0, got {self.voxel_um}")
+
+    def _check_voxels_per_lenslet(self) -> None:
+        v = self.voxels_per_lenslet
+        whole = lambda n: isinstance(n, int) and not isinstance(n, bool) and n >= 1  # noqa: E731
+        if v is None or whole(v) or v == "adaptive":
+            return
+        if not isinstance(v, list) or not v or not all(whole(n) for n in v):
+            raise ConfigError(f"scene.voxels_per_lenslet: a whole number ≥ 1 (at most the pixels per lenslet), a list "
+                              f"of them (one per depth) or adaptive, got {v!r}")
+        if self.depths_um is not None and len(v) != len(self.depths_um):
+            raise ConfigError(f"scene.voxels_per_lenslet: {len(v)} values for {len(self.depths_um)} depths "
+                              "(scene.depths_um); give one per depth")
+
+    @property
+    def adaptive_grid(self) -> bool:
+        """Whether ``voxels_per_lenslet`` gives the depths their own grids (a list or ``adaptive``)."""
+        return isinstance(self.voxels_per_lenslet, (list, str))
 
 
 @dataclass(frozen=True)
@@ -452,6 +478,24 @@ class RunConfig:
                               "a number or a background image for data.images or data.synthetic")
         if self.psf.simulate is not None and self.scene.depths_um is None:
             raise ConfigError("scene.depths_um: a simulated PSF needs the depths to model (µm), e.g. [-6, 0, 6]")
+        if self.scene.adaptive_grid:
+            self._check_adaptive_grid()
+
+    def _check_adaptive_grid(self) -> None:
+        """A depth-adaptive grid (``scene.voxels_per_lenslet`` a list or ``adaptive``): what it does not combine with."""
+        key = "scene.voxels_per_lenslet"
+        if self.psf.simulate is None:
+            raise ConfigError(f"{key}: one grid per depth needs a simulated PSF (psf.simulate); a PSF file has one grid")
+        if self.output.format == "zarr":
+            raise ConfigError(f"{key}: a depth-adaptive grid writes TIFF volumes only; set output.format: tiff")
+        if self.psf.save:
+            raise ConfigError(f"{key}: a depth-adaptive grid has one PSF per grid; psf.save writes one PSF, leave it out")
+        if self.output.figure:
+            raise ConfigError(f"{key}: the summary figure shows one grid's PSF; leave output.figure out (set it to null)")
+        if self.reconstruction.antialias_on:
+            raise ConfigError(f"{key}: the anti-aliasing filter acts on one grid; turn reconstruction.antialias off")
+        if self.reconstruction.regularizer.active:
+            raise ConfigError(f"{key}: TV and L1 act on one grid; set reconstruction.regularizer to 0 with a depth-adaptive grid")
 
 
 #: The former name of :class:`PSFConfig` (class names spell PSF in capitals).

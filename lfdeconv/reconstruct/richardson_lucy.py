@@ -27,19 +27,52 @@ import time
 import warnings
 import weakref
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple, Optional, Sequence
+from typing import Callable, NamedTuple, Optional, Protocol, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
 from lfdeconv.reconstruct.antialias import DepthLowPass
+from lfdeconv.projector.adaptive import AdaptiveGridProjector
 from lfdeconv.projector.module import LightFieldProjector
 from lfdeconv.reconstruct.data import prepare_image
 from lfdeconv.reconstruct.losses import poisson_nll
 from lfdeconv.reconstruct.start import mean_flux_level
 
 Callback = Callable[[int, torch.Tensor, dict], Optional[bool]]
+
+
+class RLPenalty(Protocol):
+    """A penalty ``λ R(g)`` for one-step-late RL (:class:`lfdeconv.reconstruct.rl_tv.TVPenalty`).
+
+    ``inverse_denominator(g, sensitivity, seen)`` returns ``1 / (Hᵀ1 + λ ∇R(g))`` (guarded; 0 where not
+    ``seen``) for the scaled estimate ``g`` ``(B, n_z, Y, X)``; ``summary()`` what it did.
+    """
+
+    def inverse_denominator(self, g: torch.Tensor, sensitivity: torch.Tensor, seen: torch.Tensor) -> torch.Tensor: ...
+
+    def summary(self) -> dict: ...
+
+
+class RLStopRule(Protocol):
+    """A data-driven stop (:mod:`lfdeconv.reconstruct.stopping`).
+
+    ``begin(image, clamp_negative)`` returns the image to fit (e.g. a thinned copy); ``observe(k, y, mu)``
+    sees the scaled volume ``y`` ``(B, n_z, Y, X)`` that iteration ``k`` projected and its expected image
+    ``mu`` ``(B, Y, X)`` in the data's units, and returns True when every image has stopped;
+    ``volume(g)`` gives the volume to return (scaled, like ``g``); ``reason`` and ``summary()`` say why.
+    """
+
+    reason: str
+
+    def begin(self, image: torch.Tensor | np.ndarray, clamp_negative: bool) -> torch.Tensor: ...
+
+    def observe(self, k: int, y: torch.Tensor, mu: torch.Tensor) -> bool: ...
+
+    def volume(self, g: torch.Tensor) -> torch.Tensor: ...
+
+    def summary(self) -> dict: ...
 
 
 class ZeroSensitivityWarning(UserWarning):
@@ -70,6 +103,8 @@ class RLHistory:
     compute_dtype: str = ""
     clamped_pixels: int = 0
     antialias_widths: list[tuple[float, float]] | None = None  # per depth, voxels (rows, cols); None: no filter
+    penalty: dict | None = None  # what the penalty did (RLPenalty.summary()); None: plain RL
+    stop_rule: dict | None = None  # what the data-driven stop saw and chose (RLStopRule.summary()); None: none
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -154,7 +189,7 @@ class _ScaledData(NamedTuple):
 
     def volume(self, g: torch.Tensor) -> torch.Tensor:
         """A scaled volume ``(B, n_z, Y, X)`` in the data's units, ``([B,] n_z, Y, X)`` as the caller gave the data."""
-        volume = g * self.scale.view(-1, 1, 1, 1)
+        volume = g * self.scale.view(-1, *(1,) * (g.ndim - 1))
         return volume if self.batched else volume[0]
 
 
@@ -169,8 +204,9 @@ class RichardsonLucy(nn.Module):
 
     Parameters
     ----------
-    projector : LightFieldProjector
-        The model ``H g + b`` (its background is used as ``b``). Its dtype is the compute dtype.
+    projector : LightFieldProjector or AdaptiveGridProjector
+        The model ``H g + b`` (its background is used as ``b``). Its dtype is the compute dtype. On an
+        :class:`~lfdeconv.projector.adaptive.AdaptiveGridProjector` the volume is its packed ``([B,] n)``.
     max_iter : int
         Iteration limit.
     rel_tol : float, optional
@@ -195,6 +231,10 @@ class RichardsonLucy(nn.Module):
     antialias_target : what the filter low-passes: ``"estimate"`` (the new estimate after each
         update, as Stefanoiu et al.) or ``"update"`` (the multiplicative correction
         ``Hᵀ(f / (H g + b)) / Hᵀ1`` before it multiplies the estimate: RL's fixed points are kept).
+    penalty : an :class:`RLPenalty` (one-step-late MAP-RL), e.g. total variation
+        (:class:`lfdeconv.reconstruct.rl_tv.TVPenalty`, Dey et al. 2006). None: plain RL.
+    stop : an :class:`RLStopRule`, a data-driven stop (:func:`lfdeconv.reconstruct.stopping.make_stop_rule`:
+        the discrepancy principle or a held-out likelihood). None: only the rules above.
 
     Shapes
     ------
@@ -203,7 +243,7 @@ class RichardsonLucy(nn.Module):
 
     def __init__(
         self,
-        projector: LightFieldProjector,
+        projector: LightFieldProjector | AdaptiveGridProjector,
         *,
         max_iter: int = 50,
         rel_tol: float | None = None,
@@ -214,10 +254,14 @@ class RichardsonLucy(nn.Module):
         antialias: "bool | DepthLowPass" = False,
         antialias_widths: Sequence[float | tuple[float, float]] | None = None,
         antialias_target: str = "estimate",
+        penalty: RLPenalty | None = None,
+        stop: RLStopRule | None = None,
     ) -> None:
         super().__init__()
-        if not isinstance(projector, LightFieldProjector):
-            raise TypeError(f"projector must be a LightFieldProjector, got {type(projector).__name__}")
+        if not isinstance(projector, (LightFieldProjector, AdaptiveGridProjector)):
+            raise TypeError(f"projector must be a LightFieldProjector or AdaptiveGridProjector, got {type(projector).__name__}")
+        if isinstance(projector, AdaptiveGridProjector) and (antialias is not False or antialias_widths is not None):
+            raise ValueError("the anti-aliasing filter acts on one lateral grid; an adaptive grid has several (turn antialias off)")
         if projector.dtype not in (torch.float32, torch.float64):
             raise TypeError(f"the projector is {projector.dtype}; RL computes in float32 or float64: call projector.to(torch.float32)")
         if projector.psf_requires_grad:
@@ -242,6 +286,8 @@ class RichardsonLucy(nn.Module):
         if antialias_target not in ("estimate", "update"):
             raise ValueError(f"antialias_target must be 'estimate' or 'update', got {antialias_target!r}")
         self.antialias_target = antialias_target
+        self.penalty = penalty
+        self.stop = stop
         self._sensitivity: dict[tuple[int, int], tuple[tuple, torch.Tensor]] = {}  # shape -> (sources, Hᵀ1)
         self.history: RLHistory | None = None
 
@@ -276,7 +322,7 @@ class RichardsonLucy(nn.Module):
         P = self.projector
         # what the back projection reads: by identity (weak references, so no stale id can match
         # and nothing is kept alive) and by in-place version
-        sources = [t for t in (P.H, getattr(P, "weight_back", None), getattr(P, "gain", None)) if t is not None]
+        sources = list(P.operator_tensors)
         entry = self._sensitivity.get(key)
         current = entry is not None and len(entry[0]) == len(sources) and all(
             ref() is t and version == t._version for (ref, version), t in zip(entry[0], sources)
@@ -295,7 +341,7 @@ class RichardsonLucy(nn.Module):
     @torch.no_grad()
     def reconstruct(self, image: torch.Tensor | np.ndarray, init: torch.Tensor | None = None, callback: Callback | None = None) -> RLResult:
         """Run RL on ``image``; see the class docstring. ``callback(k, volume, stats)`` may return True to stop."""
-        data, hist = self._prepare(image)
+        data, hist = self._prepare(image if self.stop is None else self.stop.begin(image, self.clamp_negative))
         if self.antialias is not None:
             hist.antialias_widths = list(self.antialias.widths)
         sens = self._sensitivity_of(data, hist)
@@ -308,16 +354,22 @@ class RichardsonLucy(nn.Module):
                 y, alpha = (g, 0.0) if extrapolation is None else extrapolation.predict(g)
                 mu = self._expected(y, data)
                 hist.nll.append(self._nll(mu, data))
+                rule_stops = self.stop is not None and self.stop.observe(k, y, mu * data.scale)
                 g_new = self._update(y, mu, data, sens)
                 if extrapolation is not None:
                     extrapolation.observe(g, y, g_new)
                 rel_change = _largest(relative_change(g_new, g))
                 g = g_new
                 stats = self._record(hist, k, rel_change, alpha, time.perf_counter() - t_start, bar)
-                reason = self._stop_reason(k, g, data, stats, callback)
+                reason = self._stop_reason(k, g, data, stats, callback) or (self.stop.reason if rule_stops else "")
                 if reason:
                     hist.stop_reason = reason
                     break
+            if self.stop is not None:
+                g = self.stop.volume(g)
+                hist.stop_rule = self.stop.summary()
+            if self.penalty is not None:
+                hist.penalty = self.penalty.summary()
             hist.final_nll = self._nll(self._expected(g, data), data)
         self.history = hist
         return RLResult(data.volume(g), hist)
@@ -369,7 +421,8 @@ class RichardsonLucy(nn.Module):
     def _update(self, y: torch.Tensor, mu: torch.Tensor, data: _ScaledData, sens: _Sensitivity) -> torch.Tensor:
         """One multiplicative RL step from ``y`` with expected image ``mu``: ``y · Hᵀ(f / max(mu, guard)) / Hᵀ1``."""
         ratio = data.f_n / torch.maximum(mu, data.guard)
-        correction = self.projector.back_project(ratio) * sens.inverse
+        inverse = sens.inverse if self.penalty is None else self.penalty.inverse_denominator(y, sens.values, sens.seen)
+        correction = self.projector.back_project(ratio) * inverse
         if self.antialias is not None and self.antialias_target == "update":
             correction = self.antialias(correction)
         g_new = y * correction
@@ -426,7 +479,8 @@ class RichardsonLucy(nn.Module):
                 raise ValueError(f"init has shape {tuple(init.shape)}; expected {expected_shape}")
             if not bool(torch.isfinite(init).all()) or bool((init < 0).any()):
                 raise ValueError("init must be finite and nonnegative")
-            g = (init if batched else init[None]) / scale.view(B, 1, 1, 1)
+            g = (init if batched else init[None]) / scale.view(B, *(1,) * len(volume_shape))
             return torch.where(seen, g, torch.zeros_like(g)).clone()
         level = mean_flux_level(f_n, float(sens.values.sum(dtype=torch.float64)), b_n)  # Σ(H c + b) = Σ f
-        return torch.where(seen, level.to(P.dtype).view(B, 1, 1, 1), torch.zeros((), dtype=P.dtype, device=P.device))
+        level = level.to(P.dtype).view(B, *(1,) * seen.ndim)
+        return torch.where(seen, level, torch.zeros((), dtype=P.dtype, device=P.device))
