@@ -160,12 +160,18 @@ def methods(quick: bool) -> list[Method]:
           Method("RL 15", iterations=15, run_keys=("reconstruction.iterations=15",)),
           Method("RL 8", iterations=8, run_keys=("reconstruction.iterations=8",)),
           Method("RL 30 + antialias", iterations=30, antialias="blur",
+                 run_keys=("reconstruction.iterations=30", "reconstruction.antialias=true",
+                           "reconstruction.antialias_target=estimate")),
+          Method("RL 30 + antialias (footprint)", iterations=30, antialias="footprint",
+                 run_keys=("reconstruction.iterations=30", "reconstruction.antialias=true",
+                           "reconstruction.antialias_target=estimate", "reconstruction.antialias_model=footprint")),
+          Method("RL 30 + antialias on update", iterations=30, antialias="blur", antialias_target="update",
                  run_keys=("reconstruction.iterations=30", "reconstruction.antialias=true")),
-          Method("RL 30 + antialias (footprint)", iterations=30, antialias="footprint"),
-          Method("RL 30 + antialias on update", iterations=30, antialias="blur", antialias_target="update"),
           Method("RL 30, s=4", s=4, iterations=30, run_keys=("reconstruction.iterations=30", "scene.voxels_per_lenslet=4")),
           Method("RL 30, s=3", s=3, iterations=30, run_keys=("reconstruction.iterations=30", "scene.voxels_per_lenslet=3")),
-          Method("RL 30, s=4 + antialias (footprint)", s=4, iterations=30, antialias="footprint"),
+          Method("RL 30, s=4 + antialias (footprint)", s=4, iterations=30, antialias="footprint",
+                 run_keys=("reconstruction.iterations=30", "scene.voxels_per_lenslet=4", "reconstruction.antialias=true",
+                           "reconstruction.antialias_target=estimate", "reconstruction.antialias_model=footprint")),
           Method("RL 30, s=3 + antialias (footprint)", s=3, iterations=30, antialias="footprint")]
     if quick:
         return [rl[0], rl[3], Method("RL 30, s=3", s=3, iterations=30)]
@@ -356,7 +362,8 @@ def real_rows(method_list: list[Method], workdir: Path, extra_keys: tuple[str, .
             out = workdir / f"{name}-{method.name.replace(' ', '_').replace(',', '').replace('+', 'p').replace('=', '')}"
             cmd = [sys.executable, "-m", "lfdeconv", "run", str(spec["config"]), "--set", f"output.dir={out}",
                    "--set", "output.figure=null"]
-            for key in method.run_keys + extra_keys:
+            grid_key = ("scene.lateral_grid=pixels",) if method.s is None else ()   # the pixel grid, as before
+            for key in method.run_keys + grid_key + extra_keys:
                 cmd += ["--set", key]
             t0 = time.perf_counter()
             done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)

@@ -225,10 +225,13 @@ class ReconstructionConfig:
         ``options.antialias_widths`` gives them by hand (one per depth, in voxels). The former
         spelling ``options.antialias: true`` means the same.
     antialias_model : how the filter's widths follow the depth
-        (:data:`lfdeconv.reconstruct.antialias.WIDTH_MODELS`): ``footprint`` (the default) places
-        the pixels' samples and filters only where one lenslet's samples leave a gap to the next
-        (at and near the native plane); ``gap`` the largest gap between all samples; ``blur``
-        counts the lenslets a depth's blur disc covers (the widths before; docs/guides/quality.md).
+        (:data:`lfdeconv.reconstruct.antialias.WIDTH_MODELS`): ``blur`` (the default) counts the
+        lenslets a depth's blur disc covers; ``footprint`` places the pixels' samples and filters
+        only where one lenslet's samples leave a gap to the next (at and near the native plane);
+        ``gap`` the largest gap between all samples (docs/guides/quality.md).
+    antialias_target : what the filter low-passes in each iteration: ``update`` (the default) the
+        multiplicative correction ``Hᵀ(f / (H g + b)) / Hᵀ1``, which keeps RL's fixed points and
+        agrees best with ground truth; ``estimate`` the new estimate (Stefanoiu et al.; the filter before).
     options : extra keyword arguments for the method's class (``RichardsonLucy`` or
         ``GradientReconstruction``), passed as they are.
     """
@@ -241,7 +244,8 @@ class ReconstructionConfig:
     optimizer: str = "adam"
     step_size: float | None = None
     antialias: bool = False
-    antialias_model: Literal["footprint", "gap", "blur"] = "footprint"
+    antialias_model: Literal["footprint", "gap", "blur"] = "blur"
+    antialias_target: Literal["update", "estimate"] = "update"
     options: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -254,6 +258,8 @@ class ReconstructionConfig:
             raise ConfigError(f"reconstruction.iterations: must be at least 1, got {self.iterations}")
         if self.antialias_model not in ("footprint", "gap", "blur"):
             raise ConfigError(f"reconstruction.antialias_model: 'footprint', 'gap' or 'blur', got {self.antialias_model!r}")
+        if self.antialias_target not in ("update", "estimate"):
+            raise ConfigError(f"reconstruction.antialias_target: 'update' or 'estimate', got {self.antialias_target!r}")
         if self.antialias and self.options.get("antialias") is False:
             raise ConfigError("reconstruction.antialias: true but reconstruction.options.antialias: false; keep one")
         if self.antialias_on and self.method == "gradient":

@@ -65,7 +65,8 @@ def config_hash(mapping: dict[str, Any]) -> str:
 #: (:func:`config_hash`) at the default, so that a config hashes as it did before they existed.
 ADDED_KEYS: dict[tuple[str, ...], Any] = {("reconstruction", "antialias"): False, ("psf", "strategy"): "auto",
                                            ("scene", "lateral_grid"): "auto",
-                                           ("reconstruction", "antialias_model"): "footprint"}
+                                           ("reconstruction", "antialias_model"): "blur",
+                                           ("reconstruction", "antialias_target"): "update"}
 
 
 def _former_names(mapping: dict[str, Any]) -> dict[str, Any]:

@@ -43,7 +43,7 @@ def run_rl(projector: "LightFieldProjector", image: "torch.Tensor", rc: Reconstr
     """Richardson–Lucy (plain or accelerated) on one image; returns (volume tensor, summary dict)."""
     from lfdeconv.reconstruct import RichardsonLucy
 
-    options = {**rc.options, **({"antialias": True} if rc.antialias_on else {})}
+    options = {**rc.options, **({"antialias": True, "antialias_target": rc.antialias_target} if rc.antialias_on else {})}
     if rc.antialias_on and options.get("antialias_widths") is None:
         raise ConfigError("reconstruction.antialias: no filter widths; give reconstruction.options.antialias_widths "
                           "(one per depth, voxels) or run through lfdeconv.pipeline, which takes them from the optics")
@@ -139,7 +139,7 @@ def antialias_optics(cfg: RunConfig) -> "OpticsParams | None":
 
 
 def antialias_widths(optics: "OpticsParams", depths_um: Sequence[float],
-                     voxel_um: tuple[float, float], model: str = "footprint") -> list[tuple[float, float]]:
+                     voxel_um: tuple[float, float], model: str = "blur") -> list[tuple[float, float]]:
     """The filter widths of a run, ``(rows, columns)`` in voxels per depth, from its optics, depths (µm) and
     lateral voxel ``(dy, dx)`` (µm) by ``model`` (``reconstruction.antialias_model``):
     :func:`lfdeconv.reconstruct.antialias.widths_for_optics`."""

@@ -116,14 +116,12 @@ WIDTH_MODELS = ("blur", "footprint", "gap")
 
 
 def widths_for_optics(optics, depths_um: Sequence[float], voxel_um: tuple[float, float],
-                      model: str = "footprint") -> list[tuple[float, float]]:
+                      model: str = "blur") -> list[tuple[float, float]]:
     """Filter widths ``ω = w(z) / voxel`` in voxels, ``(rows, columns)`` per depth, for simulated optics.
 
     ``optics`` is an :class:`lfdeconv.simulate.OpticsParams` (its lenslet pitch in the sample is
     ``period · voxel_pitch_um``); ``voxel_um`` is the reconstruction's lateral voxel ``(dy, dx)`` in µm;
-    ``model`` one of :data:`WIDTH_MODELS`: ``footprint`` (the default) since the ground-truth
-    benchmark (docs/guides/quality.md) showed ``blur`` over-filtering the planes beside the native
-    one, where the pixels' samples already interleave.
+    ``model`` one of :data:`WIDTH_MODELS` (docs/guides/quality.md compares them against ground truth).
     """
     per_pixel = optics.voxel_pitch_um
     pitch = 0.5 * (optics.period[0] * per_pixel[0] + optics.period[1] * per_pixel[1])

@@ -31,3 +31,14 @@ def test_lateral_grid_is_checked_and_hashes_as_before_at_its_default():
     with pytest.raises(ConfigError, match="scene.lateral_grid"):
         _cfg({"lateral_grid": "fine"})
     assert ADDED_KEYS[("scene", "lateral_grid")] == "auto"
+
+
+def test_antialias_keys_default_to_the_update_target_and_are_checked():
+    rc = _cfg().reconstruction
+    assert (rc.antialias, rc.antialias_target, rc.antialias_model) == (False, "update", "blur")
+    assert ADDED_KEYS[("reconstruction", "antialias_target")] == "update"
+    assert ADDED_KEYS[("reconstruction", "antialias_model")] == "blur"
+    for key, bad in (("antialias_target", "volume"), ("antialias_model", "box")):
+        with pytest.raises(ConfigError, match=f"reconstruction.{key}"):
+            config_from_mapping({"psf": {"simulate": {}}, "data": {"synthetic": {}},
+                                 "scene": {"depths_um": [0.0]}, "reconstruction": {key: bad}})

@@ -185,3 +185,22 @@ def test_widths_for_optics_by_model():
     assert foot[2][1] < blur[2][1] and foot[0][1] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="model"):
         widths_for_optics(optics, depths, voxel, model="box")
+
+
+def test_filtering_the_update_keeps_rl_fixed_points_and_filtering_the_estimate_does_not():
+    """At a fixed point of RL (data = H g exactly, started at g) the correction is 1 everywhere: the filtered
+    update leaves g as it is, the filtered estimate blurs it."""
+    gen = torch.Generator().manual_seed(5)
+    P = LightFieldProjector(torch.rand((2, 4, 4, 9, 9), generator=gen, dtype=torch.float64) + 0.1)
+    g = torch.zeros((2, 24, 24), dtype=torch.float64)
+    g[0, 8, 9] = 5.0
+    g[1, 15, 4] = 3.0
+    g += 0.01
+    image = P.forward_project(g)
+    widths = [4.0, 4.0]
+    upd = RichardsonLucy(P, max_iter=3, antialias=True, antialias_widths=widths, antialias_target="update")(image, init=g)
+    est = RichardsonLucy(P, max_iter=3, antialias=True, antialias_widths=widths, antialias_target="estimate")(image, init=g)
+    assert torch.allclose(upd, g, rtol=1e-9, atol=1e-12)
+    assert float((est - g).abs().max()) > 0.5
+    with pytest.raises(ValueError, match="antialias_target"):
+        RichardsonLucy(P, antialias=True, antialias_widths=widths, antialias_target="volume")
