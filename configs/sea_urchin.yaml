@@ -14,7 +14,7 @@ psf:
   transpose_mode: exact
 scene:
   depths_um: [-72.0, -60.0, -48.0, -36.0, -24.0, -12.0, 0.0, 12.0, 24.0, 36.0, 48.0, 60.0, 72.0]
-  roi: [292, 772, 292, 772]   # the egg (rectified pixels): 32 x 32 lenslets around it
+  roi: [285, 765, 285, 765]   # the egg (rectified pixels): 32 x 32 lenslets around it, on lenslet boundaries
   background: auto
 data:
   raw:

@@ -72,16 +72,19 @@ def test_z_order_is_validated_naming_the_key(tmp_path):
         config_from_mapping(_synthetic(tmp_path, "a", output={"z_order": "napari-lf", "format": "zarr"}))
 
 
+PIXELS = {"lateral_grid": "pixels"}  # one voxel per pixel: widths in pixels
+
+
 def test_antialias_alone_takes_its_widths_from_the_optics_and_equals_them_given_by_hand(tmp_path):
-    auto = _run(_synthetic(tmp_path, "auto", reconstruction={"antialias": True}))
+    auto = _run(_synthetic(tmp_path, "auto", scene=PIXELS, reconstruction={"antialias": True}))
     optics = load_optics("small")
     widths = [list(w) for w in widths_for_optics(optics, DEPTHS, optics.voxel_pitch_um)]
     assert widths[1] == pytest.approx([7.0, 7.0])  # the lenslet pitch at the native plane, in voxels
     assert np.allclose(auto["antialias_widths"], widths, rtol=1e-12, atol=0)
-    hand = _run(_synthetic(tmp_path, "hand", reconstruction={"options": {"antialias": True,
+    hand = _run(_synthetic(tmp_path, "hand", scene=PIXELS, reconstruction={"options": {"antialias": True,
                                                                           "antialias_widths": widths}}))
-    old_key = _run(_synthetic(tmp_path, "old", reconstruction={"options": {"antialias": True}}))
-    plain = _run(_synthetic(tmp_path, "plain"))
+    old_key = _run(_synthetic(tmp_path, "old", scene=PIXELS, reconstruction={"options": {"antialias": True}}))
+    plain = _run(_synthetic(tmp_path, "plain", scene=PIXELS))
     vol = {k: read_volume(tmp_path / k / "volume.tif")[0] for k in ("auto", "hand", "old", "plain")}
     np.testing.assert_array_equal(vol["auto"], vol["hand"])
     np.testing.assert_array_equal(vol["auto"], vol["old"])
@@ -89,7 +92,7 @@ def test_antialias_alone_takes_its_widths_from_the_optics_and_equals_them_given_
     assert "antialias_widths" not in hand and "antialias_widths" not in plain
     # widths by hand win over the optics
     other = [[1.0, 1.0], [3.0, 3.0], [1.0, 1.0]]
-    _run(_synthetic(tmp_path, "other", reconstruction={"antialias": True, "options": {"antialias_widths": other}}))
+    _run(_synthetic(tmp_path, "other", scene=PIXELS, reconstruction={"antialias": True, "options": {"antialias_widths": other}}))
     assert not np.array_equal(read_volume(tmp_path / "other" / "volume.tif")[0], vol["auto"])
 
 
