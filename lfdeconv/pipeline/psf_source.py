@@ -116,6 +116,22 @@ def load_psf(ctx: RunContext, source: "PSFFile | None") -> LoadedPSF:
     return psf
 
 
+def simulated_voxels_per_lenslet(cfg: "RunConfig", period: tuple[int, int]) -> int | None:
+    """The ``voxels_per_lenslet`` a simulated PSF of lenslet ``period`` ``(N_y, N_x)`` pixels is built with:
+    ``scene.voxels_per_lenslet`` where given, else per ``scene.lateral_grid`` (``auto``: at most
+    :data:`~lfdeconv.config.sections.AUTO_VOXELS_PER_LENSLET`; ``pixels`` or a ``prevedel`` transpose:
+    None, one voxel per pixel)."""
+    from lfdeconv.config.sections import AUTO_VOXELS_PER_LENSLET
+
+    scene = cfg.scene
+    if scene.voxels_per_lenslet is not None:
+        return scene.voxels_per_lenslet
+    if scene.lateral_grid == "pixels" or cfg.psf.transpose_mode == "prevedel":
+        return None
+    s = min(AUTO_VOXELS_PER_LENSLET, *period)
+    return None if s >= max(period) else s
+
+
 def simulated_psf(ctx: RunContext) -> LoadedPSF:
     """``psf.simulate``: the wave-optics PSF (from the cache where it holds it), for the rectified pixel of raw data;
     with a depth-adaptive grid (``scene.voxels_per_lenslet`` a list or ``adaptive``) one PSF per grid."""
@@ -123,12 +139,14 @@ def simulated_psf(ctx: RunContext) -> LoadedPSF:
 
     cfg, quiet = ctx.cfg, ctx.quiet
     optics, source = simulation_optics(cfg)
-    check_simulated_size(ctx, optics)
     if cfg.scene.adaptive_grid:
+        check_simulated_size(ctx, optics)
         return simulated_groups(ctx, optics, source)
+    voxels = simulated_voxels_per_lenslet(cfg, optics.period)
+    check_simulated_size(ctx, optics, voxels)
     say(f"PSF: simulation of {source}, {len(cfg.scene.depths_um)} depths...", quiet)
     with ctx.timer("simulate PSF"), progress(None, quiet, "PSF depths", total=len(cfg.scene.depths_um)) as bar:
-        result = _simulate(cfg, optics, cfg.scene.depths_um, cfg.scene.voxels_per_lenslet, bar)
+        result = _simulate(cfg, optics, cfg.scene.depths_um, voxels, bar)
     sim = result.psf
     say(result.describe(), quiet)
     voxel = tuple(float(v) for v in sim.voxel_um)
@@ -210,9 +228,10 @@ def simulated_groups(ctx: RunContext, optics: "OpticsParams", source: str) -> Lo
                      groups=[(index, sim.H.detach().to(ctx.dtype)) for (_, index), sim in zip(groups, sims)])
 
 
-def check_simulated_size(ctx: RunContext, optics: "OpticsParams") -> None:
+def check_simulated_size(ctx: RunContext, optics: "OpticsParams", voxels: int | None = None) -> None:
     """Refuse, before simulating, a ``psf.simulate`` PSF that cannot fit in memory (its size estimated from
-    the optics, the depths and the options: :func:`lfdeconv.simulate.estimate_psf_size`), naming the keys to change."""
+    the optics, the depths, ``voxels`` per lenslet (None: as configured) and the options:
+    :func:`lfdeconv.simulate.estimate_psf_size`), naming the keys to change."""
     from lfdeconv.simulate import estimate_psf_size
     from lfdeconv.simulate.sampling import check_simulation_memory
 
@@ -221,8 +240,9 @@ def check_simulated_size(ctx: RunContext, optics: "OpticsParams") -> None:
     kernel_shape = options.get("kernel_shape") if isinstance(options, dict) else None
     dtype = str(options.get("dtype", "float32")) if isinstance(options, dict) else "float32"
     try:
-        voxels = cfg.scene.voxels_per_lenslet  # a depth-adaptive grid: at most that of its finest grid
-        voxels = None if voxels == "adaptive" else max(voxels) if isinstance(voxels, list) else voxels
+        if voxels is None:  # as configured; a depth-adaptive grid: at most that of its finest grid
+            voxels = cfg.scene.voxels_per_lenslet
+            voxels = None if voxels == "adaptive" else max(voxels) if isinstance(voxels, list) else voxels
         estimate = estimate_psf_size(optics, cfg.scene.depths_um, kernel_shape=kernel_shape, voxels_per_lenslet=voxels,
                                      itemsize=8 if dtype.endswith("float64") else 4)
     except (TypeError, ValueError):

@@ -66,6 +66,9 @@ def config_hash(mapping: dict[str, Any]) -> str:
 ADDED_KEYS: dict[tuple[str, ...], Any] = {
     ("reconstruction", "antialias"): False,
     ("psf", "strategy"): "auto",
+    ("scene", "lateral_grid"): "auto",
+    ("reconstruction", "antialias_model"): "blur",
+    ("reconstruction", "antialias_target"): "update",
     ("reconstruction", "stop", "rule"): "none",
     ("reconstruction", "stop", "holdout_fraction"): 0.1,
     ("reconstruction", "stop", "patience"): 5,
