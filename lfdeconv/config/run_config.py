@@ -10,7 +10,7 @@ renamed (:data:`RENAMED_KEYS`, e.g. ``psf.transpose`` -> ``psf.transpose_mode``)
 the file and in ``--set``, with a :class:`RenamedKeyWarning` naming the new key.
 
 Relative input paths (``psf.file``, ``data.images``, ``scene.background`` when
-it is a file, ``psf.simulate.optics`` when it is a file) are relative to the config file's
+it is a file, ``psf.simulate.optics`` when it is a file, ``reconstruction.network``) are relative to the config file's
 folder; ``output.dir`` is relative to the working directory. :func:`load_config` returns a config
 with every path made absolute, which is what :func:`provenance` records.
 
@@ -198,7 +198,10 @@ def _resolve_paths(cfg: RunConfig, base: Path) -> RunConfig:
     if isinstance(scene.background, str) and scene.background != BACKGROUND_AUTO:
         scene = dataclasses.replace(scene, background=_absolute(scene.background, base))
     output = dataclasses.replace(cfg.output, dir=str(Path(os.path.expanduser(cfg.output.dir)).resolve()))
-    return dataclasses.replace(cfg, psf=psf, data=data, scene=scene, output=output)
+    rc = cfg.reconstruction
+    if rc.network is not None:
+        rc = dataclasses.replace(rc, network=_absolute(rc.network, base))
+    return dataclasses.replace(cfg, psf=psf, data=data, scene=scene, output=output, reconstruction=rc)
 
 
 _OPTIONAL_SECTIONS = {("psf", "simulate"): SimulatedPSFConfig, ("data", "synthetic"): SyntheticDataConfig,

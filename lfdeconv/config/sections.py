@@ -29,7 +29,7 @@ __all__ = [
 CONFIG_VERSION = 1
 #: ``scene.background: auto``: estimate a constant camera offset from the data (raw frames only).
 BACKGROUND_AUTO = "auto"
-METHODS = ("rl", "rl_accelerated", "gradient")
+METHODS = ("rl", "rl_accelerated", "gradient", "network")
 
 
 def _positive(value: float | int | None, key: str, allow_zero: bool = False) -> None:
@@ -170,7 +170,8 @@ class StopConfig:
 class ReconstructionConfig:
     """How the volume is reconstructed.
 
-    method : ``rl`` (Richardson–Lucy), ``rl_accelerated`` (Biggs–Andrews) or ``gradient``.
+    method : ``rl`` (Richardson–Lucy), ``rl_accelerated`` (Biggs–Andrews), ``gradient`` or ``network``
+        (a trained network, ``reconstruction.network``).
     iterations : the most iterations (gradient: optimizer steps) to run.
     stop : early stopping (:class:`StopConfig`).
     regularizer : TV and L1 weights for the gradient method
@@ -187,9 +188,11 @@ class ReconstructionConfig:
         spelling ``options.antialias: true`` means the same.
     options : extra keyword arguments for the method's class (``RichardsonLucy`` or
         ``GradientReconstruction``), passed as they are.
+    network : method ``network``: the model file ``lfdeconv train`` wrote (``model.pt``), relative to
+        the config file's folder. It is refused for a PSF or voxel grid it was not trained for.
     """
 
-    method: Literal["rl", "rl_accelerated", "gradient"] = "rl"
+    method: Literal["rl", "rl_accelerated", "gradient", "network"] = "rl"
     iterations: int = 30
     stop: StopConfig = field(default_factory=StopConfig)
     regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
@@ -198,6 +201,7 @@ class ReconstructionConfig:
     step_size: float | None = None
     antialias: bool = False
     options: dict[str, Any] = field(default_factory=dict)
+    network: str | None = None
 
     @property
     def antialias_on(self) -> bool:
@@ -216,6 +220,16 @@ class ReconstructionConfig:
             raise ConfigError("reconstruction.options.antialias_widths: given, but the filter is off; set "
                               "reconstruction.antialias: true")
         _positive(self.step_size, "reconstruction.step_size")
+        if self.method == "network" and not self.network:
+            raise ConfigError("reconstruction.network: method 'network' needs the model file, e.g. "
+                              "reconstruction.network: runs/train/model.pt (written by lfdeconv train)")
+        if self.network is not None and self.method != "network":
+            raise ConfigError(f"reconstruction.network: a model file is used by method 'network' (method is "
+                              f"{self.method!r}); set reconstruction.method: network, or leave the file out "
+                              "(--set reconstruction.network=null)")
+        if self.method == "network" and (self.antialias_on or self.options):
+            raise ConfigError("reconstruction.options: a network takes no options (its settings are in its model "
+                              "file); leave reconstruction.options and reconstruction.antialias out")
         if self.regularizer.active and self.method != "gradient":
             raise ConfigError(f"reconstruction.regularizer: TV/L1 weights need method 'gradient' (method is "
                               f"{self.method!r}); set their weights to 0 or use method 'gradient'")

@@ -24,7 +24,8 @@ if TYPE_CHECKING:
 __all__ = ["FrameRef", "OutputPlan", "RunContext", "Stages", "METHOD_NAMES", "torch_device", "torch_dtype"]
 
 #: How the log names each ``reconstruction.method``.
-METHOD_NAMES = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy", "gradient": "gradient"}
+METHOD_NAMES = {"rl": "Richardson-Lucy", "rl_accelerated": "accelerated Richardson-Lucy", "gradient": "gradient",
+                "network": "network"}
 
 
 class FrameRef(NamedTuple):

@@ -80,7 +80,8 @@ def background_path(cfg: RunConfig) -> str | None:
 
 def input_paths(cfg: RunConfig) -> list[str]:
     """Every input file of a run (no output may replace one of them)."""
-    return [p for p in [cfg.psf.file, *cfg.data.images, background_path(cfg), *(p for _, p in raw_paths(cfg))] if p]
+    return [p for p in [cfg.psf.file, *cfg.data.images, background_path(cfg), *(p for _, p in raw_paths(cfg)),
+                        cfg.reconstruction.network] if p]
 
 
 def check_inputs(cfg: RunConfig) -> None:
@@ -88,7 +89,8 @@ def check_inputs(cfg: RunConfig) -> None:
     from lfdeconv.io.errors import require_file
 
     named = [("psf.file", cfg.psf.file), *(("data.images", p) for p in cfg.data.images),
-             ("scene.background", background_path(cfg)), *raw_paths(cfg)]
+             ("scene.background", background_path(cfg)), *raw_paths(cfg),
+             ("reconstruction.network", cfg.reconstruction.network)]
     for key, p in named:
         if p and not (key in ("data.images", "data.raw.image") and Path(p).is_dir()):  # a folder of frames, Zarr
             require_file(p, f"{key}: ", "a relative path in a config file is relative to that file's folder")
@@ -96,6 +98,9 @@ def check_inputs(cfg: RunConfig) -> None:
         raise ConfigError("scene.roi: a synthetic phantom is made at the region's size; set data.synthetic.size "
                           "instead of scene.roi")
     check_options(cfg.reconstruction)
+    from lfdeconv.pipeline.solve import check_network
+
+    check_network(cfg)
 
 
 #: What the run sets itself from the config, by method class: the config key to use instead.
@@ -112,6 +117,8 @@ def check_options(rc: ReconstructionConfig) -> None:
 
     from lfdeconv.reconstruct import GradientReconstruction, RichardsonLucy
 
+    if rc.method == "network":  # no options (ReconstructionConfig refuses them)
+        return
     cls = GradientReconstruction if rc.method == "gradient" else RichardsonLucy
     params = inspect.signature(cls.__init__).parameters
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):

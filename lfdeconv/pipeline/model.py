@@ -20,7 +20,7 @@ from lfdeconv.pipeline.prepare import FlatDivide, FramePrep, prepare_lattice
 from lfdeconv.pipeline.inputs import background_path
 from lfdeconv.pipeline.psf_source import LoadedPSF, checked_psf
 from lfdeconv.pipeline.report import say
-from lfdeconv.pipeline.solve import antialias_optics, antialias_widths, with_antialias_widths
+from lfdeconv.pipeline.solve import antialias_optics, antialias_widths, network_for, with_antialias_widths
 
 if TYPE_CHECKING:
     import torch
@@ -64,6 +64,9 @@ def build_model(ctx: RunContext) -> RunModel:
     background = read_background(cfg, ctx.dtype)
     scene, projector = build_run_projector(ctx, psf)
     model = RunModel(psf, scene, projector, FramePrep(cfg, scene), background)
+    if cfg.reconstruction.method == "network":  # refused for another PSF or grid before any frame is made
+        with ctx.timer("load network"):
+            network_for(projector, cfg.reconstruction.network)
     if optics is not None:
         model.antialias_widths = antialias_widths(optics, psf.depths, psf.voxel)
         ctx.stages = dataclasses.replace(ctx.stages, reconstruct=functools.partial(

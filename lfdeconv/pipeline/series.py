@@ -63,7 +63,8 @@ def config_hash(mapping: dict[str, Any]) -> str:
 
 #: Config keys added after stores were first written, with their default: left out of the hash
 #: (:func:`config_hash`) at the default, so that a config hashes as it did before they existed.
-ADDED_KEYS: dict[tuple[str, ...], Any] = {("reconstruction", "antialias"): False}
+ADDED_KEYS: dict[tuple[str, ...], Any] = {("reconstruction", "antialias"): False,
+                                           ("reconstruction", "network"): None}
 
 
 def _former_names(mapping: dict[str, Any]) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""The reconstruction of one image (or a batch) by the configured method: Richardson–Lucy or the gradient method.
+"""The reconstruction of one image (or a batch) by the configured method: Richardson–Lucy, the gradient method
+or a trained network (``reconstruction.network``, :func:`run_network`).
 
 Each adapter returns the volume tensor and a summary dict (``iterations``, ``stop_reason``,
 ``last_rel_change`` and the method's own records) that the metrics and the series store keep.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import weakref
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from lfdeconv.config import ConfigError, ReconstructionConfig, RunConfig, StopConfig
@@ -21,7 +23,7 @@ if TYPE_CHECKING:
     from lfdeconv.projector.module import LightFieldProjector
     from lfdeconv.simulate import OpticsParams
 
-__all__ = ["reconstruct", "run_rl", "run_gradient", "gradient_stop", "SUMMARY_KEYS", "antialias_optics",
+__all__ = ["reconstruct", "run_rl", "run_gradient", "run_network", "network_for", "check_network", "gradient_stop", "SUMMARY_KEYS", "antialias_optics",
            "antialias_widths", "with_antialias_widths"]
 
 #: The summary entries a series keeps per frame in its store.
@@ -34,8 +36,67 @@ def reconstruct(projector: "LightFieldProjector", image: "torch.Tensor", rc: Rec
 
     The default ``reconstruct`` stage of :class:`~lfdeconv.pipeline.context.Stages`.
     """
+    if rc.method == "network":
+        return run_network(projector, image, rc, clamp_negative, progress)
     run = run_gradient if rc.method == "gradient" else run_rl
     return run(projector, image, rc, clamp_negative, progress)
+
+
+#: The networks loaded in this process, per projector (a series' worker loads its own once).
+_NETWORKS: "weakref.WeakKeyDictionary[Any, dict[str, Any]]" = weakref.WeakKeyDictionary()
+
+
+def network_for(projector: "LightFieldProjector", path: str) -> "torch.nn.Module":
+    """The network of model file ``path`` on ``projector``, loaded once per projector and file.
+
+    :func:`lfdeconv.reconstruct.learned.load_model` refuses, in one line, a model trained for
+    another PSF or voxel grid.
+    """
+    from lfdeconv.reconstruct.learned.model_file import load_model
+
+    loaded = _NETWORKS.setdefault(projector, {})
+    if path not in loaded:
+        net = load_model(path, projector, map_location=projector.device)
+        loaded[path] = net.eval()
+    return loaded[path]
+
+
+def check_network(cfg: RunConfig) -> None:
+    """Before any PSF is read: ``reconstruction.network`` is a model file, trained for the run's depths where both
+    are known (the PSF and grid are checked once the projector is built, :func:`network_for`)."""
+    rc = cfg.reconstruction
+    if rc.method != "network":
+        return
+    from lfdeconv.reconstruct.learned.model_file import read_model_info
+
+    info = read_model_info(rc.network)
+    trained = (info.get("geometry") or {}).get("depths_um")
+    wanted = cfg.scene.depths_um
+    if trained is not None and wanted is not None and [round(float(d), 6) for d in trained] != \
+            [round(float(d), 6) for d in wanted]:
+        raise ConfigError(f"reconstruction.network: {rc.network} was trained for depths {list(trained)} µm, this run "
+                          f"models {list(wanted)} (scene.depths_um); train a model for these depths (lfdeconv train) "
+                          "or use the depths it was trained for")
+
+
+def run_network(projector: "LightFieldProjector", image: "torch.Tensor", rc: ReconstructionConfig,
+                clamp_negative: bool, progress: bool) -> tuple["torch.Tensor", dict[str, Any]]:
+    """A trained network (``reconstruction.network``) on one image ``(Y, X)`` or a batch ``(B, Y, X)``.
+
+    The background is the projector's. Returns (volume tensor, summary dict).
+    """
+    import torch
+
+    from lfdeconv.reconstruct.data import prepare_image
+
+    net = network_for(projector, rc.network)
+    prepared = prepare_image(image, dtype=projector.dtype, device=projector.device, clamp_negative=clamp_negative)
+    with torch.inference_mode():
+        volume = net(prepared.image)
+    config = dict(getattr(net, "config", {}))
+    summary = {"iterations": int(config.get("steps", 1)), "stop_reason": f"network ({config.get('kind', 'model')})",
+               "network": rc.network, "clamped_pixels": prepared.clamped_pixels}
+    return volume, summary
 
 
 def run_rl(projector: "LightFieldProjector", image: "torch.Tensor", rc: ReconstructionConfig, clamp_negative: bool,
