@@ -2,6 +2,7 @@
 
 - ``run`` (:mod:`lfdeconv.cli.run`): the reconstruction a YAML config describes;
 - ``demo`` (:mod:`lfdeconv.cli.demo`): the built-in demo run (no files needed);
+- ``train`` (:mod:`lfdeconv.cli.train`): train a reconstruction network (``model.pt``);
 - ``transpose`` (:mod:`lfdeconv.cli.transpose`): the transposed PSF Ht of a PSF file;
 - ``calibrate`` (:mod:`lfdeconv.cli.calibrate`): find the lenslet lattice on a white image;
 - ``info`` (:mod:`lfdeconv.cli.info`): describe a PSF, image or volume file.
@@ -19,7 +20,7 @@ import sys
 from typing import Any, Sequence
 
 from lfdeconv import __version__
-from lfdeconv.cli import calibrate, demo, info, run, transpose
+from lfdeconv.cli import calibrate, demo, info, run, train, transpose
 from lfdeconv.cli.errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USER_ERROR, Terminated,
                                  error_message, is_out_of_memory, kept_text, renamed_names_warned, silence_stdout,
                                  sigterm_stops, user_errors)
@@ -27,7 +28,7 @@ from lfdeconv.cli.errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_TERMIN
 __all__ = ["COMMANDS", "build_parser", "main"]
 
 #: The command modules, in the order ``lfdeconv --help`` lists them.
-COMMANDS = (run, demo, transpose, calibrate, info)
+COMMANDS = (run, demo, train, transpose, calibrate, info)
 
 
 def _common_options(after_command: bool) -> argparse.ArgumentParser:

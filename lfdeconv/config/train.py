@@ -64,14 +64,14 @@ class ScenesConfig:
         ``data.synthetic.photons`` of a run); the images have Poisson noise.
     background : ``[low, high]`` camera offset (background) per pixel, in photons, part of the model
         ``f = A g + b``.
-    empty_planes : the chance that a depth plane holds no object centre.
+    kind_weights : the relative chance of each of ``kinds`` (None: equal). A scene mixes one or two kinds.
     """
 
     kinds: list[Literal["beads", "tubes", "shells", "blobs"]] = field(default_factory=lambda: list(SCENE_KINDS))
     count: list[int] = field(default_factory=lambda: [4, 20])
     photons: list[float] = field(default_factory=lambda: [100.0, 1000.0])
     background: list[float] = field(default_factory=lambda: [1.0, 4.0])
-    empty_planes: float = 0.2
+    kind_weights: list[float] | None = None
 
     def __post_init__(self) -> None:
         if not self.kinds or len(set(self.kinds)) != len(self.kinds):
@@ -79,8 +79,10 @@ class ScenesConfig:
         _range(self.count, "data.scenes.count", 1, whole=True)
         _range(self.photons, "data.scenes.photons", 1e-12)
         _range(self.background, "data.scenes.background", 0.0)
-        if not 0 <= self.empty_planes < 1:
-            raise ConfigError(f"data.scenes.empty_planes: a probability in [0, 1), got {self.empty_planes}")
+        if self.kind_weights is not None and (len(self.kind_weights) != len(self.kinds) or min(self.kind_weights) < 0
+                                              or sum(self.kind_weights) <= 0):
+            raise ConfigError(f"data.scenes.kind_weights: one weight >= 0 per kind of data.scenes.kinds "
+                              f"({len(self.kinds)}), not all 0, got {self.kind_weights}")
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,8 @@ class TrainDataConfig:
         ``scene.voxels_per_lenslet``); None: one voxel per pixel.
     kernel_threshold : crop the kernels at this fraction of each depth's peak (a run config's
         ``scene.kernel_threshold``); None: the full kernels.
+    voxel_um : lateral voxel size ``[dy, dx]`` in µm (a run config's ``scene.voxel_um``; default: from the
+        optics or the PSF file).
     image_size : ``[Y, X]`` of the training images in pixels.
     scenes : the random scenes (:class:`ScenesConfig`).
     batch_size : images per training step.
@@ -106,6 +110,7 @@ class TrainDataConfig:
     depths_um: list[float] | None = None
     voxels_per_lenslet: int | None = None
     kernel_threshold: float | None = None
+    voxel_um: list[float] | None = None
     image_size: list[int] = field(default_factory=lambda: [63, 63])
     scenes: ScenesConfig = field(default_factory=ScenesConfig)
     batch_size: int = 4
@@ -121,7 +126,7 @@ class TrainDataConfig:
         _at_least(self.workers, "data.workers", 0)
         try:  # the run config's checks of the same keys, under this section's names
             SceneConfig(depths_um=self.depths_um, kernel_threshold=self.kernel_threshold,
-                        voxels_per_lenslet=self.voxels_per_lenslet)
+                        voxels_per_lenslet=self.voxels_per_lenslet, voxel_um=self.voxel_um)
         except ConfigError as exc:
             raise ConfigError(str(exc).replace("scene.", "data.", 1)) from None
         if self.psf.simulate is not None and self.depths_um is None:
@@ -137,7 +142,7 @@ class ModelConfig:
     steps : unrolled: the Richardson–Lucy steps.
     shared : unrolled: one CNN for every step (true) or one per step (false).
     channels : feature channels of the CNNs.
-    depth : unrolled: convolution layers of each step's CNN.
+    layers : unrolled: hidden 3-D convolutions of each step's CNN.
     levels : direct: levels of the U-Net (lateral poolings).
     """
 
@@ -145,11 +150,11 @@ class ModelConfig:
     steps: int = 4
     shared: bool = False
     channels: int = 8
-    depth: int = 2
+    layers: int = 2
     levels: int = 2
 
     def __post_init__(self) -> None:
-        for key in ("steps", "channels", "depth"):
+        for key in ("steps", "channels", "layers"):
             _at_least(getattr(self, key), f"model.{key}", 1)
         _at_least(self.levels, "model.levels", 0)
 
@@ -157,7 +162,7 @@ class ModelConfig:
         """The keys of this kind of network, as :func:`lfdeconv.reconstruct.learned.build_model` takes them."""
         if self.kind == "unrolled":
             return {"kind": "unrolled", "steps": self.steps, "shared": self.shared, "channels": self.channels,
-                    "depth": self.depth}
+                    "layers": self.layers}
         return {"kind": "direct", "channels": self.channels, "levels": self.levels}
 
 
@@ -192,7 +197,8 @@ class ScheduleConfig:
     """The learning-rate schedule over ``steps``.
 
     name : ``cosine`` (from ``optimizer.lr`` down to 0 at the last step) or ``constant``.
-    warmup_steps : steps of linear warm-up from 0 to ``optimizer.lr`` first.
+    warmup_steps : steps of linear warm-up from ``optimizer.lr / 10`` to ``optimizer.lr`` first (at most
+        ``steps`` − 1 of them).
     """
 
     name: Literal["cosine", "constant"] = "cosine"
@@ -291,9 +297,6 @@ class TrainConfig:
         _at_least(self.steps, "steps", 1)
         _at_least(self.checkpoint_every, "checkpoint_every", 0)
         _at_least(self.log_every, "log_every", 1)
-        if self.schedule.warmup_steps >= self.steps:
-            raise ConfigError(f"schedule.warmup_steps: {self.schedule.warmup_steps} is not fewer than steps "
-                              f"({self.steps})")
         if self.evaluation.depth_factor > 1 and self.data.psf.simulate is None:
             raise ConfigError("evaluation.depth_factor: finer sub-depths are simulated, so they need "
                               "data.psf.simulate; with data.psf.file use depth_factor 1")
@@ -304,7 +307,7 @@ class TrainConfig:
         of ``data.image_size``; ``reconstruction`` sets keys of its ``reconstruction`` section."""
         data = self.data
         scene = SceneConfig(depths_um=data.depths_um, kernel_threshold=data.kernel_threshold,
-                            voxels_per_lenslet=data.voxels_per_lenslet)
+                            voxels_per_lenslet=data.voxels_per_lenslet, voxel_um=data.voxel_um)
         return RunConfig(psf=data.psf, data=DataConfig(synthetic=SyntheticDataConfig(size=list(data.image_size))),
                          scene=scene, reconstruction=ReconstructionConfig(**reconstruction),
                          output=OutputConfig(dir=self.output.dir), dtype=self.dtype, device=self.device,

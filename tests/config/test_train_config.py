@@ -30,7 +30,7 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
     assert cfg.data.scenes.kinds == ["beads", "shells"] and cfg.optimizer.lr == 1e-3
     assert cfg.model.network_config() == {"kind": "direct", "channels": 8, "levels": 2}
     assert set(train_config_from_mapping(MINIMAL).model.network_config()) == {"kind", "steps", "shared", "channels",
-                                                                               "depth"}
+                                                                               "layers"}
 
 
 @pytest.mark.parametrize("mapping, overrides, message", [
@@ -44,7 +44,7 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
     (MINIMAL, ["data.scenes.kinds=[]"], r"data.scenes.kinds: one or more distinct kinds"),
     (MINIMAL, ["data.scenes.count=[5, 2]"], r"data.scenes.count: need 1 <= low <= high"),
     (MINIMAL, ["data.scenes.photons=[100]"], r"data.scenes.photons: expected \[low, high\]"),
-    (MINIMAL, ["data.scenes.empty_planes=1"], r"data.scenes.empty_planes: a probability"),
+    (MINIMAL, ["data.scenes.kind_weights=[1, 2]"], r"data.scenes.kind_weights: one weight >= 0 per kind"),
     (MINIMAL, ["data.depths_um=[3, 0]"], r"data.depths_um: list the depths in increasing order"),
     ({"data": {}}, [], r"data.depths_um: a simulated PSF needs the depths"),
     (MINIMAL, ["data.kernel_threshold=2"], r"data.kernel_threshold: a fraction of the peak"),
@@ -54,7 +54,7 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
     (MINIMAL, ["model.channels=0"], r"model.channels: must be at least 1"),
     (MINIMAL, ["optimizer.name=lbfgs"], r"optimizer.name: 'lbfgs' is not allowed"),
     (MINIMAL, ["optimizer.lr=0"], r"optimizer.lr: must be > 0"),
-    (MINIMAL, ["schedule.warmup_steps=20", "steps=10"], r"schedule.warmup_steps: 20 is not fewer than steps"),
+    (MINIMAL, ["schedule.warmup_steps=-1"], r"schedule.warmup_steps: must be at least 0"),
     (MINIMAL, ["steps=many"], r"steps: expected a whole number, got 'many'"),
     (MINIMAL, ["device=gpu"], r"device: 'gpu' is not allowed"),
     (MINIMAL, ["threads=0"], r"threads: 'auto' or a whole number"),
