@@ -1,7 +1,8 @@
 """MkDocs hook: write the generated reference pages into the site at build time.
 
 ``reference/config.md`` comes from :func:`lfdeconv.config.reference.config_reference` (the
-RunConfig dataclasses), ``reference/optics.md`` from
+RunConfig dataclasses), ``reference/train-config.md`` from
+:func:`~lfdeconv.config.reference.train_config_reference` (the TrainConfig dataclasses), ``reference/optics.md`` from
 :func:`lfdeconv.simulate.reference.optics_reference` (OpticsParams and the shipped optics files) and
 ``reference/cli.md`` from :func:`lfdeconv.cli.reference.cli_reference`
 (the argument parser), so the pages always match the installed code. Nothing is written into
@@ -13,6 +14,7 @@ from mkdocs.structure.files import File, Files
 
 GENERATED = {
     "reference/config.md": ("lfdeconv.config.reference", "config_reference"),
+    "reference/train-config.md": ("lfdeconv.config.reference", "train_config_reference"),
     "reference/optics.md": ("lfdeconv.simulate.reference", "optics_reference"),
     "reference/cli.md": ("lfdeconv.cli.reference", "cli_reference"),
 }

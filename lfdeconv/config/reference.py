@@ -2,8 +2,9 @@
 
 :func:`config_reference` walks :class:`lfdeconv.config.RunConfig` and the section dataclasses it
 holds (``psf``, ``psf.simulate``, ``scene``, ``reconstruction`` and so on) and writes one table per
-section: each key's full path, its type, its default and its description. The descriptions are
-read from where the dataclasses document their fields:
+section: each key's full path, its type, its default and its description (:func:`train_config_reference`:
+the same for ``lfdeconv train``'s :class:`lfdeconv.config.train.TrainConfig`). The descriptions are read
+from where the dataclasses document their fields:
 
 - the class docstring, in lines ``name : text`` (``a, b : text`` documents several keys at once;
   continuation lines are indented; several ``name : text`` entries may share one line);
@@ -21,7 +22,7 @@ import types
 import typing
 from typing import Any, Iterator, get_args, get_origin, get_type_hints
 
-__all__ = ["ConfigKey", "config_keys", "config_reference", "field_docs", "rst_to_markdown"]
+__all__ = ["ConfigKey", "config_keys", "config_reference", "field_docs", "rst_to_markdown", "train_config_reference"]
 
 _ENTRY = re.compile(r"^(\s*)([A-Za-z_]\w*(?:\s*,\s*[A-Za-z_]\w*)*)\s+:\s+(.*)$")
 
@@ -188,13 +189,6 @@ def _cell(text: str) -> str:
 def config_reference() -> str:
     """The config reference page, markdown: one table per section, every key with type, default and doc."""
     from lfdeconv.config import RunConfig
-    keys = list(config_keys(RunConfig))
-    sections: dict[str, list[ConfigKey]] = {"": []}
-    for key in keys:
-        parent = key.path.rpartition(".")[0]
-        sections.setdefault(parent, []).append(key)
-        if key.section:
-            sections.setdefault(key.path, [])
     lines = [
         "# Config reference",
         "",
@@ -205,6 +199,40 @@ def config_reference() -> str:
         "is relative to the working folder.",
         "",
     ]
+    lines += _section_tables(RunConfig)
+    lines += _renamed_keys()
+    return "\n".join(lines)
+
+
+def train_config_reference() -> str:
+    """The train config reference page (``lfdeconv train``), markdown: one table per section of
+    :class:`lfdeconv.config.train.TrainConfig`."""
+    from lfdeconv.config.train import TrainConfig
+
+    lines = [
+        "# Train config reference",
+        "",
+        "Every key a train config (YAML, for `lfdeconv train`) may hold, generated from the dataclasses of "
+        "`lfdeconv.config.train` when this site was built. Unknown keys and wrong types are errors that name "
+        "the key; any key can be overridden: `lfdeconv train CONFIG --set a.b=value` (the value is YAML). "
+        "`data.psf` is a run config's `psf` section. Relative input paths are relative to the config file; "
+        "`output.dir` is relative to the working folder. See the guide "
+        "[Training from the command line](../guides/training-cli.md).",
+        "",
+    ]
+    return "\n".join(lines + _section_tables(TrainConfig))
+
+
+def _section_tables(cls: type) -> list[str]:
+    """One markdown table per section of the config dataclass ``cls`` (the top level first)."""
+    keys = list(config_keys(cls))
+    sections: dict[str, list[ConfigKey]] = {"": []}
+    for key in keys:
+        parent = key.path.rpartition(".")[0]
+        sections.setdefault(parent, []).append(key)
+        if key.section:
+            sections.setdefault(key.path, [])
+    lines: list[str] = []
     for name, members in sections.items():
         if not members:
             continue
@@ -216,8 +244,7 @@ def config_reference() -> str:
         for key in members:
             lines.append(f"| `{key.path}` | {_cell(key.type)} | `{_cell(key.default)}` | {_cell(key.doc)} |")
         lines.append("")
-    lines += _renamed_keys()
-    return "\n".join(lines)
+    return lines
 
 
 def _renamed_keys() -> list[str]:

@@ -265,8 +265,11 @@ class TrainConfig:
     """A complete training: the sections, and the keys of the top level.
 
     data : the PSF, the grid and the random scenes (:class:`TrainDataConfig`).
-    model, optimizer, schedule, evaluation, output : the network, how it is fitted, the check after
-        training, where results go.
+    model : the network (:class:`ModelConfig`).
+    optimizer : the optimizer and the loss (:class:`TrainOptimizerConfig`).
+    schedule : the learning-rate schedule (:class:`ScheduleConfig`).
+    evaluation : the check on held-out scenes after training (:class:`EvaluationConfig`).
+    output : where the model, the metrics, the config and the checkpoints go (:class:`TrainOutputConfig`).
     steps : optimizer steps in all.
     checkpoint_every : write a checkpoint every this many steps (0: only at the end); ``--resume``
         continues from the last one, bit for bit as if never stopped.

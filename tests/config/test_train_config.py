@@ -156,3 +156,17 @@ def test_the_network_key_at_its_default_leaves_the_series_hash_as_before():
     assert config_hash(mapping) == config_hash(without)
     used = to_mapping(config_from_mapping(RUN, ["reconstruction.method=network", "reconstruction.network=/m.pt"]))
     assert config_hash(used) != config_hash(mapping)
+
+
+def test_the_train_config_reference_names_every_key_with_a_description():
+    from lfdeconv.config.reference import config_keys, train_config_reference
+
+    page = train_config_reference()
+    keys = list(config_keys(TrainConfig))
+    assert len(keys) > 40
+    missing = [k.path for k in keys if f"| `{k.path}` |" not in page]
+    assert not missing, f"the train config reference leaves out {missing}"
+    undocumented = [k.path for k in keys if not k.doc.strip()]
+    assert not undocumented, f"document these train config keys in their dataclass's docstring: {undocumented}"
+    assert "| `data.scenes.photons` | list[float] | `[100.0, 1000.0]` |" in page
+    assert "| `data.psf.simulate.optics` |" in page and "| `model.kind` | \"unrolled\" \\| \"direct\" |" in page
