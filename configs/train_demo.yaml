@@ -29,7 +29,7 @@ model:
   steps: 4
   shared: false
   channels: 8
-  depth: 2
+  layers: 2
 
 optimizer:
   name: adam
