@@ -68,6 +68,10 @@ class _OnOperator(nn.Module):
             self._sensitivity = {key: s.clamp_min(float(s.max()) * 1e-6 + _TINY)}
         return self._sensitivity[key]
 
+    def clear_cache(self) -> None:
+        """Forget the cached ``Aᵀ1`` (after changing the projector's gain in place, or to time a first call)."""
+        self._sensitivity = {}
+
     def background_for(self, image: torch.Tensor, background: Any) -> torch.Tensor:
         """``b`` as a tensor broadcastable to ``image`` ``(B, Y, X)``: given, else the projector's, else 0."""
         if background is None:
