@@ -93,7 +93,9 @@ class UnrolledRL(_OnOperator):
 
     Step ``k``: ``u = Aᵀ(f / (A x + b)) / Aᵀ1`` (the RL ratio, through the projector's autograd
     pair), ``x ← x · u^{α_k}`` (``α_k > 0`` learned, 1 at the start: plain RL), then
-    ``x ← max(x + s · CNN_k([x / s, u − 1]), 0)`` with ``s`` the estimate's largest value per image.
+    ``x ← max(x + s · CNN_k([x / s, u − 1, φ]), 0)`` with ``s`` the estimate's largest value per image
+    and ``φ`` where each voxel lies under its lenslet (cos, sin of its phase per axis; light-field
+    artifacts are lenslet-periodic, and a convolution alone cannot tell the phase).
     The CNNs' last layers start at zero, so an untrained network is ``steps`` iterations of RL from
     the mean flux.
 
@@ -103,19 +105,30 @@ class UnrolledRL(_OnOperator):
     steps : number of unrolled steps ``K`` (each costs one forward and one back projection).
     shared : one CNN (and one ``α``) for every step instead of one per step.
     channels, layers : width and number of hidden 3-D convolutions (3 × 3 × 3) of each CNN.
+    lenslet_phase : give the CNNs the lenslet phase ``φ`` (4 channels).
     """
 
-    def __init__(self, projector: LightFieldProjector, steps: int = 4, shared: bool = False, channels: int = 8,
-                 layers: int = 2) -> None:
+    def __init__(self, projector: LightFieldProjector, steps: int = 3, shared: bool = False, channels: int = 8,
+                 layers: int = 2, lenslet_phase: bool = True) -> None:
         super().__init__(projector)
         if steps < 1 or channels < 1 or layers < 1:
             raise ValueError(f"steps, channels and layers must be ≥ 1, got {steps}, {channels}, {layers}")
         self.config = {"kind": "unrolled", "steps": int(steps), "shared": bool(shared), "channels": int(channels),
-                       "layers": int(layers)}
+                       "layers": int(layers), "lenslet_phase": bool(lenslet_phase)}
         n_nets = 1 if shared else steps
-        self.corrections = nn.ModuleList(Correction(2, channels, layers) for _ in range(n_nets))
+        self.corrections = nn.ModuleList(Correction(6 if lenslet_phase else 2, channels, layers) for _ in range(n_nets))
         self.log_alpha = nn.Parameter(torch.zeros(n_nets, dtype=projector.dtype))  # α = exp(log α), 1 at the start
         self.to(projector.dtype)
+
+    def phase_channels(self, lateral: tuple[int, int], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        """Where each voxel lies under its lenslet: ``(1, 4, 1, V_y, V_x)``, cos and sin of ``2π (v mod s) / s`` per axis."""
+        s_y, s_x = self.projector.voxels_per_lenslet
+        ang_y = 2 * torch.pi * (torch.arange(lateral[0], dtype=dtype, device=device) % s_y) / s_y
+        ang_x = 2 * torch.pi * (torch.arange(lateral[1], dtype=dtype, device=device) % s_x) / s_x
+        ones = torch.ones(lateral, dtype=dtype, device=device)
+        channels = [ang_y.cos()[:, None] * ones, ang_y.sin()[:, None] * ones, ang_x.cos()[None, :] * ones,
+                    ang_x.sin()[None, :] * ones]
+        return torch.stack(channels)[None, :, None]
 
     def forward(self, image: torch.Tensor, background: Any = None) -> torch.Tensor:
         """Image ``(B, Y, X)`` or ``(Y, X)`` in counts → volume ``(B, n_z, V_y, V_x)`` (or unbatched) in photons."""
@@ -133,6 +146,9 @@ class UnrolledRL(_OnOperator):
             x = x * ratio.clamp_min(_TINY) ** torch.exp(self.log_alpha[j])
             scale = x.flatten(1).amax(1).clamp_min(_TINY).reshape(-1, 1, 1, 1)
             features = torch.stack([x / scale, ratio - 1.0], dim=1)
+            if self.config["lenslet_phase"]:
+                phase = self.phase_channels(tuple(x.shape[-2:]), x.dtype, x.device)
+                features = torch.cat([features, phase.expand(x.shape[0], -1, x.shape[1], -1, -1)], dim=1)
             x = torch.relu(x + scale * self.corrections[j](features)[:, 0])
         return x if batched else x[0]
 
