@@ -46,6 +46,28 @@ class Correction(nn.Module):
         return self.head(self.body(x))
 
 
+class PlaneCorrection(nn.Module):
+    """A small CNN over a volume whose convolutions are 3 × 3 laterally and span every depth (planes as channels).
+
+    ``(B, c_in, V_y, V_x) → (B, n_out, V_y, V_x)``; its last layer starts at zero. For the few
+    depths of a light-field volume this mixes all depths at once, and runs about ten times faster
+    on a CPU than 3 × 3 × 3 convolutions of the same width.
+    """
+
+    def __init__(self, c_in: int, n_out: int, channels: int, layers: int) -> None:
+        super().__init__()
+        blocks: list[nn.Module] = []
+        for i in range(layers):
+            blocks += [nn.Conv2d(c_in if i == 0 else channels, channels, 3, padding=1), nn.LeakyReLU(0.1)]
+        self.body = nn.Sequential(*blocks)
+        self.head = nn.Conv2d(channels, n_out, 3, padding=1)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(x))
+
+
 class _OnOperator(nn.Module):
     """Shared parts: the projector, the background of a call, ``Aᵀ1`` per image shape."""
 
@@ -104,21 +126,39 @@ class UnrolledRL(_OnOperator):
     projector : the model ``A`` (gain included); the call's background ``b`` is given or the projector's.
     steps : number of unrolled steps ``K`` (each costs one forward and one back projection).
     shared : one CNN (and one ``α``) for every step instead of one per step.
-    channels, layers : width and number of hidden 3-D convolutions (3 × 3 × 3) of each CNN.
+    channels, layers : width and number of hidden convolutions of each CNN.
     lenslet_phase : give the CNNs the lenslet phase ``φ`` (4 channels).
+    conv : ``"planes"`` (default): each CNN is a :class:`PlaneCorrection`, 3 × 3 convolutions that
+        span every depth (the depths as channels; about ten times faster on a CPU); ``"3d"``:
+        3 × 3 × 3 convolutions (:class:`Correction`), which do not tie the CNN to the number of depths.
     """
 
-    def __init__(self, projector: LightFieldProjector, steps: int = 3, shared: bool = False, channels: int = 8,
-                 layers: int = 2, lenslet_phase: bool = True) -> None:
+    def __init__(self, projector: LightFieldProjector, steps: int = 4, shared: bool = False, channels: int = 32,
+                 layers: int = 2, lenslet_phase: bool = True, conv: str = "planes") -> None:
         super().__init__(projector)
         if steps < 1 or channels < 1 or layers < 1:
             raise ValueError(f"steps, channels and layers must be ≥ 1, got {steps}, {channels}, {layers}")
+        if conv not in ("planes", "3d"):
+            raise ValueError(f"conv must be 'planes' (3 x 3 convolutions across all depths) or '3d' (3 x 3 x 3), got {conv!r}")
         self.config = {"kind": "unrolled", "steps": int(steps), "shared": bool(shared), "channels": int(channels),
-                       "layers": int(layers), "lenslet_phase": bool(lenslet_phase)}
-        n_nets = 1 if shared else steps
-        self.corrections = nn.ModuleList(Correction(6 if lenslet_phase else 2, channels, layers) for _ in range(n_nets))
+                       "layers": int(layers), "lenslet_phase": bool(lenslet_phase), "conv": conv}
+        n_nets, n_z, extra = 1 if shared else steps, projector.n_z, 4 if lenslet_phase else 0
+        if conv == "planes":
+            self.corrections = nn.ModuleList(PlaneCorrection(2 * n_z + extra, n_z, channels, layers) for _ in range(n_nets))
+        else:
+            self.corrections = nn.ModuleList(Correction(2 + extra, channels, layers) for _ in range(n_nets))
         self.log_alpha = nn.Parameter(torch.zeros(n_nets, dtype=projector.dtype))  # α = exp(log α), 1 at the start
         self.to(projector.dtype)
+
+    def correction(self, j: int, relative: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
+        """CNN ``j`` on the estimate over its scale and the RL ratio less 1, both ``(B, n_z, V_y, V_x)``."""
+        B, n_z, V_y, V_x = relative.shape
+        phase = self.phase_channels((V_y, V_x), relative.dtype, relative.device) if self.config["lenslet_phase"] else None
+        if self.config["conv"] == "planes":
+            features = [relative, ratio] + ([phase[:, :, 0].expand(B, -1, -1, -1)] if phase is not None else [])
+            return self.corrections[j](torch.cat(features, dim=1))
+        features = [relative[:, None], ratio[:, None]] + ([phase.expand(B, -1, n_z, -1, -1)] if phase is not None else [])
+        return self.corrections[j](torch.cat(features, dim=1))[:, 0]
 
     def phase_channels(self, lateral: tuple[int, int], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         """Where each voxel lies under its lenslet: ``(1, 4, 1, V_y, V_x)``, cos and sin of ``2π (v mod s) / s`` per axis."""
@@ -145,11 +185,7 @@ class UnrolledRL(_OnOperator):
             ratio = P.back_project(f / expected) / sens
             x = x * ratio.clamp_min(_TINY) ** torch.exp(self.log_alpha[j])
             scale = x.flatten(1).amax(1).clamp_min(_TINY).reshape(-1, 1, 1, 1)
-            features = torch.stack([x / scale, ratio - 1.0], dim=1)
-            if self.config["lenslet_phase"]:
-                phase = self.phase_channels(tuple(x.shape[-2:]), x.dtype, x.device)
-                features = torch.cat([features, phase.expand(x.shape[0], -1, x.shape[1], -1, -1)], dim=1)
-            x = torch.relu(x + scale * self.corrections[j](features)[:, 0])
+            x = torch.relu(x + scale * self.correction(j, x / scale, ratio - 1.0))
         return x if batched else x[0]
 
 

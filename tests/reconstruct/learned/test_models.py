@@ -13,6 +13,7 @@ from lfdeconv.reconstruct.richardson_lucy import RichardsonLucy
 from tests.reconstruct.learned.conftest import IMAGE, smooth_psf
 
 MODELS = [lambda P: UnrolledRL(P, steps=2, channels=3), lambda P: UnrolledRL(P, steps=3, shared=True, channels=2, layers=1),
+          lambda P: UnrolledRL(P, steps=2, channels=2, conv="3d"), lambda P: UnrolledRL(P, steps=2, channels=2, lenslet_phase=False),
           lambda P: DirectUNet(P, channels=2, levels=2), lambda P: DirectUNet(P, channels=2, levels=0)]
 
 
