@@ -143,14 +143,17 @@ class ModelConfig:
     shared : unrolled: one CNN for every step (true) or one per step (false).
     channels : feature channels of the CNNs.
     layers : unrolled: hidden 3-D convolutions of each step's CNN.
+    lenslet_phase : unrolled: the CNNs also see where each voxel lies under its lenslet (the artifacts of
+        a light field repeat with the lenslets).
     levels : direct: levels of the U-Net (lateral poolings).
     """
 
     kind: Literal["unrolled", "direct"] = "unrolled"
-    steps: int = 4
+    steps: int = 3
     shared: bool = False
     channels: int = 8
     layers: int = 2
+    lenslet_phase: bool = True
     levels: int = 2
 
     def __post_init__(self) -> None:
@@ -162,7 +165,7 @@ class ModelConfig:
         """The keys of this kind of network, as :func:`lfdeconv.reconstruct.learned.build_model` takes them."""
         if self.kind == "unrolled":
             return {"kind": "unrolled", "steps": self.steps, "shared": self.shared, "channels": self.channels,
-                    "layers": self.layers}
+                    "layers": self.layers, "lenslet_phase": self.lenslet_phase}
         return {"kind": "direct", "channels": self.channels, "levels": self.levels}
 
 

@@ -30,7 +30,7 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
     assert cfg.data.scenes.kinds == ["beads", "shells"] and cfg.optimizer.lr == 1e-3
     assert cfg.model.network_config() == {"kind": "direct", "channels": 8, "levels": 2}
     assert set(train_config_from_mapping(MINIMAL).model.network_config()) == {"kind", "steps", "shared", "channels",
-                                                                               "layers"}
+                                                                               "layers", "lenslet_phase"}
 
 
 @pytest.mark.parametrize("mapping, overrides, message", [

@@ -129,3 +129,21 @@ def test_a_missing_or_foreign_model_file_is_refused_before_the_psf_is_simulated(
     captured = capsys.readouterr()
     assert re.search(message, captured.err) and len(captured.err.strip().splitlines()) == 1, captured.err
     assert "PSF" not in captured.out and not list(Path(os.environ["LFDECONV_CACHE_DIR"]).iterdir())
+
+
+def test_the_shipped_train_demo_config_shrunk_trains_a_model_the_demo_accepts(simulated_cache, tmp_path,
+                                                                              monkeypatch):
+    import json
+
+    repo = Path(__file__).resolve().parents[2]
+    for cached in simulated_cache.iterdir():
+        shutil.copy(cached, Path(os.environ["LFDECONV_CACHE_DIR"]) / cached.name)
+    monkeypatch.chdir(tmp_path)
+    shrink = [f"data.depths_um={DEPTHS}", "data.image_size=[21, 21]", "steps=2", "data.batch_size=1",
+              "model.steps=1", "model.channels=2", "evaluation.scenes=1", "evaluation.rl_iterations=2",
+              "output.dir=trained", "threads=1"]
+    assert main(["-q", "train", str(repo / "configs" / "train_demo.yaml"), *(f"--set={s}" for s in shrink)]) == 0
+    model = tmp_path / "trained" / "model.pt"
+    assert json.loads((tmp_path / "trained" / "metrics.json").read_text())["steps_done"] == 2
+    assert demo("reconstruction.method=network", f"reconstruction.network={model}", out="demo") == 0
+    assert json.loads((tmp_path / "demo" / "metrics.json").read_text())["method"] == "network"
