@@ -21,7 +21,8 @@ from torch import nn
 from lfdeconv.config.schema import ConfigError
 from lfdeconv.projector.module import LightFieldProjector
 
-__all__ = ["MODEL_KINDS", "DirectUNet", "UnrolledRL", "build_model", "learned_state_dict"]
+__all__ = ["MODEL_KINDS", "Correction", "DirectUNet", "PlaneCorrection", "UnrolledRL", "build_model", "learned_state_dict",
+           "lenslet_phase_channels"]
 
 MODEL_KINDS = ("unrolled", "direct")
 _TINY = 1e-12
@@ -153,22 +154,13 @@ class UnrolledRL(_OnOperator):
     def correction(self, j: int, relative: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
         """CNN ``j`` on the estimate over its scale and the RL ratio less 1, both ``(B, n_z, V_y, V_x)``."""
         B, n_z, V_y, V_x = relative.shape
-        phase = self.phase_channels((V_y, V_x), relative.dtype, relative.device) if self.config["lenslet_phase"] else None
+        phase = (lenslet_phase_channels(self.projector, (V_y, V_x), relative.dtype, relative.device)
+                 if self.config["lenslet_phase"] else None)
         if self.config["conv"] == "planes":
             features = [relative, ratio] + ([phase[:, :, 0].expand(B, -1, -1, -1)] if phase is not None else [])
             return self.corrections[j](torch.cat(features, dim=1))
         features = [relative[:, None], ratio[:, None]] + ([phase.expand(B, -1, n_z, -1, -1)] if phase is not None else [])
         return self.corrections[j](torch.cat(features, dim=1))[:, 0]
-
-    def phase_channels(self, lateral: tuple[int, int], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-        """Where each voxel lies under its lenslet: ``(1, 4, 1, V_y, V_x)``, cos and sin of ``2π (v mod s) / s`` per axis."""
-        s_y, s_x = self.projector.voxels_per_lenslet
-        ang_y = 2 * torch.pi * (torch.arange(lateral[0], dtype=dtype, device=device) % s_y) / s_y
-        ang_x = 2 * torch.pi * (torch.arange(lateral[1], dtype=dtype, device=device) % s_x) / s_x
-        ones = torch.ones(lateral, dtype=dtype, device=device)
-        channels = [ang_y.cos()[:, None] * ones, ang_y.sin()[:, None] * ones, ang_x.cos()[None, :] * ones,
-                    ang_x.sin()[None, :] * ones]
-        return torch.stack(channels)[None, :, None]
 
     def forward(self, image: torch.Tensor, background: Any = None) -> torch.Tensor:
         """Image ``(B, Y, X)`` or ``(Y, X)`` in counts → volume ``(B, n_z, V_y, V_x)`` (or unbatched) in photons."""
@@ -190,24 +182,25 @@ class UnrolledRL(_OnOperator):
 
 
 class DirectUNet(_OnOperator):
-    """VCD-Net-style baseline: ``Aᵀ(f − b) / Aᵀ1`` (normalised back projection) → 3-D U-Net → volume.
+    """VCD-Net-style baseline: ``Aᵀ(f − b) / Aᵀ1`` (normalised back projection) → U-Net → volume.
 
-    The U-Net pools laterally only (depth stacks are short): ``levels`` levels of two 3 × 3 × 3
-    convolutions, ``channels · 2^level`` wide, skip connections, a nonnegative output scaled
-    back by the input's largest value.
+    As VCD-Net, a 2-D U-Net whose channels carry the depths: the back projection's ``n_z`` planes
+    (and the lenslet phase, 4 channels) in, ``n_z`` planes out. ``levels`` levels of two 3 × 3
+    convolutions, ``channels · 2^level`` wide, max-pooling by 2 and skip connections; a
+    nonnegative output (softplus) scaled back by the input's largest value. One back projection
+    and no physics after it.
     """
 
-    def __init__(self, projector: LightFieldProjector, channels: int = 8, levels: int = 2) -> None:
+    def __init__(self, projector: LightFieldProjector, channels: int = 32, levels: int = 2) -> None:
         super().__init__(projector)
         if channels < 1 or levels < 0:
             raise ValueError(f"channels must be ≥ 1 and levels ≥ 0, got {channels}, {levels}")
         self.config = {"kind": "direct", "channels": int(channels), "levels": int(levels)}
+        n_z = projector.n_z
         widths = [channels * 2**i for i in range(levels + 1)]
-        self.down = nn.ModuleList(nn.Sequential(_conv_block(c_in, c), _conv_block(c, c))
-                                  for c_in, c in zip([1] + widths[:-1], widths))
-        self.up = nn.ModuleList(nn.Sequential(_conv_block(widths[i + 1] + widths[i], widths[i]),
-                                              _conv_block(widths[i], widths[i])) for i in range(levels))
-        self.head = nn.Conv3d(channels, 1, 1)
+        self.down = nn.ModuleList(_conv2d_pair(c_in, c) for c_in, c in zip([n_z + 4] + widths[:-1], widths))
+        self.up = nn.ModuleList(_conv2d_pair(widths[i + 1] + widths[i], widths[i]) for i in range(levels))
+        self.head = nn.Conv2d(channels, n_z, 1)
         self.to(projector.dtype)
 
     def forward(self, image: torch.Tensor, background: Any = None) -> torch.Tensor:
@@ -215,20 +208,38 @@ class DirectUNet(_OnOperator):
         f, batched = self.batched(image)
         b = self.background_for(f, background)
         start = self.projector.back_project(f - b) / self.sensitivity(tuple(f.shape[-2:]))
-        scale = start.flatten(1).amax(1).clamp_min(_TINY).reshape(-1, 1, 1, 1, 1)
-        h = start[:, None] / scale
+        scale = start.flatten(1).amax(1).clamp_min(_TINY).reshape(-1, 1, 1, 1)
+        phase = lenslet_phase_channels(self.projector, tuple(start.shape[-2:]), start.dtype, start.device)
+        h = torch.cat([start / scale, phase[:, :, 0].expand(start.shape[0], -1, -1, -1)], dim=1)
         skips = []
         for i, block in enumerate(self.down):
             if i > 0:
                 skips.append(h)
-                h = F.max_pool3d(h, (1, 2, 2), ceil_mode=True)
+                h = F.max_pool2d(h, 2, ceil_mode=True)
             h = block(h)
         for i in reversed(range(len(self.up))):
             skip = skips[i]
-            h = F.interpolate(h, size=skip.shape[-3:], mode="nearest")
+            h = F.interpolate(h, size=skip.shape[-2:], mode="nearest")
             h = self.up[i](torch.cat([h, skip], dim=1))
-        x = (F.softplus(self.head(h)) * scale)[:, 0]
+        x = F.softplus(self.head(h)) * scale
         return x if batched else x[0]
+
+
+def _conv2d_pair(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.LeakyReLU(0.1), nn.Conv2d(c_out, c_out, 3, padding=1),
+                         nn.LeakyReLU(0.1))
+
+
+def lenslet_phase_channels(projector: LightFieldProjector, lateral: tuple[int, int], dtype: torch.dtype,
+                           device: torch.device) -> torch.Tensor:
+    """Where each voxel lies under its lenslet: ``(1, 4, 1, V_y, V_x)``, cos and sin of ``2π (v mod s) / s`` per axis."""
+    s_y, s_x = projector.voxels_per_lenslet
+    ang_y = 2 * torch.pi * (torch.arange(lateral[0], dtype=dtype, device=device) % s_y) / s_y
+    ang_x = 2 * torch.pi * (torch.arange(lateral[1], dtype=dtype, device=device) % s_x) / s_x
+    ones = torch.ones(lateral, dtype=dtype, device=device)
+    channels = [ang_y.cos()[:, None] * ones, ang_y.sin()[:, None] * ones, ang_x.cos()[None, :] * ones,
+                ang_x.sin()[None, :] * ones]
+    return torch.stack(channels)[None, :, None]
 
 
 def build_model(config: Mapping[str, Any], projector: LightFieldProjector) -> nn.Module:
