@@ -141,32 +141,39 @@ class ModelConfig:
         CNN correction) or ``direct`` (the back projection into a small 3-D U-Net, as VCD-Net).
     steps : unrolled: the Richardson–Lucy steps.
     shared : unrolled: one CNN for every step (true) or one per step (false).
-    channels : feature channels of the CNNs.
+    channels : feature channels of the CNNs; None: the kind's own (:mod:`lfdeconv.reconstruct.learned.models`;
+        unrolled 32, direct 8).
     layers : unrolled: hidden 3-D convolutions of each step's CNN.
     lenslet_phase : unrolled: the CNNs also see where each voxel lies under its lenslet (the artifacts of
         a light field repeat with the lenslets).
+    conv : unrolled: ``planes`` (3 × 3 convolutions spanning every depth, the depths as channels; about ten
+        times faster on a CPU) or ``3d`` (3 × 3 × 3 convolutions).
     levels : direct: levels of the U-Net (lateral poolings).
     """
 
     kind: Literal["unrolled", "direct"] = "unrolled"
-    steps: int = 3
+    steps: int = 4
     shared: bool = False
-    channels: int = 8
+    channels: int | None = None
     layers: int = 2
     lenslet_phase: bool = True
+    conv: Literal["planes", "3d"] = "planes"
     levels: int = 2
 
     def __post_init__(self) -> None:
-        for key in ("steps", "channels", "layers"):
+        for key in ("steps", "layers"):
             _at_least(getattr(self, key), f"model.{key}", 1)
+        if self.channels is not None:
+            _at_least(self.channels, "model.channels", 1)
         _at_least(self.levels, "model.levels", 0)
 
     def network_config(self) -> dict[str, Any]:
         """The keys of this kind of network, as :func:`lfdeconv.reconstruct.learned.build_model` takes them."""
+        width = {} if self.channels is None else {"channels": self.channels}
         if self.kind == "unrolled":
-            return {"kind": "unrolled", "steps": self.steps, "shared": self.shared, "channels": self.channels,
-                    "layers": self.layers, "lenslet_phase": self.lenslet_phase}
-        return {"kind": "direct", "channels": self.channels, "levels": self.levels}
+            return {"kind": "unrolled", "steps": self.steps, "shared": self.shared, **width, "layers": self.layers,
+                    "lenslet_phase": self.lenslet_phase, "conv": self.conv}
+        return {"kind": "direct", **width, "levels": self.levels}
 
 
 @dataclass(frozen=True)

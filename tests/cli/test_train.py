@@ -63,8 +63,8 @@ def test_train_end_to_end_writes_the_model_metrics_config_and_checkpoints(tiny):
     assert "step 2/4: loss" in r.stdout and "step 4/4: loss" in r.stdout and "\r" not in r.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["steps_done"] == 4 and [h["step"] for h in metrics["history"]] == [1, 2, 3, 4]
-    assert metrics["model"] == {"kind": "unrolled", "steps": 1, "shared": False, "channels": 2, "layers": 1,
-                                "lenslet_phase": True}
+    assert metrics["model"].items() >= {"kind": "unrolled", "steps": 1, "shared": False, "channels": 2,
+                                        "layers": 1}.items()
     assert metrics["geometry"]["depths_um"] == [-2.0, 2.0] and metrics["steps_per_s"] > 0
     ev = metrics["evaluation"]
     assert ev["scenes"] == 1 and ev["inverse_crime"] and np.isfinite(ev["nrmse_ratio"])

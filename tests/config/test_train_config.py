@@ -28,9 +28,10 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
                                               "data.scenes.kinds=[beads, shells]", "optimizer.lr=1e-3"])
     assert cfg.model.kind == "direct" and cfg.data.image_size == [35, 35] and cfg.steps == 7
     assert cfg.data.scenes.kinds == ["beads", "shells"] and cfg.optimizer.lr == 1e-3
-    assert cfg.model.network_config() == {"kind": "direct", "channels": 8, "levels": 2}
-    assert set(train_config_from_mapping(MINIMAL).model.network_config()) == {"kind", "steps", "shared", "channels",
-                                                                               "layers", "lenslet_phase"}
+    assert cfg.model.network_config() == {"kind": "direct", "levels": 2}  # the kind's own width
+    assert train_config_from_mapping(MINIMAL, ["model.channels=5"]).model.network_config() == {
+        "kind": "unrolled", "steps": 4, "shared": False, "channels": 5, "layers": 2, "lenslet_phase": True,
+        "conv": "planes"}
 
 
 @pytest.mark.parametrize("mapping, overrides, message", [
