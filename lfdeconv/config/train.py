@@ -284,6 +284,9 @@ class TrainConfig:
     checkpoint_every : write a checkpoint every this many steps (0: only at the end); ``--resume``
         continues from the last one, bit for bit as if never stopped.
     log_every : steps between log lines when the output is not a terminal (on a terminal a progress bar).
+    time_limit_s : stop training after this many seconds of this call's training (the model of the last
+        step is written, and the metrics say where it stopped); None: train every step. A safety net for a
+        time budget on a loaded machine; a training stopped by it is not reproducible step for step.
     device : ``auto`` (CUDA where there is one, else the CPU), ``cpu``, ``cuda``, ``cuda:N`` or ``mps``.
     dtype : ``float32`` (default) or ``float64``, the precision of the projector and the network.
     seed : the random seed of the weights and the training scenes, 0 to 2**64 - 1.
@@ -300,6 +303,7 @@ class TrainConfig:
     steps: int = 1000
     checkpoint_every: int = 100
     log_every: int = 50
+    time_limit_s: float | None = None
     device: str = "auto"
     dtype: Literal["float32", "float64"] = "float32"
     seed: int = 0
@@ -310,6 +314,8 @@ class TrainConfig:
         _at_least(self.steps, "steps", 1)
         _at_least(self.checkpoint_every, "checkpoint_every", 0)
         _at_least(self.log_every, "log_every", 1)
+        if self.time_limit_s is not None and not self.time_limit_s > 0:
+            raise ConfigError(f"time_limit_s: a number of seconds > 0 (or null: no limit), got {self.time_limit_s}")
         if self.evaluation.depth_factor > 1 and self.data.psf.simulate is None:
             raise ConfigError("evaluation.depth_factor: finer sub-depths are simulated, so they need "
                               "data.psf.simulate; with data.psf.file use depth_factor 1")
@@ -405,7 +411,7 @@ def load_train_config(path: str | os.PathLike, overrides: Sequence[str] = ()) ->
 
 
 #: Keys that may differ between a training and its ``--resume`` (they do not change the result).
-RESUMABLE_KEYS = ("output", "threads", "log_every", "device")
+RESUMABLE_KEYS = ("output", "threads", "log_every", "device", "time_limit_s")
 
 
 def decisive_train_mapping(cfg: TrainConfig) -> dict[str, Any]:

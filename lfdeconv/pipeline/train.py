@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from lfdeconv.pipeline.psf_source import LoadedPSF
     from lfdeconv.projector.module import LightFieldProjector
 
-__all__ = ["TrainingProgress", "check_training_outputs", "evaluate", "execute_training", "training_projector",
+__all__ = ["TimeLimitReached", "TrainingProgress", "check_training_outputs", "evaluate", "execute_training", "training_projector",
            "TRAIN_CONFIG_NAME"]
 
 #: The train config a training's checkpoints were written with (in ``output.dir/checkpoints``), for ``--resume``.
@@ -143,17 +143,24 @@ def optimizer_config(cfg: TrainConfig) -> Any:
                            batch_size=cfg.data.batch_size, loss=o.loss, workers=cfg.data.workers)
 
 
+class TimeLimitReached(Exception):
+    """``time_limit_s`` passed: the training stops after the step that crossed it."""
+
+
 class TrainingProgress:
     """Reports the training: a progress bar on a terminal, else a log line every ``log_every`` steps.
 
     Called as ``progress(step, steps, record)`` after each step (``record``: ``loss``, ``lr``). Keeps
-    the speed (:attr:`steps_per_s`) of the steps run in this process.
+    the speed (:attr:`steps_per_s`) and the records of the steps run in this process. With
+    ``time_limit_s`` it raises :class:`TimeLimitReached` after the step that passes the limit.
     """
 
-    def __init__(self, steps: int, log_every: int, quiet: bool, terminal: bool | None = None) -> None:
+    def __init__(self, steps: int, log_every: int, quiet: bool, terminal: bool | None = None,
+                 time_limit_s: float | None = None) -> None:
         from tqdm import tqdm
 
-        self.steps, self.log_every, self.quiet = steps, log_every, quiet
+        self.steps, self.log_every, self.quiet, self.time_limit_s = steps, log_every, quiet, time_limit_s
+        self.records: list[dict[str, float]] = []
         terminal = sys.stderr.isatty() if terminal is None else terminal
         self.bar = tqdm(total=steps, desc="training", unit="step", file=sys.stderr, leave=False,
                         disable=quiet or not terminal)
@@ -175,6 +182,7 @@ class TrainingProgress:
                 say(f"resumed at step {self.start} of {steps}", self.quiet)
         self.last_step = step
         self.losses.append(float(record["loss"]))
+        self.records.append(dict(record))
         if not self.bar.disable:
             self.bar.update(step - self.bar.n)  # from the resumed step on the first call
             self.bar.set_postfix(loss=f"{record['loss']:.4f}", lr=f"{record['lr']:.2g}", refresh=False)
@@ -184,6 +192,8 @@ class TrainingProgress:
             left = (steps - step) / rate if rate > 0 else 0.0
             say(f"step {step}/{steps}: loss {sum(recent) / len(recent):.4f} (mean of the last {len(recent)}), "
                 f"lr {record['lr']:.3g}, {rate:.2f} steps/s, {_duration(left)} left", self.quiet)
+        if self.time_limit_s is not None and step < steps and time.perf_counter() - self.t0 > self.time_limit_s:
+            raise TimeLimitReached(step)
 
     def close(self) -> None:
         """Remove the progress bar."""
@@ -298,7 +308,7 @@ def execute_training(cfg: TrainConfig, *, resume: bool = False, overwrite: bool 
             say(f"took over the lock of {lock.took_over}, which has ended ({lock.path})", quiet)
         with OutputSet(paths, overwrite=overwrite or resume) as outputs:
             metrics = _train_and_write(cfg, device, resume, quiet, replaced, outputs, paths, stop_after)
-            if metrics["steps_done"] < cfg.steps:
+            if metrics["steps_done"] < cfg.steps and not metrics.get("time_limited"):
                 say(f"stopped after step {metrics['steps_done']} of {cfg.steps}; the checkpoints are in "
                     f"{cfg.checkpoint_dir} (--resume continues)", quiet)
                 return metrics
@@ -332,7 +342,6 @@ def _train_and_write(cfg: TrainConfig, device: "torch.device", resume: bool, qui
     from lfdeconv.reconstruct.learned.dataset import SceneDataset
     from lfdeconv.reconstruct.learned.model_file import geometry_of, save_model
     from lfdeconv.reconstruct.learned.models import build_model
-    from lfdeconv.reconstruct.learned.training import train
 
     threads = resources.choose_threads(cfg.threads, 1)
     resources.set_torch_threads(threads.threads)
@@ -345,21 +354,15 @@ def _train_and_write(cfg: TrainConfig, device: "torch.device", resume: bool, qui
     _start_checkpoints(cfg, resume, replaced, quiet)
     say(f"training a {network.config['kind']} network ({sum(p.numel() for p in network.parameters())} weights) for "
         f"{cfg.steps} steps of {cfg.data.batch_size} scenes on {device}", quiet)
-    progress = TrainingProgress(cfg.steps, cfg.log_every, quiet)
+    progress = TrainingProgress(cfg.steps, cfg.log_every, quiet, time_limit_s=cfg.time_limit_s)
     t0 = time.perf_counter()
-    try:
-        result = train(network, dataset, optimizer_config(cfg), cfg.steps, cfg.checkpoint_dir, cfg.checkpoint_every,
-                       resume=resume, progress=progress, stop_after=stop_after)
-    except BaseException as exc:
-        if (cfg.checkpoint_dir / "last.pt").is_file():
-            exc.add_note(f"kept: the checkpoints in {cfg.checkpoint_dir}; lfdeconv train CONFIG --resume continues "
-                         "from the last")
-        raise
-    finally:
-        progress.close()
+    result, time_limited = _run_training(cfg, network, dataset, resume, progress, stop_after)
     seconds = time.perf_counter() - t0
-    if result.steps_done < cfg.steps:
+    if result.steps_done < cfg.steps and not time_limited:
         return {"steps": cfg.steps, "steps_done": result.steps_done, "steps_per_s": progress.steps_per_s}
+    if time_limited:
+        say(f"time limit {cfg.time_limit_s:g} s reached after step {result.steps_done} of {cfg.steps}; the model "
+            "of that step is written", quiet)
     evaluation = None
     if cfg.evaluation.scenes:
         evaluation = evaluate(cfg, network, evaluation_scenes(cfg, cpu_projector, psf))
@@ -374,6 +377,27 @@ def _train_and_write(cfg: TrainConfig, device: "torch.device", resume: bool, qui
     return metrics
 
 
+def _run_training(cfg: TrainConfig, network: Any, dataset: Any, resume: bool, progress: TrainingProgress,
+                  stop_after: int | None) -> tuple[Any, bool]:
+    """:func:`lfdeconv.reconstruct.learned.training.train` with the progress; (its result, whether the time
+    limit stopped it). A stop by an error or a signal notes which checkpoints are kept."""
+    from lfdeconv.reconstruct.learned.training import TrainResult, train
+
+    try:
+        return train(network, dataset, optimizer_config(cfg), cfg.steps, cfg.checkpoint_dir, cfg.checkpoint_every,
+                     resume=resume, progress=progress, stop_after=stop_after), False
+    except TimeLimitReached as stop:
+        network.eval()
+        return TrainResult(network, progress.records, int(stop.args[0])), True
+    except BaseException as exc:
+        if (cfg.checkpoint_dir / "last.pt").is_file():
+            exc.add_note(f"kept: the checkpoints in {cfg.checkpoint_dir}; lfdeconv train CONFIG --resume continues "
+                         "from the last")
+        raise
+    finally:
+        progress.close()
+
+
 def training_record(cfg: TrainConfig, network: Any, result: Any, progress: TrainingProgress, seconds: float,
                     evaluation: dict[str, Any] | None, geometry: dict[str, Any], device: "torch.device",
                     threads: Any) -> dict[str, Any]:
@@ -386,6 +410,7 @@ def training_record(cfg: TrainConfig, network: Any, result: Any, progress: Train
     return {"lfdeconv_version": lfdeconv.__version__, "command": command_line(), "model": dict(network.config),
             "weights": sum(p.numel() for p in network.parameters()), "geometry": geometry, "device": str(device),
             "steps": cfg.steps, "steps_done": result.steps_done, "resumed_at": progress.start,
+            "time_limited": result.steps_done < cfg.steps,
             "seconds": seconds, "steps_per_s": progress.steps_per_s,
             "final_loss": sum(tail) / len(tail) if tail else None, "loss": cfg.optimizer.loss,
             "evaluation": evaluation, "threads": threads.to_dict(), "history": history}

@@ -152,3 +152,12 @@ def test_progress_is_a_bar_on_a_terminal_and_log_lines_off_one(capsys):
     quiet = TrainingProgress(6, log_every=1, quiet=True, terminal=False)
     quiet(1, 6, {"loss": 0.5, "lr": 1e-3})
     assert capsys.readouterr() == ("", "")
+
+
+def test_the_time_limit_stops_the_training_and_writes_the_model_of_its_last_step(tiny, capsys):
+    assert main(["train", str(tiny), "--set", "steps=50", "--set", "time_limit_s=0.001",
+                 "--set", "evaluation.scenes=0"]) == 0
+    assert "time limit 0.001 s reached after step 1 of 50" in capsys.readouterr().out
+    metrics = json.loads((tiny.parent / "out" / "metrics.json").read_text())
+    assert metrics["time_limited"] and metrics["steps_done"] == 1 and len(metrics["history"]) == 1
+    assert metrics["evaluation"] is None and (tiny.parent / "out" / "model.pt").is_file()

@@ -58,6 +58,7 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
     (MINIMAL, ["schedule.warmup_steps=-1"], r"schedule.warmup_steps: must be at least 0"),
     (MINIMAL, ["steps=many"], r"steps: expected a whole number, got 'many'"),
     (MINIMAL, ["device=gpu"], r"device: 'gpu' is not allowed"),
+    (MINIMAL, ["time_limit_s=0"], r"time_limit_s: a number of seconds > 0"),
     (MINIMAL, ["threads=0"], r"threads: 'auto' or a whole number"),
     (MINIMAL, ["output.model=a/model.pt"], r"output.model: a plain file name inside output.dir"),
     (MINIMAL, ["output.metrics=model.pt"], r"output: model, metrics and config need three different names"),
