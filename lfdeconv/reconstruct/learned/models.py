@@ -69,6 +69,38 @@ class PlaneCorrection(nn.Module):
         return self.head(self.body(x))
 
 
+class PlaneUNet(nn.Module):
+    """A 2-D U-Net with the depths as channels: ``(B, c_in, V_y, V_x) → (B, n_out, V_y, V_x)``.
+
+    ``levels`` levels of two 3 × 3 convolutions, ``channels · 2^level`` wide, max-pooling by 2 and
+    skip connections: a receptive field of about ``6 · 2^levels`` voxels. ``zero_head``: the last
+    layer starts at zero (a correction that starts as none).
+    """
+
+    def __init__(self, c_in: int, n_out: int, channels: int, levels: int, zero_head: bool = False) -> None:
+        super().__init__()
+        widths = [channels * 2**i for i in range(levels + 1)]
+        self.down = nn.ModuleList(_conv2d_pair(a, c) for a, c in zip([c_in] + widths[:-1], widths))
+        self.up = nn.ModuleList(_conv2d_pair(widths[i + 1] + widths[i], widths[i]) for i in range(levels))
+        self.head = nn.Conv2d(channels, n_out, 1)
+        if zero_head:
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        skips = []
+        for i, block in enumerate(self.down):
+            if i > 0:
+                skips.append(h)
+                h = F.max_pool2d(h, 2, ceil_mode=True)
+            h = block(h)
+        for i in reversed(range(len(self.up))):
+            skip = skips[i]
+            h = F.interpolate(h, size=skip.shape[-2:], mode="nearest")
+            h = self.up[i](torch.cat([h, skip], dim=1))
+        return self.head(h)
+
+
 class _OnOperator(nn.Module):
     """Shared parts: the projector, the background of a call, ``Aᵀ1`` per image shape."""
 
@@ -129,23 +161,31 @@ class UnrolledRL(_OnOperator):
     shared : one CNN (and one ``α``) for every step instead of one per step.
     channels, layers : width and number of hidden convolutions of each CNN.
     lenslet_phase : give the CNNs the lenslet phase ``φ`` (4 channels).
+    final_levels : the last step's correction is a :class:`PlaneUNet` of this many levels (a receptive
+        field of about ``6 · 2^levels`` voxels, for what the few RL steps leave blurred); 0: a plain CNN.
     conv : ``"planes"`` (default): each CNN is a :class:`PlaneCorrection`, 3 × 3 convolutions that
         span every depth (the depths as channels; about ten times faster on a CPU); ``"3d"``:
         3 × 3 × 3 convolutions (:class:`Correction`), which do not tie the CNN to the number of depths.
     """
 
     def __init__(self, projector: LightFieldProjector, steps: int = 4, shared: bool = False, channels: int = 32,
-                 layers: int = 2, lenslet_phase: bool = True, conv: str = "planes") -> None:
+                 layers: int = 2, lenslet_phase: bool = True, conv: str = "planes", final_levels: int = 2) -> None:
         super().__init__(projector)
         if steps < 1 or channels < 1 or layers < 1:
             raise ValueError(f"steps, channels and layers must be ≥ 1, got {steps}, {channels}, {layers}")
         if conv not in ("planes", "3d"):
             raise ValueError(f"conv must be 'planes' (3 x 3 convolutions across all depths) or '3d' (3 x 3 x 3), got {conv!r}")
         self.config = {"kind": "unrolled", "steps": int(steps), "shared": bool(shared), "channels": int(channels),
-                       "layers": int(layers), "lenslet_phase": bool(lenslet_phase), "conv": conv}
+                       "layers": int(layers), "lenslet_phase": bool(lenslet_phase), "conv": conv,
+                       "final_levels": int(final_levels)}
+        if final_levels < 0 or (final_levels and (conv != "planes" or shared)):
+            raise ValueError("final_levels (a U-Net as the last step's correction) needs conv='planes' and shared=False; "
+                             f"got final_levels={final_levels}, conv={conv!r}, shared={shared}")
         n_nets, n_z, extra = 1 if shared else steps, projector.n_z, 4 if lenslet_phase else 0
         if conv == "planes":
             self.corrections = nn.ModuleList(PlaneCorrection(2 * n_z + extra, n_z, channels, layers) for _ in range(n_nets))
+            if final_levels:
+                self.corrections[-1] = PlaneUNet(2 * n_z + extra, n_z, channels, final_levels, zero_head=True)
         else:
             self.corrections = nn.ModuleList(Correction(2 + extra, channels, layers) for _ in range(n_nets))
         self.log_alpha = nn.Parameter(torch.zeros(n_nets, dtype=projector.dtype))  # α = exp(log α), 1 at the start
@@ -197,10 +237,7 @@ class DirectUNet(_OnOperator):
             raise ValueError(f"channels must be ≥ 1 and levels ≥ 0, got {channels}, {levels}")
         self.config = {"kind": "direct", "channels": int(channels), "levels": int(levels)}
         n_z = projector.n_z
-        widths = [channels * 2**i for i in range(levels + 1)]
-        self.down = nn.ModuleList(_conv2d_pair(c_in, c) for c_in, c in zip([n_z + 4] + widths[:-1], widths))
-        self.up = nn.ModuleList(_conv2d_pair(widths[i + 1] + widths[i], widths[i]) for i in range(levels))
-        self.head = nn.Conv2d(channels, n_z, 1)
+        self.unet = PlaneUNet(n_z + 4, n_z, channels, levels)
         self.to(projector.dtype)
 
     def forward(self, image: torch.Tensor, background: Any = None) -> torch.Tensor:
@@ -211,17 +248,7 @@ class DirectUNet(_OnOperator):
         scale = start.flatten(1).amax(1).clamp_min(_TINY).reshape(-1, 1, 1, 1)
         phase = lenslet_phase_channels(self.projector, tuple(start.shape[-2:]), start.dtype, start.device)
         h = torch.cat([start / scale, phase[:, :, 0].expand(start.shape[0], -1, -1, -1)], dim=1)
-        skips = []
-        for i, block in enumerate(self.down):
-            if i > 0:
-                skips.append(h)
-                h = F.max_pool2d(h, 2, ceil_mode=True)
-            h = block(h)
-        for i in reversed(range(len(self.up))):
-            skip = skips[i]
-            h = F.interpolate(h, size=skip.shape[-2:], mode="nearest")
-            h = self.up[i](torch.cat([h, skip], dim=1))
-        x = F.softplus(self.head(h)) * scale
+        x = F.softplus(self.unet(h)) * scale
         return x if batched else x[0]
 
 

@@ -12,8 +12,8 @@ from lfdeconv.reconstruct.learned.training import nrmse_loss
 from lfdeconv.reconstruct.richardson_lucy import RichardsonLucy
 from tests.reconstruct.learned.conftest import IMAGE, smooth_psf
 
-MODELS = [lambda P: UnrolledRL(P, steps=2, channels=3), lambda P: UnrolledRL(P, steps=3, shared=True, channels=2, layers=1),
-          lambda P: UnrolledRL(P, steps=2, channels=2, conv="3d"), lambda P: UnrolledRL(P, steps=2, channels=2, lenslet_phase=False),
+MODELS = [lambda P: UnrolledRL(P, steps=2, channels=3), lambda P: UnrolledRL(P, steps=3, shared=True, channels=2, layers=1, final_levels=0),
+          lambda P: UnrolledRL(P, steps=2, channels=2, conv="3d", final_levels=0), lambda P: UnrolledRL(P, steps=2, channels=2, lenslet_phase=False, final_levels=1),
           lambda P: DirectUNet(P, channels=2, levels=2), lambda P: DirectUNet(P, channels=2, levels=0)]
 
 
