@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from lfdeconv.pipeline.psf_source import LoadedPSF
     from lfdeconv.projector.module import LightFieldProjector
 
-__all__ = ["TimeLimitReached", "TrainingProgress", "check_training_outputs", "evaluate", "execute_training", "training_projector",
+__all__ = ["TimeLimitReached", "TrainingProgress", "check_training_outputs", "device_scenes", "evaluate", "execute_training", "training_projector",
            "TRAIN_CONFIG_NAME"]
 
 #: The train config a training's checkpoints were written with (in ``output.dir/checkpoints``), for ``--resume``.
@@ -116,6 +116,26 @@ def training_projector(cfg: TrainConfig, quiet: bool) -> tuple["LightFieldProjec
     psf = checked_psf(ctx)
     _, projector = build_run_projector(ctx, psf)
     return projector, psf
+
+
+def device_scenes(dataset: Any, device: "torch.device") -> Any:
+    """``dataset`` (a :class:`~lfdeconv.reconstruct.learned.dataset.SceneDataset` on a CPU projector) whose
+    samples are moved to ``device``: the scenes are drawn and imaged on the CPU, the network trains on the
+    device. The same stream (and so the same resume) as ``dataset``."""
+    from lfdeconv.reconstruct.learned.dataset import Sample, SceneDataset
+
+    class OnDevice(SceneDataset):
+        def from_position(self, start: int) -> "OnDevice":
+            moved = copy.copy(self)
+            moved.start = int(start)
+            return moved
+
+        def sample(self, i: int) -> Sample:
+            return Sample(*(t.to(device) for t in super().sample(i)))
+
+    moved = copy.copy(dataset)
+    moved.__class__ = OnDevice
+    return moved
 
 
 def _z_scale_px(psf: "LoadedPSF") -> float:
@@ -349,6 +369,11 @@ def _train_and_write(cfg: TrainConfig, device: "torch.device", resume: bool, qui
     cpu_projector, psf = training_projector(cfg, quiet)
     projector = cpu_projector if device.type == "cpu" else copy.deepcopy(cpu_projector).to(device)
     dataset = SceneDataset(cpu_projector, tuple(cfg.data.image_size), seed=cfg.seed, scenes=scene_config(cfg, psf))
+    if device.type != "cpu":
+        if cfg.data.workers:
+            raise ConfigError(f"data.workers: the scenes are moved to {device} in this process; set data.workers: 0 "
+                              "with a GPU (the projections of the scenes are the cheap part)")
+        dataset = device_scenes(dataset, device)
     torch.manual_seed(cfg.seed)
     network = build_model(cfg.model.network_config(), projector)
     _start_checkpoints(cfg, resume, replaced, quiet)
