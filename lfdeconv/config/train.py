@@ -142,12 +142,15 @@ class ModelConfig:
     steps : unrolled: the Richardson–Lucy steps.
     shared : unrolled: one CNN for every step (true) or one per step (false).
     channels : feature channels of the CNNs; None: the kind's own (:mod:`lfdeconv.reconstruct.learned.models`;
-        unrolled 32, direct 8).
+        32 for both kinds).
     layers : unrolled: hidden 3-D convolutions of each step's CNN.
     lenslet_phase : unrolled: the CNNs also see where each voxel lies under its lenslet (the artifacts of
         a light field repeat with the lenslets).
     conv : unrolled: ``planes`` (3 × 3 convolutions spanning every depth, the depths as channels; about ten
         times faster on a CPU) or ``3d`` (3 × 3 × 3 convolutions).
+    final_levels : unrolled: the last step's correction is a small 2-D U-Net over the depths with this many
+        levels (for what a few RL steps leave blurred); 0: a CNN like the other steps'. Needs ``conv: planes``
+        and ``shared: false``.
     levels : direct: levels of the U-Net (lateral poolings).
     """
 
@@ -158,6 +161,7 @@ class ModelConfig:
     layers: int = 2
     lenslet_phase: bool = True
     conv: Literal["planes", "3d"] = "planes"
+    final_levels: int = 2
     levels: int = 2
 
     def __post_init__(self) -> None:
@@ -166,13 +170,18 @@ class ModelConfig:
         if self.channels is not None:
             _at_least(self.channels, "model.channels", 1)
         _at_least(self.levels, "model.levels", 0)
+        _at_least(self.final_levels, "model.final_levels", 0)
+        if self.kind == "unrolled" and self.final_levels and (self.conv != "planes" or self.shared):
+            raise ConfigError(f"model.final_levels: a U-Net as the last step's correction needs model.conv: planes "
+                              f"and model.shared: false (got conv {self.conv!r}, shared {self.shared}); set "
+                              "model.final_levels: 0 for that network")
 
     def network_config(self) -> dict[str, Any]:
         """The keys of this kind of network, as :func:`lfdeconv.reconstruct.learned.build_model` takes them."""
         width = {} if self.channels is None else {"channels": self.channels}
         if self.kind == "unrolled":
             return {"kind": "unrolled", "steps": self.steps, "shared": self.shared, **width, "layers": self.layers,
-                    "lenslet_phase": self.lenslet_phase, "conv": self.conv}
+                    "lenslet_phase": self.lenslet_phase, "conv": self.conv, "final_levels": self.final_levels}
         return {"kind": "direct", **width, "levels": self.levels}
 
 

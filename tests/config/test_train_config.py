@@ -31,7 +31,7 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
     assert cfg.model.network_config() == {"kind": "direct", "levels": 2}  # the kind's own width
     assert train_config_from_mapping(MINIMAL, ["model.channels=5"]).model.network_config() == {
         "kind": "unrolled", "steps": 4, "shared": False, "channels": 5, "layers": 2, "lenslet_phase": True,
-        "conv": "planes"}
+        "conv": "planes", "final_levels": 2}
 
 
 @pytest.mark.parametrize("mapping, overrides, message", [
@@ -53,6 +53,7 @@ def test_overrides_are_applied_before_validation_and_parsed_as_yaml():
     (MINIMAL, ["data.batch_size=0"], r"data.batch_size: must be at least 1"),
     (MINIMAL, ["model.kind=vcd"], r"model.kind: 'vcd' is not allowed; choose one of \['unrolled', 'direct'\]"),
     (MINIMAL, ["model.channels=0"], r"model.channels: must be at least 1"),
+    (MINIMAL, ["model.conv=3d"], r"model.final_levels: a U-Net as the last step's correction needs model.conv"),
     (MINIMAL, ["optimizer.name=lbfgs"], r"optimizer.name: 'lbfgs' is not allowed"),
     (MINIMAL, ["optimizer.lr=0"], r"optimizer.lr: must be > 0"),
     (MINIMAL, ["schedule.warmup_steps=-1"], r"schedule.warmup_steps: must be at least 0"),
