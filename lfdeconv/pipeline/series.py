@@ -74,6 +74,7 @@ ADDED_KEYS: dict[tuple[str, ...], Any] = {
     ("reconstruction", "stop", "patience"): 5,
     ("reconstruction", "penalty"): {"kind": "tv", "strength": 0.003, "lateral_weight": 1.0, "axial_weight": 1.0,
                                     "bracket": [1e-4, 1.0]},
+    ("reconstruction", "network"): None,
 }
 
 
