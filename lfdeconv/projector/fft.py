@@ -359,9 +359,10 @@ def back_project_fft_pair(image: torch.Tensor, pair: FFTPair) -> torch.Tensor:
 
 #: Time of one FFT-path flop (:func:`fft_flops`) in units of one direct GEMM flop: the block-frequency
 #: products are matrix–vector products that stream the spectra from memory once per image.
-#: Measured with ``scripts/bench_frame.py`` and ``scripts/bench_projector.py --fft`` on 2 cores:
-#: 20–30 (the direct GEMMs run at about half the matmul rate, the FFT path's flops at 1/40–1/60 of it).
-FFT_FLOP_COST = 25.0
+#: Measured on 2 cores (docs/benchmarks.md): 4.9 on issue 18's full frame (10 RL iterations,
+#: ``scripts/bench_frame.py``; its direct GEMMs ran at about 0.4 of the matmul rate) and 15 on the
+#: vesicle's 224² geometry (a forward and a back projection; GEMMs at 0.86 of it); 10 between them.
+FFT_FLOP_COST = 10.0
 #: ``auto`` takes the FFT path only where the model expects it at least this many times faster.
 AUTO_FFT_MARGIN = 2.0
 #: ``auto`` keeps the direct path on images of fewer pixels than this (1024²): there the direct path

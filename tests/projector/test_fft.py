@@ -185,9 +185,11 @@ def test_auto_keeps_direct_on_small_geometries_and_takes_fft_on_the_full_frame(g
     fwd, back = _dense_macs(frame, (181, 181), 30)
     assert fft_path.choose_projection(fwd, back, geometry, 4) == "fft"
     assert fft_path.choose_projection(fwd, back, geometry, 4, memory_limit=1 << 30) == "direct"  # spectra don't fit
-    # the same lenslets with 31² kernels at every depth: the GEMMs are cheap, the FFT is not
-    small_k = fft_path.fft_geometry(frame, (31, 31), (2040, 2040), 30)
-    assert fft_path.choose_projection(*_dense_macs(frame, (31, 31), 30), small_k, 4) == "direct"
+    # the same lenslets with kernels one lenslet wide (15²) at every depth: the GEMMs are cheap
+    small_k = fft_path.fft_geometry(frame, (15, 15), (2040, 2040), 30)
+    assert fft_path.choose_projection(*_dense_macs(frame, (15, 15), 30), small_k, 4) == "direct"
+    wide_k = fft_path.fft_geometry(frame, (61, 61), (2040, 2040), 30)
+    assert fft_path.choose_projection(*_dense_macs(frame, (61, 61), 30), wide_k, 4) == "fft"
     # a test-suite geometry and the vesicle's 224² frame: direct
     for grid, kernel, image, n_z in [(voxel_grid((3, 3)), (7, 7), (12, 12), 2), (voxel_grid((8, 8)), (141, 141), (224, 224), 10)]:
         g = fft_path.fft_geometry(grid, kernel, image, n_z)
