@@ -309,6 +309,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--repeats", type=int, default=3, help="interleaved timing repeats per scene")
     ap.add_argument("--vesicle-steps", type=int, default=20, help="self-supervised fine-tuning steps on the vesicle")
     ap.add_argument("--no-vesicle", action="store_true")
+    ap.add_argument("--threads", type=int, help="torch threads (default: torch's); 1 on a busy machine, where more "
+                    "threads spin and slow every method")
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_learned"))
     ap.add_argument("--figure", type=Path, help="also write the figure here (e.g. docs/learned_bench.png)")
     return ap.parse_args(argv)
@@ -316,6 +318,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     projector, psf = demo_projector()
     native = int(np.argmin(np.abs(np.asarray(DEMO_DEPTHS))))
