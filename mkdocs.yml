@@ -68,6 +68,7 @@ nav:
       - Scenes: guides/scenes.md
       - Coarse voxel grids: guides/voxel-grids.md
       - Anti-aliasing: guides/antialias.md
+      - Quality against ground truth: guides/quality.md
       - PSF simulation and its cache: guides/simulation.md
       - Real camera frames: guides/raw-frames.md
       - Time series and clusters: guides/series.md

@@ -119,7 +119,7 @@ def geometries(quick: bool) -> list[Geometry]:
                  tuple(np.round(np.arange(-4.5, 4.51, 1.5), 3)), ("shell", "uniform_slab", "beads", "textured_slab"),
                  sim_depths_um=tuple(np.round(np.arange(-6.0, 6.01, 1.5), 3))),
         Geometry("air40x", "40× / 0.9 air, 9 px per lenslet, kernels larger than the field", air_40x_optics(9), 10,
-                 tuple(np.round(np.arange(-9.0, 9.01, 1.8), 3)), ("tubes", "beads", "textured_slab", "uniform_slab")),
+                 tuple(np.round(np.arange(-9.0, 9.01, 1.8), 3)), ("tubes", "uniform_slab", "beads", "textured_slab")),
     ]
 
 
@@ -295,7 +295,8 @@ def artifact_figures(volume: np.ndarray, depths_um, period: float) -> dict:
 
 
 def simulated_rows(geom: Geometry, method_list: list[Method], photons: float, seed: int,
-                   image_cache: Path | None = None, planes: dict | None = None) -> list[dict]:
+                   image_cache: Path | None = None, planes: dict | None = None,
+                   partial: Path | None = None) -> list[dict]:
     """One row per scene and method; ``planes`` (if given) collects each volume's native plane and the truth's,
     keyed ``geometry/scene/method``."""
     problem = Problem(geom)
@@ -318,6 +319,8 @@ def simulated_rows(geom: Geometry, method_list: list[Method], photons: float, se
                 reference_s = seconds
             row["time_vs_rl30"] = seconds / reference_s if reference_s else float("nan")
             rows.append(row)
+            if partial is not None:  # what is done so far, for a run cut short
+                partial.write_text(json.dumps(rows, indent=1, default=float))
             nat = row["native_planes"]
             if planes is not None and nat:
                 planes[f"{geom.name}/{kind}/{method.name}"] = volume[nat[0]].astype(np.float32)
@@ -506,7 +509,8 @@ def main(argv: list[str] | None = None) -> int:
         for geom in geometries(args.quick):
             if args.geometry is None or geom.name in args.geometry:
                 rows += simulated_rows(geom, method_list, args.photons, args.seed,
-                                       None if args.image_cache is None else Path(args.image_cache), planes)
+                                       None if args.image_cache is None else Path(args.image_cache), planes,
+                                       Path(args.out).with_suffix(f".{geom.name}.partial.json"))
     real: list[dict] = []
     if args.real or args.real_only:
         with tempfile.TemporaryDirectory(prefix="bench-quality-") as tmp:

@@ -102,7 +102,7 @@ class PSFConfig:
 
 
 #: Voxels per lenslet of ``scene.lateral_grid: auto`` (at most the pixels per lenslet).
-AUTO_VOXELS_PER_LENSLET = 4
+AUTO_VOXELS_PER_LENSLET = 3
 
 
 @dataclass(frozen=True)

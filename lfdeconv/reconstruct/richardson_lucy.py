@@ -422,10 +422,10 @@ class RichardsonLucy(nn.Module):
         """One multiplicative RL step from ``y`` with expected image ``mu``: ``y · Hᵀ(f / max(mu, guard)) / Hᵀ1``."""
         ratio = data.f_n / torch.maximum(mu, data.guard)
         inverse = sens.inverse if self.penalty is None else self.penalty.inverse_denominator(y, sens.values, sens.seen)
-        correction = self.projector.back_project(ratio) * inverse
         if self.antialias is not None and self.antialias_target == "update":
-            correction = self.antialias(correction)
-        g_new = y * correction
+            g_new = y * self.antialias(self.projector.back_project(ratio) * inverse)
+        else:
+            g_new = y * self.projector.back_project(ratio) * inverse
         if self.antialias is not None:
             g_new = (self.antialias(g_new) if self.antialias_target == "estimate" else g_new) * sens.seen  # unseen voxels stay 0
         # ≥ 0, and no subnormals: dark voxels decay geometrically under RL and would reach

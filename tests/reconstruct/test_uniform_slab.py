@@ -1,6 +1,5 @@
-"""A uniform slab at the native focal plane comes out without the lenslet grid under the default
-reconstruction (``lfdeconv run``'s: the auto lateral grid and the anti-aliasing filter), where plain
-Richardson–Lucy on the pixel grid shows it."""
+"""A uniform slab at the native focal plane comes out without the lenslet grid under the anti-aliasing
+filter on RL's update (``reconstruction.antialias: true``), where plain Richardson–Lucy shows it."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +7,6 @@ import pytest
 import torch
 
 from lfdeconv import LightFieldProjector
-from lfdeconv.config.sections import AUTO_VOXELS_PER_LENSLET
 from lfdeconv.reconstruct import RichardsonLucy
 from lfdeconv.reconstruct.antialias import widths_for_optics
 from lfdeconv.reconstruct.metrics import harmonic_share
@@ -18,8 +16,7 @@ from lfdeconv.simulate.scenes import VolumeGrid, make_scene
 DEPTHS = [-3.0, 0.0, 3.0]
 
 
-@pytest.fixture(scope="module")
-def slab_image():
+def make_slab_image():
     """A 1 µm uniform slab at z = 0 (finer depths than the reconstruction's: z = ±1 µm too), 9 × 9 lenslets, Poisson."""
     optics = load_optics("small")
     N = optics.period[1]
@@ -35,20 +32,28 @@ def slab_image():
     return optics, image
 
 
-def _native_share(optics, image, s: int | None, antialias: bool) -> float:
+@pytest.fixture(scope="module")
+def slab_image():
+    return make_slab_image()
+
+
+def native_share(optics, image, s: int | None, antialias: bool, target: str = "update", model: str = "blur") -> float:
     N = optics.period[1]
     psf = simulate_psf(optics, DEPTHS, support_threshold=1e-2, dtype=torch.float64,
                        voxels_per_lenslet=None if s is None or s >= N else s)
     P = LightFieldProjector(psf.H, background=5.0, lenslet_period=optics.period)
-    widths = widths_for_optics(optics, DEPTHS, psf.voxel_um, model="footprint") if antialias else None
-    volume = RichardsonLucy(P, max_iter=30, antialias=antialias, antialias_widths=widths)(image)
+    widths = widths_for_optics(optics, DEPTHS, psf.voxel_um, model=model) if antialias else None
+    volume = RichardsonLucy(P, max_iter=30, antialias=antialias, antialias_widths=widths, antialias_target=target)(image)
     period = N if s is None else min(s, N)
     return harmonic_share(volume[DEPTHS.index(0.0)].numpy(), period)
 
 
-def test_uniform_slab_has_no_grid_by_default_and_plain_rl_shows_one(slab_image):
+def test_uniform_slab_comes_out_without_a_grid_under_the_filtered_update(slab_image):
+    """``reconstruction.antialias: true`` (the filter on RL's update, blur widths) removes the lenslet grid
+    that plain RL puts into a uniform slab (measured: 11.8 % of the native plane's power at the lenslet
+    harmonics against 0.01 %; a grid of 4 voxels per lenslet alone leaves 22 %, docs/guides/quality.md)."""
     optics, image = slab_image
-    plain = _native_share(optics, image, None, antialias=False)
-    default = _native_share(optics, image, AUTO_VOXELS_PER_LENSLET, antialias=True)
-    assert plain > 0.05          # the lenslet grid: plain RL puts power at the lenslet harmonics
-    assert default < 0.01        # the default: no grid
+    plain = native_share(optics, image, None, antialias=False)
+    filtered = native_share(optics, image, None, antialias=True, target="update", model="blur")
+    assert plain > 0.05
+    assert filtered < 0.01
