@@ -72,12 +72,14 @@ nav:
       - PSF simulation and its cache: guides/simulation.md
       - Real camera frames: guides/raw-frames.md
       - Time series and clusters: guides/series.md
+      - Training from the command line: guides/training-cli.md
       - File formats and MATLAB: guides/file-formats.md
       - napari plugin: guides/napari.md
   - Theory: theory.md
   - Benchmarks: benchmarks.md
   - Reference:
       - Config: reference/config.md
+      - Train config: reference/train-config.md
       - Optics: reference/optics.md
       - CLI: reference/cli.md
       - API: reference/api.md

@@ -1,9 +1,10 @@
 # Trains a small unrolled network for the demo's geometry (configs/demo.yaml: the `small` optics,
-# depths [-6, -3, 0, 3, 6] µm, 63 x 63 px images), for `lfdeconv demo` with
+# depths [-6, -3, 0, 3, 6] µm, 63 x 63 px images) and the demo's kind of scene (beads), in at most
+# 10 minutes on a 2-core CPU (about 5 on an idle one), for
 #   lfdeconv train configs/train_demo.yaml
 #   lfdeconv demo --set reconstruction.method=network --set reconstruction.network=runs/train_demo/model.pt
-# Every key is optional but data.depths_um; unknown keys are errors that name the key. Override any key
-# from the command line: --set section.key=value.
+# Every key but data.depths_um has a default; unknown keys are errors that name the key. Override any
+# key from the command line: --set section.key=value (docs: guides/training-cli.md).
 version: 1
 seed: 0
 device: auto               # CUDA where there is one, else the CPU
@@ -16,20 +17,23 @@ data:
     transpose_mode: exact
   depths_um: [-6.0, -3.0, 0.0, 3.0, 6.0]
   image_size: [63, 63]     # 9 x 9 lenslets
-  scenes:
-    kinds: [beads, tubes, shells, blobs]
-    count: [4, 20]
-    photons: [100.0, 1000.0]   # the demo images 300 photons at the brightest pixel
-    background: [1.0, 4.0]     # the demo's camera offset is 2
-  batch_size: 4
+  scenes:                  # around the demo's phantom: 12 beads, 300 photons, offset 2
+    kinds: [beads]         # add tubes, shells, blobs for other samples (and train longer)
+    count: [6, 18]
+    photons: [150.0, 600.0]
+    background: [1.0, 4.0]
+  batch_size: 2
   workers: 0
 
 model:
-  kind: unrolled           # RL steps on the exact operator, each with a small 3-D CNN correction
-  steps: 4
+  kind: unrolled           # RL steps on the exact operator, each with a small CNN correction
+  steps: 4                 # 4 RL steps: about 0.1x the time of the demo's 40 RL iterations
   shared: false
-  channels: 8
+  channels: 32
   layers: 2
+  lenslet_phase: true
+  conv: planes             # 3 x 3 convolutions across all depths (fast on a CPU)
+  final_levels: 0          # every step a small CNN (a U-Net last step, final_levels: 2, costs more time)
 
 optimizer:
   name: adam
@@ -42,9 +46,10 @@ schedule:
   name: cosine
   warmup_steps: 20
 
-steps: 600
+steps: 450
 checkpoint_every: 100
 log_every: 25
+time_limit_s: 510          # a safety net on a loaded machine: stop training after 8.5 minutes
 
 evaluation:                # after training: the network against RL (40 iterations, as the demo) on held-out scenes
   scenes: 4
