@@ -133,6 +133,7 @@ def test_load_config_resolves_relative_to_file(tmp_path):
 
 #: Shipped configs that are not run configs: the file -> the loader that reads it (its own tests run it).
 OTHER_SCHEMAS = {"train_reconstruct.yaml": REPO / "scripts" / "train_reconstruct.py"}
+TRAIN_CONFIGS = {"train_demo.yaml"}
 SHIPPED = sorted((REPO / "configs").glob("*.yaml"))
 
 
@@ -155,6 +156,10 @@ def test_shipped_configs_are_valid(path):
                 assert script.load_config(path) is not None
             finally:
                 sys.modules.pop(spec.name, None)
+        elif path.name in TRAIN_CONFIGS:  # lfdeconv train's schema
+            from lfdeconv.config.train import TrainConfig, load_train_config
+
+            assert isinstance(load_train_config(path), TrainConfig)
         else:
             assert isinstance(load_config(path), RunConfig)
 
