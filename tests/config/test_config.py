@@ -39,7 +39,7 @@ def test_minimal_config_defaults_and_paths():
         ({**MINIMAL, "reconstruction": {"iteratons": 5}}, r"unknown key reconstruction.iteratons; allowed keys in "
                                                           r"reconstruction: \[.*'iterations'"),
         ({**MINIMAL, "reconstruction": {"method": "mlem"}},
-         r"reconstruction.method: 'mlem' is not allowed; choose one of \['rl', 'rl_accelerated', 'gradient'"),
+         r"reconstruction.method: 'mlem' is not allowed; choose one of \['rl', 'rl_accelerated', 'gradient', 'rl_tv', 'poisson_pg', 'network'\]"),
         ({**MINIMAL, "reconstruction": {"iterations": "many"}}, r"reconstruction.iterations: expected a whole number"),
         ({**MINIMAL, "reconstruction": {"iterations": 0}}, r"reconstruction.iterations: must be at least 1"),
         ({**MINIMAL, "reconstruction": {"stop": {"rel_change": -1.0}}}, r"reconstruction.stop.rel_change: must be > 0"),
@@ -133,7 +133,8 @@ def test_load_config_resolves_relative_to_file(tmp_path):
 
 #: Shipped configs that are not run configs: the file -> the loader that reads it (its own tests run it).
 OTHER_SCHEMAS = {"train_reconstruct.yaml": REPO / "scripts" / "train_reconstruct.py"}
-TRAIN_CONFIGS = {"train_demo.yaml"}
+#: Shipped configs of ``lfdeconv train`` (lfdeconv.config.train's schema).
+TRAIN_CONFIGS = ("train_demo.yaml",)
 SHIPPED = sorted((REPO / "configs").glob("*.yaml"))
 
 
@@ -156,7 +157,7 @@ def test_shipped_configs_are_valid(path):
                 assert script.load_config(path) is not None
             finally:
                 sys.modules.pop(spec.name, None)
-        elif path.name in TRAIN_CONFIGS:  # lfdeconv train's schema
+        elif path.name in TRAIN_CONFIGS:
             from lfdeconv.config.train import TrainConfig, load_train_config
 
             assert isinstance(load_train_config(path), TrainConfig)
