@@ -52,6 +52,7 @@ def config_hash(mapping: dict[str, Any]) -> str:
     store written then can still be resumed.
     """
     decisive = {k: v for k, v in _former_names(mapping).items() if k not in ("output", "threads")}
+    _normalise_lateral_grid(decisive)
     for keys, default in ADDED_KEYS.items():  # a key added later hashes only when it changes the run
         section: Any = decisive
         for part in keys[:-1]:
@@ -66,7 +67,7 @@ def config_hash(mapping: dict[str, Any]) -> str:
 ADDED_KEYS: dict[tuple[str, ...], Any] = {
     ("reconstruction", "antialias"): False,
     ("psf", "strategy"): "auto",
-    ("scene", "lateral_grid"): "auto",
+    ("scene", "lateral_grid"): "pixels",  # the grid before the key existed; its default auto is hashed
     ("reconstruction", "antialias_model"): "blur",
     ("reconstruction", "antialias_target"): "update",
     ("reconstruction", "stop", "rule"): "none",
@@ -76,6 +77,22 @@ ADDED_KEYS: dict[tuple[str, ...], Any] = {
                                     "bracket": [1e-4, 1.0]},
     ("reconstruction", "network"): None,
 }
+
+
+def _normalise_lateral_grid(decisive: dict[str, Any]) -> None:
+    """Hash ``scene.lateral_grid`` as ``pixels`` wherever it decides nothing: a PSF file keeps its own classes,
+    ``psf.transpose_mode: prevedel`` is one voxel per pixel, and ``scene.voxels_per_lenslet`` overrides it.
+
+    Its default ``auto`` (a coarse grid) is hashed, so a store written before the key existed, on the
+    pixel grid, is not resumed by a run that would write volumes on another grid.
+    """
+    scene, psf = decisive.get("scene"), decisive.get("psf")
+    if not isinstance(scene, dict) or "lateral_grid" not in scene:
+        return
+    psf = psf if isinstance(psf, dict) else {}
+    if psf.get("file") is not None or psf.get("transpose", psf.get("transpose_mode")) == "prevedel" \
+            or scene.get("voxels_per_lenslet") is not None:
+        scene["lateral_grid"] = "pixels"
 
 
 def _former_names(mapping: dict[str, Any]) -> dict[str, Any]:

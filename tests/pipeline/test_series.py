@@ -403,3 +403,19 @@ def test_a_new_store_that_fails_before_its_first_frame_is_not_left_behind(tmp_pa
     assert not (tmp_path / "out" / "volume.zarr").exists()  # so the corrected run is not blocked by it
     monkeypatch.undo()
     assert main(["run", str(cfg), "--workers", "0"]) == 0
+
+
+def test_the_default_coarse_grid_is_hashed_so_a_pixel_grid_store_is_not_resumed_by_it():
+    """``scene.lateral_grid: auto`` (3 voxels per lenslet) hashes apart from ``pixels`` (the grid before the key),
+    except where the grid is decided otherwise (a PSF file, prevedel, an explicit voxels_per_lenslet)."""
+    from lfdeconv.pipeline.series import config_hash
+
+    base = {"seed": 0, "psf": {"simulate": {}}, "scene": {"depths_um": [0.0]}}
+    old = config_hash(base)
+    assert config_hash({**base, "scene": {"depths_um": [0.0], "lateral_grid": "pixels"}}) == old
+    assert config_hash({**base, "scene": {"depths_um": [0.0], "lateral_grid": "auto"}}) != old
+    for psf, scene in (({"file": "H.npz"}, {}), ({"simulate": {}, "transpose_mode": "prevedel"}, {}),
+                       ({"simulate": {}}, {"voxels_per_lenslet": 3})):
+        without = {**base, "psf": psf, "scene": {"depths_um": [0.0], **scene}}
+        with_auto = {**base, "psf": psf, "scene": {"depths_um": [0.0], "lateral_grid": "auto", **scene}}
+        assert config_hash(with_auto) == config_hash(without)
