@@ -81,7 +81,8 @@ ADDED_KEYS: dict[tuple[str, ...], Any] = {
 
 def _normalise_lateral_grid(decisive: dict[str, Any]) -> None:
     """Hash ``scene.lateral_grid`` as ``pixels`` wherever it decides nothing: a PSF file keeps its own classes,
-    ``psf.transpose_mode: prevedel`` is one voxel per pixel, and ``scene.voxels_per_lenslet`` overrides it.
+    ``psf.transpose_mode: prevedel`` is one voxel per pixel, synthetic data keep the pixel grid, and
+    ``scene.voxels_per_lenslet`` overrides it (as :func:`lfdeconv.pipeline.psf_source.simulated_voxels_per_lenslet`).
 
     Its default ``auto`` (a coarse grid) is hashed, so a store written before the key existed, on the
     pixel grid, is not resumed by a run that would write volumes on another grid.
@@ -90,7 +91,8 @@ def _normalise_lateral_grid(decisive: dict[str, Any]) -> None:
     if not isinstance(scene, dict) or "lateral_grid" not in scene:
         return
     psf = psf if isinstance(psf, dict) else {}
-    if psf.get("file") is not None or psf.get("transpose", psf.get("transpose_mode")) == "prevedel" \
+    data = decisive.get("data") if isinstance(decisive.get("data"), dict) else {}
+    if psf.get("file") is not None or data.get("synthetic") is not None or psf.get("transpose", psf.get("transpose_mode")) == "prevedel" \
             or scene.get("voxels_per_lenslet") is not None:
         scene["lateral_grid"] = "pixels"
 

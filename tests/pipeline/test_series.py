@@ -410,7 +410,7 @@ def test_the_default_coarse_grid_is_hashed_so_a_pixel_grid_store_is_not_resumed_
     except where the grid is decided otherwise (a PSF file, prevedel, an explicit voxels_per_lenslet)."""
     from lfdeconv.pipeline.series import config_hash
 
-    base = {"seed": 0, "psf": {"simulate": {}}, "scene": {"depths_um": [0.0]}}
+    base = {"seed": 0, "psf": {"simulate": {}}, "scene": {"depths_um": [0.0]}, "data": {"images": ["f.tif"]}}
     old = config_hash(base)
     assert config_hash({**base, "scene": {"depths_um": [0.0], "lateral_grid": "pixels"}}) == old
     assert config_hash({**base, "scene": {"depths_um": [0.0], "lateral_grid": "auto"}}) != old
@@ -419,3 +419,5 @@ def test_the_default_coarse_grid_is_hashed_so_a_pixel_grid_store_is_not_resumed_
         without = {**base, "psf": psf, "scene": {"depths_um": [0.0], **scene}}
         with_auto = {**base, "psf": psf, "scene": {"depths_um": [0.0], "lateral_grid": "auto", **scene}}
         assert config_hash(with_auto) == config_hash(without)
+    synthetic = {**base, "data": {"synthetic": {}}}
+    assert config_hash({**synthetic, "scene": {"depths_um": [0.0], "lateral_grid": "auto"}}) == config_hash(synthetic)
