@@ -502,6 +502,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.manual_seed(args.seed)
     method_list = [m for m in methods(args.quick) if args.methods is None or m.name in args.methods]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     yardstick = matmul_seconds()
     rows: list[dict] = []
     planes: dict = {}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -17,8 +18,10 @@ SCRIPT = ROOT / "scripts" / "bench_quality.py"
 def bench():
     spec = importlib.util.spec_from_file_location("bench_quality_script", SCRIPT)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
-    return module
+    yield module
+    sys.modules.pop(spec.name, None)
 
 
 def test_quick_bench_writes_table_figure_and_json(bench, tmp_path):
