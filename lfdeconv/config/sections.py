@@ -134,8 +134,10 @@ class SceneConfig:
         ``auto`` (the default) reconstructs on :data:`AUTO_VOXELS_PER_LENSLET` voxels per lenslet
         (all the pixels where a lenslet has fewer), the trade measured in docs/guides/quality.md: a
         clean native focal plane and the best agreement with ground truth, several times faster;
-        ``pixels`` puts one voxel over every pixel (the default before). A PSF file keeps its own
-        classes, and ``psf.transpose_mode: prevedel`` (one voxel per pixel only) means ``pixels``.
+        ``pixels`` puts one voxel over every pixel (the default before). ``auto`` applies to measured
+        images (``data.images``, ``data.raw``); synthetic data (a phantom imaged through the model, as
+        the demo) keep one voxel per pixel. A PSF file keeps its own classes, and
+        ``psf.transpose_mode: prevedel`` (one voxel per pixel only) means ``pixels``.
     """
 
     depths_um: list[float] | None = None

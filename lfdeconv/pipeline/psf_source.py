@@ -119,15 +119,15 @@ def load_psf(ctx: RunContext, source: "PSFFile | None") -> LoadedPSF:
 def simulated_voxels_per_lenslet(cfg: "RunConfig", period: tuple[int, int]) -> int | None:
     """The ``voxels_per_lenslet`` a simulated PSF of lenslet ``period`` ``(N_y, N_x)`` pixels is built with:
     ``scene.voxels_per_lenslet`` where given, else per ``scene.lateral_grid`` (``auto``: at most
-    :data:`~lfdeconv.config.sections.AUTO_VOXELS_PER_LENSLET`; ``pixels`` or a ``prevedel`` transpose:
-    None, one voxel per pixel)."""
+    :data:`~lfdeconv.config.sections.AUTO_VOXELS_PER_LENSLET` for measured images, ``data.images`` or
+    ``data.raw``; ``pixels``, a ``prevedel`` transpose or synthetic data: None, one voxel per pixel)."""
     from lfdeconv.config.sections import AUTO_VOXELS_PER_LENSLET
 
     scene = cfg.scene
     if scene.voxels_per_lenslet is not None:
         return scene.voxels_per_lenslet
-    if scene.lateral_grid == "pixels" or cfg.psf.transpose_mode == "prevedel":
-        return None
+    if scene.lateral_grid == "pixels" or cfg.psf.transpose_mode == "prevedel" or cfg.data.synthetic is not None:
+        return None  # a synthetic phantom is imaged through the model itself: its own (pixel) grid
     s = min(AUTO_VOXELS_PER_LENSLET, *period)
     return None if s >= max(period) else s
 

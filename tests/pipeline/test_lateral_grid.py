@@ -9,8 +9,8 @@ from lfdeconv.pipeline.psf_source import simulated_voxels_per_lenslet
 from lfdeconv.pipeline.series import ADDED_KEYS
 
 
-def _cfg(scene: dict | None = None, psf: dict | None = None):
-    return config_from_mapping({"psf": {"simulate": {}, **(psf or {})}, "data": {"synthetic": {}},
+def _cfg(scene: dict | None = None, psf: dict | None = None, data: dict | None = None):
+    return config_from_mapping({"psf": {"simulate": {}, **(psf or {})}, "data": data or {"images": ["frame.tif"]},
                                 "scene": {"depths_um": [-3.0, 0.0, 3.0], **(scene or {})}})
 
 
@@ -23,6 +23,8 @@ def test_auto_is_the_default_and_pixels_is_the_former_behaviour():
     # a lenslet of no more pixels than the auto grid keeps one voxel per pixel
     assert simulated_voxels_per_lenslet(_cfg(), (AUTO_VOXELS_PER_LENSLET,) * 2) is None
     assert simulated_voxels_per_lenslet(_cfg(), (2, 2)) is None
+    # a synthetic phantom (the demo) is imaged through the model: its pixel grid
+    assert simulated_voxels_per_lenslet(_cfg(data={"synthetic": {}}), (7, 7)) is None
     # the prevedel transpose exists for one voxel per pixel only
     assert simulated_voxels_per_lenslet(_cfg(psf={"transpose_mode": "prevedel"}), (7, 7)) is None
 
