@@ -272,7 +272,6 @@ def forward_project_fft(volume: torch.Tensor, spectra: torch.Tensor, geometry: F
     ``spectra`` from :func:`psf_spectra` for ``geometry``; equals
     :func:`lfdeconv.projector.projection.forward_project` to rounding.
     """
-    B = volume.shape[0]
     ay, ax = geometry.y, geometry.x
     x = torch.nn.functional.pad(volume, (0, ax.volume_blocks * ax.voxels - ax.n_voxels,
                                          0, ay.volume_blocks * ay.voxels - ay.n_voxels))

@@ -196,7 +196,7 @@ def psf_from_forward_weight(weight: torch.Tensor, kernel: tuple[int, int], grid:
     ty, tx = grid_taps(grid, kernel, forward=True)
     (s_y, s_x), (n_t, n_s) = grid.voxels, kernel
     n_z = int(weight.shape[3]) // (s_y * s_x)
-    T_y, T_x, o_y, o_x = ty.n_taps, tx.n_taps, ty.n, tx.n
+    T_x, o_y, o_x = tx.n_taps, ty.n, tx.n
     inner = n_z * s_y * s_x  # strides of the 7-D forward weight (T_y, T_x, o_y, o_x, n_z, s_y, s_x)
     stride_t_y, stride_t_x, stride_u_y, stride_u_x = T_x * o_y * o_x * inner, o_y * o_x * inner, o_x * inner, inner
 
