@@ -751,16 +751,21 @@ def test_the_gradient_stop_is_the_relative_change_of_rl(monkeypatch):
     assert state["why"] == "relative change 0 < 0.5" and len(calls) == 2
 
 
-def test_a_run_computes_ht_once(tmp_path, rng, monkeypatch):
+def test_a_run_computes_no_separate_ht(tmp_path, rng, monkeypatch):
+    """The projector gathers its back weight straight from H on the CPU (lfdeconv.projector.build), so a run
+    that writes no Ht calls transpose_psf not at all (it once called it once, for the back weight)."""
+    import lfdeconv.projector.build
     import lfdeconv.projector.module
 
     calls = []
-    for module in (lfdeconv, lfdeconv.projector.module):
+    for module in (lfdeconv, lfdeconv.projector.module, lfdeconv.projector.build):
+        if not hasattr(module, "transpose_psf"):
+            continue
         real = module.transpose_psf
         monkeypatch.setattr(module, "transpose_psf", lambda *a, real=real, **k: calls.append(1) or real(*a, **k))
     cfg = _write_run(tmp_path, rng)
     assert main(["-q", "run", str(cfg)]) == 0
-    assert len(calls) == 1  # the projector's, for its back projection
+    assert len(calls) == 0
 
 
 def test_a_negative_background_image_names_its_file(tmp_path, rng, capsys):
