@@ -325,7 +325,7 @@ def test_each_command_module_registers_its_own_sub_parser():
     from lfdeconv.cli.app import COMMANDS
 
     sub = sub_parsers(build_parser())
-    assert list(sub) == ["run", "demo", "transpose", "calibrate", "info"]
+    assert list(sub) == ["run", "demo", "train", "transpose", "calibrate", "info"]
     for name, parser in sub.items():
         module = importlib.import_module(f"lfdeconv.cli.{name}")
         assert module in COMMANDS
@@ -828,7 +828,7 @@ def test_unknown_reconstruction_options_are_refused_before_any_work(tmp_path, rn
     assert main(["run", str(cfg), "--set", "reconstruction.options={bogus: 1}"]) == 2
     line = _one_line_error(capsys.readouterr().err)
     assert ("reconstruction.options: 'bogus' is not an option of RichardsonLucy (method 'rl'); "
-            "allowed: ['antialias', 'antialias_widths']") in line
+            "allowed: ['antialias', 'antialias_target', 'antialias_widths']") in line
     assert main(["run", str(cfg), "--set", "reconstruction.method=gradient", "--set",
                  "reconstruction.options={max_iter: 3}"]) == 2
     assert "'max_iter' is set by reconstruction.iterations" in _one_line_error(capsys.readouterr().err)

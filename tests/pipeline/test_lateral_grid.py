@@ -32,7 +32,8 @@ def test_auto_is_the_default_and_pixels_is_the_former_behaviour():
 def test_lateral_grid_is_checked_and_hashes_as_before_at_its_default():
     with pytest.raises(ConfigError, match="scene.lateral_grid"):
         _cfg({"lateral_grid": "fine"})
-    assert ADDED_KEYS[("scene", "lateral_grid")] == "auto"
+    # hashed apart from the grid before the key existed (pixels), so no pixel-grid store is resumed on it
+    assert ADDED_KEYS[("scene", "lateral_grid")] == "pixels"
 
 
 def test_antialias_keys_default_to_the_update_target_and_are_checked():

@@ -79,7 +79,7 @@ def test_a_series_reconstructs_every_frame_with_the_network(model_file, tmp_path
     write_image(tmp_path / "series.tif", rng.poisson(30.0, size=(3, 21, 21)).astype(np.uint16))
     (tmp_path / "run.yaml").write_text(f"""
 psf: {{simulate: {{optics: small}}}}
-scene: {{depths_um: {DEPTHS}, background: 2.0}}
+scene: {{depths_um: {DEPTHS}, background: 2.0, lateral_grid: pixels}}
 reconstruction: {{method: network, network: model.pt}}
 data: {{images: [series.tif]}}
 output: {{dir: {tmp_path / 'series'}, format: zarr}}

@@ -240,7 +240,7 @@ def raw_run_files(tmp_path: Path, rendered) -> dict[str, Path]:
 
 def raw_mapping(files, out, **raw):
     return {"psf": {"simulate": {"optics": str(files["optics"]), "options": {"support_threshold": 1e-2}}},
-            "scene": {"depths_um": [-3.0, 0.0, 3.0], "background": "auto"},
+            "scene": {"depths_um": [-3.0, 0.0, 3.0], "background": "auto", "lateral_grid": "pixels"},
             "reconstruction": {"iterations": 5},
             "data": {"raw": {"image": str(files["raw"]), "white": str(files["white"]), "pixels_per_lenslet": 7,
                              **raw}},
@@ -352,7 +352,7 @@ def test_guv_example_runs_and_finds_the_measured_lattice(tmp_path):
 
     cfg = load_config(ROOT / "configs" / "guv_experimental.yaml",
                       ["scene.depths_um=[-1.5,0.5,2.5]", "reconstruction.iterations=3", f"output.dir={tmp_path}",
-                       "output.figure=null"])
+                       "output.figure=null", "scene.lateral_grid=pixels"])
     metrics = execute(cfg, quiet=True)
     raw = metrics["raw"]
     # 28 x 28 lenslets, 15.388 px along x and 15.410 px along y, rotated by about 0.11°
