@@ -58,12 +58,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"volume in {z_order!r} order; napari-LF's stack " + ("reversed" if reverse else "as stored"))
     depths = np.asarray(info.depths_um if getattr(info, "depths_um", None) is not None else np.arange(len(ours)))
     n = args.pixels_per_lenslet or int(round(100.0 / 60.0 / info.spacing_um[-1]))
-    if n % NAPARI_VOXELS_PER_LENSLET:
-        raise SystemExit(f"lfdeconv's {n} voxels per lenslet do not bin to napari-LF's {NAPARI_VOXELS_PER_LENSLET}; "
-                         "rectify to a multiple of 4 pixels per lenslet")
+    ours = ours.astype(np.float64)
+    if n % NAPARI_VOXELS_PER_LENSLET:  # e.g. the default 3 voxels per lenslet: resample (linear) onto napari-LF's grid
+        from scipy.ndimage import zoom
+
+        factor = NAPARI_VOXELS_PER_LENSLET / n
+        ours = zoom(ours, (1, factor, factor), order=1)
+        print(f"lfdeconv's {n} voxels per lenslet resampled (linear) to napari-LF's {NAPARI_VOXELS_PER_LENSLET}")
+        n = NAPARI_VOXELS_PER_LENSLET
+        spacing = 100.0 / 60.0 / n
+    else:
+        spacing = info.spacing_um[-1]
     if len(ours) != len(ref):
         raise SystemExit(f"the volumes have {len(ours)} and {len(ref)} planes; reconstruct napari-LF's 10 planes")
-    a, b, shift = match_grid(ours.astype(np.float64), ref, n // NAPARI_VOXELS_PER_LENSLET)
+    a, b, shift = match_grid(ours, ref, n // NAPARI_VOXELS_PER_LENSLET)
     corr = plane_correlations(a, b)
     mip = plane_correlations(a.max(axis=0)[None], b.max(axis=0)[None])[0]
     print(f"registered with a lateral shift of {shift} napari-LF voxels; overlap {a.shape[1]} x {a.shape[2]}")
@@ -74,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.figure:
         from lfdeconv.viz.figures import comparison_figure
 
-        vox = info.spacing_um[-1] * (n // NAPARI_VOXELS_PER_LENSLET)
+        vox = spacing * (n // NAPARI_VOXELS_PER_LENSLET)
         comparison_figure(args.figure, a, b, depths_um=depths, voxel_um=vox, names=("lfdeconv", "napari-LF"),
                           correlations=corr, overwrite=True)
         print(f"wrote {args.figure}")
