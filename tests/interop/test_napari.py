@@ -121,8 +121,12 @@ def test_the_reconstruct_widget_runs_a_tiny_problem_and_writes_a_rerunnable_conf
     qtbot.waitUntil(lambda: not widget.running, timeout=120_000)
     assert widget.error is None, widget.status.value
     layer = viewer.layers["volume"]
-    assert layer.data.shape == (3, 35, 35) and layer.scale[0] == pytest.approx(3.0)
-    assert layer.scale[1] == pytest.approx(6.5 / 20)  # the voxel: a pixel of 6.5 µm through the 20x objective
+    from lfdeconv.config.sections import AUTO_VOXELS_PER_LENSLET
+
+    side = 35 // 7 * AUTO_VOXELS_PER_LENSLET  # measured images reconstruct on the default coarse grid
+    assert layer.data.shape == (3, side, side) and layer.scale[0] == pytest.approx(3.0)
+    # the voxel: 7 pixels of 6.5 µm through the 20x objective per lenslet, over the grid's voxels per lenslet
+    assert layer.scale[1] == pytest.approx(6.5 / 20 * 7 / AUTO_VOXELS_PER_LENSLET)
     cfg = load_config(tmp_path / "out" / "config.yaml")
     assert cfg.data.images == [str(tmp_path / "out" / "input.tif")]
     assert cfg.reconstruction.iterations == 3 and cfg.scene.depths_um == [-3.0, 0.0, 3.0]
@@ -147,7 +151,10 @@ def test_the_series_widget_fills_an_ome_zarr_store_frame_by_frame(make_napari_vi
     qtbot.waitUntil(lambda: not widget.running, timeout=120_000)
     assert widget.error is None, widget.status.value
     layer = viewer.layers["volume"]
-    assert layer.data.shape == (3, 3, 21, 21) and layer.metadata["done_frames"] == [0, 1, 2]
+    from lfdeconv.config.sections import AUTO_VOXELS_PER_LENSLET
+
+    side = 21 // 7 * AUTO_VOXELS_PER_LENSLET  # the default coarse grid, as a run of the same frames
+    assert layer.data.shape == (3, 3, side, side) and layer.metadata["done_frames"] == [0, 1, 2]
     assert not np.isnan(np.asarray(layer.data[2])).any()
     assert load_config(tmp_path / "out" / "config.yaml").output.format == "zarr"
 
