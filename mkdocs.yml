@@ -6,6 +6,7 @@ exclude_docs: |
   hooks.py
   griffe_lenient.py
   projector_table.md
+  quality_bench.md
   voxel_grid_tradeoff.json
 
 theme:
