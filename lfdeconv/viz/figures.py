@@ -163,11 +163,11 @@ def _transpose_panels(fig: Any, grid: Any, Ht: np.ndarray, z: int, depth_um: flo
         fig.colorbar(im, ax=ax, label=f"Hᵀ ({psf_unit})", shrink=0.8, format="%.2g")  # no offset text
 
 
-def _summed_psf_panel(fig: Any, slot: Any, H: np.ndarray, z: int, depth_um: float, period: tuple[int, int],
+def _summed_psf_panel(fig: Any, slot: Any, H: np.ndarray, z: int, depth_um: float,
                       psf_unit: str, kernel_pixels: str = "camera pixels") -> None:
     """``H[z]`` summed over its voxel classes: the light of one lenslet period (the paper's Fig. 3);
-    the title names the ``period`` (``n_y, n_x``) of the pixel classes."""
-    n_y, n_x = period
+    the title names ``H``'s voxel classes (the pixel period on one voxel per pixel, ``s × s`` on a coarse grid)."""
+    n_y, n_x = H.shape[1], H.shape[2]  # voxel classes: the pixel period on one voxel per pixel, s × s on a coarse grid
     summed = class_sum(H, z)
     ax = fig.add_subplot(slot)
     im = ax.imshow(summed, cmap="viridis", extent=_kernel_extent(*summed.shape))
@@ -290,13 +290,16 @@ def demo_figure(
     centre_cls = (n_y // 2, n_x // 2)
     off_cls = (0, 0) if centre_cls != (0, 0) else (n_y - 1, n_x - 1)
     _transpose_panels(fig, grid, Ht, z, depths[z], (centre_cls, off_cls), psf_unit, kernel_pixels)
-    _summed_psf_panel(fig, grid[1, 2], H, z, depths[z], (n_y, n_x), psf_unit, kernel_pixels)
+    _summed_psf_panel(fig, grid[1, 2], H, z, depths[z], psf_unit, kernel_pixels)
     _axial_panel(fig.add_subplot(top[0:2, -1]), depths, truth, recon, count_unit)
     if convergence:
         _convergence_panel(fig.add_subplot(grid[1, 3]), convergence, convergence_label)
     fig.suptitle(title + (": " + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()) if metrics else ""))
+    s_y, s_x = H.shape[1], H.shape[2]
+    voxel_classes = "a voxel class likewise" if (s_y, s_x) == (n_y, n_x) else \
+        f"a voxel class is a voxel's position modulo the {s_y} × {s_x} voxels per lenslet"
     fig.supxlabel(f"A pixel class (row, column) is a pixel's position modulo the {n_y} × {n_x}-pixel lenslet "
-                  f"period (a voxel class likewise); {centre_cls} is the class nearest the lenslet's axis, {off_cls} "
+                  f"period ({voxel_classes}); {centre_cls} is the class nearest the lenslet's axis, {off_cls} "
                   f"a corner. Kernel offsets are in {kernel_pixels} from the voxel or pixel.", fontsize=8)
     return save_figure(fig, path, overwrite)
 
